@@ -1,0 +1,264 @@
+//! Farthest point sampling with the official CUDA semantics (spec §1 "Sampling", `sampling_gpu.cu`):
+//! start at index 0, a running minimum of squared distances initialised to 1e10, the next point is the
+//! argmax with ties to the **lower index**. When `m` exceeds the number of distinct points, the
+//! remaining picks are index 0 (every running minimum is 0 and the lowest index wins), as the kernel does.
+//!
+//! [`farthest_point_sampling`] is exact and fast: points live in k-d leaves with bounding boxes, and a
+//! leaf (or a group of leaves) whose box is farther from the new sample than its largest running
+//! minimum cannot change, so it is skipped. The updates it does perform are the same f32 operations in
+//! the same order as the brute-force kernel, so the output is identical ([`farthest_point_sampling_brute`]).
+
+use crate::search::dist2;
+
+const INIT: f32 = 1e10;
+const LEAF: usize = 32;
+const GROUP: usize = 16;
+
+/// Reference implementation: O(n·m), the CUDA kernel's loop on one thread.
+pub fn farthest_point_sampling_brute(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+    if points.is_empty() || m == 0 {
+        return Vec::new();
+    }
+    let mut temp = vec![INIT; points.len()];
+    let mut out = Vec::with_capacity(m);
+    let mut cur = 0usize;
+    out.push(0);
+    for _ in 1..m {
+        let c = points[cur];
+        let (mut best, mut besti) = (-1.0f32, 0usize);
+        for (k, p) in points.iter().enumerate() {
+            let d = dist2(*p, c);
+            let t = d.min(temp[k]);
+            temp[k] = t;
+            if t > best {
+                best = t;
+                besti = k;
+            }
+        }
+        cur = besti;
+        out.push(cur as u32);
+    }
+    out
+}
+
+#[derive(Clone, Copy)]
+struct Node {
+    start: usize,
+    end: usize,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    /// Largest running minimum inside, and the original index holding it (lowest on ties).
+    max: f32,
+    arg: u32,
+}
+
+impl Node {
+    /// A lower bound of the squared distance from `c` to any point in the box, shrunk by a relative
+    /// 1e-5 so that f32 rounding of the exact per-point distances can never fall below it.
+    #[inline]
+    fn lower_bound(&self, c: [f32; 3]) -> f32 {
+        let mut s = 0.0f32;
+        for a in 0..3 {
+            let d = (self.lo[a] - c[a]).max(c[a] - self.hi[a]).max(0.0);
+            s += d * d;
+        }
+        s * (1.0 - 1e-5)
+    }
+}
+
+#[inline]
+fn better(v: f32, i: u32, best: f32, besti: u32) -> bool {
+    v > best || (v == best && i < besti)
+}
+
+fn split(idx: &mut [u32], pts: &[[f32; 3]], leaves: &mut Vec<(usize, usize)>, offset: usize) {
+    if idx.len() <= LEAF {
+        leaves.push((offset, offset + idx.len()));
+        return;
+    }
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for &i in idx.iter() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(pts[i as usize][a]);
+            hi[a] = hi[a].max(pts[i as usize][a]);
+        }
+    }
+    let axis = (0..3)
+        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+        .unwrap_or(0);
+    // Split at a multiple of LEAF so that leaves are full.
+    let half = (idx.len() / 2).div_ceil(LEAF) * LEAF;
+    let half = half.min(idx.len() - 1);
+    idx.select_nth_unstable_by(half, |&a, &b| {
+        pts[a as usize][axis].total_cmp(&pts[b as usize][axis])
+    });
+    let (l, r) = idx.split_at_mut(half);
+    split(l, pts, leaves, offset);
+    split(r, pts, leaves, offset + half);
+}
+
+/// Exact FPS (see the module docs). Returns `m` indices into `points` (none if `points` is empty).
+pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+    let n = points.len();
+    if n == 0 || m == 0 {
+        return Vec::new();
+    }
+    if n <= 2 * LEAF {
+        return farthest_point_sampling_brute(points, m);
+    }
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    let mut ranges = Vec::with_capacity(n / LEAF + 1);
+    split(&mut order, points, &mut ranges, 0);
+    let xyz: Vec<[f32; 3]> = order.iter().map(|&i| points[i as usize]).collect();
+    let mut temp = vec![INIT; n];
+    let bbox = |s: usize, e: usize| {
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in &xyz[s..e] {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        (lo, hi)
+    };
+    let mut leaves: Vec<Node> = ranges
+        .iter()
+        .map(|&(s, e)| {
+            let (lo, hi) = bbox(s, e);
+            let arg = order[s..e].iter().copied().min().unwrap_or(0);
+            Node {
+                start: s,
+                end: e,
+                lo,
+                hi,
+                max: INIT,
+                arg,
+            }
+        })
+        .collect();
+    let mut groups: Vec<Node> = (0..leaves.len())
+        .step_by(GROUP)
+        .map(|g| {
+            let ge = (g + GROUP).min(leaves.len());
+            let mut lo = leaves[g].lo;
+            let mut hi = leaves[g].hi;
+            for l in &leaves[g..ge] {
+                for a in 0..3 {
+                    lo[a] = lo[a].min(l.lo[a]);
+                    hi[a] = hi[a].max(l.hi[a]);
+                }
+            }
+            let arg = leaves[g..ge].iter().map(|l| l.arg).min().unwrap_or(0);
+            Node {
+                start: g,
+                end: ge,
+                lo,
+                hi,
+                max: INIT,
+                arg,
+            }
+        })
+        .collect();
+
+    let mut out = Vec::with_capacity(m);
+    let mut cur = 0usize;
+    out.push(0u32);
+    for _ in 1..m {
+        let c = points[cur];
+        for g in groups.iter_mut() {
+            if g.lower_bound(c) >= g.max {
+                continue;
+            }
+            for l in &mut leaves[g.start..g.end] {
+                if l.lower_bound(c) >= l.max {
+                    continue;
+                }
+                let (mut best, mut besti) = (-1.0f32, 0u32);
+                for k in l.start..l.end {
+                    let t = dist2(xyz[k], c).min(temp[k]);
+                    temp[k] = t;
+                    if better(t, order[k], best, besti) {
+                        best = t;
+                        besti = order[k];
+                    }
+                }
+                l.max = best;
+                l.arg = besti;
+            }
+            let (mut best, mut besti) = (-1.0f32, 0u32);
+            for l in &leaves[g.start..g.end] {
+                if better(l.max, l.arg, best, besti) {
+                    best = l.max;
+                    besti = l.arg;
+                }
+            }
+            g.max = best;
+            g.arg = besti;
+        }
+        let (mut best, mut besti) = (-1.0f32, 0u32);
+        for g in &groups {
+            if better(g.max, g.arg, best, besti) {
+                best = g.max;
+                besti = g.arg;
+            }
+        }
+        cur = besti as usize;
+        out.push(besti);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix;
+
+    fn cloud(n: usize, seed: u64, quant: f32) -> Vec<[f32; 3]> {
+        let mut r = SplitMix::new(seed);
+        (0..n)
+            .map(|_| {
+                let p = [
+                    r.unit() * 40.0 - 20.0,
+                    r.unit() * 40.0 - 20.0,
+                    r.unit() * 3.0,
+                ];
+                p.map(|v| ((v as f32) / quant).round() * quant)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_brute_force() {
+        for (n, m, q, seed) in [
+            (5000, 1200, 0.01, 1),
+            (3000, 3000, 0.5, 2),
+            (700, 900, 1.0, 3),
+            (40, 10, 0.1, 4),
+        ] {
+            let pts = cloud(n, seed, q);
+            assert_eq!(
+                farthest_point_sampling(&pts, m),
+                farthest_point_sampling_brute(&pts, m),
+                "n={n} m={m}"
+            );
+        }
+    }
+
+    #[test]
+    fn semantics() {
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [-1.0, 0.0, 0.0],
+            [5.0, 0.0, 0.0],
+        ];
+        // 0 first, then the farthest (3); then 1 and 2 tie at d² = 1: the lower index wins
+        assert_eq!(farthest_point_sampling_brute(&pts, 3), vec![0, 3, 1]);
+        // exact tie between 1 and 2 after picking 0: lower index wins
+        let tie = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]];
+        assert_eq!(farthest_point_sampling_brute(&tie, 2), vec![0, 1]);
+        // more picks than points: padding with 0
+        assert_eq!(farthest_point_sampling_brute(&tie, 5), vec![0, 1, 2, 0, 0]);
+        assert!(farthest_point_sampling(&[], 5).is_empty());
+    }
+}
