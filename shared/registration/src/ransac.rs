@@ -154,7 +154,7 @@ pub fn ransac(
         ));
     }
     let kappa = cfg.max_correspondence_distance;
-    if !(kappa.is_finite() && kappa > 0.0) || !(cfg.confidence > 0.0 && cfg.confidence < 1.0) {
+    if !(kappa.is_finite() && kappa > 0.0 && cfg.confidence > 0.0 && cfg.confidence < 1.0) {
         return Err(Error::Invalid(format!(
             "ransac: need κ > 0 and 0 < confidence < 1, got κ = {kappa}, confidence = {}",
             cfg.confidence

@@ -7,7 +7,7 @@ use crate::{Error, Point, PointCloud, Result};
 
 pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)> {
     const REC: usize = std::mem::size_of::<Point>();
-    if bytes.len() % REC != 0 {
+    if !bytes.len().is_multiple_of(REC) {
         return Err(Error::format(
             path,
             format!(

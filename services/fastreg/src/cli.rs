@@ -1,0 +1,58 @@
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "fastreg",
+    version,
+    about = "Fast and robust registration of partially overlapping point clouds"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Print points, bounds and format of point-cloud files (.bin, .pcd, .ply).
+    Info {
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Refine a registration with ICP; prints `target_from_source`.
+    Icp(IcpArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct IcpArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    /// Initial `target_from_source`: a file, or 12/16 numbers (row-major) in one argument.
+    #[arg(long)]
+    pub init: Option<String>,
+    #[arg(long, value_enum, default_value_t = IcpMethodArg::PointToPoint)]
+    pub method: IcpMethodArg,
+    /// Voxel size (m) applied to both clouds first; 0 disables.
+    #[arg(long, default_value_t = 0.3)]
+    pub voxel: f32,
+    /// Correspondence distance (m).
+    #[arg(long, default_value_t = 0.5)]
+    pub max_distance: f64,
+    #[arg(long, default_value_t = 10)]
+    pub max_iterations: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub relative_rmse: f64,
+    /// Ground-truth `target_from_source` (file or numbers): prints TE and RE against it.
+    #[arg(long)]
+    pub gt: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum IcpMethodArg {
+    PointToPoint,
+    PointToPlane,
+}

@@ -1,0 +1,122 @@
+//! The `fastreg` command-line tool, run as a process.
+
+mod common;
+
+use common::{reference, run, temp_dir};
+use fastreg_registration::io::{self, PcdEncoding, WriteFormat};
+use fastreg_registration::{Point, PointCloud};
+
+#[test]
+fn info_reads_every_real_file_as_json() {
+    let Some(dir) = reference() else { return };
+    let mut files = Vec::new();
+    for sub in ["data/real/kitti-ppp", "data/real/hdl32"] {
+        for e in std::fs::read_dir(dir.join(sub)).expect("folder") {
+            let p = e.expect("entry").path();
+            if matches!(p.extension().and_then(|x| x.to_str()), Some("bin" | "ply")) {
+                files.push(p.to_string_lossy().into_owned());
+            }
+        }
+    }
+    files.sort();
+    let mut args = vec!["info", "--json"];
+    args.extend(files.iter().map(String::as_str));
+    let out = run("fastreg", &args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let arr = v.as_array().expect("array");
+    assert_eq!(arr.len(), 8);
+    for r in arr {
+        assert!(r["points"].as_u64().expect("points") > 50_000, "{r}");
+        assert!(r["bounds"]["min"].is_array());
+    }
+}
+
+#[test]
+fn info_names_a_broken_file_and_fails() {
+    let d = temp_dir("cli-info");
+    let good = d.join("good.pcd");
+    let c = PointCloud::new(
+        (0..10)
+            .map(|i| Point::new(i as f32, 0.0, f32::NAN.min(1.0), 0.0))
+            .collect(),
+    );
+    io::write(&good, &c, WriteFormat::Pcd(PcdEncoding::Binary)).expect("write");
+    let bad = d.join("broken.ply");
+    std::fs::write(
+        &bad,
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n",
+    )
+    .expect("write");
+    let out = run(
+        "fastreg",
+        &[
+            "info",
+            good.to_str().expect("utf8"),
+            bad.to_str().expect("utf8"),
+        ],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("broken.ply"), "{err}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("points   10"), "{stdout}");
+}
+
+#[test]
+fn icp_refines_kitti_pair_from_perturbed_start() {
+    let Some(dir) = reference() else { return };
+    let real = dir.join("data/real/kitti-ppp");
+    let gt = real.join("target_from_source_000005_to_000000.txt");
+    let gt_pose = fastreg_registration::transform::read(&gt).expect("gt");
+    let init =
+        fastreg_registration::transform::from_translation_rotvec([0.2, 0.1, 0.0], [0.0, 0.0, 0.01])
+            * gt_pose;
+    let init_s = fastreg_registration::transform::format(&init);
+    let out = run(
+        "fastreg",
+        &[
+            "icp",
+            real.join("000005.bin").to_str().expect("utf8"),
+            real.join("000000.bin").to_str().expect("utf8"),
+            "--init",
+            &init_s,
+            "--method",
+            "point-to-plane",
+            "--max-distance",
+            "1.0",
+            "--max-iterations",
+            "40",
+            "--gt",
+            gt.to_str().expect("utf8"),
+            "--json",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert!(v["te_m"].as_f64().expect("te") < 0.05, "{v}");
+    assert!(v["re_deg"].as_f64().expect("re") < 0.5, "{v}");
+    assert_eq!(v["target_from_source"].as_array().expect("rows").len(), 4);
+    assert_eq!(v["information"].as_array().expect("6x6").len(), 6);
+}
+
+#[test]
+fn bad_arguments_are_clear_errors() {
+    let out = run(
+        "fastreg",
+        &["icp", "/nonexistent/a.bin", "/nonexistent/b.bin"],
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/a.bin"));
+    let out = run("fastreg", &["icp", "a.bin", "b.bin", "--init", "1 2 3"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("12 or 16 numbers"));
+}
