@@ -36,7 +36,7 @@ pub struct IcpArgs {
     pub method: IcpMethodArg,
     /// Voxel size (m) applied to both clouds first; 0 disables.
     #[arg(long, default_value_t = 0.3)]
-    pub voxel: f32,
+    pub voxel: f64,
     /// Correspondence distance (m).
     #[arg(long, default_value_t = 0.5)]
     pub max_distance: f64,

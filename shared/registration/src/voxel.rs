@@ -13,7 +13,7 @@ use crate::rng::splitmix64;
 use crate::{Error, Point, PointCloud, Result};
 
 /// The paper's voxel size (m).
-pub const DEFAULT_VOXEL: f32 = 0.3;
+pub const DEFAULT_VOXEL: f64 = 0.3;
 
 const AXIS_BITS: u32 = 21;
 
@@ -33,8 +33,9 @@ impl Hasher for KeyHasher {
 }
 
 /// Downsamples to one point per occupied voxel of edge `voxel` metres. Non-finite points must have been
-/// dropped (the readers do); an empty cloud gives an empty cloud.
-pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> Result<PointCloud> {
+/// dropped (the readers do); an empty cloud gives an empty cloud. `voxel` is in metres, f64 as Open3D
+/// takes it.
+pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
     if !(voxel.is_finite() && voxel > 0.0) {
         return Err(Error::Invalid(format!(
             "voxel size must be a positive number, got {voxel}"
@@ -48,7 +49,8 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> Result<PointCloud> {
             "voxel_downsample: cloud has non-finite points".into(),
         ));
     }
-    let s = f64::from(voxel);
+    // f64 as Open3D takes it: 0.3 must not pass through f32 (0.30000001), or boundary points move.
+    let s = voxel;
     let vmin: [f64; 3] = std::array::from_fn(|a| f64::from(b.min[a]) - s * 0.5);
     let extent = (0..3)
         .map(|a| ((f64::from(b.max[a]) - vmin[a]) / s).floor())

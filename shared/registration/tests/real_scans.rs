@@ -20,7 +20,7 @@ fn reference() -> Option<std::path::PathBuf> {
     dir
 }
 
-fn refine(src: &str, tgt: &str, gt: &Pose, voxel: f32) -> Pose {
+fn refine(src: &str, tgt: &str, gt: &Pose, voxel: f64) -> Pose {
     let (s, _) = io::read(src).expect("source scan");
     let (t, _) = io::read(tgt).expect("target scan");
     let s = voxel_downsample(&s, voxel).expect("voxel").xyz();

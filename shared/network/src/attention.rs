@@ -1,0 +1,200 @@
+//! Graph attention (spec §2): CGConv over spatial neighbours (self), then CGConv over cosine-nearest
+//! features (cross), with PyG 1.7.2 / torch_cluster 1.5.9 semantics.
+//!
+//! `[x_i ‖ x_j] W = x_i W_top + x_j W_bot`, so each linear map is two per-node products (512 × 128 ×
+//! 128) instead of one per edge (16 384 × 256 × 128); the per-edge work is the gate
+//! `σ(a_i + b_j) · softplus(c_i + d_j)` and the max.
+
+use fastreg_registration::search::dist2;
+use rayon::prelude::*;
+
+use crate::gemm::{matmul_abt, matmul_wt};
+use crate::model::{CgConv, Network};
+use crate::weights::FEATURE_DIM;
+
+/// Neighbours per node in both graphs.
+pub const K: usize = 32;
+const D: usize = FEATURE_DIM;
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// PyTorch's softplus (β = 1, threshold 20).
+#[inline]
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 { x } else { x.exp().ln_1p() }
+}
+
+/// Incoming edges per target node (source indices).
+pub type Edges = Vec<Vec<u32>>;
+
+/// Self graph: each keypoint's 32 nearest keypoints by f32 d² (a stable sort of the 33 nearest, ties
+/// to the lower index, self removed), as torch_cluster `knn_graph(k=32)`.
+pub fn spatial_knn_graph(xyz: &[[f32; 3]]) -> Edges {
+    xyz.par_iter()
+        .enumerate()
+        .map(|(i, q)| {
+            let mut d: Vec<(f32, u32)> = xyz
+                .iter()
+                .enumerate()
+                .map(|(j, p)| (dist2(*q, *p), j as u32))
+                .collect();
+            let take = (K + 1).min(d.len());
+            if take < d.len() {
+                d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            }
+            let mut near = d[..take].to_vec();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            near.into_iter()
+                .map(|(_, j)| j)
+                .filter(|&j| j as usize != i)
+                .collect()
+        })
+        .collect()
+}
+
+/// Cross edges: for each source node j, its 32 nearest target nodes by cosine distance
+/// `1 − x·y/(‖x‖‖y‖)` on the un-normalised features (torch_cluster `knn(f1, f0, cosine=True)`),
+/// nearest first, ties to the lower index. Returns the `n_src × 32` table.
+pub fn cosine_knn(src: &[f32], tgt: &[f32]) -> Vec<Vec<u32>> {
+    let (ns, nt) = (src.len() / D, tgt.len() / D);
+    let mut dots = vec![0f32; ns * nt];
+    matmul_abt(src, ns, tgt, nt, D, &mut dots);
+    let norm = |f: &[f32]| -> Vec<f32> {
+        f.chunks(D)
+            .map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt())
+            .collect()
+    };
+    let (n0, n1) = (norm(src), norm(tgt));
+    dots.par_chunks(nt)
+        .enumerate()
+        .map(|(j, row)| {
+            let mut d: Vec<(f32, u32)> = row
+                .iter()
+                .enumerate()
+                .map(|(i, dot)| (1.0 - dot / (n0[j] * n1[i]), i as u32))
+                .collect();
+            let take = K.min(d.len());
+            if take < d.len() {
+                d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            }
+            let mut near = d[..take].to_vec();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            near.into_iter().map(|(_, i)| i).collect()
+        })
+        .collect()
+}
+
+/// Inverts a source → targets table into incoming edges per target.
+pub fn incoming(table: &[Vec<u32>], n_targets: usize) -> Edges {
+    let mut e = vec![Vec::new(); n_targets];
+    for (j, row) in table.iter().enumerate() {
+        for &i in row {
+            e[i as usize].push(j as u32);
+        }
+    }
+    e
+}
+
+impl CgConv {
+    /// Splits `lin` (`D × 2D`, input `[x_i ‖ x_j]`) into its target and source halves.
+    fn halves(w: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let top = (0..D)
+            .flat_map(|o| w[o * 2 * D..o * 2 * D + D].iter().copied())
+            .collect();
+        let bot = (0..D)
+            .flat_map(|o| w[o * 2 * D + D..(o + 1) * 2 * D].iter().copied())
+            .collect();
+        (top, bot)
+    }
+
+    /// `out_i = BN(max_{j→i} σ(lin_f z)·softplus(lin_s z)) + x_i`, `z = [x_i ‖ x_j]`; nodes with no
+    /// incoming edge aggregate 0.
+    pub fn forward(&self, x_tgt: &[f32], x_src: &[f32], edges: &Edges) -> Vec<f32> {
+        let (nt, ns) = (x_tgt.len() / D, x_src.len() / D);
+        let (ft, fb) = Self::halves(&self.lin_f.w);
+        let (st, sb) = Self::halves(&self.lin_s.w);
+        let prod = |x: &[f32], n: usize, w: &[f32]| {
+            let mut o = vec![0f32; n * D];
+            matmul_wt(x, n, D, w, D, &mut o);
+            o
+        };
+        let (mut af, bf, mut as_, bs) = (
+            prod(x_tgt, nt, &ft),
+            prod(x_src, ns, &fb),
+            prod(x_tgt, nt, &st),
+            prod(x_src, ns, &sb),
+        );
+        for r in 0..nt {
+            for c in 0..D {
+                af[r * D + c] += self.lin_f.b[c];
+                as_[r * D + c] += self.lin_s.b[c];
+            }
+        }
+        let mut out = vec![0f32; nt * D];
+        out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
+            let mut aggr = [0f32; D];
+            if !edges[i].is_empty() {
+                aggr = [f32::NEG_INFINITY; D];
+                for &j in &edges[i] {
+                    let j = j as usize;
+                    for c in 0..D {
+                        let m = sigmoid(af[i * D + c] + bf[j * D + c])
+                            * softplus(as_[i * D + c] + bs[j * D + c]);
+                        aggr[c] = aggr[c].max(m);
+                    }
+                }
+            }
+            for c in 0..D {
+                o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];
+            }
+        });
+        out
+    }
+}
+
+/// Cross attention's outputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CrossOutput {
+    pub src: Vec<f32>,
+    pub tgt: Vec<f32>,
+    /// Row j: the 32 cosine-nearest target nodes of source node j (the conv2 edges j → i).
+    pub knn: Vec<Vec<u32>>,
+}
+
+impl Network {
+    /// Self attention (conv1) over one cloud's keypoints and encoder features.
+    pub fn self_attention(&self, keypoints: &[[f32; 3]], features: &[f32]) -> Vec<f32> {
+        let edges = spatial_knn_graph(keypoints);
+        self.conv1.forward(features, features, &edges)
+    }
+
+    /// Cross attention (conv2): messages flow from source nodes to target nodes only (spec §2); a source
+    /// node receives none, so its output is `x + BN2(0)`.
+    pub fn cross_attention(&self, src: &[f32], tgt: &[f32]) -> CrossOutput {
+        let knn = cosine_knn(src, tgt);
+        self.cross_attention_with(src, tgt, knn)
+    }
+
+    /// Cross attention with given edges (for stage tests against golden edges).
+    pub fn cross_attention_with(
+        &self,
+        src: &[f32],
+        tgt: &[f32],
+        knn: Vec<Vec<u32>>,
+    ) -> CrossOutput {
+        let edges = incoming(&knn, tgt.len() / D);
+        let tgt_out = self.conv2.forward(tgt, src, &edges);
+        let src_out = src
+            .chunks(D)
+            .flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c]))
+            .collect();
+        CrossOutput {
+            src: src_out,
+            tgt: tgt_out,
+            knn,
+        }
+    }
+}

@@ -1,0 +1,264 @@
+//! PointNet++ encoder (spec §1): four set-abstraction layers and one feature-propagation layer.
+//!
+//! SA: FPS centres → ball query (first `nsample` in array order) → `[x_nbr − centre, f_nbr]` →
+//! (conv + BN + ReLU)* → max over neighbours. Two exact rewrites make it fast:
+//! - the first layer's feature part `W_f · f_nbr` is computed once per input point and gathered
+//!   (the relative-xyz part, 3 columns, is applied per pair to keep f32 cancellation out of it);
+//! - the ball query pads a group by repeating its first hit, and a max ignores duplicates, so only a
+//!   group's distinct rows are computed.
+//!
+//! FP: three-NN inverse-distance interpolation of SA4 onto the SA3 keypoints, `[interp, f3]` →
+//! 2 × (conv + BN + ReLU), plus the residual `f3`.
+
+use fastreg_registration::fps::farthest_point_sampling;
+use fastreg_registration::search::{KdIndex, ball_query, dist2};
+use rayon::prelude::*;
+
+use crate::gemm::matmul_wt;
+use crate::model::{Linear, Network, SetAbstraction};
+use crate::{Error, Result};
+
+/// Centres per parallel task in an SA layer.
+const CHUNK: usize = 32;
+
+/// Every intermediate of one cloud's encoding (the golden tensors of `../shared/golden`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EncoderOutput {
+    /// FPS indices per SA level, each into the previous level's points (level 0: into the input).
+    pub sa_idx: Vec<Vec<u32>>,
+    /// SA outputs, `npoint × channels` row-major.
+    pub sa_feat: Vec<Vec<f32>>,
+    /// The SA3 centres: the 512 keypoints.
+    pub keypoints: Vec<[f32; 3]>,
+    /// The SA4 centres.
+    pub sa4_xyz: Vec<[f32; 3]>,
+    /// Encoder output `f3 + fp1(...)`, `512 × 128`.
+    pub features: Vec<f32>,
+}
+
+#[inline]
+fn relu_bias(row: &mut [f32], b: &[f32]) {
+    for (v, bb) in row.iter_mut().zip(b) {
+        *v = (*v + bb).max(0.0);
+    }
+}
+
+/// One SA layer on `xyz` (n points) with `feat` (`n × cin`). Returns (FPS indices, centres, output).
+fn set_abstraction(
+    layer: &SetAbstraction,
+    xyz: &[[f32; 3]],
+    feat: &[f32],
+    cin: usize,
+) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>) {
+    let idx = farthest_point_sampling(xyz, layer.npoint);
+    let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
+    let index = KdIndex::new(xyz);
+    let ns = layer.nsample;
+    let groups = ball_query(&index, &centres, layer.radius, ns);
+
+    let l0 = &layer.mlp[0];
+    let c1 = l0.out;
+    debug_assert_eq!(l0.inp, 3 + cin);
+    // Split W0 = [W_xyz (c1×3) | W_f (c1×cin)] and precompute P = feat · W_fᵀ per point.
+    let wx: Vec<[f32; 3]> = (0..c1)
+        .map(|o| [l0.w[o * l0.inp], l0.w[o * l0.inp + 1], l0.w[o * l0.inp + 2]])
+        .collect();
+    let wf: Vec<f32> = (0..c1)
+        .flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied())
+        .collect();
+    let mut pf = vec![0f32; xyz.len() * c1];
+    pf.par_chunks_mut(256 * c1)
+        .enumerate()
+        .for_each(|(ci, out)| {
+            let rows = out.len() / c1;
+            let base = ci * 256;
+            matmul_wt(
+                &feat[base * cin..(base + rows) * cin],
+                rows,
+                cin,
+                &wf,
+                c1,
+                out,
+            );
+        });
+
+    let cout = layer.mlp.last().map(|l| l.out).unwrap_or(c1);
+    let cmax = layer.mlp.iter().map(|l| l.out).max().unwrap_or(c1);
+    let mut out = vec![0f32; centres.len() * cout];
+    out.par_chunks_mut(CHUNK * cout).enumerate().for_each_init(
+        || {
+            (
+                vec![0f32; CHUNK * ns * cmax],
+                vec![0f32; CHUNK * ns * cmax],
+                Vec::with_capacity(CHUNK + 1),
+            )
+        },
+        |(a, b, seg): &mut (Vec<f32>, Vec<f32>, Vec<usize>), (chunk, o)| {
+            let first = chunk * CHUNK;
+            let count = o.len() / cout;
+            seg.clear();
+            seg.push(0);
+            let mut rows = 0;
+            for c in first..first + count {
+                let g = &groups[c * ns..(c + 1) * ns];
+                let uniq = 1 + g[1..].iter().take_while(|&&x| x != g[0]).count();
+                let ctr = centres[c];
+                for &n in &g[..uniq] {
+                    let p = xyz[n as usize];
+                    let d = [p[0] - ctr[0], p[1] - ctr[1], p[2] - ctr[2]];
+                    let prow = &pf[n as usize * c1..(n as usize + 1) * c1];
+                    let row = &mut a[rows * c1..(rows + 1) * c1];
+                    for oc in 0..c1 {
+                        let w = wx[oc];
+                        row[oc] = (prow[oc] + (w[0] * d[0] + w[1] * d[1] + w[2] * d[2]) + l0.b[oc])
+                            .max(0.0);
+                    }
+                    rows += 1;
+                }
+                seg.push(rows);
+            }
+            let mut width = c1;
+            let (mut src, mut dst) = (a, b);
+            for l in &layer.mlp[1..] {
+                matmul_wt(
+                    &src[..rows * width],
+                    rows,
+                    width,
+                    &l.w,
+                    l.out,
+                    &mut dst[..rows * l.out],
+                );
+                for r in 0..rows {
+                    relu_bias(&mut dst[r * l.out..(r + 1) * l.out], &l.b);
+                }
+                width = l.out;
+                std::mem::swap(&mut src, &mut dst);
+            }
+            for k in 0..count {
+                let orow = &mut o[k * cout..(k + 1) * cout];
+                orow.copy_from_slice(&src[seg[k] * cout..(seg[k] + 1) * cout]);
+                for r in seg[k] + 1..seg[k + 1] {
+                    for (m, v) in orow.iter_mut().zip(&src[r * cout..(r + 1) * cout]) {
+                        *m = m.max(*v);
+                    }
+                }
+            }
+        },
+    );
+    (idx, centres, out)
+}
+
+/// The CUDA `three_nn`: three nearest by f32 d², strict `<` insertion (ties to the lower index).
+fn three_nn(q: [f32; 3], pts: &[[f32; 3]]) -> ([usize; 3], [f32; 3]) {
+    let (mut b, mut i) = ([1e40f64 as f32; 3], [0usize; 3]);
+    let mut best = [f64::INFINITY; 3];
+    for (k, p) in pts.iter().enumerate() {
+        let d = dist2(q, *p);
+        let dd = f64::from(d);
+        if dd < best[0] {
+            best = [dd, best[0], best[1]];
+            b = [d, b[0], b[1]];
+            i = [k, i[0], i[1]];
+        } else if dd < best[1] {
+            best = [best[0], dd, best[1]];
+            b = [b[0], d, b[1]];
+            i = [i[0], k, i[1]];
+        } else if dd < best[2] {
+            best[2] = dd;
+            b[2] = d;
+            i[2] = k;
+        }
+    }
+    (i, b)
+}
+
+fn feature_propagation(
+    fp: &[Linear],
+    xyz3: &[[f32; 3]],
+    xyz4: &[[f32; 3]],
+    f3: &[f32],
+    f4: &[f32],
+) -> Vec<f32> {
+    let (c3, c4) = (fp[1].out, fp[0].inp - fp[1].out);
+    let n = xyz3.len();
+    let cin = c4 + c3;
+    let mut x = vec![0f32; n * cin];
+    x.par_chunks_mut(cin).enumerate().for_each(|(r, row)| {
+        let (ii, d2) = three_nn(xyz3[r], xyz4);
+        // w = 1/(√d² + 1e-8), normalised; interp = (w0 f0 + w1 f1) + w2 f2
+        let w: [f32; 3] = d2.map(|d| 1.0 / (d.sqrt() + 1e-8));
+        let s = (w[0] + w[1]) + w[2];
+        let w = w.map(|v| v / s);
+        for c in 0..c4 {
+            row[c] =
+                (w[0] * f4[ii[0] * c4 + c] + w[1] * f4[ii[1] * c4 + c]) + w[2] * f4[ii[2] * c4 + c];
+        }
+        row[c4..].copy_from_slice(&f3[r * c3..(r + 1) * c3]);
+    });
+    let mut h = vec![0f32; n * fp[0].out];
+    matmul_wt(&x, n, cin, &fp[0].w, fp[0].out, &mut h);
+    h.chunks_mut(fp[0].out).for_each(|r| relu_bias(r, &fp[0].b));
+    let mut out = vec![0f32; n * fp[1].out];
+    matmul_wt(&h, n, fp[0].out, &fp[1].w, fp[1].out, &mut out);
+    out.chunks_mut(fp[1].out)
+        .for_each(|r| relu_bias(r, &fp[1].b));
+    for (o, f) in out.iter_mut().zip(f3) {
+        *o += f;
+    }
+    out
+}
+
+impl Network {
+    /// Encodes one cloud given as positions and intensities (raw metres in the sensor frame; spec §1:
+    /// no normalisation). Clouds with fewer than 6000 points are accepted: FPS then repeats index 0
+    /// once every point is taken, exactly as the CUDA kernel does, and the duplicated centres carry
+    /// duplicated features. Remove zero padding before calling (see `pipeline`).
+    pub fn encode(&self, xyz: &[[f32; 3]], intensity: &[f32]) -> Result<EncoderOutput> {
+        if xyz.is_empty() {
+            return Err(Error::Input("cannot encode an empty cloud".into()));
+        }
+        if xyz.len() != intensity.len() {
+            return Err(Error::Input(format!(
+                "{} positions but {} intensities",
+                xyz.len(),
+                intensity.len()
+            )));
+        }
+        if let Some(i) = xyz.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+            return Err(Error::Input(format!(
+                "point {i} has a non-finite coordinate"
+            )));
+        }
+        if let Some(i) = intensity.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "point {i} has a non-finite intensity"
+            )));
+        }
+        let mut sa_idx = Vec::with_capacity(4);
+        let mut sa_feat = Vec::with_capacity(4);
+        let mut level_xyz = xyz.to_vec();
+        let mut level_feat = intensity.to_vec();
+        let mut cin = 1;
+        let mut xyz_levels = Vec::with_capacity(4);
+        for layer in &self.sa {
+            let (idx, centres, feat) = set_abstraction(layer, &level_xyz, &level_feat, cin);
+            cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);
+            sa_idx.push(idx);
+            xyz_levels.push(centres.clone());
+            sa_feat.push(feat.clone());
+            level_xyz = centres;
+            level_feat = feat;
+        }
+        let keypoints = xyz_levels[2].clone();
+        let sa4_xyz = xyz_levels[3].clone();
+        let features =
+            feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
+        Ok(EncoderOutput {
+            sa_idx,
+            sa_feat,
+            keypoints,
+            sa4_xyz,
+            features,
+        })
+    }
+}

@@ -1,0 +1,19 @@
+//! The learned half of FastReg (Arnold et al., RA-L 2022), inference: a PointNet++ encoder
+//! (4 SA + 1 FP, 512 keypoints × 128 features), CGConv graph attention (one self layer over spatial
+//! neighbours, one cross layer over cosine-nearest features), L2 normalisation and argmax matching,
+//! with the official code's exact semantics (`fastreg-official-code.md` §1-3, cited as "spec §n").
+
+pub mod attention;
+pub mod encoder;
+pub mod error;
+mod gemm;
+pub mod matching;
+pub mod model;
+pub mod pipeline;
+pub mod pth;
+pub mod weights;
+
+pub use error::{Error, Result};
+pub use model::Network;
+pub use pipeline::{EncodedCloud, FastReg, PairResult, StageTimes};
+pub use weights::Weights;

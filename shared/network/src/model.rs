@@ -1,0 +1,152 @@
+//! The network's parameters in inference form: every conv + eval-mode BN folded into one affine map,
+//! `W' = W·γ/√(σ² + ε)`, `b' = β − μ·γ/√(σ² + ε)` (computed in f64), ε = 1e-5 (spec §1).
+
+use crate::Result;
+use crate::weights::{FEATURE_DIM, FP_CHANNELS, SA_LAYERS, Weights};
+
+pub const BN_EPS: f64 = 1e-5;
+
+/// `y = W x + b` with `W` `[out×in]` row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Linear {
+    pub inp: usize,
+    pub out: usize,
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+/// Eval-mode BatchNorm as `y = x·scale + shift`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Affine {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SetAbstraction {
+    pub npoint: usize,
+    pub radius: f32,
+    pub nsample: usize,
+    /// conv + BN + ReLU layers; the first takes `[Δxyz (3), features]`.
+    pub mlp: Vec<Linear>,
+}
+
+/// CGConv (PyG 1.7.2): `msg = σ(lin_f [x_i‖x_j]) ⊙ softplus(lin_s [x_i‖x_j])`, max aggregation,
+/// `out = BN(aggr) + x_i` (spec §2).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CgConv {
+    pub lin_f: Linear,
+    pub lin_s: Linear,
+    pub bn: Affine,
+}
+
+/// The whole network, inference form.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Network {
+    pub sa: Vec<SetAbstraction>,
+    pub fp: Vec<Linear>,
+    pub conv1: CgConv,
+    pub conv2: CgConv,
+}
+
+fn bn_affine(w: &Weights, prefix: &str, c: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+    let g = w.get(&format!("{prefix}.weight"), &[c])?;
+    let b = w.get(&format!("{prefix}.bias"), &[c])?;
+    let m = w.get(&format!("{prefix}.running_mean"), &[c])?;
+    let v = w.get(&format!("{prefix}.running_var"), &[c])?;
+    if let Some(i) = v.iter().position(|x| *x < 0.0) {
+        return Err(crate::Error::tensor(
+            format!("{prefix}.running_var"),
+            format!("element {i} is negative"),
+        ));
+    }
+    let scale: Vec<f64> = (0..c)
+        .map(|i| f64::from(g[i]) / (f64::from(v[i]) + BN_EPS).sqrt())
+        .collect();
+    let shift = (0..c)
+        .map(|i| f64::from(b[i]) - f64::from(m[i]) * scale[i])
+        .collect();
+    Ok((scale, shift))
+}
+
+fn conv_bn(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> {
+    let k = w.get(&format!("{prefix}.conv.weight"), &[cout, cin, 1, 1])?;
+    let (scale, shift) = bn_affine(w, &format!("{prefix}.bn.bn"), cout)?;
+    let wf = (0..cout * cin)
+        .map(|i| (f64::from(k[i]) * scale[i / cin]) as f32)
+        .collect();
+    Ok(Linear {
+        inp: cin,
+        out: cout,
+        w: wf,
+        b: shift.into_iter().map(|x| x as f32).collect(),
+    })
+}
+
+fn linear(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> {
+    Ok(Linear {
+        inp: cin,
+        out: cout,
+        w: w.get(&format!("{prefix}.weight"), &[cout, cin])?.to_vec(),
+        b: w.get(&format!("{prefix}.bias"), &[cout])?.to_vec(),
+    })
+}
+
+fn cgconv(w: &Weights, prefix: &str) -> Result<CgConv> {
+    let d = FEATURE_DIM;
+    let (scale, shift) = bn_affine(w, &format!("{prefix}.bn"), d)?;
+    Ok(CgConv {
+        lin_f: linear(w, &format!("{prefix}.lin_f"), 2 * d, d)?,
+        lin_s: linear(w, &format!("{prefix}.lin_s"), 2 * d, d)?,
+        bn: Affine {
+            scale: scale.into_iter().map(|x| x as f32).collect(),
+            shift: shift.into_iter().map(|x| x as f32).collect(),
+        },
+    })
+}
+
+impl Network {
+    /// Builds the inference network from official-named weights; a missing tensor, a wrong shape or a
+    /// non-finite value is an error naming the tensor.
+    pub fn from_weights(w: &Weights) -> Result<Self> {
+        let mut sa = Vec::new();
+        for (l, (npoint, radius, nsample, ch)) in SA_LAYERS.iter().enumerate() {
+            let mlp = (0..ch.len() - 1)
+                .map(|k| {
+                    conv_bn(
+                        w,
+                        &format!("enc.sa{}.mlps.0.layer{k}", l + 1),
+                        ch[k],
+                        ch[k + 1],
+                    )
+                })
+                .collect::<Result<Vec<_>>>()?;
+            sa.push(SetAbstraction {
+                npoint: *npoint,
+                radius: *radius,
+                nsample: *nsample,
+                mlp,
+            });
+        }
+        let fp = (0..2)
+            .map(|k| {
+                conv_bn(
+                    w,
+                    &format!("enc.fp1.mlp.layer{k}"),
+                    FP_CHANNELS[k],
+                    FP_CHANNELS[k + 1],
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            sa,
+            fp,
+            conv1: cgconv(w, "gnn.conv1")?,
+            conv2: cgconv(w, "gnn.conv2")?,
+        })
+    }
+
+    pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {
+        Self::from_weights(&Weights::load(path)?)
+    }
+}

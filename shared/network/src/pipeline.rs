@@ -1,0 +1,172 @@
+//! The registration pipeline (spec §0): voxelise → encode + self attention (per cloud, cacheable) →
+//! cross attention → normalise → argmax matches → RANSAC → optional ICP on the voxelised clouds.
+
+use std::time::Instant;
+
+use fastreg_registration::icp::{IcpConfig, IcpResult, icp};
+use fastreg_registration::ransac::{RansacConfig, RegistrationResult, ransac};
+use fastreg_registration::voxel::{DEFAULT_VOXEL, voxel_downsample};
+use fastreg_registration::{KdIndex, PointCloud, Pose};
+
+use crate::matching::{argmax_matches, l2_normalise};
+use crate::{Network, Result};
+
+/// One cloud after the per-cloud half of the network: keypoints and self-attended features. This is
+/// what a fleet caches and reuses for every pair the cloud takes part in.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EncodedCloud {
+    /// 512 keypoints in the cloud's sensor frame (m).
+    pub keypoints: Vec<[f32; 3]>,
+    /// `512 × 128` features after the self-attention layer (not yet normalised).
+    pub features: Vec<f32>,
+    /// Milliseconds spent in the encoder and in self attention.
+    pub encode_ms: f64,
+    pub self_attention_ms: f64,
+}
+
+/// Per-stage wall time of one pair (ms).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    pub voxel: f64,
+    pub encode: f64,
+    pub attention: f64,
+    pub matching: f64,
+    pub ransac: f64,
+    pub icp: f64,
+}
+
+impl StageTimes {
+    pub fn total(&self) -> f64 {
+        self.voxel + self.encode + self.attention + self.matching + self.ransac + self.icp
+    }
+}
+
+/// The outcome of registering one pair.
+#[derive(Clone, Debug)]
+pub struct PairResult {
+    /// The final estimate (ICP-refined when ICP ran).
+    pub target_from_source: Pose,
+    pub ransac: RegistrationResult,
+    pub icp: Option<IcpResult>,
+    /// `matches[i]`: the target keypoint matched to source keypoint i.
+    pub matches: Vec<u32>,
+    pub times: StageTimes,
+}
+
+/// Pipeline settings; defaults are the paper's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FastRegConfig {
+    /// Voxel size (m) applied before encoding.
+    pub voxel: f64,
+    pub ransac: RansacConfig,
+    /// ICP refinement ("FastReg + ICP"): official point-to-point, 0.5 m, 10 iterations.
+    pub icp: IcpConfig,
+}
+
+impl Default for FastRegConfig {
+    fn default() -> Self {
+        Self {
+            voxel: DEFAULT_VOXEL,
+            ransac: RansacConfig::default(),
+            icp: IcpConfig::default(),
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct FastReg {
+    pub net: Network,
+    pub cfg: FastRegConfig,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+impl FastReg {
+    pub fn new(net: Network, cfg: FastRegConfig) -> Self {
+        Self { net, cfg }
+    }
+
+    /// Removes `(0,0,0,0)` padding rows and voxelises. The official loader keeps the padding, which
+    /// becomes one voxel at the origin (spec §10.5); dropping it is the documented deviation.
+    pub fn prepare(&self, cloud: &PointCloud) -> Result<PointCloud> {
+        let mut c = cloud.clone();
+        c.strip_zero_padding();
+        c.retain_finite();
+        Ok(voxel_downsample(&c, self.cfg.voxel)?)
+    }
+
+    /// Encoder + self attention of one voxelised cloud.
+    pub fn encode(&self, voxelised: &PointCloud) -> Result<EncodedCloud> {
+        let t = Instant::now();
+        let xyz = voxelised.xyz();
+        let inten: Vec<f32> = voxelised.points.iter().map(|p| p.intensity).collect();
+        let enc = self.net.encode(&xyz, &inten)?;
+        let encode_ms = ms(t);
+        let t = Instant::now();
+        let features = self.net.self_attention(&enc.keypoints, &enc.features);
+        Ok(EncodedCloud {
+            keypoints: enc.keypoints,
+            features,
+            encode_ms,
+            self_attention_ms: ms(t),
+        })
+    }
+
+    /// The pair half: cross attention, matching and RANSAC on two encoded clouds.
+    pub fn register_encoded(&self, src: &EncodedCloud, tgt: &EncodedCloud) -> Result<PairResult> {
+        let t = Instant::now();
+        let cross = self.net.cross_attention(&src.features, &tgt.features);
+        let attention = ms(t);
+        let t = Instant::now();
+        let (matches, _) = argmax_matches(&l2_normalise(&cross.src), &l2_normalise(&cross.tgt));
+        let matched: Vec<[f32; 3]> = matches.iter().map(|&j| tgt.keypoints[j as usize]).collect();
+        let matching = ms(t);
+        let t = Instant::now();
+        let r = ransac(&src.keypoints, &matched, &self.cfg.ransac)?;
+        let ransac_ms = ms(t);
+        Ok(PairResult {
+            target_from_source: r.target_from_source,
+            ransac: r,
+            icp: None,
+            matches,
+            times: StageTimes {
+                attention,
+                matching,
+                ransac: ransac_ms,
+                ..Default::default()
+            },
+        })
+    }
+
+    /// The whole pipeline from raw clouds; `with_icp` refines on the voxelised clouds.
+    pub fn register(
+        &self,
+        src: &PointCloud,
+        tgt: &PointCloud,
+        with_icp: bool,
+    ) -> Result<PairResult> {
+        let t = Instant::now();
+        let (vs, vt) = (self.prepare(src)?, self.prepare(tgt)?);
+        let voxel = ms(t);
+        let (es, et) = (self.encode(&vs)?, self.encode(&vt)?);
+        let mut r = self.register_encoded(&es, &et)?;
+        r.times.voxel = voxel;
+        r.times.encode = es.encode_ms + et.encode_ms;
+        r.times.attention += es.self_attention_ms + et.self_attention_ms;
+        if with_icp {
+            let t = Instant::now();
+            let res = icp(
+                &vs.xyz(),
+                &KdIndex::new(&vt.xyz()),
+                &r.target_from_source,
+                &self.cfg.icp,
+            )?;
+            r.times.icp = ms(t);
+            r.target_from_source = res.target_from_source;
+            r.icp = Some(res);
+        }
+        Ok(r)
+    }
+}

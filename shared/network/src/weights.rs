@@ -1,0 +1,260 @@
+//! Named weight tensors with the official state-dict names (spec §7), read from safetensors or a
+//! PyTorch `.pth`, checked against the architecture, and written as safetensors.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+
+use crate::{Error, Result};
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum TensorData {
+    F32(Vec<f32>),
+    I64(Vec<i64>),
+}
+
+/// A dense row-major tensor.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: TensorData,
+}
+
+impl Tensor {
+    pub fn f32(shape: Vec<usize>, data: Vec<f32>) -> Self {
+        Self {
+            shape,
+            data: TensorData::F32(data),
+        }
+    }
+    pub fn as_f32(&self) -> Option<&[f32]> {
+        match &self.data {
+            TensorData::F32(v) => Some(v),
+            TensorData::I64(_) => None,
+        }
+    }
+    pub fn as_i64(&self) -> Option<&[i64]> {
+        match &self.data {
+            TensorData::I64(v) => Some(v),
+            TensorData::F32(_) => None,
+        }
+    }
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// The SA layers' (npoint, radius m, nsample, conv channel list incl. the 3 relative-xyz inputs), spec §1.
+pub const SA_LAYERS: [(usize, f32, usize, &[usize]); 4] = [
+    (6000, 1.6, 48, &[4, 16, 32, 64]),
+    (2048, 3.2, 32, &[67, 64, 64]),
+    (512, 6.4, 32, &[67, 128, 128]),
+    (256, 10.0, 16, &[131, 128, 256, 256]),
+];
+/// The FP layer's channels: `[interp 256 ‖ f3 128] → 256 → 128`.
+pub const FP_CHANNELS: [usize; 3] = [384, 256, 128];
+/// Feature width D and keypoint count N.
+pub const FEATURE_DIM: usize = 128;
+pub const KEYPOINTS: usize = 512;
+
+/// Every tensor of the official state dict with its shape, in state-dict order.
+pub fn official_shapes() -> Vec<(String, Vec<usize>)> {
+    let mut v = Vec::new();
+    let conv_bn = |v: &mut Vec<(String, Vec<usize>)>, prefix: String, cin: usize, cout: usize| {
+        v.push((format!("{prefix}.conv.weight"), vec![cout, cin, 1, 1]));
+        for p in ["weight", "bias", "running_mean", "running_var"] {
+            v.push((format!("{prefix}.bn.bn.{p}"), vec![cout]));
+        }
+        v.push((format!("{prefix}.bn.bn.num_batches_tracked"), vec![]));
+    };
+    for (l, (_, _, _, ch)) in SA_LAYERS.iter().enumerate() {
+        for k in 0..ch.len() - 1 {
+            conv_bn(
+                &mut v,
+                format!("enc.sa{}.mlps.0.layer{k}", l + 1),
+                ch[k],
+                ch[k + 1],
+            );
+        }
+    }
+    for k in 0..2 {
+        conv_bn(
+            &mut v,
+            format!("enc.fp1.mlp.layer{k}"),
+            FP_CHANNELS[k],
+            FP_CHANNELS[k + 1],
+        );
+    }
+    for c in 1..=2 {
+        for lin in ["lin_f", "lin_s"] {
+            v.push((
+                format!("gnn.conv{c}.{lin}.weight"),
+                vec![FEATURE_DIM, 2 * FEATURE_DIM],
+            ));
+            v.push((format!("gnn.conv{c}.{lin}.bias"), vec![FEATURE_DIM]));
+        }
+        for p in ["weight", "bias", "running_mean", "running_var"] {
+            v.push((format!("gnn.conv{c}.bn.{p}"), vec![FEATURE_DIM]));
+        }
+        v.push((format!("gnn.conv{c}.bn.num_batches_tracked"), vec![]));
+    }
+    v
+}
+
+/// A set of named tensors.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Weights {
+    pub tensors: BTreeMap<String, Tensor>,
+    /// Free-form provenance written into safetensors metadata.
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl Weights {
+    /// Reads `.safetensors` or `.pth` (by extension; other names are tried as safetensors, then .pth).
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or_default();
+        if ext == "pth" || ext == "pt" {
+            let tensors = crate::pth::read_pth(path)?.into_iter().collect();
+            return Ok(Self {
+                tensors,
+                metadata: BTreeMap::new(),
+            });
+        }
+        let bytes = std::fs::read(path).map_err(|e| Error::Io {
+            path: path.into(),
+            source: e,
+        })?;
+        Self::from_safetensors(&bytes).map_err(|e| match e {
+            Error::File { what, .. } => Error::file(path, what),
+            other => other,
+        })
+    }
+
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Self> {
+        let st = SafeTensors::deserialize(bytes).map_err(|e| {
+            Error::file(
+                "<safetensors>",
+                format!("not a valid safetensors file: {e}"),
+            )
+        })?;
+        let mut tensors = BTreeMap::new();
+        for (name, view) in st.iter() {
+            let shape = view.shape().to_vec();
+            let b = view.data();
+            let data = match view.dtype() {
+                Dtype::F32 => TensorData::F32(
+                    b.chunks_exact(4)
+                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                        .collect(),
+                ),
+                Dtype::F16 => TensorData::F32(
+                    b.chunks_exact(2)
+                        .map(|c| crate::pth::f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                        .collect(),
+                ),
+                Dtype::U8 => TensorData::I64(b.iter().map(|&x| i64::from(x)).collect()),
+                Dtype::I64 => TensorData::I64(
+                    b.chunks_exact(8)
+                        .map(|c| i64::from_le_bytes(std::array::from_fn(|i| c[i])))
+                        .collect(),
+                ),
+                other => return Err(Error::tensor(name, format!("unsupported dtype {other:?}"))),
+            };
+            tensors.insert(name.to_string(), Tensor { shape, data });
+        }
+        let (_, meta) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| Error::file("<safetensors>", e.to_string()))?;
+        let metadata = meta
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .collect();
+        Ok(Self { tensors, metadata })
+    }
+
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        let bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = self
+            .tensors
+            .iter()
+            .map(|(n, t)| match &t.data {
+                TensorData::F32(v) => (
+                    n.clone(),
+                    Dtype::F32,
+                    t.shape.clone(),
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                ),
+                TensorData::I64(v) => (
+                    n.clone(),
+                    Dtype::I64,
+                    t.shape.clone(),
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                ),
+            })
+            .collect();
+        let views = bytes
+            .iter()
+            .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)))
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| Error::tensor("<all>", e.to_string()))?;
+        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        safetensors::serialize(views, (!meta.is_empty()).then_some(meta))
+            .map_err(|e| Error::tensor("<all>", e.to_string()))
+    }
+
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        std::fs::write(path, self.to_safetensors()?).map_err(|e| Error::Io {
+            path: path.into(),
+            source: e,
+        })
+    }
+
+    /// A float tensor of exactly `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| Error::tensor(name, "missing"))?;
+        if t.shape != shape {
+            return Err(Error::tensor(
+                name,
+                format!("has shape {:?}, expected {shape:?}", t.shape),
+            ));
+        }
+        match &t.data {
+            TensorData::F32(v) => {
+                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(Error::tensor(name, format!("element {i} is not finite")));
+                }
+                Ok(v)
+            }
+            TensorData::I64(_) => Err(Error::tensor(name, "is an integer tensor, expected float")),
+        }
+    }
+
+    /// Checks that every official float tensor is present with its shape.
+    pub fn validate(&self) -> Result<()> {
+        for (name, shape) in official_shapes() {
+            if name.ends_with("num_batches_tracked") {
+                continue;
+            }
+            self.get(&name, &shape)?;
+        }
+        Ok(())
+    }
+
+    /// Trainable parameters (conv and linear weights and biases, BN affine), spec §8: 417 248.
+    pub fn trainable_parameters(&self) -> usize {
+        self.tensors
+            .iter()
+            .filter(|(n, _)| !n.contains("running_") && !n.ends_with("num_batches_tracked"))
+            .map(|(_, t)| t.numel())
+            .sum()
+    }
+}
