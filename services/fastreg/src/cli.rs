@@ -23,6 +23,56 @@ pub enum Command {
     },
     /// Refine a registration with ICP; prints `target_from_source`.
     Icp(IcpArgs),
+    /// Convert a PyTorch checkpoint (.pth) to safetensors with the official tensor names.
+    Convert { src: PathBuf, dst: PathBuf },
+    /// Register SRC to TGT with FastReg; prints `target_from_source`, inliers and per-stage ms.
+    Register(RegisterArgs),
+    /// Encode one cloud (encoder + self attention) and write keypoints and features as safetensors.
+    Features {
+        cloud: PathBuf,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Time the pipeline's stages on a pair (encode, cached pair, whole pair).
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RegisterArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    /// Weights (.safetensors or .pth); defaults to the shipped `models/fastreg-sim.safetensors`.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Refine with point-to-point ICP on the voxelised clouds ("FastReg + ICP").
+    #[arg(long)]
+    pub icp: bool,
+    /// Ground-truth `target_from_source` (file or numbers): prints TE, RE and success.
+    #[arg(long)]
+    pub gt: Option<String>,
+    /// RANSAC seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Disable RANSAC's least-squares refit on the inliers (Open3D 0.13 behaviour).
+    #[arg(long)]
+    pub no_refit: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Timed repetitions (after one warm-up).
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, clap::Args)]

@@ -16,15 +16,20 @@ use crate::weights::FEATURE_DIM;
 pub const K: usize = 32;
 const D: usize = FEATURE_DIM;
 
-#[inline]
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
+use crate::fastmath::{sigmoid, softplus};
 
-/// PyTorch's softplus (β = 1, threshold 20).
-#[inline]
-fn softplus(x: f32) -> f32 {
-    if x > 20.0 { x } else { x.exp().ln_1p() }
+crate::simd_dispatch! {
+    gate_max(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+        let (ai, si) = (&ai[..D], &si[..D]);
+        for &j in edges {
+            let j = j as usize;
+            let (bj, tj) = (&bf[j * D..(j + 1) * D], &bs[j * D..(j + 1) * D]);
+            for c in 0..D {
+                let m = sigmoid(ai[c] + bj[c]) * softplus(si[c] + tj[c]);
+                aggr[c] = aggr[c].max(m);
+            }
+        }
+    }
 }
 
 /// Incoming edges per target node (source indices).
@@ -138,14 +143,14 @@ impl CgConv {
             let mut aggr = [0f32; D];
             if !edges[i].is_empty() {
                 aggr = [f32::NEG_INFINITY; D];
-                for &j in &edges[i] {
-                    let j = j as usize;
-                    for c in 0..D {
-                        let m = sigmoid(af[i * D + c] + bf[j * D + c])
-                            * softplus(as_[i * D + c] + bs[j * D + c]);
-                        aggr[c] = aggr[c].max(m);
-                    }
-                }
+                gate_max(
+                    &af[i * D..(i + 1) * D],
+                    &as_[i * D..(i + 1) * D],
+                    &bf,
+                    &bs,
+                    &edges[i],
+                    &mut aggr,
+                );
             }
             for c in 0..D {
                 o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];

@@ -6,6 +6,7 @@
 pub mod attention;
 pub mod encoder;
 pub mod error;
+pub mod fastmath;
 mod gemm;
 pub mod matching;
 pub mod model;

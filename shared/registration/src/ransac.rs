@@ -194,6 +194,15 @@ pub fn ransac(
             i2 += 1;
         }
         let idx = [i0, i1, i2];
+        // Exact pruning: a rigid T preserves lengths, so if two sampled pairs both land within κ their
+        // edge lengths differ by at most 2κ; a sample violating that cannot pass the distance check.
+        for (a, b) in [(0, 1), (1, 2), (2, 0)] {
+            let ls = f64::from(crate::search::dist2(source[idx[a]], source[idx[b]])).sqrt();
+            let lt = f64::from(crate::search::dist2(target[idx[a]], target[idx[b]])).sqrt();
+            if (ls - lt).abs() > 2.0 * kappa * (1.0 + 1e-6) {
+                return None;
+            }
+        }
         if let Some(ratio) = cfg.edge_length_ratio {
             for (a, b) in [(0, 1), (1, 2), (2, 0)] {
                 let ls = crate::search::dist2(source[idx[a]], source[idx[b]]).sqrt() as f64;

@@ -132,7 +132,7 @@ mod tests {
         );
         let c = PointCloud::new(vec![Point::default()]);
         assert!(voxel_downsample(&c, 0.0).is_err());
-        assert!(voxel_downsample(&c, f32::NAN).is_err());
+        assert!(voxel_downsample(&c, f64::NAN).is_err());
         let far = PointCloud::new(vec![Point::default(), Point::new(1e6, 0.0, 0.0, 0.0)]);
         assert!(voxel_downsample(&far, 0.1).is_err());
     }

@@ -1,0 +1,151 @@
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use fastreg_network::pipeline::FastRegConfig;
+use fastreg_network::weights::{Tensor, Weights};
+use fastreg_network::{FastReg, Network};
+use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
+use fastreg_registration::{io, transform};
+use serde_json::json;
+
+use super::{parse_pose, pose_json, weights_path};
+use crate::cli::RegisterArgs;
+
+pub fn convert(src: &Path, dst: &Path) -> Result<()> {
+    let mut w = Weights::load(src)?;
+    w.validate()
+        .with_context(|| format!("{} is not a FastReg checkpoint", src.display()))?;
+    w.metadata.insert(
+        "source".into(),
+        src.file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+    );
+    w.metadata
+        .insert("format".into(), "fastreg official state-dict names".into());
+    w.save(dst)?;
+    println!(
+        "{} tensors, {} trainable parameters → {}",
+        w.tensors.len(),
+        w.trainable_parameters(),
+        dst.display()
+    );
+    Ok(())
+}
+
+pub fn load(weights: Option<&Path>) -> Result<FastReg> {
+    let p = weights_path(weights)?;
+    let net = Network::load(&p).with_context(|| format!("loading weights {}", p.display()))?;
+    Ok(FastReg::new(net, FastRegConfig::default()))
+}
+
+pub fn run(a: &RegisterArgs) -> Result<()> {
+    let mut fr = load(a.weights.as_deref())?;
+    fr.cfg.ransac.seed = a.seed;
+    fr.cfg.ransac.refit = !a.no_refit;
+    let gt = a.gt.as_deref().map(parse_pose).transpose()?;
+    let (src, _) = io::read(&a.source)?;
+    let (tgt, _) = io::read(&a.target)?;
+    let r = fr.register(&src, &tgt, a.icp)?;
+    let t = &r.times;
+    let errs = gt.map(|g| {
+        let (te, re) = (
+            translation_error(&r.target_from_source, &g),
+            rotation_error_deg(&r.target_from_source, &g),
+        );
+        (te, re, is_success(te, re))
+    });
+    if a.json {
+        let v = json!({
+            "target_from_source": pose_json(&r.target_from_source),
+            "inliers": r.ransac.inliers,
+            "fitness": r.ransac.fitness,
+            "ransac_iterations": r.ransac.iterations,
+            "converged": r.ransac.converged,
+            "icp": r.icp.as_ref().map(|i| json!({"fitness": i.fitness, "rmse": i.rmse, "iterations": i.iterations, "converged": i.converged})),
+            "ms": {"voxel": t.voxel, "encode": t.encode, "attention": t.attention, "match": t.matching, "ransac": t.ransac, "icp": t.icp, "total": t.total()},
+            "te_m": errs.map(|e| e.0),
+            "re_deg": errs.map(|e| e.1),
+            "success": errs.map(|e| e.2),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "target_from_source:\n{}",
+            transform::format(&r.target_from_source)
+        );
+        println!(
+            "inliers {} / 512 (fitness {:.3})  RANSAC iterations {}  converged {}",
+            r.ransac.inliers, r.ransac.fitness, r.ransac.iterations, r.ransac.converged
+        );
+        if let Some(i) = &r.icp {
+            println!(
+                "ICP fitness {:.3}  rmse {:.3} m  iterations {}",
+                i.fitness, i.rmse, i.iterations
+            );
+        }
+        println!(
+            "ms: voxel {:.1}  encode {:.1}  attention {:.1}  match {:.1}  ransac {:.1}  icp {:.1}  total {:.1}",
+            t.voxel,
+            t.encode,
+            t.attention,
+            t.matching,
+            t.ransac,
+            t.icp,
+            t.total()
+        );
+        if let Some((te, re, ok)) = errs {
+            println!(
+                "TE {te:.3} m  RE {re:.3}°  {}",
+                if ok { "success" } else { "FAILURE" }
+            );
+        }
+    }
+    Ok(())
+}
+
+pub fn features(cloud: &Path, weights: Option<&Path>, out: &Path) -> Result<()> {
+    let fr = load(weights)?;
+    let (c, _) = io::read(cloud)?;
+    let v = fr.prepare(&c)?;
+    let e = fr.encode(&v)?;
+    let mut w = Weights::default();
+    w.tensors.insert(
+        "keypoints".into(),
+        Tensor::f32(
+            vec![e.keypoints.len(), 3],
+            e.keypoints.iter().flatten().copied().collect(),
+        ),
+    );
+    w.tensors.insert(
+        "features".into(),
+        Tensor::f32(
+            vec![
+                e.keypoints.len(),
+                e.features.len() / e.keypoints.len().max(1),
+            ],
+            e.features.clone(),
+        ),
+    );
+    w.metadata = BTreeMap::from([
+        ("cloud".to_string(), cloud.display().to_string()),
+        ("voxelised_points".to_string(), v.len().to_string()),
+        (
+            "stage".to_string(),
+            "encoder + self attention (not normalised)".to_string(),
+        ),
+    ]);
+    w.save(out)?;
+    println!(
+        "{}: {} voxels → {} keypoints × {} features in {:.1} + {:.1} ms → {}",
+        cloud.display(),
+        v.len(),
+        e.keypoints.len(),
+        e.features.len() / e.keypoints.len().max(1),
+        e.encode_ms,
+        e.self_attention_ms,
+        out.display()
+    );
+    Ok(())
+}
