@@ -22,11 +22,7 @@ fn info_reads_every_real_file_as_json() {
     let mut args = vec!["info", "--json"];
     args.extend(files.iter().map(String::as_str));
     let out = run("fastreg", &args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     let arr = v.as_array().expect("array");
     assert_eq!(arr.len(), 8);
@@ -40,26 +36,11 @@ fn info_reads_every_real_file_as_json() {
 fn info_names_a_broken_file_and_fails() {
     let d = temp_dir("cli-info");
     let good = d.join("good.pcd");
-    let c = PointCloud::new(
-        (0..10)
-            .map(|i| Point::new(i as f32, 0.0, f32::NAN.min(1.0), 0.0))
-            .collect(),
-    );
+    let c = PointCloud::new((0..10).map(|i| Point::new(i as f32, 0.0, f32::NAN.min(1.0), 0.0)).collect());
     io::write(&good, &c, WriteFormat::Pcd(PcdEncoding::Binary)).expect("write");
     let bad = d.join("broken.ply");
-    std::fs::write(
-        &bad,
-        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n",
-    )
-    .expect("write");
-    let out = run(
-        "fastreg",
-        &[
-            "info",
-            good.to_str().expect("utf8"),
-            bad.to_str().expect("utf8"),
-        ],
-    );
+    std::fs::write(&bad, b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n").expect("write");
+    let out = run("fastreg", &["info", good.to_str().expect("utf8"), bad.to_str().expect("utf8")]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("broken.ply"), "{err}");
@@ -73,9 +54,7 @@ fn icp_refines_kitti_pair_from_perturbed_start() {
     let real = dir.join("data/real/kitti-ppp");
     let gt = real.join("target_from_source_000005_to_000000.txt");
     let gt_pose = fastreg_registration::transform::read(&gt).expect("gt");
-    let init =
-        fastreg_registration::transform::from_translation_rotvec([0.2, 0.1, 0.0], [0.0, 0.0, 0.01])
-            * gt_pose;
+    let init = fastreg_registration::transform::from_translation_rotvec([0.2, 0.1, 0.0], [0.0, 0.0, 0.01]) * gt_pose;
     let init_s = fastreg_registration::transform::format(&init);
     let out = run(
         "fastreg",
@@ -96,11 +75,7 @@ fn icp_refines_kitti_pair_from_perturbed_start() {
             "--json",
         ],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert!(v["te_m"].as_f64().expect("te") < 0.05, "{v}");
     assert!(v["re_deg"].as_f64().expect("re") < 0.5, "{v}");
@@ -110,13 +85,84 @@ fn icp_refines_kitti_pair_from_perturbed_start() {
 
 #[test]
 fn bad_arguments_are_clear_errors() {
-    let out = run(
-        "fastreg",
-        &["icp", "/nonexistent/a.bin", "/nonexistent/b.bin"],
-    );
+    let out = run("fastreg", &["icp", "/nonexistent/a.bin", "/nonexistent/b.bin"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/a.bin"));
     let out = run("fastreg", &["icp", "a.bin", "b.bin", "--init", "1 2 3"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("12 or 16 numbers"));
+}
+
+#[test]
+fn convert_register_and_features_with_official_weights() {
+    let Some(dir) = reference() else { return };
+    let d = temp_dir("cli-register");
+    let st = d.join("kitti.safetensors");
+    let out = run(
+        "fastreg",
+        &[
+            "convert",
+            dir.join("checkpoints/fastreg-kitti-checkpoint.pth").to_str().expect("utf8"),
+            st.to_str().expect("utf8"),
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("417248 trainable"));
+    let real = dir.join("data/real/kitti-ppp");
+    let gt = real.join("target_from_source_000005_to_000000.txt");
+    let out = run(
+        "fastreg",
+        &[
+            "register",
+            real.join("000005.bin").to_str().expect("utf8"),
+            real.join("000000.bin").to_str().expect("utf8"),
+            "--weights",
+            st.to_str().expect("utf8"),
+            "--gt",
+            gt.to_str().expect("utf8"),
+            "--icp",
+            "--json",
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(v["success"], serde_json::Value::Bool(true), "{v}");
+    assert!(v["inliers"].as_u64().expect("inliers") >= 10);
+    for stage in ["voxel", "encode", "attention", "match", "ransac", "icp"] {
+        assert!(v["ms"][stage].as_f64().expect("stage ms") > 0.0, "{stage}: {v}");
+    }
+    // features: keypoints and features of one cloud
+    let f = d.join("f.safetensors");
+    let out = run(
+        "fastreg",
+        &[
+            "features",
+            real.join("000000.bin").to_str().expect("utf8"),
+            "--weights",
+            st.to_str().expect("utf8"),
+            "--out",
+            f.to_str().expect("utf8"),
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(&f).expect("features file");
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).expect("header");
+    assert_eq!(header["keypoints"]["shape"], serde_json::json!([512, 3]));
+    assert_eq!(header["features"]["shape"], serde_json::json!([512, 128]));
+    // a weights file that is not a checkpoint
+    let junk = d.join("junk.safetensors");
+    std::fs::write(&junk, b"\x02\x00\x00\x00\x00\x00\x00\x00{}").expect("write");
+    let out = run(
+        "fastreg",
+        &[
+            "register",
+            real.join("000005.bin").to_str().expect("utf8"),
+            real.join("000000.bin").to_str().expect("utf8"),
+            "--weights",
+            junk.to_str().expect("utf8"),
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing"), "{}", String::from_utf8_lossy(&out.stderr));
 }

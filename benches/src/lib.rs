@@ -37,12 +37,7 @@ pub fn synthetic_scan(seed: u64, n: usize) -> PointCloud {
             continue;
         }
         let p = [d[0] * t, d[1] * t, d[2] * t + 1.73 - 1.73];
-        pts.push(Point::new(
-            p[0] as f32,
-            p[1] as f32,
-            p[2] as f32,
-            (-0.004 * t).exp() as f32,
-        ));
+        pts.push(Point::new(p[0] as f32, p[1] as f32, p[2] as f32, (-0.004 * t).exp() as f32));
     }
     PointCloud::new(pts)
 }

@@ -3,11 +3,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand, ValueEnum};
 
 #[derive(Debug, Parser)]
-#[command(
-    name = "fastreg",
-    version,
-    about = "Fast and robust registration of partially overlapping point clouds"
-)]
+#[command(name = "fastreg", version, about = "Fast and robust registration of partially overlapping point clouds")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

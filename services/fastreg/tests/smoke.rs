@@ -2,16 +2,10 @@
 
 #[test]
 fn help_lists_the_verbs() {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fastreg"))
-        .arg("--help")
-        .output()
-        .expect("spawn fastreg");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fastreg")).arg("--help").output().expect("spawn fastreg");
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    for verb in ["info", "icp"] {
-        assert!(
-            text.contains(verb),
-            "--help does not mention `{verb}`:\n{text}"
-        );
+    for verb in ["info", "icp", "convert", "register", "features", "bench"] {
+        assert!(text.contains(verb), "--help does not mention `{verb}`:\n{text}");
     }
 }

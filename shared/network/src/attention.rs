@@ -41,21 +41,14 @@ pub fn spatial_knn_graph(xyz: &[[f32; 3]]) -> Edges {
     xyz.par_iter()
         .enumerate()
         .map(|(i, q)| {
-            let mut d: Vec<(f32, u32)> = xyz
-                .iter()
-                .enumerate()
-                .map(|(j, p)| (dist2(*q, *p), j as u32))
-                .collect();
+            let mut d: Vec<(f32, u32)> = xyz.iter().enumerate().map(|(j, p)| (dist2(*q, *p), j as u32)).collect();
             let take = (K + 1).min(d.len());
             if take < d.len() {
                 d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             }
             let mut near = d[..take].to_vec();
             near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            near.into_iter()
-                .map(|(_, j)| j)
-                .filter(|&j| j as usize != i)
-                .collect()
+            near.into_iter().map(|(_, j)| j).filter(|&j| j as usize != i).collect()
         })
         .collect()
 }
@@ -67,20 +60,13 @@ pub fn cosine_knn(src: &[f32], tgt: &[f32]) -> Vec<Vec<u32>> {
     let (ns, nt) = (src.len() / D, tgt.len() / D);
     let mut dots = vec![0f32; ns * nt];
     matmul_abt(src, ns, tgt, nt, D, &mut dots);
-    let norm = |f: &[f32]| -> Vec<f32> {
-        f.chunks(D)
-            .map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt())
-            .collect()
-    };
+    let norm = |f: &[f32]| -> Vec<f32> { f.chunks(D).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt()).collect() };
     let (n0, n1) = (norm(src), norm(tgt));
     dots.par_chunks(nt)
         .enumerate()
         .map(|(j, row)| {
-            let mut d: Vec<(f32, u32)> = row
-                .iter()
-                .enumerate()
-                .map(|(i, dot)| (1.0 - dot / (n0[j] * n1[i]), i as u32))
-                .collect();
+            let mut d: Vec<(f32, u32)> =
+                row.iter().enumerate().map(|(i, dot)| (1.0 - dot / (n0[j] * n1[i]), i as u32)).collect();
             let take = K.min(d.len());
             if take < d.len() {
                 d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -106,12 +92,8 @@ pub fn incoming(table: &[Vec<u32>], n_targets: usize) -> Edges {
 impl CgConv {
     /// Splits `lin` (`D × 2D`, input `[x_i ‖ x_j]`) into its target and source halves.
     fn halves(w: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let top = (0..D)
-            .flat_map(|o| w[o * 2 * D..o * 2 * D + D].iter().copied())
-            .collect();
-        let bot = (0..D)
-            .flat_map(|o| w[o * 2 * D + D..(o + 1) * 2 * D].iter().copied())
-            .collect();
+        let top = (0..D).flat_map(|o| w[o * 2 * D..o * 2 * D + D].iter().copied()).collect();
+        let bot = (0..D).flat_map(|o| w[o * 2 * D + D..(o + 1) * 2 * D].iter().copied()).collect();
         (top, bot)
     }
 
@@ -126,12 +108,8 @@ impl CgConv {
             matmul_wt(x, n, D, w, D, &mut o);
             o
         };
-        let (mut af, bf, mut as_, bs) = (
-            prod(x_tgt, nt, &ft),
-            prod(x_src, ns, &fb),
-            prod(x_tgt, nt, &st),
-            prod(x_src, ns, &sb),
-        );
+        let (mut af, bf, mut as_, bs) =
+            (prod(x_tgt, nt, &ft), prod(x_src, ns, &fb), prod(x_tgt, nt, &st), prod(x_src, ns, &sb));
         for r in 0..nt {
             for c in 0..D {
                 af[r * D + c] += self.lin_f.b[c];
@@ -143,14 +121,7 @@ impl CgConv {
             let mut aggr = [0f32; D];
             if !edges[i].is_empty() {
                 aggr = [f32::NEG_INFINITY; D];
-                gate_max(
-                    &af[i * D..(i + 1) * D],
-                    &as_[i * D..(i + 1) * D],
-                    &bf,
-                    &bs,
-                    &edges[i],
-                    &mut aggr,
-                );
+                gate_max(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
             }
             for c in 0..D {
                 o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];
@@ -184,22 +155,10 @@ impl Network {
     }
 
     /// Cross attention with given edges (for stage tests against golden edges).
-    pub fn cross_attention_with(
-        &self,
-        src: &[f32],
-        tgt: &[f32],
-        knn: Vec<Vec<u32>>,
-    ) -> CrossOutput {
+    pub fn cross_attention_with(&self, src: &[f32], tgt: &[f32], knn: Vec<Vec<u32>>) -> CrossOutput {
         let edges = incoming(&knn, tgt.len() / D);
         let tgt_out = self.conv2.forward(tgt, src, &edges);
-        let src_out = src
-            .chunks(D)
-            .flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c]))
-            .collect();
-        CrossOutput {
-            src: src_out,
-            tgt: tgt_out,
-            knn,
-        }
+        let src_out = src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect();
+        CrossOutput { src: src_out, tgt: tgt_out, knn }
     }
 }

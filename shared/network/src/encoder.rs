@@ -60,39 +60,20 @@ fn set_abstraction(
     let c1 = l0.out;
     debug_assert_eq!(l0.inp, 3 + cin);
     // Split W0 = [W_xyz (c1×3) | W_f (c1×cin)] and precompute P = feat · W_fᵀ per point.
-    let wx: Vec<[f32; 3]> = (0..c1)
-        .map(|o| [l0.w[o * l0.inp], l0.w[o * l0.inp + 1], l0.w[o * l0.inp + 2]])
-        .collect();
-    let wf: Vec<f32> = (0..c1)
-        .flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied())
-        .collect();
+    let wx: Vec<[f32; 3]> = (0..c1).map(|o| [l0.w[o * l0.inp], l0.w[o * l0.inp + 1], l0.w[o * l0.inp + 2]]).collect();
+    let wf: Vec<f32> = (0..c1).flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied()).collect();
     let mut pf = vec![0f32; xyz.len() * c1];
-    pf.par_chunks_mut(256 * c1)
-        .enumerate()
-        .for_each(|(ci, out)| {
-            let rows = out.len() / c1;
-            let base = ci * 256;
-            matmul_wt(
-                &feat[base * cin..(base + rows) * cin],
-                rows,
-                cin,
-                &wf,
-                c1,
-                out,
-            );
-        });
+    pf.par_chunks_mut(256 * c1).enumerate().for_each(|(ci, out)| {
+        let rows = out.len() / c1;
+        let base = ci * 256;
+        matmul_wt(&feat[base * cin..(base + rows) * cin], rows, cin, &wf, c1, out);
+    });
 
     let cout = layer.mlp.last().map(|l| l.out).unwrap_or(c1);
     let cmax = layer.mlp.iter().map(|l| l.out).max().unwrap_or(c1);
     let mut out = vec![0f32; centres.len() * cout];
     out.par_chunks_mut(CHUNK * cout).enumerate().for_each_init(
-        || {
-            (
-                vec![0f32; CHUNK * ns * cmax],
-                vec![0f32; CHUNK * ns * cmax],
-                Vec::with_capacity(CHUNK + 1),
-            )
-        },
+        || (vec![0f32; CHUNK * ns * cmax], vec![0f32; CHUNK * ns * cmax], Vec::with_capacity(CHUNK + 1)),
         |(a, b, seg): &mut (Vec<f32>, Vec<f32>, Vec<usize>), (chunk, o)| {
             let first = chunk * CHUNK;
             let count = o.len() / cout;
@@ -110,8 +91,7 @@ fn set_abstraction(
                     let row = &mut a[rows * c1..(rows + 1) * c1];
                     for oc in 0..c1 {
                         let w = wx[oc];
-                        row[oc] = (prow[oc] + (w[0] * d[0] + w[1] * d[1] + w[2] * d[2]) + l0.b[oc])
-                            .max(0.0);
+                        row[oc] = (prow[oc] + (w[0] * d[0] + w[1] * d[1] + w[2] * d[2]) + l0.b[oc]).max(0.0);
                     }
                     rows += 1;
                 }
@@ -120,14 +100,7 @@ fn set_abstraction(
             let mut width = c1;
             let (mut src, mut dst) = (a, b);
             for l in &layer.mlp[1..] {
-                matmul_wt(
-                    &src[..rows * width],
-                    rows,
-                    width,
-                    &l.w,
-                    l.out,
-                    &mut dst[..rows * l.out],
-                );
+                matmul_wt(&src[..rows * width], rows, width, &l.w, l.out, &mut dst[..rows * l.out]);
                 for r in 0..rows {
                     relu_bias(&mut dst[r * l.out..(r + 1) * l.out], &l.b);
                 }
@@ -172,13 +145,7 @@ fn three_nn(q: [f32; 3], pts: &[[f32; 3]]) -> ([usize; 3], [f32; 3]) {
     (i, b)
 }
 
-fn feature_propagation(
-    fp: &[Linear],
-    xyz3: &[[f32; 3]],
-    xyz4: &[[f32; 3]],
-    f3: &[f32],
-    f4: &[f32],
-) -> Vec<f32> {
+fn feature_propagation(fp: &[Linear], xyz3: &[[f32; 3]], xyz4: &[[f32; 3]], f3: &[f32], f4: &[f32]) -> Vec<f32> {
     let (c3, c4) = (fp[1].out, fp[0].inp - fp[1].out);
     let n = xyz3.len();
     let cin = c4 + c3;
@@ -190,8 +157,7 @@ fn feature_propagation(
         let s = (w[0] + w[1]) + w[2];
         let w = w.map(|v| v / s);
         for c in 0..c4 {
-            row[c] =
-                (w[0] * f4[ii[0] * c4 + c] + w[1] * f4[ii[1] * c4 + c]) + w[2] * f4[ii[2] * c4 + c];
+            row[c] = (w[0] * f4[ii[0] * c4 + c] + w[1] * f4[ii[1] * c4 + c]) + w[2] * f4[ii[2] * c4 + c];
         }
         row[c4..].copy_from_slice(&f3[r * c3..(r + 1) * c3]);
     });
@@ -200,8 +166,7 @@ fn feature_propagation(
     h.chunks_mut(fp[0].out).for_each(|r| relu_bias(r, &fp[0].b));
     let mut out = vec![0f32; n * fp[1].out];
     matmul_wt(&h, n, fp[0].out, &fp[1].w, fp[1].out, &mut out);
-    out.chunks_mut(fp[1].out)
-        .for_each(|r| relu_bias(r, &fp[1].b));
+    out.chunks_mut(fp[1].out).for_each(|r| relu_bias(r, &fp[1].b));
     for (o, f) in out.iter_mut().zip(f3) {
         *o += f;
     }
@@ -218,21 +183,13 @@ impl Network {
             return Err(Error::Input("cannot encode an empty cloud".into()));
         }
         if xyz.len() != intensity.len() {
-            return Err(Error::Input(format!(
-                "{} positions but {} intensities",
-                xyz.len(),
-                intensity.len()
-            )));
+            return Err(Error::Input(format!("{} positions but {} intensities", xyz.len(), intensity.len())));
         }
         if let Some(i) = xyz.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-            return Err(Error::Input(format!(
-                "point {i} has a non-finite coordinate"
-            )));
+            return Err(Error::Input(format!("point {i} has a non-finite coordinate")));
         }
         if let Some(i) = intensity.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!(
-                "point {i} has a non-finite intensity"
-            )));
+            return Err(Error::Input(format!("point {i} has a non-finite intensity")));
         }
         let mut sa_idx = Vec::with_capacity(4);
         let mut sa_feat = Vec::with_capacity(4);
@@ -251,14 +208,7 @@ impl Network {
         }
         let keypoints = xyz_levels[2].clone();
         let sa4_xyz = xyz_levels[3].clone();
-        let features =
-            feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
-        Ok(EncoderOutput {
-            sa_idx,
-            sa_feat,
-            keypoints,
-            sa4_xyz,
-            features,
-        })
+        let features = feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
+        Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features })
     }
 }

@@ -26,15 +26,9 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub(crate) fn file(path: impl Into<PathBuf>, what: impl Into<String>) -> Self {
-        Error::File {
-            path: path.into(),
-            what: what.into(),
-        }
+        Error::File { path: path.into(), what: what.into() }
     }
     pub(crate) fn tensor(name: impl Into<String>, what: impl Into<String>) -> Self {
-        Error::Tensor {
-            name: name.into(),
-            what: what.into(),
-        }
+        Error::Tensor { name: name.into(), what: what.into() }
     }
 }

@@ -124,12 +124,7 @@ mod tests {
             }
             x *= 1.000_91;
         }
-        assert!(
-            worst.0 < 5e-7 && worst.1 < 5e-7,
-            "exp {:e}, ln {:e}",
-            worst.0,
-            worst.1
-        );
+        assert!(worst.0 < 5e-7 && worst.1 < 5e-7, "exp {:e}, ln {:e}", worst.0, worst.1);
     }
 
     #[test]

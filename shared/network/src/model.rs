@@ -55,32 +55,18 @@ fn bn_affine(w: &Weights, prefix: &str, c: usize) -> Result<(Vec<f64>, Vec<f64>)
     let m = w.get(&format!("{prefix}.running_mean"), &[c])?;
     let v = w.get(&format!("{prefix}.running_var"), &[c])?;
     if let Some(i) = v.iter().position(|x| *x < 0.0) {
-        return Err(crate::Error::tensor(
-            format!("{prefix}.running_var"),
-            format!("element {i} is negative"),
-        ));
+        return Err(crate::Error::tensor(format!("{prefix}.running_var"), format!("element {i} is negative")));
     }
-    let scale: Vec<f64> = (0..c)
-        .map(|i| f64::from(g[i]) / (f64::from(v[i]) + BN_EPS).sqrt())
-        .collect();
-    let shift = (0..c)
-        .map(|i| f64::from(b[i]) - f64::from(m[i]) * scale[i])
-        .collect();
+    let scale: Vec<f64> = (0..c).map(|i| f64::from(g[i]) / (f64::from(v[i]) + BN_EPS).sqrt()).collect();
+    let shift = (0..c).map(|i| f64::from(b[i]) - f64::from(m[i]) * scale[i]).collect();
     Ok((scale, shift))
 }
 
 fn conv_bn(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> {
     let k = w.get(&format!("{prefix}.conv.weight"), &[cout, cin, 1, 1])?;
     let (scale, shift) = bn_affine(w, &format!("{prefix}.bn.bn"), cout)?;
-    let wf = (0..cout * cin)
-        .map(|i| (f64::from(k[i]) * scale[i / cin]) as f32)
-        .collect();
-    Ok(Linear {
-        inp: cin,
-        out: cout,
-        w: wf,
-        b: shift.into_iter().map(|x| x as f32).collect(),
-    })
+    let wf = (0..cout * cin).map(|i| (f64::from(k[i]) * scale[i / cin]) as f32).collect();
+    Ok(Linear { inp: cin, out: cout, w: wf, b: shift.into_iter().map(|x| x as f32).collect() })
 }
 
 fn linear(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> {
@@ -112,38 +98,14 @@ impl Network {
         let mut sa = Vec::new();
         for (l, (npoint, radius, nsample, ch)) in SA_LAYERS.iter().enumerate() {
             let mlp = (0..ch.len() - 1)
-                .map(|k| {
-                    conv_bn(
-                        w,
-                        &format!("enc.sa{}.mlps.0.layer{k}", l + 1),
-                        ch[k],
-                        ch[k + 1],
-                    )
-                })
+                .map(|k| conv_bn(w, &format!("enc.sa{}.mlps.0.layer{k}", l + 1), ch[k], ch[k + 1]))
                 .collect::<Result<Vec<_>>>()?;
-            sa.push(SetAbstraction {
-                npoint: *npoint,
-                radius: *radius,
-                nsample: *nsample,
-                mlp,
-            });
+            sa.push(SetAbstraction { npoint: *npoint, radius: *radius, nsample: *nsample, mlp });
         }
         let fp = (0..2)
-            .map(|k| {
-                conv_bn(
-                    w,
-                    &format!("enc.fp1.mlp.layer{k}"),
-                    FP_CHANNELS[k],
-                    FP_CHANNELS[k + 1],
-                )
-            })
+            .map(|k| conv_bn(w, &format!("enc.fp1.mlp.layer{k}"), FP_CHANNELS[k], FP_CHANNELS[k + 1]))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            sa,
-            fp,
-            conv1: cgconv(w, "gnn.conv1")?,
-            conv2: cgconv(w, "gnn.conv2")?,
-        })
+        Ok(Self { sa, fp, conv1: cgconv(w, "gnn.conv1")?, conv2: cgconv(w, "gnn.conv2")? })
     }
 
     pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {

@@ -50,7 +50,10 @@ pub struct PairResult {
     pub icp: Option<IcpResult>,
     /// `matches[i]`: the target keypoint matched to source keypoint i.
     pub matches: Vec<u32>,
+    /// Per-stage times; stages of the two clouds run concurrently and are summed here.
     pub times: StageTimes,
+    /// Wall time of the whole call (ms).
+    pub wall_ms: f64,
 }
 
 /// Pipeline settings; defaults are the paper's.
@@ -65,11 +68,7 @@ pub struct FastRegConfig {
 
 impl Default for FastRegConfig {
     fn default() -> Self {
-        Self {
-            voxel: DEFAULT_VOXEL,
-            ransac: RansacConfig::default(),
-            icp: IcpConfig::default(),
-        }
+        Self { voxel: DEFAULT_VOXEL, ransac: RansacConfig::default(), icp: IcpConfig::default() }
     }
 }
 
@@ -106,12 +105,7 @@ impl FastReg {
         let encode_ms = ms(t);
         let t = Instant::now();
         let features = self.net.self_attention(&enc.keypoints, &enc.features);
-        Ok(EncodedCloud {
-            keypoints: enc.keypoints,
-            features,
-            encode_ms,
-            self_attention_ms: ms(t),
-        })
+        Ok(EncodedCloud { keypoints: enc.keypoints, features, encode_ms, self_attention_ms: ms(t) })
     }
 
     /// The pair half: cross attention, matching and RANSAC on two encoded clouds.
@@ -131,42 +125,37 @@ impl FastReg {
             ransac: r,
             icp: None,
             matches,
-            times: StageTimes {
-                attention,
-                matching,
-                ransac: ransac_ms,
-                ..Default::default()
-            },
+            times: StageTimes { attention, matching, ransac: ransac_ms, ..Default::default() },
+            wall_ms: attention + matching + ransac_ms,
         })
     }
 
     /// The whole pipeline from raw clouds; `with_icp` refines on the voxelised clouds.
-    pub fn register(
-        &self,
-        src: &PointCloud,
-        tgt: &PointCloud,
-        with_icp: bool,
-    ) -> Result<PairResult> {
-        let t = Instant::now();
-        let (vs, vt) = (self.prepare(src)?, self.prepare(tgt)?);
-        let voxel = ms(t);
-        let (es, et) = (self.encode(&vs)?, self.encode(&vt)?);
+    pub fn register(&self, src: &PointCloud, tgt: &PointCloud, with_icp: bool) -> Result<PairResult> {
+        let wall = Instant::now();
+        // The two clouds are independent until cross attention: prepare and encode them side by side.
+        let one = |c: &PointCloud| -> Result<(PointCloud, f64, EncodedCloud)> {
+            let t = Instant::now();
+            let v = self.prepare(c)?;
+            let voxel = ms(t);
+            let e = self.encode(&v)?;
+            Ok((v, voxel, e))
+        };
+        let (a, b) = rayon::join(|| one(src), || one(tgt));
+        let ((vs, vox_s, es), (vt, vox_t, et)) = (a?, b?);
+        let voxel = vox_s + vox_t;
         let mut r = self.register_encoded(&es, &et)?;
         r.times.voxel = voxel;
         r.times.encode = es.encode_ms + et.encode_ms;
         r.times.attention += es.self_attention_ms + et.self_attention_ms;
         if with_icp {
             let t = Instant::now();
-            let res = icp(
-                &vs.xyz(),
-                &KdIndex::new(&vt.xyz()),
-                &r.target_from_source,
-                &self.cfg.icp,
-            )?;
+            let res = icp(&vs.xyz(), &KdIndex::new(&vt.xyz()), &r.target_from_source, &self.cfg.icp)?;
             r.times.icp = ms(t);
             r.target_from_source = res.target_from_source;
             r.icp = Some(res);
         }
+        r.wall_ms = ms(wall);
         Ok(r)
     }
 }

@@ -48,10 +48,7 @@ struct Vm<'a> {
 
 impl<'a> Vm<'a> {
     fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
-        let s = self
-            .b
-            .get(self.pos..self.pos + n)
-            .ok_or_else(|| format!("pickle ends early at byte {}", self.pos))?;
+        let s = self.b.get(self.pos..self.pos + n).ok_or_else(|| format!("pickle ends early at byte {}", self.pos))?;
         self.pos += n;
         Ok(s)
     }
@@ -72,24 +69,16 @@ impl<'a> Vm<'a> {
         Ok(s)
     }
     fn pop(&mut self) -> std::result::Result<Val, String> {
-        self.stack
-            .pop()
-            .ok_or_else(|| "pickle stack underflow".to_string())
+        self.stack.pop().ok_or_else(|| "pickle stack underflow".to_string())
     }
     fn pop_mark(&mut self) -> std::result::Result<Vec<Val>, String> {
-        let m = self
-            .stack
-            .iter()
-            .rposition(|v| matches!(v, Val::Mark))
-            .ok_or("pickle MARK missing")?;
+        let m = self.stack.iter().rposition(|v| matches!(v, Val::Mark)).ok_or("pickle MARK missing")?;
         let items = self.stack.split_off(m + 1);
         self.stack.pop();
         Ok(items)
     }
     fn top(&mut self) -> std::result::Result<&mut Val, String> {
-        self.stack
-            .last_mut()
-            .ok_or_else(|| "pickle stack underflow".to_string())
+        self.stack.last_mut().ok_or_else(|| "pickle stack underflow".to_string())
     }
 
     fn run(&mut self) -> std::result::Result<Val, String> {
@@ -115,8 +104,7 @@ impl<'a> Vm<'a> {
                 }
                 b'M' => {
                     let s = self.take(2)?;
-                    self.stack
-                        .push(Val::Int(u16::from_le_bytes([s[0], s[1]]).into()))
+                    self.stack.push(Val::Int(u16::from_le_bytes([s[0], s[1]]).into()))
                 }
                 b'J' => {
                     let v = self.u32()? as i32;
@@ -128,11 +116,7 @@ impl<'a> Vm<'a> {
                     if n > 8 {
                         return Err("pickle LONG1 wider than 64 bits".into());
                     }
-                    let mut a = [if s.last().is_some_and(|b| b & 0x80 != 0) {
-                        0xff
-                    } else {
-                        0
-                    }; 8];
+                    let mut a = [if s.last().is_some_and(|b| b & 0x80 != 0) { 0xff } else { 0 }; 8];
                     a[..n].copy_from_slice(s);
                     self.stack.push(Val::Int(i64::from_le_bytes(a)))
                 }
@@ -148,8 +132,7 @@ impl<'a> Vm<'a> {
                         _ => self.u8()? as usize,
                     };
                     let s = self.take(n)?;
-                    self.stack
-                        .push(Val::Str(String::from_utf8_lossy(s).into_owned()))
+                    self.stack.push(Val::Str(String::from_utf8_lossy(s).into_owned()))
                 }
                 b'c' => {
                     let module = self.line()?;
@@ -161,9 +144,7 @@ impl<'a> Vm<'a> {
                     let name = self.pop()?;
                     let module = self.pop()?;
                     match (module, name) {
-                        (Val::Str(m), Val::Str(n)) => {
-                            self.stack.push(Val::Global(format!("{m}.{n}")))
-                        }
+                        (Val::Str(m), Val::Str(n)) => self.stack.push(Val::Global(format!("{m}.{n}"))),
                         _ => return Err("pickle STACK_GLOBAL without strings".into()),
                     }
                 }
@@ -183,16 +164,8 @@ impl<'a> Vm<'a> {
                     self.memo.insert(k, v);
                 }
                 b'h' | b'j' => {
-                    let k = if op == b'h' {
-                        self.u8()?.into()
-                    } else {
-                        self.u32()?
-                    };
-                    let v = self
-                        .memo
-                        .get(&k)
-                        .cloned()
-                        .ok_or_else(|| format!("pickle memo {k} unset"))?;
+                    let k = if op == b'h' { self.u8()?.into() } else { self.u32()? };
+                    let v = self.memo.get(&k).cloned().ok_or_else(|| format!("pickle memo {k} unset"))?;
                     self.stack.push(v)
                 }
                 b't' => {
@@ -254,10 +227,7 @@ impl<'a> Vm<'a> {
                 }
                 b'.' => return self.pop(),
                 other => {
-                    return Err(format!(
-                        "unsupported pickle opcode 0x{other:02x} at byte {}",
-                        self.pos - 1
-                    ));
+                    return Err(format!("unsupported pickle opcode 0x{other:02x} at byte {}", self.pos - 1));
                 }
             }
         }
@@ -269,16 +239,9 @@ fn persistent(pid: Val) -> std::result::Result<Val, String> {
         return Err("persistent id is not a tuple".into());
     };
     match t.as_slice() {
-        [
-            Val::Str(kind),
-            Val::Global(cls),
-            Val::Str(key),
-            _location,
-            ..,
-        ] if kind == "storage" => Ok(Val::Storage {
-            dtype: cls.rsplit('.').next().unwrap_or_default().to_string(),
-            key: key.clone(),
-        }),
+        [Val::Str(kind), Val::Global(cls), Val::Str(key), _location, ..] if kind == "storage" => {
+            Ok(Val::Storage { dtype: cls.rsplit('.').next().unwrap_or_default().to_string(), key: key.clone() })
+        }
         _ => Err(format!("unsupported persistent id {t:?}")),
     }
 }
@@ -306,14 +269,7 @@ fn reduce(f: Val, args: Val) -> std::result::Result<Val, String> {
     match name.as_str() {
         "collections.OrderedDict" => Ok(Val::Dict(Vec::new())),
         "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => {
-            let [
-                Val::Storage { dtype, key },
-                Val::Int(offset),
-                size,
-                stride,
-                ..,
-            ] = a.as_slice()
-            else {
+            let [Val::Storage { dtype, key }, Val::Int(offset), size, stride, ..] = a.as_slice() else {
                 return Err(format!("unexpected _rebuild_tensor_v2 arguments {a:?}"));
             };
             Ok(Val::Tensor(TensorRef {
@@ -332,10 +288,7 @@ fn reduce(f: Val, args: Val) -> std::result::Result<Val, String> {
 /// state dict under `state_dict` or `model` is accepted too.
 pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
     let bad = |what: String| Error::file(path, what);
-    let f = std::fs::File::open(path).map_err(|e| Error::Io {
-        path: path.into(),
-        source: e,
-    })?;
+    let f = std::fs::File::open(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(f))
         .map_err(|e| bad(format!("not a PyTorch zip checkpoint ({e})")))?;
     let pkl = zip
@@ -345,28 +298,18 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
         .ok_or_else(|| bad("no data.pkl inside: not a torch.save checkpoint".into()))?;
     let prefix = pkl.trim_end_matches("data.pkl").to_string();
     let mut read_entry = |name: &str| -> Result<Vec<u8>> {
-        let mut e = zip
-            .by_name(name)
-            .map_err(|err| bad(format!("entry `{name}`: {err}")))?;
+        let mut e = zip.by_name(name).map_err(|err| bad(format!("entry `{name}`: {err}")))?;
         let mut v = Vec::with_capacity(e.size() as usize);
-        e.read_to_end(&mut v)
-            .map_err(|err| bad(format!("entry `{name}`: {err}")))?;
+        e.read_to_end(&mut v).map_err(|err| bad(format!("entry `{name}`: {err}")))?;
         Ok(v)
     };
     let pickle = read_entry(&pkl)?;
-    let mut vm = Vm {
-        b: &pickle,
-        pos: 0,
-        stack: Vec::new(),
-        memo: HashMap::new(),
-    };
+    let mut vm = Vm { b: &pickle, pos: 0, stack: Vec::new(), memo: HashMap::new() };
     let root = vm.run().map_err(|e| bad(format!("data.pkl: {e}")))?;
     let dict = match root {
         Val::Dict(d) => {
             let nested = d.iter().find_map(|(k, v)| match (k, v) {
-                (Val::Str(k), Val::Dict(inner)) if k == "state_dict" || k == "model" => {
-                    Some(inner.clone())
-                }
+                (Val::Str(k), Val::Dict(inner)) if k == "state_dict" || k == "model" => Some(inner.clone()),
                 _ => None,
             });
             nested.unwrap_or(d)
@@ -384,10 +327,7 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
             if t.shape[d] > 1 && t.stride[d] != expect {
                 return Err(Error::tensor(
                     &name,
-                    format!(
-                        "is not contiguous (shape {:?}, stride {:?})",
-                        t.shape, t.stride
-                    ),
+                    format!("is not contiguous (shape {:?}, stride {:?})", t.shape, t.stride),
                 ));
             }
             expect *= t.shape[d];
@@ -399,10 +339,7 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
             "LongStorage" => (8, 'l'),
             "IntStorage" => (4, 'i'),
             other => {
-                return Err(Error::tensor(
-                    &name,
-                    format!("unsupported storage type {other}"),
-                ));
+                return Err(Error::tensor(&name, format!("unsupported storage type {other}")));
             }
         };
         let raw = read_entry(&format!("{prefix}data/{}", t.key))?;
@@ -410,53 +347,27 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
         let bytes = raw.get(lo..lo + numel * esize).ok_or_else(|| {
             Error::tensor(
                 &name,
-                format!(
-                    "storage {} holds {} bytes, tensor needs {}",
-                    t.key,
-                    raw.len(),
-                    lo + numel * esize
-                ),
+                format!("storage {} holds {} bytes, tensor needs {}", t.key, raw.len(), lo + numel * esize),
             )
         })?;
         let data = match data_kind {
-            'f' => TensorData::F32(
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-            ),
+            'f' => {
+                TensorData::F32(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            }
             'd' => TensorData::F32(
-                bytes
-                    .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes(std::array::from_fn(|i| c[i])) as f32)
-                    .collect(),
+                bytes.chunks_exact(8).map(|c| f64::from_le_bytes(std::array::from_fn(|i| c[i])) as f32).collect(),
             ),
-            'h' => TensorData::F32(
-                bytes
-                    .chunks_exact(2)
-                    .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
-                    .collect(),
-            ),
+            'h' => {
+                TensorData::F32(bytes.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect())
+            }
             'l' => TensorData::I64(
-                bytes
-                    .chunks_exact(8)
-                    .map(|c| i64::from_le_bytes(std::array::from_fn(|i| c[i])))
-                    .collect(),
+                bytes.chunks_exact(8).map(|c| i64::from_le_bytes(std::array::from_fn(|i| c[i]))).collect(),
             ),
             _ => TensorData::I64(
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| i64::from(i32::from_le_bytes([c[0], c[1], c[2], c[3]])))
-                    .collect(),
+                bytes.chunks_exact(4).map(|c| i64::from(i32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect(),
             ),
         };
-        out.push((
-            name,
-            Tensor {
-                shape: t.shape,
-                data,
-            },
-        ));
+        out.push((name, Tensor { shape: t.shape, data }));
     }
     Ok(out)
 }

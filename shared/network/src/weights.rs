@@ -23,10 +23,7 @@ pub struct Tensor {
 
 impl Tensor {
     pub fn f32(shape: Vec<usize>, data: Vec<f32>) -> Self {
-        Self {
-            shape,
-            data: TensorData::F32(data),
-        }
+        Self { shape, data: TensorData::F32(data) }
     }
     pub fn as_f32(&self) -> Option<&[f32]> {
         match &self.data {
@@ -70,28 +67,15 @@ pub fn official_shapes() -> Vec<(String, Vec<usize>)> {
     };
     for (l, (_, _, _, ch)) in SA_LAYERS.iter().enumerate() {
         for k in 0..ch.len() - 1 {
-            conv_bn(
-                &mut v,
-                format!("enc.sa{}.mlps.0.layer{k}", l + 1),
-                ch[k],
-                ch[k + 1],
-            );
+            conv_bn(&mut v, format!("enc.sa{}.mlps.0.layer{k}", l + 1), ch[k], ch[k + 1]);
         }
     }
     for k in 0..2 {
-        conv_bn(
-            &mut v,
-            format!("enc.fp1.mlp.layer{k}"),
-            FP_CHANNELS[k],
-            FP_CHANNELS[k + 1],
-        );
+        conv_bn(&mut v, format!("enc.fp1.mlp.layer{k}"), FP_CHANNELS[k], FP_CHANNELS[k + 1]);
     }
     for c in 1..=2 {
         for lin in ["lin_f", "lin_s"] {
-            v.push((
-                format!("gnn.conv{c}.{lin}.weight"),
-                vec![FEATURE_DIM, 2 * FEATURE_DIM],
-            ));
+            v.push((format!("gnn.conv{c}.{lin}.weight"), vec![FEATURE_DIM, 2 * FEATURE_DIM]));
             v.push((format!("gnn.conv{c}.{lin}.bias"), vec![FEATURE_DIM]));
         }
         for p in ["weight", "bias", "running_mean", "running_var"] {
@@ -100,6 +84,32 @@ pub fn official_shapes() -> Vec<(String, Vec<usize>)> {
         v.push((format!("gnn.conv{c}.bn.num_batches_tracked"), vec![]));
     }
     v
+}
+
+/// Freshly initialised weights with the official initialisation (spec §1-2): conv weights
+/// Kaiming-normal (fan-in, gain √2), BN γ = 1, β = 0, running mean 0 and variance 1; CGConv linears
+/// U(±1/√fan_in) for weight and bias. Deterministic for a seed.
+pub fn init_official(seed: u64) -> Weights {
+    let mut rng = fastreg_registration::rng::SplitMix::new(seed);
+    let mut w = Weights::default();
+    for (name, shape) in official_shapes() {
+        let n: usize = shape.iter().product();
+        let t = if name.ends_with("num_batches_tracked") {
+            Tensor { shape, data: TensorData::I64(vec![0]) }
+        } else if name.ends_with("conv.weight") {
+            let std = (2.0 / shape[1] as f64).sqrt();
+            Tensor::f32(shape, (0..n).map(|_| (rng.normal() * std) as f32).collect())
+        } else if name.contains(".lin_") {
+            let bound = 1.0 / (2.0 * FEATURE_DIM as f64).sqrt();
+            Tensor::f32(shape, (0..n).map(|_| ((rng.unit() * 2.0 - 1.0) * bound) as f32).collect())
+        } else if name.ends_with("running_var") || (name.ends_with(".weight") && name.contains("bn")) {
+            Tensor::f32(shape, vec![1.0; n])
+        } else {
+            Tensor::f32(shape, vec![0.0; n])
+        };
+        w.tensors.insert(name, t);
+    }
+    w
 }
 
 /// A set of named tensors.
@@ -114,21 +124,12 @@ impl Weights {
     /// Reads `.safetensors` or `.pth` (by extension; other names are tried as safetensors, then .pth).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .unwrap_or_default();
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or_default();
         if ext == "pth" || ext == "pt" {
             let tensors = crate::pth::read_pth(path)?.into_iter().collect();
-            return Ok(Self {
-                tensors,
-                metadata: BTreeMap::new(),
-            });
+            return Ok(Self { tensors, metadata: BTreeMap::new() });
         }
-        let bytes = std::fs::read(path).map_err(|e| Error::Io {
-            path: path.into(),
-            source: e,
-        })?;
+        let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
         Self::from_safetensors(&bytes).map_err(|e| match e {
             Error::File { what, .. } => Error::file(path, what),
             other => other,
@@ -136,45 +137,29 @@ impl Weights {
     }
 
     pub fn from_safetensors(bytes: &[u8]) -> Result<Self> {
-        let st = SafeTensors::deserialize(bytes).map_err(|e| {
-            Error::file(
-                "<safetensors>",
-                format!("not a valid safetensors file: {e}"),
-            )
-        })?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| Error::file("<safetensors>", format!("not a valid safetensors file: {e}")))?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.iter() {
             let shape = view.shape().to_vec();
             let b = view.data();
             let data = match view.dtype() {
-                Dtype::F32 => TensorData::F32(
-                    b.chunks_exact(4)
-                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                        .collect(),
-                ),
+                Dtype::F32 => {
+                    TensorData::F32(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+                }
                 Dtype::F16 => TensorData::F32(
-                    b.chunks_exact(2)
-                        .map(|c| crate::pth::f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
-                        .collect(),
+                    b.chunks_exact(2).map(|c| crate::pth::f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
                 ),
                 Dtype::U8 => TensorData::I64(b.iter().map(|&x| i64::from(x)).collect()),
                 Dtype::I64 => TensorData::I64(
-                    b.chunks_exact(8)
-                        .map(|c| i64::from_le_bytes(std::array::from_fn(|i| c[i])))
-                        .collect(),
+                    b.chunks_exact(8).map(|c| i64::from_le_bytes(std::array::from_fn(|i| c[i]))).collect(),
                 ),
                 other => return Err(Error::tensor(name, format!("unsupported dtype {other:?}"))),
             };
             tensors.insert(name.to_string(), Tensor { shape, data });
         }
-        let (_, meta) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| Error::file("<safetensors>", e.to_string()))?;
-        let metadata = meta
-            .metadata()
-            .clone()
-            .unwrap_or_default()
-            .into_iter()
-            .collect();
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| Error::file("<safetensors>", e.to_string()))?;
+        let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
         Ok(Self { tensors, metadata })
     }
 
@@ -183,18 +168,12 @@ impl Weights {
             .tensors
             .iter()
             .map(|(n, t)| match &t.data {
-                TensorData::F32(v) => (
-                    n.clone(),
-                    Dtype::F32,
-                    t.shape.clone(),
-                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                ),
-                TensorData::I64(v) => (
-                    n.clone(),
-                    Dtype::I64,
-                    t.shape.clone(),
-                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                ),
+                TensorData::F32(v) => {
+                    (n.clone(), Dtype::F32, t.shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+                TensorData::I64(v) => {
+                    (n.clone(), Dtype::I64, t.shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
             })
             .collect();
         let views = bytes
@@ -209,23 +188,14 @@ impl Weights {
 
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
-        std::fs::write(path, self.to_safetensors()?).map_err(|e| Error::Io {
-            path: path.into(),
-            source: e,
-        })
+        std::fs::write(path, self.to_safetensors()?).map_err(|e| Error::Io { path: path.into(), source: e })
     }
 
     /// A float tensor of exactly `shape`.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
-        let t = self
-            .tensors
-            .get(name)
-            .ok_or_else(|| Error::tensor(name, "missing"))?;
+        let t = self.tensors.get(name).ok_or_else(|| Error::tensor(name, "missing"))?;
         if t.shape != shape {
-            return Err(Error::tensor(
-                name,
-                format!("has shape {:?}, expected {shape:?}", t.shape),
-            ));
+            return Err(Error::tensor(name, format!("has shape {:?}, expected {shape:?}", t.shape)));
         }
         match &t.data {
             TensorData::F32(v) => {

@@ -11,13 +11,8 @@ use fastreg_registration::{io, reference_dir};
 fn reference() -> Option<std::path::PathBuf> {
     let dir = reference_dir();
     if dir.is_none() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "FASTREG_REFERENCE is not set: CI must point it at ../shared"
-        );
-        eprintln!(
-            "skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)"
-        );
+        assert!(std::env::var_os("CI").is_none(), "FASTREG_REFERENCE is not set: CI must point it at ../shared");
+        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
     }
     dir
 }
@@ -29,26 +24,14 @@ impl Golden {
         Golden(Weights::load(path).expect("golden file"))
     }
     fn f(&self, name: &str) -> &[f32] {
-        self.0
-            .tensors
-            .get(name)
-            .and_then(|t| t.as_f32())
-            .unwrap_or_else(|| panic!("golden {name}"))
+        self.0.tensors.get(name).and_then(|t| t.as_f32()).unwrap_or_else(|| panic!("golden {name}"))
     }
     fn i(&self, name: &str) -> Vec<i64> {
-        self.0
-            .tensors
-            .get(name)
-            .and_then(|t| t.as_i64())
-            .unwrap_or_else(|| panic!("golden {name}"))
-            .to_vec()
+        self.0.tensors.get(name).and_then(|t| t.as_i64()).unwrap_or_else(|| panic!("golden {name}")).to_vec()
     }
     fn xyz4(&self, name: &str) -> (Vec<[f32; 3]>, Vec<f32>) {
         let v = self.f(name);
-        (
-            v.chunks(4).map(|r| [r[0], r[1], r[2]]).collect(),
-            v.chunks(4).map(|r| r[3]).collect(),
-        )
+        (v.chunks(4).map(|r| [r[0], r[1], r[2]]).collect(), v.chunks(4).map(|r| r[3]).collect())
     }
 }
 
@@ -90,44 +73,25 @@ fn check_case(dir: &std::path::Path, file: &str, ckpt: &str) {
             );
             let name = format!("{c}_sa{}_feat", l + 1);
             let w = enc.sa_feat[l].len() / enc.sa_idx[l].len();
-            report.push((
-                name.clone(),
-                tol_used(&name, &enc.sa_feat[l], g.f(&name), w, &[]),
-            ));
+            report.push((name.clone(), tol_used(&name, &enc.sa_feat[l], g.f(&name), w, &[])));
         }
         let kp: Vec<f32> = enc.keypoints.iter().flatten().copied().collect();
-        assert_eq!(
-            kp,
-            g.f(&format!("{c}_keypoints")),
-            "{file} {c} keypoints bit for bit"
-        );
+        assert_eq!(kp, g.f(&format!("{c}_keypoints")), "{file} {c} keypoints bit for bit");
         let name = format!("{c}_fp_feat");
-        report.push((
-            name.clone(),
-            tol_used(&name, &enc.features, g.f(&name), 128, &[]),
-        ));
+        report.push((name.clone(), tol_used(&name, &enc.features, g.f(&name), 128, &[])));
         // self attention from our encoder output, and in isolation from the golden encoder output
         let s = net.self_attention(&enc.keypoints, &enc.features);
         let name = format!("self_{c}");
         report.push((name.clone(), tol_used(&name, &s, g.f(&name), 128, &[])));
         let s_iso = net.self_attention(&enc.keypoints, g.f(&format!("{c}_fp_feat")));
-        report.push((
-            format!("{name} (stage)"),
-            tol_used(&name, &s_iso, g.f(&name), 128, &[]),
-        ));
+        report.push((format!("{name} (stage)"), tol_used(&name, &s_iso, g.f(&name), 128, &[])));
         selfs.push(s);
     }
     // cross attention in isolation: golden self features and golden edges
     let gknn: Vec<Vec<u32>> = g.i("cross_knn").chunks(32).map(as_u32).collect();
     let iso = net.cross_attention_with(g.f("self_src"), g.f("self_tgt"), gknn.clone());
-    report.push((
-        "cross_tgt (stage)".into(),
-        tol_used("cross_tgt stage", &iso.tgt, g.f("cross_tgt"), 128, &[]),
-    ));
-    report.push((
-        "cross_src (stage)".into(),
-        tol_used("cross_src stage", &iso.src, g.f("cross_src"), 128, &[]),
-    ));
+    report.push(("cross_tgt (stage)".into(), tol_used("cross_tgt stage", &iso.tgt, g.f("cross_tgt"), 128, &[])));
+    report.push(("cross_src (stage)".into(), tol_used("cross_src stage", &iso.src, g.f("cross_src"), 128, &[])));
     // the whole chain: edges as sets, excused only where the 32nd/33rd gap is below 1e-5
     let cross = net.cross_attention(&selfs[0], &selfs[1]);
     let gap = g.f("cross_knn_gap");
@@ -137,37 +101,17 @@ fn check_case(dir: &std::path::Path, file: &str, ckpt: &str) {
         a.sort_unstable();
         b.sort_unstable();
         if a != b {
-            assert!(
-                gap[j] < 1e-5,
-                "{file}: cross kNN row {j} differs with gap {}",
-                gap[j]
-            );
+            assert!(gap[j] < 1e-5, "{file}: cross kNN row {j} differs with gap {}", gap[j]);
             flipped += 1;
         }
     }
     let contested: Vec<bool> = g.i("cross_tgt_contested").iter().map(|&x| x == 1).collect();
-    let skip = if flipped > 0 {
-        contested.clone()
-    } else {
-        Vec::new()
-    };
-    report.push((
-        "cross_tgt".into(),
-        tol_used("cross_tgt", &cross.tgt, g.f("cross_tgt"), 128, &skip),
-    ));
-    report.push((
-        "cross_src".into(),
-        tol_used("cross_src", &cross.src, g.f("cross_src"), 128, &[]),
-    ));
+    let skip = if flipped > 0 { contested.clone() } else { Vec::new() };
+    report.push(("cross_tgt".into(), tol_used("cross_tgt", &cross.tgt, g.f("cross_tgt"), 128, &skip)));
+    report.push(("cross_src".into(), tol_used("cross_src", &cross.src, g.f("cross_src"), 128, &[])));
     let (ns, nt) = (l2_normalise(&cross.src), l2_normalise(&cross.tgt));
-    report.push((
-        "norm_src".into(),
-        tol_used("norm_src", &ns, g.f("norm_src"), 128, &[]),
-    ));
-    report.push((
-        "norm_tgt".into(),
-        tol_used("norm_tgt", &nt, g.f("norm_tgt"), 128, &skip),
-    ));
+    report.push(("norm_src".into(), tol_used("norm_src", &ns, g.f("norm_src"), 128, &[])));
+    report.push(("norm_tgt".into(), tol_used("norm_tgt", &nt, g.f("norm_tgt"), 128, &skip)));
     let (m, _) = argmax_matches(&ns, &nt);
     let gm = as_u32(&g.i("matches"));
     let mgap = g.f("match_gap");
@@ -175,11 +119,7 @@ fn check_case(dir: &std::path::Path, file: &str, ckpt: &str) {
     for i in 0..512 {
         if m[i] != gm[i] {
             let excused = mgap[i] < 1e-4 || contested[m[i] as usize] || contested[gm[i] as usize];
-            assert!(
-                excused,
-                "{file}: match {i} is {} (golden {}) with gap {}",
-                m[i], gm[i], mgap[i]
-            );
+            assert!(excused, "{file}: match {i} is {} (golden {}) with gap {}", m[i], gm[i], mgap[i]);
             mism += 1;
         }
     }
@@ -192,31 +132,19 @@ fn check_case(dir: &std::path::Path, file: &str, ckpt: &str) {
 #[test]
 fn kitti_pair_matches_golden() {
     let Some(dir) = reference() else { return };
-    check_case(
-        &dir,
-        "fastreg-kitti-pair.safetensors",
-        "fastreg-kitti-checkpoint.pth",
-    );
+    check_case(&dir, "fastreg-kitti-pair.safetensors", "fastreg-kitti-checkpoint.pth");
 }
 
 #[test]
 fn codd_pair_matches_golden() {
     let Some(dir) = reference() else { return };
-    check_case(
-        &dir,
-        "fastreg-codd-pair.safetensors",
-        "fastreg-codd-checkpoint.pth",
-    );
+    check_case(&dir, "fastreg-codd-pair.safetensors", "fastreg-codd-checkpoint.pth");
 }
 
 #[test]
 fn kitti_small_matches_golden() {
     let Some(dir) = reference() else { return };
-    check_case(
-        &dir,
-        "fastreg-kitti-small.safetensors",
-        "fastreg-kitti-checkpoint.pth",
-    );
+    check_case(&dir, "fastreg-kitti-small.safetensors", "fastreg-kitti-checkpoint.pth");
 }
 
 #[test]
@@ -226,21 +154,10 @@ fn voxelised_scans_equal_golden_inputs_bit_for_bit() {
     for (scan, name) in [("000000.bin", "input_src"), ("000005.bin", "input_tgt")] {
         let (c, _) = io::read(dir.join("data/real/kitti-ppp").join(scan)).expect("scan");
         let v = voxel_downsample(&c, 0.3).expect("voxel");
-        let flat: Vec<f32> = v
-            .points
-            .iter()
-            .flat_map(|p| [p.x, p.y, p.z, p.intensity])
-            .collect();
+        let flat: Vec<f32> = v.points.iter().flat_map(|p| [p.x, p.y, p.z, p.intensity]).collect();
         assert_eq!(flat.len(), g.f(name).len(), "{scan}: voxel count");
-        let differing = flat
-            .chunks(4)
-            .zip(g.f(name).chunks(4))
-            .filter(|(a, b)| a != b)
-            .count();
-        assert_eq!(
-            differing, 0,
-            "{scan}: {differing} voxel rows differ from the golden input (means or order)"
-        );
+        let differing = flat.chunks(4).zip(g.f(name).chunks(4)).filter(|(a, b)| a != b).count();
+        assert_eq!(differing, 0, "{scan}: {differing} voxel rows differ from the golden input (means or order)");
     }
 }
 
@@ -248,42 +165,26 @@ fn voxelised_scans_equal_golden_inputs_bit_for_bit() {
 fn official_checkpoints_load_with_known_sums() {
     let Some(dir) = reference() else { return };
     for (ckpt, sum, nbt) in [
-        (
-            "fastreg-codd-checkpoint.pth",
-            -41.39526656176895f64,
-            24_504i64,
-        ),
+        ("fastreg-codd-checkpoint.pth", -41.39526656176895f64, 24_504i64),
         ("fastreg-kitti-checkpoint.pth", 5.518240470672026, 20_340),
     ] {
         let w = Weights::load(dir.join("checkpoints").join(ckpt)).expect("pth");
         assert_eq!(w.tensors.len(), 90, "{ckpt}");
         assert_eq!(w.trainable_parameters(), 417_248, "{ckpt}");
         w.validate().expect("official names and shapes");
-        let s: f64 = w.tensors["enc.sa1.mlps.0.layer0.conv.weight"]
-            .as_f32()
-            .expect("f32")
-            .iter()
-            .map(|&x| f64::from(x))
-            .sum();
+        let s: f64 =
+            w.tensors["enc.sa1.mlps.0.layer0.conv.weight"].as_f32().expect("f32").iter().map(|&x| f64::from(x)).sum();
         assert!((s - sum).abs() < 1e-9, "{ckpt}: sum {s}");
-        assert_eq!(
-            w.tensors["gnn.conv1.bn.num_batches_tracked"]
-                .as_i64()
-                .expect("i64"),
-            &[nbt]
-        );
+        assert_eq!(w.tensors["gnn.conv1.bn.num_batches_tracked"].as_i64().expect("i64"), &[nbt]);
         // safetensors round trip is lossless
-        let back =
-            Weights::from_safetensors(&w.to_safetensors().expect("serialise")).expect("parse");
+        let back = Weights::from_safetensors(&w.to_safetensors().expect("serialise")).expect("parse");
         assert_eq!(back.tensors, w.tensors);
     }
 }
 
 #[test]
 fn self_knn_excludes_self_and_prefers_lower_index() {
-    let pts: Vec<[f32; 3]> = (0..40)
-        .map(|i| [(i % 10) as f32, (i / 10) as f32, 0.0])
-        .collect();
+    let pts: Vec<[f32; 3]> = (0..40).map(|i| [(i % 10) as f32, (i / 10) as f32, 0.0]).collect();
     let e = spatial_knn_graph(&pts);
     for (i, row) in e.iter().enumerate() {
         assert_eq!(row.len(), 32);

@@ -47,11 +47,7 @@ impl PointCloud {
         Self { points }
     }
     pub fn from_xyz(xyz: &[[f32; 3]]) -> Self {
-        Self::new(
-            xyz.iter()
-                .map(|p| Point::new(p[0], p[1], p[2], 0.0))
-                .collect(),
-        )
+        Self::new(xyz.iter().map(|p| Point::new(p[0], p[1], p[2], 0.0)).collect())
     }
     pub fn len(&self) -> usize {
         self.points.len()
@@ -69,10 +65,7 @@ impl PointCloud {
     }
     pub fn bounds(&self) -> Option<Bounds> {
         let first = self.points.first()?;
-        let mut b = Bounds {
-            min: first.xyz(),
-            max: first.xyz(),
-        };
+        let mut b = Bounds { min: first.xyz(), max: first.xyz() };
         for p in &self.points {
             for (a, v) in p.xyz().into_iter().enumerate() {
                 b.min[a] = b.min[a].min(v);

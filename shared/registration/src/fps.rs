@@ -83,15 +83,11 @@ fn split(idx: &mut [u32], pts: &[[f32; 3]], leaves: &mut Vec<(usize, usize)>, of
             hi[a] = hi[a].max(pts[i as usize][a]);
         }
     }
-    let axis = (0..3)
-        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
-        .unwrap_or(0);
+    let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
     // Split at a multiple of LEAF so that leaves are full.
     let half = (idx.len() / 2).div_ceil(LEAF) * LEAF;
     let half = half.min(idx.len() - 1);
-    idx.select_nth_unstable_by(half, |&a, &b| {
-        pts[a as usize][axis].total_cmp(&pts[b as usize][axis])
-    });
+    idx.select_nth_unstable_by(half, |&a, &b| pts[a as usize][axis].total_cmp(&pts[b as usize][axis]));
     let (l, r) = idx.split_at_mut(half);
     split(l, pts, leaves, offset);
     split(r, pts, leaves, offset + half);
@@ -126,14 +122,7 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
         .map(|&(s, e)| {
             let (lo, hi) = bbox(s, e);
             let arg = order[s..e].iter().copied().min().unwrap_or(0);
-            Node {
-                start: s,
-                end: e,
-                lo,
-                hi,
-                max: INIT,
-                arg,
-            }
+            Node { start: s, end: e, lo, hi, max: INIT, arg }
         })
         .collect();
     let mut groups: Vec<Node> = (0..leaves.len())
@@ -149,14 +138,7 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
                 }
             }
             let arg = leaves[g..ge].iter().map(|l| l.arg).min().unwrap_or(0);
-            Node {
-                start: g,
-                end: ge,
-                lo,
-                hi,
-                max: INIT,
-                arg,
-            }
+            Node { start: g, end: ge, lo, hi, max: INIT, arg }
         })
         .collect();
 
@@ -217,11 +199,7 @@ mod tests {
         let mut r = SplitMix::new(seed);
         (0..n)
             .map(|_| {
-                let p = [
-                    r.unit() * 40.0 - 20.0,
-                    r.unit() * 40.0 - 20.0,
-                    r.unit() * 3.0,
-                ];
+                let p = [r.unit() * 40.0 - 20.0, r.unit() * 40.0 - 20.0, r.unit() * 3.0];
                 p.map(|v| ((v as f32) / quant).round() * quant)
             })
             .collect()
@@ -229,29 +207,15 @@ mod tests {
 
     #[test]
     fn matches_brute_force() {
-        for (n, m, q, seed) in [
-            (5000, 1200, 0.01, 1),
-            (3000, 3000, 0.5, 2),
-            (700, 900, 1.0, 3),
-            (40, 10, 0.1, 4),
-        ] {
+        for (n, m, q, seed) in [(5000, 1200, 0.01, 1), (3000, 3000, 0.5, 2), (700, 900, 1.0, 3), (40, 10, 0.1, 4)] {
             let pts = cloud(n, seed, q);
-            assert_eq!(
-                farthest_point_sampling(&pts, m),
-                farthest_point_sampling_brute(&pts, m),
-                "n={n} m={m}"
-            );
+            assert_eq!(farthest_point_sampling(&pts, m), farthest_point_sampling_brute(&pts, m), "n={n} m={m}");
         }
     }
 
     #[test]
     fn semantics() {
-        let pts = [
-            [0.0, 0.0, 0.0],
-            [1.0, 0.0, 0.0],
-            [-1.0, 0.0, 0.0],
-            [5.0, 0.0, 0.0],
-        ];
+        let pts = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [5.0, 0.0, 0.0]];
         // 0 first, then the farthest (3); then 1 and 2 tie at d² = 1: the lower index wins
         assert_eq!(farthest_point_sampling_brute(&pts, 3), vec![0, 3, 1]);
         // exact tie between 1 and 2 after picking 0: lower index wins

@@ -81,12 +81,7 @@ pub fn estimate_normals(index: &impl NearestSearch, k: usize) -> Vec<[f32; 3]> {
                 cov += d * d.transpose();
             }
             let e = cov.symmetric_eigen();
-            let (imin, _) = e
-                .eigenvalues
-                .iter()
-                .enumerate()
-                .min_by(|a, b| a.1.total_cmp(b.1))
-                .unwrap_or((0, &0.0));
+            let (imin, _) = e.eigenvalues.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).unwrap_or((0, &0.0));
             let n = e.eigenvectors.column(imin);
             if !n.iter().all(|x| x.is_finite()) || e.eigenvalues.max() <= 0.0 {
                 return [0.0; 3];
@@ -107,20 +102,11 @@ fn apply(pose: &Pose, p: [f32; 3]) -> [f32; 3] {
 }
 
 /// (source index, target index, d²) for the current pose.
-fn correspondences(
-    source: &[[f32; 3]],
-    target: &impl NearestSearch,
-    pose: &Pose,
-    max_d2: f32,
-) -> Vec<(u32, u32, f32)> {
+fn correspondences(source: &[[f32; 3]], target: &impl NearestSearch, pose: &Pose, max_d2: f32) -> Vec<(u32, u32, f32)> {
     source
         .par_iter()
         .enumerate()
-        .filter_map(|(i, s)| {
-            target
-                .nearest_within(apply(pose, *s), max_d2)
-                .map(|(j, d)| (i as u32, j as u32, d))
-        })
+        .filter_map(|(i, s)| target.nearest_within(apply(pose, *s), max_d2).map(|(j, d)| (i as u32, j as u32, d)))
         .collect()
 }
 
@@ -133,22 +119,13 @@ fn stats(c: &[(u32, u32, f32)], n: usize) -> (f64, f64) {
 }
 
 /// Registers `source` to the points of `target`, starting from `init` (`target_from_source`).
-pub fn icp(
-    source: &[[f32; 3]],
-    target: &impl NearestSearch,
-    init: &Pose,
-    cfg: &IcpConfig,
-) -> Result<IcpResult> {
+pub fn icp(source: &[[f32; 3]], target: &impl NearestSearch, init: &Pose, cfg: &IcpConfig) -> Result<IcpResult> {
     if source.iter().flatten().any(|v| !v.is_finite()) {
-        return Err(Error::Invalid(
-            "icp: source has a non-finite coordinate".into(),
-        ));
+        return Err(Error::Invalid("icp: source has a non-finite coordinate".into()));
     }
     let d = cfg.max_correspondence_distance;
     if !(d.is_finite() && d > 0.0) {
-        return Err(Error::Invalid(format!(
-            "icp: max correspondence distance must be > 0, got {d}"
-        )));
+        return Err(Error::Invalid(format!("icp: max correspondence distance must be > 0, got {d}")));
     }
     let max_d2 = (d * d) as f32;
     let normals = match cfg.method {
@@ -165,10 +142,7 @@ pub fn icp(
         iterations += 1;
         let update = match cfg.method {
             IcpMethod::PointToPoint => {
-                let s: Vec<[f32; 3]> = corr
-                    .iter()
-                    .map(|c| apply(&pose, source[c.0 as usize]))
-                    .collect();
+                let s: Vec<[f32; 3]> = corr.iter().map(|c| apply(&pose, source[c.0 as usize])).collect();
                 let t: Vec<[f32; 3]> = corr.iter().map(|c| tpts[c.1 as usize]).collect();
                 kabsch(&s, &t)
             }
@@ -178,8 +152,7 @@ pub fn icp(
         pose = update * pose;
         corr = correspondences(source, target, &pose, max_d2);
         let (f, r) = stats(&corr, source.len().max(1));
-        let done =
-            (f - fitness).abs() < cfg.relative_fitness && (r - rmse).abs() < cfg.relative_rmse;
+        let done = (f - fitness).abs() < cfg.relative_fitness && (r - rmse).abs() < cfg.relative_rmse;
         fitness = f;
         rmse = r;
         if done {
@@ -236,19 +209,13 @@ fn point_to_plane_step(
                 (a, b)
             },
         )
-        .reduce(
-            || (Matrix6::zeros(), Vector6::zeros()),
-            |x, y| (x.0 + y.0, x.1 + y.1),
-        );
+        .reduce(|| (Matrix6::zeros(), Vector6::zeros()), |x, y| (x.0 + y.0, x.1 + y.1));
     let x = jtj.cholesky()?.solve(&(-jtr));
     if !x.iter().all(|v| v.is_finite()) {
         return None;
     }
     let rot = Rotation3::new(Vector3::new(x[0], x[1], x[2]));
-    Some(Pose::from_parts(
-        Translation3::new(x[3], x[4], x[5]),
-        UnitQuaternion::from_rotation_matrix(&rot),
-    ))
+    Some(Pose::from_parts(Translation3::new(x[3], x[4], x[5]), UnitQuaternion::from_rotation_matrix(&rot)))
 }
 
 #[cfg(test)]
@@ -295,12 +262,7 @@ mod tests {
         let tk = KdIndex::new(&target);
         let sk = KdIndex::new(&source);
         for method in [IcpMethod::PointToPoint, IcpMethod::PointToPlane] {
-            let cfg = IcpConfig {
-                method,
-                max_correspondence_distance: 2.0,
-                max_iterations: 60,
-                ..Default::default()
-            };
+            let cfg = IcpConfig { method, max_correspondence_distance: 2.0, max_iterations: 60, ..Default::default() };
             let r = icp(&source, &tk, &init, &cfg).expect("valid");
             let (te, re) = err(&r.target_from_source, &gt);
             assert!(te < 0.03 && re < 0.2, "{method:?}: te {te} re {re}");
@@ -318,13 +280,7 @@ mod tests {
     fn no_overlap_is_a_result() {
         let target = scene(1);
         let source: Vec<[f32; 3]> = target.iter().map(|p| [p[0] + 500.0, p[1], p[2]]).collect();
-        let r = icp(
-            &source,
-            &KdIndex::new(&target),
-            &Pose::identity(),
-            &IcpConfig::default(),
-        )
-        .expect("valid");
+        let r = icp(&source, &KdIndex::new(&target), &Pose::identity(), &IcpConfig::default()).expect("valid");
         assert_eq!(r.correspondences, 0);
         assert!(!r.converged);
         assert_eq!(r.target_from_source, Pose::identity());

@@ -26,7 +26,5 @@ pub use transform::Pose;
 /// The folder of reference material (`../shared` beside a checkout: real scans, golden tensors, official
 /// checkpoints), from the environment variable `FASTREG_REFERENCE`. Tests that need it use this.
 pub fn reference_dir() -> Option<std::path::PathBuf> {
-    std::env::var_os("FASTREG_REFERENCE")
-        .map(std::path::PathBuf::from)
-        .filter(|p| p.is_dir())
+    std::env::var_os("FASTREG_REFERENCE").map(std::path::PathBuf::from).filter(|p| p.is_dir())
 }

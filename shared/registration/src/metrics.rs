@@ -20,12 +20,8 @@ pub fn translation_error(est: &Pose, gt: &Pose) -> f64 {
 /// `RE = acos(clamp((tr(R_estᵀ R_gt) − 1) / 2, −0.999999, 0.999999))` in degrees. The clamp is the
 /// official one; it puts a floor of about 0.081° on RE.
 pub fn rotation_error_deg(est: &Pose, gt: &Pose) -> f64 {
-    let r = est.rotation.to_rotation_matrix().matrix().transpose()
-        * gt.rotation.to_rotation_matrix().matrix();
-    ((r.trace() - 1.0) / 2.0)
-        .clamp(-0.999_999, 0.999_999)
-        .acos()
-        .to_degrees()
+    let r = est.rotation.to_rotation_matrix().matrix().transpose() * gt.rotation.to_rotation_matrix().matrix();
+    ((r.trace() - 1.0) / 2.0).clamp(-0.999_999, 0.999_999).acos().to_degrees()
 }
 
 /// Whether a registration counts as a success for recall.
@@ -35,22 +31,14 @@ pub fn is_success(te: f64, re_deg: f64) -> bool {
 
 /// One-sided overlap ratio: the fraction of `source` points that, moved by `target_from_source`, have a
 /// target point closer than `gamma` (strict). Pass the voxelised (0.3 m) clouds, padding removed.
-pub fn overlap_ratio(
-    source: &[[f32; 3]],
-    target: &[[f32; 3]],
-    target_from_source: &Pose,
-    gamma: f32,
-) -> f64 {
+pub fn overlap_ratio(source: &[[f32; 3]], target: &[[f32; 3]], target_from_source: &Pose, gamma: f32) -> f64 {
     if source.is_empty() {
         return 0.0;
     }
     let index = KdIndex::new(target);
     let m = to_f32_rows(target_from_source);
     let g2 = gamma * gamma;
-    let hits = source
-        .par_iter()
-        .filter(|p| index.nearest_within(apply_f32(&m, **p), g2).is_some())
-        .count();
+    let hits = source.par_iter().filter(|p| index.nearest_within(apply_f32(&m, **p), g2).is_some()).count();
     hits as f64 / source.len() as f64
 }
 

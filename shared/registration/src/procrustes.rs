@@ -7,11 +7,7 @@ use crate::Pose;
 
 /// Weighted Kabsch in f64. `None` when fewer than three pairs carry weight, the weights are not
 /// finite and non-negative, or the SVD fails. Collinear inputs give one of the minimisers.
-pub fn kabsch_weighted(
-    source: &[[f32; 3]],
-    target: &[[f32; 3]],
-    weights: Option<&[f64]>,
-) -> Option<Pose> {
+pub fn kabsch_weighted(source: &[[f32; 3]], target: &[[f32; 3]], weights: Option<&[f64]>) -> Option<Pose> {
     let n = source.len();
     if n != target.len() || weights.is_some_and(|w| w.len() != n) {
         return None;
@@ -95,19 +91,9 @@ mod tests {
     fn exact_on_noiseless_pairs() {
         let mut r = SplitMix::new(7);
         let src: Vec<[f32; 3]> = (0..100)
-            .map(|_| {
-                [
-                    r.unit() * 20.0 - 10.0,
-                    r.unit() * 20.0 - 10.0,
-                    r.unit() * 4.0,
-                ]
-                .map(|x| x as f32)
-            })
+            .map(|_| [r.unit() * 20.0 - 10.0, r.unit() * 20.0 - 10.0, r.unit() * 4.0].map(|x| x as f32))
             .collect();
-        for (t, w) in [
-            ([1.0, -2.0, 0.3], [0.1, 0.2, -1.2]),
-            ([20.0, 3.0, -1.0], [0.0, 0.0, 3.0]),
-        ] {
+        for (t, w) in [([1.0, -2.0, 0.3], [0.1, 0.2, -1.2]), ([20.0, 3.0, -1.0], [0.0, 0.0, 3.0])] {
             let gt = from_translation_rotvec(t, w);
             let m = to_f32_rows(&gt);
             let tgt: Vec<[f32; 3]> = src.iter().map(|p| apply_f32(&m, *p)).collect();
@@ -122,12 +108,7 @@ mod tests {
     #[test]
     fn reflection_fixed_and_weights_respected() {
         // Planar points: without the fix, a reflection fits as well as the rotation.
-        let src: Vec<[f32; 3]> = vec![
-            [0.0, 0.0, 0.0],
-            [1.0, 0.0, 0.0],
-            [0.0, 1.0, 0.0],
-            [1.0, 1.0, 0.0],
-        ];
+        let src: Vec<[f32; 3]> = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]];
         let gt = from_translation_rotvec([0.5, 0.0, 0.0], [0.0, 0.0, 0.5]);
         let m = to_f32_rows(&gt);
         let mut tgt: Vec<[f32; 3]> = src.iter().map(|p| apply_f32(&m, *p)).collect();

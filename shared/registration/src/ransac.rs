@@ -76,11 +76,7 @@ struct Hyp {
 
 impl Hyp {
     fn rmse(&self) -> f64 {
-        if self.inliers == 0 {
-            0.0
-        } else {
-            (self.sum_d2 / self.inliers as f64).sqrt()
-        }
+        if self.inliers == 0 { 0.0 } else { (self.sum_d2 / self.inliers as f64).sqrt() }
     }
     fn better_than(&self, o: &Hyp) -> bool {
         if self.inliers != o.inliers {
@@ -131,11 +127,7 @@ impl Soa {
 }
 
 /// Runs RANSAC on the pairs `(source[i], target[i])`.
-pub fn ransac(
-    source: &[[f32; 3]],
-    target: &[[f32; 3]],
-    cfg: &RansacConfig,
-) -> Result<RegistrationResult> {
+pub fn ransac(source: &[[f32; 3]], target: &[[f32; 3]], cfg: &RansacConfig) -> Result<RegistrationResult> {
     if source.len() != target.len() {
         return Err(Error::Invalid(format!(
             "ransac: {} source points but {} target points",
@@ -143,15 +135,8 @@ pub fn ransac(
             target.len()
         )));
     }
-    if source
-        .iter()
-        .chain(target)
-        .flatten()
-        .any(|v| !v.is_finite())
-    {
-        return Err(Error::Invalid(
-            "ransac: a correspondence has a non-finite coordinate".into(),
-        ));
+    if source.iter().chain(target).flatten().any(|v| !v.is_finite()) {
+        return Err(Error::Invalid("ransac: a correspondence has a non-finite coordinate".into()));
     }
     let kappa = cfg.max_correspondence_distance;
     if !(kappa.is_finite() && kappa > 0.0 && cfg.confidence > 0.0 && cfg.confidence < 1.0) {
@@ -214,27 +199,14 @@ pub fn ransac(
         }
         let pose = kabsch_subset(source, target, &idx)?;
         for &i in &idx {
-            let s = nalgebra::Point3::new(
-                source[i][0] as f64,
-                source[i][1] as f64,
-                source[i][2] as f64,
-            );
-            let t = nalgebra::Point3::new(
-                target[i][0] as f64,
-                target[i][1] as f64,
-                target[i][2] as f64,
-            );
+            let s = nalgebra::Point3::new(source[i][0] as f64, source[i][1] as f64, source[i][2] as f64);
+            let t = nalgebra::Point3::new(target[i][0] as f64, target[i][1] as f64, target[i][2] as f64);
             if (pose * s - t).norm_squared() > check2 {
                 return None;
             }
         }
         let (inliers, sum_d2) = soa.score(&pose, k2);
-        Some(Hyp {
-            pose,
-            inliers,
-            sum_d2,
-            iter,
-        })
+        Some(Hyp { pose, inliers, sum_d2, iter })
     };
     let pick = |a: Option<Hyp>, b: Option<Hyp>| match (a, b) {
         (Some(a), Some(b)) => Some(if b.better_than(&a) { b } else { a }),
@@ -247,19 +219,12 @@ pub fn ransac(
     let required = |h: &Hyp| -> u64 {
         let f = h.inliers as f64 / n as f64;
         let k = (1.0 - cfg.confidence).ln() / (1.0 - f.powi(3)).ln();
-        if k.is_nan() || k >= cfg.max_iterations as f64 {
-            u64::MAX
-        } else {
-            k.ceil().max(0.0) as u64
-        }
+        if k.is_nan() || k >= cfg.max_iterations as f64 { u64::MAX } else { k.ceil().max(0.0) as u64 }
     };
     let round = cfg.round.max(1) as u64;
     while done < needed {
         let end = (done + round).min(needed);
-        let r = (done..end)
-            .into_par_iter()
-            .map(try_iter)
-            .reduce(|| None, pick);
+        let r = (done..end).into_par_iter().map(try_iter).reduce(|| None, pick);
         best = pick(best, r);
         done = end;
         if let Some(b) = &best {
@@ -267,10 +232,7 @@ pub fn ransac(
         }
     }
     let Some(mut b) = best else {
-        return Ok(RegistrationResult {
-            iterations: done,
-            ..none
-        });
+        return Ok(RegistrationResult { iterations: done, ..none });
     };
     let converged = required(&b) <= done;
     if cfg.refit {
@@ -286,12 +248,7 @@ pub fn ransac(
                 break;
             };
             let (inliers, sum_d2) = soa.score(&pose, k2);
-            let cand = Hyp {
-                pose,
-                inliers,
-                sum_d2,
-                iter: b.iter,
-            };
+            let cand = Hyp { pose, inliers, sum_d2, iter: b.iter };
             if cand.inliers > b.inliers || (cand.inliers == b.inliers && cand.rmse() < b.rmse()) {
                 b = cand;
             } else {
@@ -321,29 +278,13 @@ mod tests {
         let mut s = Vec::new();
         let mut t = Vec::new();
         for i in 0..n {
-            let p = [
-                r.unit() * 60.0 - 30.0,
-                r.unit() * 60.0 - 30.0,
-                r.unit() * 5.0,
-            ]
-            .map(|v| v as f32);
+            let p = [r.unit() * 60.0 - 30.0, r.unit() * 60.0 - 30.0, r.unit() * 5.0].map(|v| v as f32);
             s.push(p);
             if (i as f64) < outlier_frac * n as f64 {
-                t.push(
-                    [
-                        r.unit() * 60.0 - 30.0,
-                        r.unit() * 60.0 - 30.0,
-                        r.unit() * 5.0,
-                    ]
-                    .map(|v| v as f32),
-                );
+                t.push([r.unit() * 60.0 - 30.0, r.unit() * 60.0 - 30.0, r.unit() * 5.0].map(|v| v as f32));
             } else {
                 let q = apply_f32(&m, p);
-                t.push([
-                    q[0] + (r.normal() * 0.05) as f32,
-                    q[1] + (r.normal() * 0.05) as f32,
-                    q[2],
-                ]);
+                t.push([q[0] + (r.normal() * 0.05) as f32, q[1] + (r.normal() * 0.05) as f32, q[2]]);
             }
         }
         (s, t, gt)
@@ -368,15 +309,9 @@ mod tests {
     #[test]
     fn deterministic_for_a_seed_and_independent_of_threads() {
         let (s, t, _) = problem(300, 0.7, 5);
-        let cfg = RansacConfig {
-            seed: 42,
-            ..Default::default()
-        };
+        let cfg = RansacConfig { seed: 42, ..Default::default() };
         let a = ransac(&s, &t, &cfg).expect("ok");
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
         let b = pool.install(|| ransac(&s, &t, &cfg)).expect("ok");
         assert_eq!(a, b);
         let c = ransac(&s, &t, &RansacConfig { seed: 43, ..cfg }).expect("ok");
@@ -388,39 +323,17 @@ mod tests {
     fn refit_is_switchable_and_helps() {
         let (s, t, gt) = problem(512, 0.6, 9);
         let with = ransac(&s, &t, &RansacConfig::default()).expect("ok");
-        let without = ransac(
-            &s,
-            &t,
-            &RansacConfig {
-                refit: false,
-                ..Default::default()
-            },
-        )
-        .expect("ok");
+        let without = ransac(&s, &t, &RansacConfig { refit: false, ..Default::default() }).expect("ok");
         assert!(with.inliers >= without.inliers);
-        assert!(
-            err(&with.target_from_source, &gt).0 <= err(&without.target_from_source, &gt).0 + 1e-3
-        );
+        assert!(err(&with.target_from_source, &gt).0 <= err(&without.target_from_source, &gt).0 + 1e-3);
     }
 
     #[test]
     fn no_convergence_is_a_result() {
         let mut r = SplitMix::new(3);
-        let s: Vec<[f32; 3]> = (0..100)
-            .map(|_| [r.unit() as f32 * 100.0, r.unit() as f32 * 100.0, 0.0])
-            .collect();
-        let t: Vec<[f32; 3]> = (0..100)
-            .map(|_| [r.unit() as f32 * 100.0, r.unit() as f32 * 100.0, 50.0])
-            .collect();
-        let res = ransac(
-            &s,
-            &t,
-            &RansacConfig {
-                max_iterations: 2000,
-                ..Default::default()
-            },
-        )
-        .expect("ok");
+        let s: Vec<[f32; 3]> = (0..100).map(|_| [r.unit() as f32 * 100.0, r.unit() as f32 * 100.0, 0.0]).collect();
+        let t: Vec<[f32; 3]> = (0..100).map(|_| [r.unit() as f32 * 100.0, r.unit() as f32 * 100.0, 50.0]).collect();
+        let res = ransac(&s, &t, &RansacConfig { max_iterations: 2000, ..Default::default() }).expect("ok");
         assert!(!res.converged);
         assert!(res.inliers <= 3);
         let tiny = ransac(&s[..2], &t[..2], &RansacConfig::default()).expect("ok");

@@ -43,9 +43,7 @@ pub struct BruteForce {
 
 impl BruteForce {
     pub fn new(points: &[[f32; 3]]) -> Self {
-        Self {
-            pts: points.to_vec(),
-        }
+        Self { pts: points.to_vec() }
     }
 }
 
@@ -64,12 +62,7 @@ impl NearestSearch for BruteForce {
         best
     }
     fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
-        let mut all: Vec<(usize, f32)> = self
-            .pts
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (i, dist2(q, *p)))
-            .collect();
+        let mut all: Vec<(usize, f32)> = self.pts.iter().enumerate().map(|(i, p)| (i, dist2(q, *p))).collect();
         all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         all.truncate(k);
         all
@@ -95,9 +88,7 @@ pub struct KdIndex {
 
 impl std::fmt::Debug for KdIndex {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("KdIndex")
-            .field("points", &self.pts.len())
-            .finish()
+        f.debug_struct("KdIndex").field("points", &self.pts.len()).finish()
     }
 }
 
@@ -110,10 +101,7 @@ fn inflate(d2: f32) -> f32 {
 impl KdIndex {
     pub fn new(points: &[[f32; 3]]) -> Self {
         let tree = (!points.is_empty()).then(|| ImmutableKdTree::new_from_slice(points));
-        Self {
-            pts: points.to_vec(),
-            tree,
-        }
+        Self { pts: points.to_vec(), tree }
     }
 }
 
@@ -139,8 +127,7 @@ impl NearestSearch for KdIndex {
         (best.1 < max_d2).then_some(best)
     }
     fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
-        let (Some(t), Some(kk)) = (self.tree.as_ref(), NonZeroUsize::new(k.min(self.pts.len())))
-        else {
+        let (Some(t), Some(kk)) = (self.tree.as_ref(), NonZeroUsize::new(k.min(self.pts.len()))) else {
             return Vec::new();
         };
         let cand = t.nearest_n::<SquaredEuclidean>(&q, kk);
@@ -178,30 +165,23 @@ impl NearestSearch for KdIndex {
 /// Returns `centres.len() × nsample` indices, row-major. A centre with no point in range (possible
 /// only when centres are not drawn from the points) gets index 0 throughout, as the kernel's zeroed
 /// output does.
-pub fn ball_query(
-    index: &impl NearestSearch,
-    centres: &[[f32; 3]],
-    r: f32,
-    nsample: usize,
-) -> Vec<u32> {
+pub fn ball_query(index: &impl NearestSearch, centres: &[[f32; 3]], r: f32, nsample: usize) -> Vec<u32> {
     use rayon::prelude::*;
     let mut out = vec![0u32; centres.len() * nsample];
     if nsample == 0 {
         return out;
     }
-    out.par_chunks_mut(nsample)
-        .zip(centres.par_iter())
-        .for_each(|(row, c)| {
-            let hits = index.radius(*c, r);
-            let n = hits.len().min(nsample);
-            for (slot, h) in row.iter_mut().zip(hits.iter().take(n)) {
-                *slot = h.0 as u32;
-            }
-            let first = hits.first().map(|h| h.0 as u32).unwrap_or(0);
-            for slot in &mut row[n..] {
-                *slot = first;
-            }
-        });
+    out.par_chunks_mut(nsample).zip(centres.par_iter()).for_each(|(row, c)| {
+        let hits = index.radius(*c, r);
+        let n = hits.len().min(nsample);
+        for (slot, h) in row.iter_mut().zip(hits.iter().take(n)) {
+            *slot = h.0 as u32;
+        }
+        let first = hits.first().map(|h| h.0 as u32).unwrap_or(0);
+        for slot in &mut row[n..] {
+            *slot = first;
+        }
+    });
     out
 }
 

@@ -15,12 +15,8 @@ pub fn from_matrix(m: &Matrix4<f64>) -> Result<Pose> {
         return Err(Error::Invalid("transform has a non-finite entry".into()));
     }
     let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
-    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs()) > 1e-9
-        || (bottom[3] - 1.0).abs() > 1e-9
-    {
-        return Err(Error::Invalid(format!(
-            "transform's last row is {bottom:?}, not [0 0 0 1]"
-        )));
+    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs()) > 1e-9 || (bottom[3] - 1.0).abs() > 1e-9 {
+        return Err(Error::Invalid(format!("transform's last row is {bottom:?}, not [0 0 0 1]")));
     }
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
     let err = (r.transpose() * r - Matrix3::identity()).abs().max();
@@ -30,12 +26,8 @@ pub fn from_matrix(m: &Matrix4<f64>) -> Result<Pose> {
             r.determinant()
         )));
     }
-    let rot = nearest_rotation(&r)
-        .ok_or_else(|| Error::Invalid("transform: rotation SVD failed".into()))?;
-    Ok(Isometry3::from_parts(
-        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-        rot,
-    ))
+    let rot = nearest_rotation(&r).ok_or_else(|| Error::Invalid("transform: rotation SVD failed".into()))?;
+    Ok(Isometry3::from_parts(Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]), rot))
 }
 
 /// The rotation nearest to `r` in the Frobenius norm (`U Vᵀ` of its SVD, reflection removed).
@@ -45,9 +37,7 @@ pub fn nearest_rotation(r: &Matrix3<f64>) -> Option<UnitQuaternion<f64>> {
     let (u, vt) = (svd.u?, svd.v_t?);
     let d = (u * vt).determinant().signum();
     let q = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
-    Some(UnitQuaternion::from_rotation_matrix(
-        &Rotation3::from_matrix_unchecked(q),
-    ))
+    Some(UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(q)))
 }
 
 /// Parses a transform written as 16 numbers (4×4, row-major) or 12 numbers (3×4, KITTI style),
@@ -56,10 +46,7 @@ pub fn parse(text: &str) -> Result<Pose> {
     let nums: Vec<f64> = text
         .split(|c: char| c.is_whitespace() || c == ',' || c == '[' || c == ']' || c == ';')
         .filter(|s| !s.is_empty())
-        .map(|s| {
-            s.parse::<f64>()
-                .map_err(|_| Error::Invalid(format!("transform: `{s}` is not a number")))
-        })
+        .map(|s| s.parse::<f64>().map_err(|_| Error::Invalid(format!("transform: `{s}` is not a number"))))
         .collect::<Result<_>>()?;
     let mut m = Matrix4::identity();
     match nums.len() {
@@ -95,12 +82,7 @@ pub fn to_rows(p: &Pose) -> [[f64; 4]; 4] {
 pub fn format(p: &Pose) -> String {
     to_rows(p)
         .iter()
-        .map(|r| {
-            format!(
-                "{:>13.9} {:>13.9} {:>13.9} {:>13.9}",
-                r[0], r[1], r[2], r[3]
-            )
-        })
+        .map(|r| format!("{:>13.9} {:>13.9} {:>13.9} {:>13.9}", r[0], r[1], r[2], r[3]))
         .collect::<Vec<_>>()
         .join("\n")
 }
@@ -119,10 +101,7 @@ pub fn apply_f32(m: &[[f32; 4]; 3], p: [f32; 3]) -> [f32; 3] {
 
 /// A rotation about z by `yaw` radians (the training augmentation of spec §5).
 pub fn yaw(yaw: f64) -> Pose {
-    Isometry3::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
-    )
+    Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw))
 }
 
 /// Builds a pose from a translation (m) and a rotation vector (axis × angle, rad).

@@ -37,24 +37,18 @@ impl Hasher for KeyHasher {
 /// takes it.
 pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
     if !(voxel.is_finite() && voxel > 0.0) {
-        return Err(Error::Invalid(format!(
-            "voxel size must be a positive number, got {voxel}"
-        )));
+        return Err(Error::Invalid(format!("voxel size must be a positive number, got {voxel}")));
     }
     let Some(b) = cloud.bounds() else {
         return Ok(PointCloud::default());
     };
     if b.min.iter().chain(&b.max).any(|v| !v.is_finite()) {
-        return Err(Error::Invalid(
-            "voxel_downsample: cloud has non-finite points".into(),
-        ));
+        return Err(Error::Invalid("voxel_downsample: cloud has non-finite points".into()));
     }
     // f64 as Open3D takes it: 0.3 must not pass through f32 (0.30000001), or boundary points move.
     let s = voxel;
     let vmin: [f64; 3] = std::array::from_fn(|a| f64::from(b.min[a]) - s * 0.5);
-    let extent = (0..3)
-        .map(|a| ((f64::from(b.max[a]) - vmin[a]) / s).floor())
-        .fold(0.0f64, f64::max);
+    let extent = (0..3).map(|a| ((f64::from(b.max[a]) - vmin[a]) / s).floor()).fold(0.0f64, f64::max);
     if extent >= f64::from(1u32 << AXIS_BITS) {
         return Err(Error::Invalid(format!(
             "voxel_downsample: cloud spans {extent} voxels of {voxel} m on one axis (limit {})",
@@ -83,22 +77,13 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
         a[3] += f64::from(p.intensity);
         a[4] += 1.0;
     }
-    let mut order: Vec<(u64, u32)> = keys
-        .iter()
-        .enumerate()
-        .map(|(i, &k)| (splitmix64(k), i as u32))
-        .collect();
+    let mut order: Vec<(u64, u32)> = keys.iter().enumerate().map(|(i, &k)| (splitmix64(k), i as u32)).collect();
     order.sort_unstable();
     let points = order
         .iter()
         .map(|&(_, i)| {
             let a = &sums[i as usize];
-            Point::new(
-                (a[0] / a[4]) as f32,
-                (a[1] / a[4]) as f32,
-                (a[2] / a[4]) as f32,
-                (a[3] / a[4]) as f32,
-            )
+            Point::new((a[0] / a[4]) as f32, (a[1] / a[4]) as f32, (a[2] / a[4]) as f32, (a[3] / a[4]) as f32)
         })
         .collect();
     Ok(PointCloud::new(points))
@@ -125,11 +110,7 @@ mod tests {
 
     #[test]
     fn empty_and_bad_sizes() {
-        assert!(
-            voxel_downsample(&PointCloud::default(), 0.3)
-                .expect("empty")
-                .is_empty()
-        );
+        assert!(voxel_downsample(&PointCloud::default(), 0.3).expect("empty").is_empty());
         let c = PointCloud::new(vec![Point::default()]);
         assert!(voxel_downsample(&c, 0.0).is_err());
         assert!(voxel_downsample(&c, f64::NAN).is_err());
@@ -140,14 +121,7 @@ mod tests {
     #[test]
     fn order_is_independent_of_input_order() {
         let pts: Vec<Point> = (0..2000)
-            .map(|i| {
-                Point::new(
-                    (i % 37) as f32 * 0.31,
-                    (i % 91) as f32 * 0.17,
-                    (i % 13) as f32 * 0.5,
-                    0.0,
-                )
-            })
+            .map(|i| Point::new((i % 37) as f32 * 0.31, (i % 91) as f32 * 0.17, (i % 13) as f32 * 0.5, 0.0))
             .collect();
         let mut rev = pts.clone();
         rev.reverse();
@@ -155,9 +129,7 @@ mod tests {
         let b = voxel_downsample(&PointCloud::new(rev), 0.3).expect("b");
         assert_eq!(a.len(), b.len());
         for (p, q) in a.points.iter().zip(&b.points) {
-            assert!(
-                (p.x - q.x).abs() < 1e-5 && (p.y - q.y).abs() < 1e-5 && (p.z - q.z).abs() < 1e-5
-            );
+            assert!((p.x - q.x).abs() < 1e-5 && (p.y - q.y).abs() < 1e-5 && (p.z - q.z).abs() < 1e-5);
         }
     }
 }

@@ -13,9 +13,7 @@ fn reference() -> Option<std::path::PathBuf> {
             std::env::var_os("CI").is_none(),
             "FASTREG_REFERENCE is not set or not a folder: CI must point it at ../shared"
         );
-        eprintln!(
-            "skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)"
-        );
+        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
     }
     dir
 }
@@ -76,10 +74,7 @@ fn every_real_file_reads() {
     for sub in ["data/real/kitti-ppp", "data/real/hdl32"] {
         for e in std::fs::read_dir(dir.join(sub)).expect("folder") {
             let p = e.expect("entry").path();
-            if matches!(
-                p.extension().and_then(|x| x.to_str()),
-                Some("bin" | "ply" | "pcd")
-            ) {
+            if matches!(p.extension().and_then(|x| x.to_str()), Some("bin" | "ply" | "pcd")) {
                 let (c, info) = io::read(&p).expect("reads");
                 assert!(c.len() > 50_000, "{}: {} points", p.display(), c.len());
                 assert!(info.has_intensity);

@@ -18,16 +18,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
     let n = a.iterations.max(1);
-    let names = [
-        "voxel",
-        "encode",
-        "self_attention",
-        "cross_attention",
-        "match",
-        "ransac",
-        "pair_cached",
-        "pair_total",
-    ];
+    let names =
+        ["voxel", "encode", "self_attention", "cross_attention", "match", "ransac", "pair_cached", "pair_total"];
     let mut t: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
     for it in 0..=n {
         let t0 = Instant::now();
@@ -55,36 +47,19 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             t[k].push(v);
         }
     }
-    let rows: Vec<(&str, (f64, f64, f64))> = names
-        .iter()
-        .zip(t.iter_mut())
-        .map(|(n, v)| (*n, summary(v)))
-        .collect();
+    let rows: Vec<(&str, (f64, f64, f64))> = names.iter().zip(t.iter_mut()).map(|(n, v)| (*n, summary(v))).collect();
     if a.json {
         let v: serde_json::Map<String, serde_json::Value> = rows
             .iter()
-            .map(|(k, (mean, p50, min))| {
-                (
-                    k.to_string(),
-                    json!({"mean_ms": mean, "p50_ms": p50, "min_ms": min}),
-                )
-            })
+            .map(|(k, (mean, p50, min))| (k.to_string(), json!({"mean_ms": mean, "p50_ms": p50, "min_ms": min})))
             .collect();
         println!(
             "{}",
-            serde_json::to_string_pretty(
-                &json!({"iterations": n, "threads": rayon_threads(), "stages": v})
-            )?
+            serde_json::to_string_pretty(&json!({"iterations": n, "threads": rayon_threads(), "stages": v}))?
         );
     } else {
-        println!(
-            "{n} iterations, {} threads (per cloud for voxel/encode/self attention)",
-            rayon_threads()
-        );
-        println!(
-            "{:<16} {:>9} {:>9} {:>9}",
-            "stage", "mean ms", "p50 ms", "min ms"
-        );
+        println!("{n} iterations, {} threads (per cloud for voxel/encode/self attention)", rayon_threads());
+        println!("{:<16} {:>9} {:>9} {:>9}", "stage", "mean ms", "p50 ms", "min ms");
         for (k, (mean, p50, min)) in rows {
             println!("{k:<16} {mean:>9.2} {p50:>9.2} {min:>9.2}");
         }
@@ -93,7 +68,5 @@ pub fn run(a: &BenchArgs) -> Result<()> {
 }
 
 fn rayon_threads() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }

@@ -11,24 +11,13 @@ use super::{parse_pose, pose_json};
 use crate::cli::{IcpArgs, IcpMethodArg};
 
 pub fn run(a: &IcpArgs) -> Result<()> {
-    let init = a
-        .init
-        .as_deref()
-        .map(parse_pose)
-        .transpose()?
-        .unwrap_or_else(Pose::identity);
+    let init = a.init.as_deref().map(parse_pose).transpose()?.unwrap_or_else(Pose::identity);
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
     let t0 = Instant::now();
-    let (src, tgt) = if a.voxel > 0.0 {
-        (
-            voxel_downsample(&src, a.voxel)?,
-            voxel_downsample(&tgt, a.voxel)?,
-        )
-    } else {
-        (src, tgt)
-    };
+    let (src, tgt) =
+        if a.voxel > 0.0 { (voxel_downsample(&src, a.voxel)?, voxel_downsample(&tgt, a.voxel)?) } else { (src, tgt) };
     let voxel_ms = t0.elapsed().as_secs_f64() * 1e3;
     let cfg = IcpConfig {
         method: match a.method {
@@ -44,16 +33,10 @@ pub fn run(a: &IcpArgs) -> Result<()> {
     let index = KdIndex::new(&tgt.xyz());
     let r = icp(&src.xyz(), &index, &init, &cfg)?;
     let icp_ms = t1.elapsed().as_secs_f64() * 1e3;
-    let errs = gt.map(|g| {
-        (
-            translation_error(&r.target_from_source, &g),
-            rotation_error_deg(&r.target_from_source, &g),
-        )
-    });
+    let errs =
+        gt.map(|g| (translation_error(&r.target_from_source, &g), rotation_error_deg(&r.target_from_source, &g)));
     if a.json {
-        let info: Vec<Vec<f64>> = (0..6)
-            .map(|i| (0..6).map(|j| r.information[(i, j)]).collect())
-            .collect();
+        let info: Vec<Vec<f64>> = (0..6).map(|i| (0..6).map(|j| r.information[(i, j)]).collect()).collect();
         let v = json!({
             "target_from_source": pose_json(&r.target_from_source),
             "fitness": r.fitness,
@@ -70,19 +53,12 @@ pub fn run(a: &IcpArgs) -> Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!(
-            "target_from_source:\n{}",
-            transform::format(&r.target_from_source)
-        );
+        println!("target_from_source:\n{}", transform::format(&r.target_from_source));
         println!(
             "fitness {:.4}  rmse {:.4} m  correspondences {}  iterations {}  converged {}",
             r.fitness, r.rmse, r.correspondences, r.iterations, r.converged
         );
-        println!(
-            "voxel {voxel_ms:.1} ms  icp {icp_ms:.1} ms  ({} → {} points)",
-            src.len(),
-            tgt.len()
-        );
+        println!("voxel {voxel_ms:.1} ms  icp {icp_ms:.1} ms  ({} → {} points)", src.len(), tgt.len());
         if let Some((te, re)) = errs {
             println!("TE {te:.4} m  RE {re:.4}°");
         }

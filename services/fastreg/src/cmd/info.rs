@@ -36,14 +36,8 @@ pub fn run(files: &[PathBuf], as_json: bool) -> Result<()> {
                     );
                     println!("  fields   {}", info.fields.join(" "));
                     if let Some(b) = b {
-                        println!(
-                            "  min      {:>10.3} {:>10.3} {:>10.3}",
-                            b.min[0], b.min[1], b.min[2]
-                        );
-                        println!(
-                            "  max      {:>10.3} {:>10.3} {:>10.3}",
-                            b.max[0], b.max[1], b.max[2]
-                        );
+                        println!("  min      {:>10.3} {:>10.3} {:>10.3}", b.min[0], b.min[1], b.min[2]);
+                        println!("  max      {:>10.3} {:>10.3} {:>10.3}", b.max[0], b.max[1], b.max[2]);
                     }
                 }
             }

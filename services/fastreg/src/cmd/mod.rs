@@ -16,11 +16,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Icp(a) => icp::run(&a),
         Command::Convert { src, dst } => register::convert(&src, &dst),
         Command::Register(a) => register::run(&a),
-        Command::Features {
-            cloud,
-            weights,
-            out,
-        } => register::features(&cloud, weights.as_deref(), &out),
+        Command::Features { cloud, weights, out } => register::features(&cloud, weights.as_deref(), &out),
         Command::Bench(a) => bench::run(&a),
     }
 }
@@ -31,8 +27,7 @@ pub fn parse_pose(arg: &str) -> Result<Pose> {
     if p.is_file() {
         Ok(transform::read(p)?)
     } else {
-        transform::parse(arg)
-            .with_context(|| format!("`{arg}` is neither a readable file nor a transform"))
+        transform::parse(arg).with_context(|| format!("`{arg}` is neither a readable file nor a transform"))
     }
 }
 
@@ -48,8 +43,7 @@ pub fn weights_path(flag: Option<&Path>) -> Result<PathBuf> {
     if let Some(p) = std::env::var_os("FASTREG_WEIGHTS") {
         return Ok(PathBuf::from(p));
     }
-    let shipped =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
     if shipped.is_file() {
         return Ok(shipped);
     }

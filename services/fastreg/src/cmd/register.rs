@@ -14,29 +14,17 @@ use crate::cli::RegisterArgs;
 
 pub fn convert(src: &Path, dst: &Path) -> Result<()> {
     let mut w = Weights::load(src)?;
-    w.validate()
-        .with_context(|| format!("{} is not a FastReg checkpoint", src.display()))?;
-    w.metadata.insert(
-        "source".into(),
-        src.file_name()
-            .map(|f| f.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-    );
-    w.metadata
-        .insert("format".into(), "fastreg official state-dict names".into());
+    w.validate().with_context(|| format!("{} is not a FastReg checkpoint", src.display()))?;
+    w.metadata.insert("source".into(), src.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default());
+    w.metadata.insert("format".into(), "fastreg official state-dict names".into());
     w.save(dst)?;
-    println!(
-        "{} tensors, {} trainable parameters → {}",
-        w.tensors.len(),
-        w.trainable_parameters(),
-        dst.display()
-    );
+    println!("{} tensors, {} trainable parameters → {}", w.tensors.len(), w.trainable_parameters(), dst.display());
     Ok(())
 }
 
 pub fn load(weights: Option<&Path>) -> Result<FastReg> {
     let p = weights_path(weights)?;
-    let net = Network::load(&p).with_context(|| format!("loading weights {}", p.display()))?;
+    let net = Network::load(&p)?;
     Ok(FastReg::new(net, FastRegConfig::default()))
 }
 
@@ -50,10 +38,7 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     let r = fr.register(&src, &tgt, a.icp)?;
     let t = &r.times;
     let errs = gt.map(|g| {
-        let (te, re) = (
-            translation_error(&r.target_from_source, &g),
-            rotation_error_deg(&r.target_from_source, &g),
-        );
+        let (te, re) = (translation_error(&r.target_from_source, &g), rotation_error_deg(&r.target_from_source, &g));
         (te, re, is_success(te, re))
     });
     if a.json {
@@ -64,26 +49,20 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
             "ransac_iterations": r.ransac.iterations,
             "converged": r.ransac.converged,
             "icp": r.icp.as_ref().map(|i| json!({"fitness": i.fitness, "rmse": i.rmse, "iterations": i.iterations, "converged": i.converged})),
-            "ms": {"voxel": t.voxel, "encode": t.encode, "attention": t.attention, "match": t.matching, "ransac": t.ransac, "icp": t.icp, "total": t.total()},
+            "ms": {"voxel": t.voxel, "encode": t.encode, "attention": t.attention, "match": t.matching, "ransac": t.ransac, "icp": t.icp, "total": t.total(), "wall": r.wall_ms},
             "te_m": errs.map(|e| e.0),
             "re_deg": errs.map(|e| e.1),
             "success": errs.map(|e| e.2),
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!(
-            "target_from_source:\n{}",
-            transform::format(&r.target_from_source)
-        );
+        println!("target_from_source:\n{}", transform::format(&r.target_from_source));
         println!(
             "inliers {} / 512 (fitness {:.3})  RANSAC iterations {}  converged {}",
             r.ransac.inliers, r.ransac.fitness, r.ransac.iterations, r.ransac.converged
         );
         if let Some(i) = &r.icp {
-            println!(
-                "ICP fitness {:.3}  rmse {:.3} m  iterations {}",
-                i.fitness, i.rmse, i.iterations
-            );
+            println!("ICP fitness {:.3}  rmse {:.3} m  iterations {}", i.fitness, i.rmse, i.iterations);
         }
         println!(
             "ms: voxel {:.1}  encode {:.1}  attention {:.1}  match {:.1}  ransac {:.1}  icp {:.1}  total {:.1}",
@@ -96,10 +75,7 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
             t.total()
         );
         if let Some((te, re, ok)) = errs {
-            println!(
-                "TE {te:.3} m  RE {re:.3}°  {}",
-                if ok { "success" } else { "FAILURE" }
-            );
+            println!("TE {te:.3} m  RE {re:.3}°  {}", if ok { "success" } else { "FAILURE" });
         }
     }
     Ok(())
@@ -113,28 +89,16 @@ pub fn features(cloud: &Path, weights: Option<&Path>, out: &Path) -> Result<()> 
     let mut w = Weights::default();
     w.tensors.insert(
         "keypoints".into(),
-        Tensor::f32(
-            vec![e.keypoints.len(), 3],
-            e.keypoints.iter().flatten().copied().collect(),
-        ),
+        Tensor::f32(vec![e.keypoints.len(), 3], e.keypoints.iter().flatten().copied().collect()),
     );
     w.tensors.insert(
         "features".into(),
-        Tensor::f32(
-            vec![
-                e.keypoints.len(),
-                e.features.len() / e.keypoints.len().max(1),
-            ],
-            e.features.clone(),
-        ),
+        Tensor::f32(vec![e.keypoints.len(), e.features.len() / e.keypoints.len().max(1)], e.features.clone()),
     );
     w.metadata = BTreeMap::from([
         ("cloud".to_string(), cloud.display().to_string()),
         ("voxelised_points".to_string(), v.len().to_string()),
-        (
-            "stage".to_string(),
-            "encoder + self attention (not normalised)".to_string(),
-        ),
+        ("stage".to_string(), "encoder + self attention (not normalised)".to_string()),
     ]);
     w.save(out)?;
     println!(

@@ -10,10 +10,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
     if !bytes.len().is_multiple_of(REC) {
         return Err(Error::format(
             path,
-            format!(
-                "truncated or not a KITTI scan: {} bytes is not a whole number of 16-byte records",
-                bytes.len()
-            ),
+            format!("truncated or not a KITTI scan: {} bytes is not a whole number of 16-byte records", bytes.len()),
         ));
     }
     // One copy from the file buffer into aligned records; no per-field decoding on little-endian.

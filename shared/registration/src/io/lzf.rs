@@ -11,9 +11,7 @@ pub(crate) fn decompress(src: &[u8], expected: usize) -> Result<Vec<u8>, String>
         if ctrl < 32 {
             // literal run of ctrl + 1 bytes
             let len = ctrl + 1;
-            let lit = src
-                .get(ip..ip + len)
-                .ok_or("LZF stream ends inside a literal run")?;
+            let lit = src.get(ip..ip + len).ok_or("LZF stream ends inside a literal run")?;
             out.extend_from_slice(lit);
             ip += len;
         } else {
@@ -28,9 +26,7 @@ pub(crate) fn decompress(src: &[u8], expected: usize) -> Result<Vec<u8>, String>
             ip += 1;
             let back = ((ctrl & 0x1f) << 8) + lo + 1;
             if back > out.len() {
-                return Err(format!(
-                    "LZF back reference {back} before the start of the output"
-                ));
+                return Err(format!("LZF back reference {back} before the start of the output"));
             }
             let start = out.len() - back;
             for k in 0..len {
@@ -43,10 +39,7 @@ pub(crate) fn decompress(src: &[u8], expected: usize) -> Result<Vec<u8>, String>
         }
     }
     if out.len() != expected {
-        return Err(format!(
-            "LZF output is {} bytes, header declares {expected}",
-            out.len()
-        ));
+        return Err(format!("LZF output is {} bytes, header declares {expected}", out.len()));
     }
     Ok(out)
 }
@@ -103,24 +96,17 @@ mod tests {
 
     #[test]
     fn round_trip_repetitive_and_random() {
-        let mut data: Vec<u8> = (0..5000u32)
-            .flat_map(|i| ((i / 7) as f32).to_le_bytes())
-            .collect();
+        let mut data: Vec<u8> = (0..5000u32).flat_map(|i| ((i / 7) as f32).to_le_bytes()).collect();
         let mut s = 12345u64;
         data.extend((0..3000).map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (s >> 56) as u8
         }));
         data.extend(std::iter::repeat_n(7u8, 1000));
         let c = compress(&data);
         assert!(c.len() < data.len());
         assert_eq!(decompress(&c, data.len()).expect("valid stream"), data);
-        assert_eq!(
-            decompress(&compress(&[]), 0).expect("empty"),
-            Vec::<u8>::new()
-        );
+        assert_eq!(decompress(&compress(&[]), 0).expect("empty"), Vec::<u8>::new());
         assert_eq!(decompress(&compress(&[1, 2]), 2).expect("tiny"), vec![1, 2]);
     }
 

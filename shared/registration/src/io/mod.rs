@@ -48,37 +48,23 @@ pub struct ReadInfo {
 }
 
 /// Field names accepted as intensity, in order of preference.
-pub(crate) const INTENSITY_NAMES: [&str; 6] = [
-    "intensity",
-    "scalar_intensity",
-    "reflectance",
-    "remission",
-    "i",
-    "scalar_Intensity",
-];
+pub(crate) const INTENSITY_NAMES: [&str; 6] =
+    ["intensity", "scalar_intensity", "reflectance", "remission", "i", "scalar_Intensity"];
 
 /// Reads a point cloud, choosing the format by extension (`.bin`, `.pcd`, `.ply`) or, for other
 /// extensions, by the file's first bytes.
 pub fn read(path: impl AsRef<Path>) -> Result<(PointCloud, ReadInfo)> {
     let path = path.as_ref();
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase());
+    let ext = path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
     let (mut cloud, mut info) = match ext.as_deref() {
         Some("bin") => kitti::parse(path, &bytes)?,
         Some("pcd") => pcd::parse(path, &bytes)?,
         Some("ply") => ply::parse(path, &bytes)?,
         _ if bytes.starts_with(b"ply") => ply::parse(path, &bytes)?,
-        _ if bytes.starts_with(b"# .PCD") || bytes.starts_with(b"VERSION") => {
-            pcd::parse(path, &bytes)?
-        }
+        _ if bytes.starts_with(b"# .PCD") || bytes.starts_with(b"VERSION") => pcd::parse(path, &bytes)?,
         _ => {
-            return Err(Error::format(
-                path,
-                "unknown point-cloud format: expected a .bin (KITTI), .pcd or .ply file",
-            ));
+            return Err(Error::format(path, "unknown point-cloud format: expected a .bin (KITTI), .pcd or .ply file"));
         }
     };
     info.points_in_file = cloud.len();
@@ -108,19 +94,12 @@ pub fn write(path: impl AsRef<Path>, cloud: &PointCloud, format: WriteFormat) ->
 /// Writes a cloud in the format its extension names (`.bin`, `.pcd` binary, `.ply` binary).
 pub fn write_by_extension(path: impl AsRef<Path>, cloud: &PointCloud) -> Result<()> {
     let path = path.as_ref();
-    let format = match path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase())
-    {
+    let format = match path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()) {
         Some(e) if e == "bin" => WriteFormat::KittiBin,
         Some(e) if e == "pcd" => WriteFormat::Pcd(PcdEncoding::Binary),
         Some(e) if e == "ply" => WriteFormat::Ply(PlyEncoding::BinaryLittleEndian),
         _ => {
-            return Err(Error::format(
-                path,
-                "cannot tell the output format: use .bin, .pcd or .ply",
-            ));
+            return Err(Error::format(path, "cannot tell the output format: use .bin, .pcd or .ply"));
         }
     };
     write(path, cloud, format)
@@ -156,11 +135,7 @@ impl Scalar {
             ($t:ty, $n:expr) => {{
                 let mut a = [0u8; $n];
                 a.copy_from_slice(&b[..$n]);
-                (if little {
-                    <$t>::from_le_bytes(a)
-                } else {
-                    <$t>::from_be_bytes(a)
-                }) as f64
+                (if little { <$t>::from_le_bytes(a) } else { <$t>::from_be_bytes(a) }) as f64
             }};
         }
         match self {
@@ -189,17 +164,9 @@ impl FieldMap {
     pub(crate) fn find(path: &Path, names: &[String]) -> Result<Self> {
         let pos = |n: &str| names.iter().position(|f| f == n);
         let axis = |n: &str| {
-            pos(n).ok_or_else(|| {
-                Error::format(
-                    path,
-                    format!("no `{n}` field (fields: {})", names.join(" ")),
-                )
-            })
+            pos(n).ok_or_else(|| Error::format(path, format!("no `{n}` field (fields: {})", names.join(" "))))
         };
-        Ok(Self {
-            xyz: [axis("x")?, axis("y")?, axis("z")?],
-            intensity: INTENSITY_NAMES.iter().find_map(|n| pos(n)),
-        })
+        Ok(Self { xyz: [axis("x")?, axis("y")?, axis("z")?], intensity: INTENSITY_NAMES.iter().find_map(|n| pos(n)) })
     }
 }
 

@@ -60,9 +60,8 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             .position(|&b| b == b'\n')
             .map(|e| pos + e)
             .ok_or_else(|| bad("not a PCD file, or truncated header: no DATA line".into()))?;
-        let line = std::str::from_utf8(&bytes[pos..end])
-            .map_err(|_| bad("not a PCD file: header is not text".into()))?
-            .trim();
+        let line =
+            std::str::from_utf8(&bytes[pos..end]).map_err(|_| bad("not a PCD file: header is not text".into()))?.trim();
         pos = end + 1;
         if line.is_empty() || line.starts_with('#') {
             continue;
@@ -71,12 +70,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
         let key = it.next().unwrap_or_default().to_ascii_uppercase();
         let rest: Vec<&str> = it.collect();
         let nums = |what: &str| -> Result<Vec<usize>> {
-            rest.iter()
-                .map(|s| {
-                    s.parse()
-                        .map_err(|_| bad(format!("PCD header: bad {what} value `{s}`")))
-                })
-                .collect()
+            rest.iter().map(|s| s.parse().map_err(|_| bad(format!("PCD header: bad {what} value `{s}`")))).collect()
         };
         let one = |what: &str| -> Result<usize> {
             match nums(what)?.as_slice() {
@@ -88,13 +82,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             "VERSION" | "VIEWPOINT" => {}
             "FIELDS" => names = Some(rest.iter().map(|s| s.to_string()).collect::<Vec<_>>()),
             "SIZE" => sizes = Some(nums("SIZE")?),
-            "TYPE" => {
-                types = Some(
-                    rest.iter()
-                        .map(|s| s.to_ascii_uppercase())
-                        .collect::<Vec<_>>(),
-                )
-            }
+            "TYPE" => types = Some(rest.iter().map(|s| s.to_ascii_uppercase()).collect::<Vec<_>>()),
             "COUNT" => counts = Some(nums("COUNT")?),
             "WIDTH" => width = Some(one("WIDTH")?),
             "HEIGHT" => height = one("HEIGHT")?,
@@ -111,9 +99,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
                 break;
             }
             _ if names.is_none() => {
-                return Err(bad(format!(
-                    "not a PCD file: unexpected header line `{line}`"
-                )));
+                return Err(bad(format!("not a PCD file: unexpected header line `{line}`")));
             }
             _ => return Err(bad(format!("PCD header: unknown line `{line}`"))),
         }
@@ -134,26 +120,15 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
     let mut fields = Vec::with_capacity(names.len());
     let mut rec = 0;
     for (k, name) in names.iter().enumerate() {
-        let s = scalar(&types[k], sizes[k]).ok_or_else(|| {
-            bad(format!(
-                "PCD header: field `{name}` has TYPE {} SIZE {}",
-                types[k], sizes[k]
-            ))
-        })?;
-        fields.push(Field {
-            name: name.clone(),
-            scalar: s,
-            count: counts[k],
-            offset: rec,
-        });
+        let s = scalar(&types[k], sizes[k])
+            .ok_or_else(|| bad(format!("PCD header: field `{name}` has TYPE {} SIZE {}", types[k], sizes[k])))?;
+        fields.push(Field { name: name.clone(), scalar: s, count: counts[k], offset: rec });
         rec += s.size() * counts[k];
     }
     let width = width.ok_or_else(|| bad("PCD header: no WIDTH line".into()))?;
     let n = points.unwrap_or(width * height);
     if n != width * height {
-        return Err(bad(format!(
-            "PCD header: POINTS {n} ≠ WIDTH {width} × HEIGHT {height}"
-        )));
+        return Err(bad(format!("PCD header: POINTS {n} ≠ WIDTH {width} × HEIGHT {height}")));
     }
     let map = FieldMap::find(path, &names)?;
     let data = &bytes[pos..];
@@ -161,17 +136,11 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
     // `value(k)` decodes the first element of field k for the current point.
     let point_from = |value: &dyn Fn(usize) -> f64| {
         let v = |k: usize| value(k) as f32;
-        Point::new(
-            v(map.xyz[0]),
-            v(map.xyz[1]),
-            v(map.xyz[2]),
-            map.intensity.map(v).unwrap_or(0.0),
-        )
+        Point::new(v(map.xyz[0]), v(map.xyz[1]), v(map.xyz[2]), map.intensity.map(v).unwrap_or(0.0))
     };
     match encoding {
         PcdEncoding::Ascii => {
-            let text =
-                std::str::from_utf8(data).map_err(|_| bad("PCD ascii data is not text".into()))?;
+            let text = std::str::from_utf8(data).map_err(|_| bad("PCD ascii data is not text".into()))?;
             let mut col_of = Vec::with_capacity(fields.len());
             let mut c = 0;
             for f in &fields {
@@ -181,42 +150,23 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             let cols = c;
             let mut lines = text.lines().filter(|l| !l.trim().is_empty());
             for i in 0..n {
-                let line = lines.next().ok_or_else(|| {
-                    bad(format!("truncated: PCD ascii data has {i} of {n} points"))
-                })?;
+                let line =
+                    lines.next().ok_or_else(|| bad(format!("truncated: PCD ascii data has {i} of {n} points")))?;
                 let toks: Vec<&str> = line.split_whitespace().collect();
                 if toks.len() != cols {
-                    let cut = if lines.clone().next().is_none() {
-                        "truncated: "
-                    } else {
-                        ""
-                    };
-                    return Err(bad(format!(
-                        "{cut}PCD ascii point {i}: {} values, expected {cols}",
-                        toks.len()
-                    )));
+                    let cut = if lines.clone().next().is_none() { "truncated: " } else { "" };
+                    return Err(bad(format!("{cut}PCD ascii point {i}: {} values, expected {cols}", toks.len())));
                 }
                 let mut vals = [0f64; 4];
-                let wanted = [
-                    Some(map.xyz[0]),
-                    Some(map.xyz[1]),
-                    Some(map.xyz[2]),
-                    map.intensity,
-                ];
+                let wanted = [Some(map.xyz[0]), Some(map.xyz[1]), Some(map.xyz[2]), map.intensity];
                 for (slot, k) in wanted.iter().enumerate() {
                     if let Some(k) = *k {
                         let t = toks[col_of[k]];
-                        vals[slot] = t.parse::<f64>().map_err(|_| {
-                            bad(format!("PCD ascii point {i}: `{t}` is not a number"))
-                        })?;
+                        vals[slot] =
+                            t.parse::<f64>().map_err(|_| bad(format!("PCD ascii point {i}: `{t}` is not a number")))?;
                     }
                 }
-                out.push(Point::new(
-                    vals[0] as f32,
-                    vals[1] as f32,
-                    vals[2] as f32,
-                    vals[3] as f32,
-                ));
+                out.push(Point::new(vals[0] as f32, vals[1] as f32, vals[2] as f32, vals[3] as f32));
             }
         }
         PcdEncoding::Binary => {
@@ -229,16 +179,14 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             }
             for i in 0..n {
                 let r = &data[i * rec..(i + 1) * rec];
-                out.push(point_from(&|k| {
-                    fields[k].scalar.decode(&r[fields[k].offset..], true)
-                }));
+                out.push(point_from(&|k| fields[k].scalar.decode(&r[fields[k].offset..], true)));
             }
         }
         PcdEncoding::BinaryCompressed => {
             let word = |o: usize| -> Result<usize> {
-                let b = data.get(o..o + 4).ok_or_else(|| {
-                    bad("truncated: PCD binary_compressed data has no size header".into())
-                })?;
+                let b = data
+                    .get(o..o + 4)
+                    .ok_or_else(|| bad("truncated: PCD binary_compressed data has no size header".into()))?;
                 Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
             };
             let (csize, usize_) = (word(0)?, word(4)?);
@@ -247,13 +195,10 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
                     "PCD binary_compressed: uncompressed size {usize_} ≠ {n} points × {rec} bytes"
                 )));
             }
-            let comp = data.get(8..8 + csize).ok_or_else(|| {
-                bad(format!(
-                    "truncated: PCD compressed block of {csize} bytes is cut short"
-                ))
-            })?;
-            let raw = lzf::decompress(comp, usize_)
-                .map_err(|e| bad(format!("PCD binary_compressed: {e}")))?;
+            let comp = data
+                .get(8..8 + csize)
+                .ok_or_else(|| bad(format!("truncated: PCD compressed block of {csize} bytes is cut short")))?;
+            let raw = lzf::decompress(comp, usize_).map_err(|e| bad(format!("PCD binary_compressed: {e}")))?;
             // Fields are stored one after another: field k occupies n * size * count bytes.
             let mut starts = Vec::with_capacity(fields.len());
             let mut s = 0;
@@ -264,8 +209,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             for i in 0..n {
                 out.push(point_from(&|k| {
                     let f = &fields[k];
-                    f.scalar
-                        .decode(&raw[starts[k] + i * f.scalar.size() * f.count..], true)
+                    f.scalar.decode(&raw[starts[k] + i * f.scalar.size() * f.count..], true)
                 }));
             }
         }
@@ -291,9 +235,7 @@ pub(super) fn encode(cloud: &PointCloud, encoding: PcdEncoding) -> Vec<u8> {
     match encoding {
         PcdEncoding::Ascii => {
             for p in &cloud.points {
-                out.extend_from_slice(
-                    format!("{} {} {} {}\n", p.x, p.y, p.z, p.intensity).as_bytes(),
-                );
+                out.extend_from_slice(format!("{} {} {} {}\n", p.x, p.y, p.z, p.intensity).as_bytes());
             }
         }
         PcdEncoding::Binary => out.extend_from_slice(cloud.as_bytes()),

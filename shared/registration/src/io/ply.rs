@@ -58,9 +58,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             .position(|&b| b == b'\n')
             .map(|e| *pos + e)
             .ok_or_else(|| bad("truncated PLY header: no end_header".into()))?;
-        let line = String::from_utf8_lossy(&bytes[*pos..end])
-            .trim()
-            .to_string();
+        let line = String::from_utf8_lossy(&bytes[*pos..end]).trim().to_string();
         *pos = end + 1;
         Ok(line)
     };
@@ -86,11 +84,9 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             }
             ["element", name, count] => elements.push(Element {
                 name: name.to_string(),
-                count: count.parse().map_err(|_| {
-                    bad(format!(
-                        "PLY header: element `{name}` count `{count}` is not a number"
-                    ))
-                })?,
+                count: count
+                    .parse()
+                    .map_err(|_| bad(format!("PLY header: element `{name}` count `{count}` is not a number")))?,
                 props: Vec::new(),
             }),
             ["property", "list", ct, it, name] => {
@@ -105,8 +101,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
                     .push(Prop::List(name.to_string(), c, i));
             }
             ["property", ty, name] => {
-                let s = scalar(ty)
-                    .ok_or_else(|| bad(format!("PLY header: unknown property type `{ty}`")))?;
+                let s = scalar(ty).ok_or_else(|| bad(format!("PLY header: unknown property type `{ty}`")))?;
                 elements
                     .last_mut()
                     .ok_or_else(|| bad("PLY header: property before any element".into()))?
@@ -134,8 +129,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
     let data = &bytes[pos..];
     match encoding {
         PlyEncoding::Ascii => {
-            let text =
-                std::str::from_utf8(data).map_err(|_| bad("PLY ascii body is not text".into()))?;
+            let text = std::str::from_utf8(data).map_err(|_| bad("PLY ascii body is not text".into()))?;
             let mut toks = text.split_whitespace();
             for (ei, e) in elements.iter().enumerate().take(vi + 1) {
                 for i in 0..e.count {
@@ -143,14 +137,10 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
                     for (k, p) in e.props.iter().enumerate() {
                         let mut num = || -> Result<f64> {
                             let t = toks.next().ok_or_else(|| {
-                                bad(format!(
-                                    "truncated: PLY ascii body ends in `{}` {i} of {}",
-                                    e.name, e.count
-                                ))
+                                bad(format!("truncated: PLY ascii body ends in `{}` {i} of {}", e.name, e.count))
                             })?;
-                            t.parse::<f64>().map_err(|_| {
-                                bad(format!("PLY ascii `{}` {i}: `{t}` is not a number", e.name))
-                            })
+                            t.parse::<f64>()
+                                .map_err(|_| bad(format!("PLY ascii `{}` {i}: `{t}` is not a number", e.name)))
                         };
                         match p {
                             Prop::Scalar(..) => vals[k] = num()?,
@@ -234,9 +224,7 @@ pub(super) fn encode(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
     match encoding {
         PlyEncoding::Ascii => {
             for p in &cloud.points {
-                out.extend_from_slice(
-                    format!("{} {} {} {}\n", p.x, p.y, p.z, p.intensity).as_bytes(),
-                );
+                out.extend_from_slice(format!("{} {} {} {}\n", p.x, p.y, p.z, p.intensity).as_bytes());
             }
         }
         PlyEncoding::BinaryLittleEndian => out.extend_from_slice(cloud.as_bytes()),

@@ -12,12 +12,7 @@ fn sample() -> PointCloud {
         (0..257)
             .map(|i| {
                 let f = i as f32;
-                Point::new(
-                    f * 0.25 - 3.0,
-                    (f * 0.37).sin() * 10.0,
-                    f * -0.01,
-                    (i % 7) as f32 / 7.0,
-                )
+                Point::new(f * 0.25 - 3.0, (f * 0.37).sin() * 10.0, f * -0.01, (i % 7) as f32 / 7.0)
             })
             .collect(),
     )
@@ -28,36 +23,12 @@ fn round_trip_every_writer() {
     let c = sample();
     let cases = [
         ("a.bin", WriteFormat::KittiBin, Format::KittiBin),
-        (
-            "a.pcd",
-            WriteFormat::Pcd(PcdEncoding::Ascii),
-            Format::Pcd(PcdEncoding::Ascii),
-        ),
-        (
-            "b.pcd",
-            WriteFormat::Pcd(PcdEncoding::Binary),
-            Format::Pcd(PcdEncoding::Binary),
-        ),
-        (
-            "c.pcd",
-            WriteFormat::Pcd(PcdEncoding::BinaryCompressed),
-            Format::Pcd(PcdEncoding::BinaryCompressed),
-        ),
-        (
-            "a.ply",
-            WriteFormat::Ply(PlyEncoding::Ascii),
-            Format::Ply(PlyEncoding::Ascii),
-        ),
-        (
-            "b.ply",
-            WriteFormat::Ply(PlyEncoding::BinaryLittleEndian),
-            Format::Ply(PlyEncoding::BinaryLittleEndian),
-        ),
-        (
-            "c.ply",
-            WriteFormat::Ply(PlyEncoding::BinaryBigEndian),
-            Format::Ply(PlyEncoding::BinaryBigEndian),
-        ),
+        ("a.pcd", WriteFormat::Pcd(PcdEncoding::Ascii), Format::Pcd(PcdEncoding::Ascii)),
+        ("b.pcd", WriteFormat::Pcd(PcdEncoding::Binary), Format::Pcd(PcdEncoding::Binary)),
+        ("c.pcd", WriteFormat::Pcd(PcdEncoding::BinaryCompressed), Format::Pcd(PcdEncoding::BinaryCompressed)),
+        ("a.ply", WriteFormat::Ply(PlyEncoding::Ascii), Format::Ply(PlyEncoding::Ascii)),
+        ("b.ply", WriteFormat::Ply(PlyEncoding::BinaryLittleEndian), Format::Ply(PlyEncoding::BinaryLittleEndian)),
+        ("c.ply", WriteFormat::Ply(PlyEncoding::BinaryBigEndian), Format::Ply(PlyEncoding::BinaryBigEndian)),
     ];
     for (name, wf, f) in cases {
         let p = tmp(name);
@@ -95,13 +66,8 @@ fn non_finite_points_are_dropped_and_counted() {
 fn expect_err(name: &str, bytes: &[u8], needle: &str) {
     let p = tmp(name);
     std::fs::write(&p, bytes).expect("write fixture");
-    let e = read(&p)
-        .expect_err("malformed file must not read")
-        .to_string();
-    assert!(
-        e.contains(name),
-        "error `{e}` does not name the file {name}"
-    );
+    let e = read(&p).expect_err("malformed file must not read").to_string();
+    assert!(e.contains(name), "error `{e}` does not name the file {name}");
     assert!(e.contains(needle), "error `{e}` does not say `{needle}`");
 }
 
@@ -124,15 +90,11 @@ fn malformed_files_are_named_errors() {
     expect_err("ply.pcd", &ply_b, "not a PCD file");
     expect_err("pcd.ply", &pcd_b, "not a PLY file");
     expect_err("unknown.xyz", b"1 2 3\n", "unknown point-cloud format");
-    let bad_num = String::from_utf8(pcd_a.clone())
-        .expect("ascii")
-        .replacen("\n-3 ", "\nabc ", 1);
+    let bad_num = String::from_utf8(pcd_a.clone()).expect("ascii").replacen("\n-3 ", "\nabc ", 1);
     expect_err("badnum.pcd", bad_num.as_bytes(), "not a number");
     let no_z = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n";
     expect_err("noz.ply", no_z, "no `z` field");
-    let bad_type = String::from_utf8(pcd_a)
-        .expect("ascii")
-        .replace("TYPE F F F F", "TYPE F F Q F");
+    let bad_type = String::from_utf8(pcd_a).expect("ascii").replace("TYPE F F F F", "TYPE F F Q F");
     expect_err("badtype.pcd", bad_type.as_bytes(), "TYPE");
 }
 
@@ -146,13 +108,7 @@ fn ply_with_faces_and_extra_properties() {
     std::fs::write(&p, text).expect("write");
     let (c, info) = read(&p).expect("read");
     assert!(info.has_intensity);
-    assert_eq!(
-        c.points,
-        vec![
-            Point::new(1.0, 2.0, 3.0, 0.5),
-            Point::new(4.0, 5.0, 6.0, 0.25)
-        ]
-    );
+    assert_eq!(c.points, vec![Point::new(1.0, 2.0, 3.0, 0.5), Point::new(4.0, 5.0, 6.0, 0.25)]);
 }
 
 #[test]

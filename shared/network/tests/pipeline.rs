@@ -1,0 +1,128 @@
+//! The pipeline end to end: real pairs with the official weights, and bad input of every kind.
+
+use fastreg_network::pipeline::FastRegConfig;
+use fastreg_network::weights::{Tensor, TensorData, Weights, init_official};
+use fastreg_network::{Error, FastReg, Network};
+use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
+use fastreg_registration::{Point, PointCloud, io, reference_dir, transform};
+
+fn reference() -> Option<std::path::PathBuf> {
+    let dir = reference_dir();
+    if dir.is_none() {
+        assert!(std::env::var_os("CI").is_none(), "FASTREG_REFERENCE is not set: CI must point it at ../shared");
+        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
+    }
+    dir
+}
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("fastreg-net-{}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d.join(name)
+}
+
+#[test]
+fn official_kitti_weights_register_the_real_pairs() {
+    let Some(dir) = reference() else { return };
+    let fr = FastReg::new(
+        Network::load(dir.join("checkpoints/fastreg-kitti-checkpoint.pth")).expect("weights"),
+        FastRegConfig::default(),
+    );
+    let cases = [
+        (
+            "data/real/kitti-ppp/000005.bin",
+            "data/real/kitti-ppp/000000.bin",
+            "data/real/kitti-ppp/target_from_source_000005_to_000000.txt",
+        ),
+        ("data/real/hdl32/source.ply", "data/real/hdl32/target.ply", "data/real/hdl32/T_target_source.txt"),
+    ];
+    for (s, t, g) in cases {
+        let (src, _) = io::read(dir.join(s)).expect("source");
+        let (tgt, _) = io::read(dir.join(t)).expect("target");
+        let gt = transform::read(&dir.join(g)).expect("gt");
+        for icp in [false, true] {
+            let r = fr.register(&src, &tgt, icp).expect("registers");
+            let (te, re) =
+                (translation_error(&r.target_from_source, &gt), rotation_error_deg(&r.target_from_source, &gt));
+            eprintln!("{s} icp={icp}: TE {te:.3} m RE {re:.3}° inliers {}", r.ransac.inliers);
+            assert!(is_success(te, re), "{s} icp={icp}: TE {te} RE {re}");
+            assert_eq!(r.matches.len(), 512);
+        }
+    }
+}
+
+#[test]
+fn small_padded_and_bad_clouds() {
+    let net = Network::from_weights(&init_official(1)).expect("fresh weights build");
+    let fr = FastReg::new(net, FastRegConfig::default());
+    // 300 points (fewer than SA1's 6000 centres), with zero padding rows mixed in
+    let mut pts: Vec<Point> = (0..300)
+        .map(|i| Point::new((i % 20) as f32 * 0.7, (i / 20) as f32 * 0.9, ((i * 7) % 5) as f32 * 0.2, 0.5))
+        .collect();
+    pts.extend(std::iter::repeat_n(Point::default(), 1000));
+    let cloud = PointCloud::new(pts);
+    let v = fr.prepare(&cloud).expect("prepare");
+    assert_eq!(v.len(), 300, "padding must be stripped before voxelisation");
+    let e = fr.encode(&v).expect("small clouds encode");
+    assert_eq!(e.keypoints.len(), 512);
+    assert_eq!(e.features.len(), 512 * 128);
+    assert!(e.features.iter().all(|x| x.is_finite()));
+    // one point
+    let one = PointCloud::new(vec![Point::new(1.0, 2.0, 3.0, 0.1)]);
+    assert_eq!(fr.encode(&one).expect("one point encodes").keypoints.len(), 512);
+    // empty: clear error
+    let err = fr.encode(&PointCloud::default()).expect_err("empty cloud");
+    assert!(err.to_string().contains("empty"), "{err}");
+    // NaN straight into the network: clear error naming the point
+    let bad = PointCloud::new(vec![Point::new(0.0, 0.0, 0.0, 0.0), Point::new(f32::NAN, 0.0, 0.0, 0.0)]);
+    let err = fr.net.encode(&bad.xyz(), &[0.0, 0.0]).expect_err("NaN point");
+    assert!(err.to_string().contains("point 1"), "{err}");
+    // a pair still goes through (RANSAC reports, does not fail)
+    let r = fr.register(&cloud, &cloud, false).expect("pair");
+    assert_eq!(r.matches.len(), 512);
+}
+
+#[test]
+fn weight_errors_name_the_tensor_or_file() {
+    let good = init_official(2);
+    assert_eq!(good.trainable_parameters(), 417_248);
+    let mut missing = good.clone();
+    missing.tensors.remove("enc.sa3.mlps.0.layer1.conv.weight");
+    let e = Network::from_weights(&missing).expect_err("missing tensor");
+    assert!(matches!(&e, Error::Tensor { name, .. } if name == "enc.sa3.mlps.0.layer1.conv.weight"), "{e}");
+    let mut shape = good.clone();
+    shape.tensors.insert("gnn.conv2.lin_s.weight".into(), Tensor::f32(vec![128, 255], vec![0.0; 128 * 255]));
+    let e = Network::from_weights(&shape).expect_err("wrong shape");
+    assert!(e.to_string().contains("gnn.conv2.lin_s.weight") && e.to_string().contains("[128, 255]"), "{e}");
+    let mut nan = good.clone();
+    if let Some(Tensor { data: TensorData::F32(v), .. }) = nan.tensors.get_mut("enc.fp1.mlp.layer0.bn.bn.running_mean")
+    {
+        v[3] = f32::NAN;
+    }
+    let e = Network::from_weights(&nan).expect_err("NaN weight");
+    assert!(e.to_string().contains("running_mean") && e.to_string().contains("element 3"), "{e}");
+    // truncated safetensors and a non-checkpoint .pth
+    let p = tmp("w.safetensors");
+    good.save(&p).expect("save");
+    let bytes = std::fs::read(&p).expect("read");
+    let cut = tmp("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() - 1000]).expect("write");
+    let e = Weights::load(&cut).expect_err("truncated");
+    assert!(e.to_string().contains("cut.safetensors"), "{e}");
+    let pth = tmp("junk.pth");
+    std::fs::write(&pth, b"not a zip at all").expect("write");
+    let e = Weights::load(&pth).expect_err("junk pth");
+    assert!(e.to_string().contains("junk.pth"), "{e}");
+    // round trip through a file
+    assert_eq!(Weights::load(&p).expect("load").tensors, good.tensors);
+}
+
+#[test]
+fn truncated_official_checkpoint_is_an_error() {
+    let Some(dir) = reference() else { return };
+    let bytes = std::fs::read(dir.join("checkpoints/fastreg-kitti-checkpoint.pth")).expect("read");
+    let p = tmp("trunc.pth");
+    std::fs::write(&p, &bytes[..bytes.len() / 2]).expect("write");
+    let e = Weights::load(&p).expect_err("truncated pth");
+    assert!(e.to_string().contains("trunc.pth"), "{e}");
+}
