@@ -11,7 +11,7 @@
 //! 2 × (conv + BN + ReLU), plus the residual `f3`.
 
 use fastreg_registration::fps::farthest_point_sampling;
-use fastreg_registration::search::{KdIndex, ball_query, dist2};
+use fastreg_registration::search::{ball_query_points, dist2};
 use rayon::prelude::*;
 
 use crate::gemm::matmul_wt;
@@ -52,9 +52,8 @@ fn set_abstraction(
 ) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>) {
     let idx = farthest_point_sampling(xyz, layer.npoint);
     let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
-    let index = KdIndex::new(xyz);
     let ns = layer.nsample;
-    let groups = ball_query(&index, &centres, layer.radius, ns);
+    let groups = ball_query_points(xyz, &centres, layer.radius, ns);
 
     let l0 = &layer.mlp[0];
     let c1 = l0.out;

@@ -248,3 +248,132 @@ mod tests {
         assert!(kd.radius([0.0; 3], 1.0).is_empty());
     }
 }
+
+/// A uniform grid of cell size `r` for the ball query: the candidates of a centre lie in the cells
+/// its `r`-box overlaps, and each cell lists its points in ascending index order.
+#[derive(Debug)]
+pub struct BallGrid {
+    pts: Vec<[f32; 3]>,
+    origin: [f32; 3],
+    inv: f32,
+    dims: [usize; 3],
+    starts: Vec<u32>,
+    order: Vec<u32>,
+}
+
+/// Dense grids larger than this many cells fall back to the k-d tree.
+const MAX_CELLS: usize = 1 << 23;
+
+impl BallGrid {
+    /// `None` when the cloud is empty or too sparse for a dense grid of cell `r`.
+    pub fn new(points: &[[f32; 3]], r: f32) -> Option<Self> {
+        if points.is_empty() || !(r.is_finite() && r > 0.0) {
+            return None;
+        }
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let inv = 1.0 / r;
+        let dims: [usize; 3] = std::array::from_fn(|a| ((hi[a] - lo[a]) * inv).floor() as usize + 1);
+        let cells = dims[0].checked_mul(dims[1])?.checked_mul(dims[2])?;
+        if cells > MAX_CELLS {
+            return None;
+        }
+        let cell_of = |p: &[f32; 3]| -> usize {
+            let c: [usize; 3] = std::array::from_fn(|a| (((p[a] - lo[a]) * inv) as usize).min(dims[a] - 1));
+            (c[0] * dims[1] + c[1]) * dims[2] + c[2]
+        };
+        // Counting sort by cell keeps each cell's indices ascending.
+        let mut starts = vec![0u32; cells + 1];
+        let keys: Vec<u32> = points.iter().map(|p| cell_of(p) as u32).collect();
+        for &k in &keys {
+            starts[k as usize + 1] += 1;
+        }
+        for i in 0..cells {
+            starts[i + 1] += starts[i];
+        }
+        let mut fill = starts.clone();
+        let mut order = vec![0u32; points.len()];
+        for (i, &k) in keys.iter().enumerate() {
+            order[fill[k as usize] as usize] = i as u32;
+            fill[k as usize] += 1;
+        }
+        Some(Self { pts: points.to_vec(), origin: lo, inv, dims, starts, order })
+    }
+
+    /// The first `out.len()` indices in array order with `d² < r²`, padded with the first hit.
+    fn query(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>) {
+        let r2 = r * r;
+        hits.clear();
+        let range = |a: usize| -> (usize, usize) {
+            let lo = ((c[a] - r - self.origin[a]) * self.inv).floor().max(0.0) as usize;
+            let hi = (((c[a] + r - self.origin[a]) * self.inv).floor().max(0.0) as usize).min(self.dims[a] - 1);
+            (lo, hi)
+        };
+        let (rx, ry, rz) = (range(0), range(1), range(2));
+        for x in rx.0..=rx.1 {
+            for y in ry.0..=ry.1 {
+                let base = (x * self.dims[1] + y) * self.dims[2];
+                let (s, e) = (self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
+                for &i in &self.order[s..e] {
+                    if dist2(c, self.pts[i as usize]) < r2 {
+                        hits.push(i);
+                    }
+                }
+            }
+        }
+        let ns = out.len();
+        if hits.len() > ns {
+            hits.select_nth_unstable(ns - 1);
+            hits.truncate(ns);
+        }
+        hits.sort_unstable();
+        let first = hits.first().copied().unwrap_or(0);
+        out[..hits.len()].copy_from_slice(hits);
+        for slot in &mut out[hits.len()..] {
+            *slot = first;
+        }
+    }
+}
+
+/// [`ball_query`] over the points themselves, on a grid when the cloud allows one (same result).
+pub fn ball_query_points(points: &[[f32; 3]], centres: &[[f32; 3]], r: f32, nsample: usize) -> Vec<u32> {
+    use rayon::prelude::*;
+    if nsample == 0 {
+        return Vec::new();
+    }
+    let Some(grid) = BallGrid::new(points, r) else {
+        return ball_query(&KdIndex::new(points), centres, r, nsample);
+    };
+    let mut out = vec![0u32; centres.len() * nsample];
+    out.par_chunks_mut(nsample * 64).enumerate().for_each_init(Vec::new, |hits, (k, chunk)| {
+        for (j, row) in chunk.chunks_mut(nsample).enumerate() {
+            grid.query(centres[k * 64 + j], r, row, hits);
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod grid_tests {
+    use super::*;
+    use crate::rng::SplitMix;
+
+    #[test]
+    fn grid_ball_query_equals_tree_ball_query() {
+        let mut r = SplitMix::new(9);
+        let pts: Vec<[f32; 3]> = (0..6000)
+            .map(|_| [r.unit() * 30.0, r.unit() * 30.0, r.unit() * 3.0].map(|v| ((v as f32) * 8.0).round() / 8.0))
+            .collect();
+        let centres: Vec<[f32; 3]> = pts.iter().step_by(7).copied().chain([[100.0, 100.0, 100.0]]).collect();
+        for (rad, ns) in [(1.6f32, 48usize), (3.2, 32), (0.5, 4)] {
+            let a = ball_query_points(&pts, &centres, rad, ns);
+            let b = ball_query(&KdIndex::new(&pts), &centres, rad, ns);
+            assert_eq!(a, b, "r = {rad}");
+        }
+    }
+}
