@@ -34,7 +34,9 @@ fn benches(c: &mut Criterion) {
     c.bench_function("pair_from_cached_features", |b| {
         b.iter(|| fr.register_encoded(black_box(&es), &et).expect("pair"))
     });
-    c.bench_function("pair_from_raw_scans", |b| b.iter(|| fr.register(black_box(&raw_s), &raw_t, false).expect("pair")));
+    c.bench_function("pair_from_raw_scans", |b| {
+        b.iter(|| fr.register(black_box(&raw_s), &raw_t, false).expect("pair"))
+    });
 }
 
 criterion_group! {
