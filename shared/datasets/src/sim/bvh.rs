@@ -185,9 +185,7 @@ impl Bvh {
         let mut tbest = tmax;
         let mut stack = [0u32; 64];
         let mut sp = 0usize;
-        if self.nodes[0].bb.hit(o, &inv, tbest).is_none() {
-            return None;
-        }
+        self.nodes[0].bb.hit(o, &inv, tbest)?;
         stack[sp] = 0;
         sp += 1;
         while sp > 0 {

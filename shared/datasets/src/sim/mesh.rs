@@ -67,8 +67,8 @@ impl Mesh {
         }
     }
 
-    /// A vertical `sides`-gon prism (radius `r`, from `z0` to `z1`) at (x, y).
-    pub fn add_prism(&mut self, x: f64, y: f64, r: f64, z0: f64, z1: f64, sides: usize, l: Label) {
+    /// A vertical `sides`-gon prism of radius `r` at `(x, y)`, spanning heights `(z0, z1)`.
+    pub fn add_prism(&mut self, (x, y): (f64, f64), r: f64, (z0, z1): (f64, f64), sides: usize, l: Label) {
         let ring = |k: usize, z: f64| {
             let a = std::f64::consts::TAU * k as f64 / sides as f64;
             V3::new(x + r * a.cos(), y + r * a.sin(), z)

@@ -3,3 +3,5 @@
 pub mod bvh;
 pub mod lidar;
 pub mod mesh;
+pub mod snippet;
+pub mod town;

@@ -1,0 +1,247 @@
+//! Snippets as CODD makes them (spec §9): 125 frames at 5 Hz; Binomial(20, 0.444) + 1 vehicles spawned
+//! on lanes within 50 m of one random waypoint, driving along the roads; Binomial(8, 0.5) + 1
+//! pedestrians on the sidewalks; every vehicle carries CODD's lidar at CODD's mount height.
+
+use nalgebra::Isometry3;
+
+use fastreg_registration::rng::SplitMix;
+
+use super::bvh::Bvh;
+use super::lidar::{LidarModel, Obb};
+use super::mesh::{Label, V3};
+use super::town::Town;
+use crate::codd::{Snippet, get_transform};
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SnippetConfig {
+    pub frames: usize,
+    /// Frame rate (Hz); CODD: 5.
+    pub fps: f64,
+    /// Vehicle count; `None` draws Binomial(20, 0.444) + 1.
+    pub vehicles: Option<usize>,
+    /// Pedestrian count; `None` draws Binomial(8, 0.5) + 1.
+    pub pedestrians: Option<usize>,
+    /// Spawn points lie within this distance of one random waypoint (m); CODD: range / 2 = 50.
+    pub spawn_radius: f64,
+    pub lidar: LidarModel,
+    pub seed: u64,
+}
+
+impl Default for SnippetConfig {
+    fn default() -> Self {
+        Self {
+            frames: 125,
+            fps: 5.0,
+            vehicles: None,
+            pedestrians: None,
+            spawn_radius: 50.0,
+            lidar: LidarModel::default(),
+            seed: 0,
+        }
+    }
+}
+
+fn binomial(r: &mut SplitMix, n: usize, p: f64) -> usize {
+    (0..n).filter(|_| r.unit() < p).count()
+}
+
+/// An agent moving along the road graph.
+#[derive(Clone, Debug)]
+struct Agent {
+    edge: usize,
+    forward: bool,
+    s: f64,
+    speed: f64,
+    half: V3,
+    offset: f64,
+}
+
+struct Graph<'a> {
+    town: &'a Town,
+    adj: Vec<Vec<usize>>,
+}
+
+impl Graph<'_> {
+    fn ends(&self, a: &Agent) -> ((f64, f64), (f64, f64)) {
+        let (u, v) = self.town.edges[a.edge];
+        let (pu, pv) = (self.town.nodes[u], self.town.nodes[v]);
+        if a.forward { (pu, pv) } else { (pv, pu) }
+    }
+    fn len(&self, e: usize) -> f64 {
+        let (u, v) = self.town.edges[e];
+        let (a, b) = (self.town.nodes[u], self.town.nodes[v]);
+        ((b.0 - a.0).powi(2) + (b.1 - a.1).powi(2)).sqrt()
+    }
+    /// (x, y, heading yaw) of an agent, offset to the right of the axis.
+    fn place(&self, a: &Agent) -> (f64, f64, f64) {
+        let (p, q) = self.ends(a);
+        let l = self.len(a.edge).max(1e-9);
+        let (ux, uy) = ((q.0 - p.0) / l, (q.1 - p.1) / l);
+        (p.0 + ux * a.s + uy * a.offset, p.1 + uy * a.s - ux * a.offset, uy.atan2(ux))
+    }
+    fn advance(&self, a: &mut Agent, dist: f64, r: &mut SplitMix) {
+        a.s += dist;
+        while a.s > self.len(a.edge) {
+            a.s -= self.len(a.edge);
+            let (u, v) = self.town.edges[a.edge];
+            let node = if a.forward { v } else { u };
+            let options: Vec<usize> = self.adj[node].iter().copied().filter(|&e| e != a.edge).collect();
+            let next = if options.is_empty() { a.edge } else { options[r.below(options.len())] };
+            a.forward = self.town.edges[next].0 == node;
+            a.edge = next;
+        }
+    }
+}
+
+/// Ground pose of an agent: origin on the terrain, pitch (nose up positive) and roll from the slope.
+fn ground_pose(town: &Town, x: f64, y: f64, yaw: f64) -> [f64; 6] {
+    let (s, c) = yaw.sin_cos();
+    let z = town.height(x, y);
+    let along = (town.height(x + c, y + s) - town.height(x - c, y - s)) / 2.0;
+    let left = (town.height(x - s, y + c) - town.height(x + s, y - c)) / 2.0;
+    [x, y, z, along.atan().to_degrees(), yaw.to_degrees(), (-left).atan().to_degrees()]
+}
+
+/// Simulates one snippet in `town`.
+pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sync)) -> Snippet {
+    let mut r = SplitMix::new(cfg.seed ^ 0x5111_u64);
+    let mut adj = vec![Vec::new(); town.nodes.len()];
+    for (e, &(u, v)) in town.edges.iter().enumerate() {
+        adj[u].push(e);
+        adj[v].push(e);
+    }
+    let g = Graph { town, adj };
+    // Spawn points every 5 m on every lane, within the spawn radius of one random waypoint.
+    let mut lanes = Vec::new();
+    for e in 0..town.edges.len() {
+        for forward in [true, false] {
+            let mut s = 2.5;
+            while s < g.len(e) - 2.5 {
+                lanes.push(Agent { edge: e, forward, s, speed: 0.0, half: V3::zeros(), offset: town.lane_offset });
+                s += 5.0;
+            }
+        }
+    }
+    let anchor = g.place(&lanes[r.below(lanes.len())]);
+    let mut cands: Vec<Agent> = lanes
+        .into_iter()
+        .filter(|a| {
+            let p = g.place(a);
+            ((p.0 - anchor.0).powi(2) + (p.1 - anchor.1).powi(2)).sqrt() <= cfg.spawn_radius
+        })
+        .collect();
+    let want = cfg.vehicles.unwrap_or_else(|| binomial(&mut r, 20, 0.444) + 1);
+    let mut vehicles: Vec<Agent> = Vec::new();
+    while vehicles.len() < want && !cands.is_empty() {
+        let mut a = cands.swap_remove(r.below(cands.len()));
+        let p = g.place(&a);
+        if vehicles.iter().any(|v| {
+            let q = g.place(v);
+            ((p.0 - q.0).powi(2) + (p.1 - q.1).powi(2)).sqrt() < 8.0
+        }) {
+            continue;
+        }
+        // car, SUV, van, truck (half extents)
+        let kinds =
+            [V3::new(2.2, 0.95, 0.75), V3::new(2.4, 1.0, 0.9), V3::new(2.6, 1.05, 1.1), V3::new(3.6, 1.25, 1.6)];
+        a.half = kinds[[0, 0, 0, 1, 1, 2, 3][r.below(7)]];
+        a.speed = town.speed.0 + r.unit() * (town.speed.1 - town.speed.0);
+        vehicles.push(a);
+    }
+    let npeds = cfg.pedestrians.unwrap_or_else(|| binomial(&mut r, 8, 0.5) + 1);
+    let mut peds: Vec<Agent> = (0..npeds)
+        .map(|_| {
+            let e = r.below(town.edges.len());
+            Agent {
+                edge: e,
+                forward: r.unit() < 0.5,
+                s: r.unit() * g.len(e),
+                speed: 1.1 + r.unit() * 0.5,
+                half: V3::new(0.25, 0.25, 0.9),
+                offset: town.road_half + 1.5,
+            }
+        })
+        .collect();
+    let bvh = Bvh::new(&town.mesh);
+    let dt = 1.0 / cfg.fps;
+    let mut snip = Snippet::default();
+    for frame in 0..cfg.frames {
+        let vplace: Vec<(f64, f64, f64)> = vehicles.iter().map(|a| g.place(a)).collect();
+        let mut movers: Vec<Obb> = vehicles
+            .iter()
+            .zip(&vplace)
+            .enumerate()
+            .map(|(i, (a, p))| Obb {
+                id: i,
+                c: V3::new(p.0, p.1, town.height(p.0, p.1)),
+                h: a.half,
+                yaw: p.2,
+                label: Label::Vehicle,
+            })
+            .collect();
+        let mut pbox = Vec::new();
+        for (k, a) in peds.iter().enumerate() {
+            let p = g.place(a);
+            let z = town.height(p.0, p.1);
+            movers.push(Obb { id: 10_000 + k, c: V3::new(p.0, p.1, z), h: a.half, yaw: p.2, label: Label::Pedestrian });
+            pbox.push([p.0 as f32, p.1 as f32, z as f32, p.2.to_degrees() as f32, 0.0, 0.5, 0.5, 1.8]);
+        }
+        let mut clouds = Vec::with_capacity(vehicles.len());
+        let mut poses = Vec::with_capacity(vehicles.len());
+        let mut vbox = Vec::with_capacity(vehicles.len());
+        for (i, (a, p)) in vehicles.iter().zip(&vplace).enumerate() {
+            let gp = ground_pose(town, p.0, p.1, p.2);
+            let vehicle = get_transform(&gp.map(|v| v as f32)).unwrap_or_else(|_| Isometry3::identity());
+            // CODD mount: z = 2·ext.z + max(ext.x, ext.y)·tan 25° above the vehicle origin
+            let mount = 2.0 * a.half.z + a.half.x.max(a.half.y) * 25f64.to_radians().tan();
+            let lp = vehicle * nalgebra::Point3::new(0.0, 0.0, mount);
+            let pose = [lp.x as f32, lp.y as f32, lp.z as f32, gp[3] as f32, gp[4] as f32, gp[5] as f32];
+            let world_from_lidar = get_transform(&pose).unwrap_or_else(|_| Isometry3::identity());
+            let seed = cfg.seed.wrapping_mul(1_000_003).wrapping_add((frame * 64 + i) as u64);
+            clouds.push(cfg.lidar.scan(&bvh, &movers, &world_from_lidar, Some(i), seed));
+            poses.push(pose);
+            vbox.push([
+                gp[0] as f32,
+                gp[1] as f32,
+                (gp[2] + a.half.z) as f32,
+                gp[4] as f32,
+                gp[3] as f32,
+                (2.0 * a.half.x) as f32,
+                (2.0 * a.half.y) as f32,
+                (2.0 * a.half.z) as f32,
+            ]);
+        }
+        snip.clouds.push(clouds);
+        snip.lidar_pose.push(poses);
+        snip.vehicle_bbox.push(vbox);
+        snip.pedestrian_bbox.push(pbox);
+        progress(frame);
+        // Move: keep a gap to the vehicle ahead on the same lane, else drive at the desired speed.
+        let steps: Vec<f64> = (0..vehicles.len())
+            .map(|i| {
+                let (x, y, yaw) = vplace[i];
+                let (s, c) = yaw.sin_cos();
+                let gap = vplace
+                    .iter()
+                    .enumerate()
+                    .filter(|&(j, _)| j != i)
+                    .filter_map(|(_, q)| {
+                        let (dx, dy) = (q.0 - x, q.1 - y);
+                        let ahead = dx * c + dy * s;
+                        let side = (-dx * s + dy * c).abs();
+                        (ahead > 0.0 && side < 2.0).then_some(ahead)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                vehicles[i].speed * dt * ((gap - 7.0) / 10.0).clamp(0.0, 1.0)
+            })
+            .collect();
+        for (a, d) in vehicles.iter_mut().zip(steps) {
+            g.advance(a, d, &mut r);
+        }
+        for a in &mut peds {
+            let d = a.speed * dt;
+            g.advance(a, d, &mut r);
+        }
+    }
+    snip
+}
