@@ -33,6 +33,37 @@ pub enum Command {
     },
     /// Time the pipeline's stages on a pair (encode, cached pair, whole pair).
     Bench(BenchArgs),
+    /// Generate CODD-layout snippets from the built-in simulator (one HDF5 file per snippet).
+    Simulate(SimulateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SimulateArgs {
+    /// Output folder; files go to OUT/<split>/m{map}v{vehicles}p{pedestrians}s{seed}.hdf5.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// train, val, test, or all (the default set: 92 / 20 / 20 snippets).
+    #[arg(long, default_value = "all")]
+    pub split: String,
+    /// Snippets per split (default: 92 train, 20 val, 20 test).
+    #[arg(long)]
+    pub snippets: Option<usize>,
+    #[arg(long, default_value_t = 125)]
+    pub frames: usize,
+    /// Fixed vehicle count (default: Binomial(20, 0.444) + 1 as CODD).
+    #[arg(long)]
+    pub vehicles: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Range noise σ (m); CODD has none.
+    #[arg(long, default_value_t = 0.0)]
+    pub noise: f64,
+    /// Fraction of returns dropped; CODD drops none.
+    #[arg(long, default_value_t = 0.0)]
+    pub dropout: f64,
+    /// Rewrite files that already exist (otherwise they are kept, so an interrupted run resumes).
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 #[derive(Debug, clap::Args)]

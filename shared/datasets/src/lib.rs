@@ -2,6 +2,7 @@
 //! the paper's pair protocol (spec §9).
 
 pub mod codd;
+pub mod kitti;
 pub mod sim;
 
 use std::path::PathBuf;

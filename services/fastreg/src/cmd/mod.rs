@@ -9,6 +9,7 @@ mod bench;
 mod icp;
 mod info;
 mod register;
+mod simulate;
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -18,6 +19,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Register(a) => register::run(&a),
         Command::Features { cloud, weights, out } => register::features(&cloud, weights.as_deref(), &out),
         Command::Bench(a) => bench::run(&a),
+        Command::Simulate(a) => simulate::run(&a),
     }
 }
 
