@@ -35,6 +35,15 @@ pub enum Command {
     Bench(BenchArgs),
     /// Generate CODD-layout snippets from the built-in simulator (one HDF5 file per snippet).
     Simulate(SimulateArgs),
+    /// Distributions of relative distance, rotation and overlap of a CODD-layout folder's pairs.
+    DatasetStats {
+        dir: PathBuf,
+        /// PNG of the three cumulative distributions (default DIR/stats.png).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Debug, clap::Args)]

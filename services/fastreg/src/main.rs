@@ -4,6 +4,7 @@ use clap::Parser;
 
 mod cli;
 mod cmd;
+mod plot;
 
 fn main() -> std::process::ExitCode {
     let args = cli::Cli::parse();

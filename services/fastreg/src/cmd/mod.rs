@@ -10,6 +10,7 @@ mod icp;
 mod info;
 mod register;
 mod simulate;
+mod stats;
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -20,6 +21,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Features { cloud, weights, out } => register::features(&cloud, weights.as_deref(), &out),
         Command::Bench(a) => bench::run(&a),
         Command::Simulate(a) => simulate::run(&a),
+        Command::DatasetStats { dir, plot, json } => stats::run(&dir, plot.as_deref(), json),
     }
 }
 
