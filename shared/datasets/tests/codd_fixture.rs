@@ -14,7 +14,8 @@ fn reads_the_h5py_written_snippet() {
     assert_eq!(map_of(Path::new(FIXTURE)), Some(7));
     // printed by the script: per-cloud counts and the f64 sum of x
     let counts = [[1200, 800, 0], [1500, 1000, 300]];
-    let sum_x = [[-52.63153076171875, 1022.1754150390625, 0.0], [879.1350708007812, 967.6024169921875, 473.43334197998047]];
+    let sum_x =
+        [[-52.63153076171875, 1022.1754150390625, 0.0], [879.1350708007812, 967.6024169921875, 473.43334197998047]];
     for frame in 0..2 {
         let clouds = f.read_frame(frame).expect("frame");
         for v in 0..3 {
@@ -29,7 +30,8 @@ fn reads_the_h5py_written_snippet() {
     assert_eq!(ps.len(), 1);
     let p = &ps[0];
     assert_eq!((p.frame, p.source, p.target), (0, 0, 1));
-    let want = get_transform(&f.lidar_pose(0, 1)).expect("pose").inverse() * get_transform(&f.lidar_pose(0, 0)).expect("pose");
+    let want =
+        get_transform(&f.lidar_pose(0, 1)).expect("pose").inverse() * get_transform(&f.lidar_pose(0, 0)).expect("pose");
     assert!((p.target_from_source.to_homogeneous() - want.to_homogeneous()).abs().max() < 1e-12);
     assert!(f.read_frame(2).is_err());
 }

@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::weights::{Tensor, Weights};
 use fastreg_network::{FastReg, Network};
-use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
+use fastreg_registration::metrics::{OVERLAP_GAMMA, is_success, overlap_ratio, rotation_error_deg, translation_error};
 use fastreg_registration::{io, transform};
 use serde_json::json;
 
@@ -41,6 +41,11 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
         let (te, re) = (translation_error(&r.target_from_source, &g), rotation_error_deg(&r.target_from_source, &g));
         (te, re, is_success(te, re))
     });
+    // overlap ratio under the ground truth, on the voxelised clouds (spec §6)
+    let overlap = match &gt {
+        Some(g) => Some(overlap_ratio(&fr.prepare(&src)?.xyz(), &fr.prepare(&tgt)?.xyz(), g, OVERLAP_GAMMA)),
+        None => None,
+    };
     if a.json {
         let v = json!({
             "target_from_source": pose_json(&r.target_from_source),
@@ -53,6 +58,7 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
             "te_m": errs.map(|e| e.0),
             "re_deg": errs.map(|e| e.1),
             "success": errs.map(|e| e.2),
+            "overlap": overlap,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
@@ -75,7 +81,11 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
             t.total()
         );
         if let Some((te, re, ok)) = errs {
-            println!("TE {te:.3} m  RE {re:.3}°  {}", if ok { "success" } else { "FAILURE" });
+            println!(
+                "TE {te:.3} m  RE {re:.3}°  {}  (overlap {:.3})",
+                if ok { "success" } else { "FAILURE" },
+                overlap.unwrap_or(f64::NAN)
+            );
         }
     }
     Ok(())

@@ -135,9 +135,14 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
     while vehicles.len() < want && !cands.is_empty() {
         let mut a = cands.swap_remove(r.below(cands.len()));
         let p = g.place(&a);
+        // CODD spawns on waypoints 5 m apart: keep bodies from overlapping (same lane: 6 m bumper
+        // room; other lanes, side by side, are fine).
         if vehicles.iter().any(|v| {
             let q = g.place(v);
-            ((p.0 - q.0).powi(2) + (p.1 - q.1).powi(2)).sqrt() < 8.0
+            let (dx, dy) = (p.0 - q.0, p.1 - q.1);
+            let d = (dx * dx + dy * dy).sqrt();
+            let lateral = (-dx * q.2.sin() + dy * q.2.cos()).abs();
+            d < 3.0 || (d < 6.0 && lateral < 2.5)
         }) {
             continue;
         }
@@ -232,7 +237,7 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
                         (ahead > 0.0 && side < 2.0).then_some(ahead)
                     })
                     .fold(f64::INFINITY, f64::min);
-                vehicles[i].speed * dt * ((gap - 7.0) / 10.0).clamp(0.0, 1.0)
+                vehicles[i].speed * dt * ((gap - 6.0) / 10.0).clamp(0.0, 1.0)
             })
             .collect();
         for (a, d) in vehicles.iter_mut().zip(steps) {
