@@ -166,3 +166,68 @@ fn convert_register_and_features_with_official_weights() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// Width and height from a PNG's IHDR chunk.
+fn png_size(bytes: &[u8]) -> (u32, u32) {
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "not a PNG");
+    assert_eq!(&bytes[12..16], b"IHDR");
+    let be = |o: usize| u32::from_be_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
+    (be(16), be(20))
+}
+
+#[test]
+fn simulate_then_dataset_stats() {
+    let d = temp_dir("cli-sim");
+    let out = run(
+        "fastreg",
+        &[
+            "simulate",
+            "--out",
+            d.to_str().expect("utf8"),
+            "--split",
+            "val",
+            "--snippets",
+            "1",
+            "--frames",
+            "26",
+            "--vehicles",
+            "5",
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let files: Vec<_> =
+        std::fs::read_dir(d.join("val")).expect("val folder").map(|e| e.expect("entry").path()).collect();
+    assert_eq!(files.len(), 1);
+    let name = files[0].file_name().and_then(|n| n.to_str()).expect("name").to_string();
+    assert!(name.starts_with("m17v5p") && name.ends_with(".hdf5"), "{name}");
+    // a second run keeps the existing file (resumable)
+    let again = run(
+        "fastreg",
+        &[
+            "simulate",
+            "--out",
+            d.to_str().expect("utf8"),
+            "--split",
+            "val",
+            "--snippets",
+            "1",
+            "--frames",
+            "26",
+            "--vehicles",
+            "5",
+        ],
+    );
+    assert!(again.status.success());
+    let png = d.join("stats.png");
+    let out =
+        run("fastreg", &["dataset-stats", d.to_str().expect("utf8"), "--plot", png.to_str().expect("utf8"), "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(v["snippets"], 1);
+    let pairs = v["pairs"].as_u64().expect("pairs");
+    assert!(pairs >= 1, "{v}");
+    let o = &v["overlap"];
+    assert!(o["min"].as_f64().expect("min") >= 0.0 && o["max"].as_f64().expect("max") <= 1.0);
+    assert!(v["distance_m"]["max"].as_f64().expect("max") <= 30.0);
+    assert_eq!(png_size(&std::fs::read(&png).expect("png")), (1500, 450));
+}
