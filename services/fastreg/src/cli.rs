@@ -73,6 +73,10 @@ pub struct SimulateArgs {
     /// Rewrite files that already exist (otherwise they are kept, so an interrupted run resumes).
     #[arg(long)]
     pub overwrite: bool,
+    /// Cast sweeps only at the frames FastReg pairs (0, 25, 50, 75, 100): the same pairs ~25× faster
+    /// and ~20× smaller files; the other frames hold empty clouds.
+    #[arg(long)]
+    pub only_pair_frames: bool,
 }
 
 #[derive(Debug, clap::Args)]

@@ -106,3 +106,16 @@ fn malformed_hdf5_is_a_named_error() {
     let e = CoddFile::open(&p).expect_err("junk");
     assert!(e.to_string().contains("m1v2p1s0.hdf5"), "{e}");
 }
+
+#[test]
+fn pair_frames_only_gives_the_same_pairs() {
+    let town = Town::generate(TownStyle::Campus, 4, 150.0);
+    let full = SnippetConfig { frames: 26, vehicles: Some(3), pedestrians: Some(2), seed: 2, ..Default::default() };
+    let fast = SnippetConfig { scan_frames: Some(vec![0, 25]), ..full.clone() };
+    let a = simulate(&town, &full, &|_| {});
+    let b = simulate(&town, &fast, &|_| {});
+    assert_eq!(a.lidar_pose, b.lidar_pose);
+    assert_eq!(a.clouds[0], b.clouds[0]);
+    assert_eq!(a.clouds[25], b.clouds[25]);
+    assert!(b.clouds[1].iter().all(Vec::is_empty) && !a.clouds[1][0].is_empty());
+}

@@ -1,7 +1,7 @@
 use std::time::Instant;
 
 use anyhow::{Result, bail};
-use fastreg_datasets::codd::write_snippet;
+use fastreg_datasets::codd::{PAIR_FRAMES, write_snippet};
 use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style, split_maps};
@@ -52,6 +52,9 @@ pub fn run(a: &SimulateArgs) -> Result<()> {
         let town = towns.entry(map).or_insert_with(|| Town::generate(map_style(map), u64::from(map), TOWN_HALF));
         let mut cfg =
             SnippetConfig { frames: a.frames, vehicles: Some(v), pedestrians: Some(p), seed, ..Default::default() };
+        if a.only_pair_frames {
+            cfg.scan_frames = Some(PAIR_FRAMES.to_vec());
+        }
         cfg.lidar.noise_std = a.noise;
         cfg.lidar.dropout = a.dropout;
         bar.set_message(format!("{split} map {map} ({}) {v} vehicles", map_style(map).name()));

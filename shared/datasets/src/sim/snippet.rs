@@ -25,6 +25,10 @@ pub struct SnippetConfig {
     pub spawn_radius: f64,
     pub lidar: LidarModel,
     pub seed: u64,
+    /// Frames whose sweeps are cast; `None` casts every frame (CODD). FastReg pairs only frames
+    /// 0, 25, 50, 75, 100, so casting just those gives the same pairs ~25× faster; the other frames
+    /// then hold empty clouds (poses and boxes are still recorded).
+    pub scan_frames: Option<Vec<usize>>,
 }
 
 impl Default for SnippetConfig {
@@ -37,6 +41,7 @@ impl Default for SnippetConfig {
             spawn_radius: 50.0,
             lidar: LidarModel::default(),
             seed: 0,
+            scan_frames: None,
         }
     }
 }
@@ -203,7 +208,12 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
             let pose = [lp.x as f32, lp.y as f32, lp.z as f32, gp[3] as f32, gp[4] as f32, gp[5] as f32];
             let world_from_lidar = get_transform(&pose).unwrap_or_else(|_| Isometry3::identity());
             let seed = cfg.seed.wrapping_mul(1_000_003).wrapping_add((frame * 64 + i) as u64);
-            clouds.push(cfg.lidar.scan(&bvh, &movers, &world_from_lidar, Some(i), seed));
+            let cast = cfg.scan_frames.as_ref().is_none_or(|f| f.contains(&frame));
+            clouds.push(if cast {
+                cfg.lidar.scan(&bvh, &movers, &world_from_lidar, Some(i), seed)
+            } else {
+                Vec::new()
+            });
             poses.push(pose);
             vbox.push([
                 gp[0] as f32,
