@@ -51,10 +51,10 @@ pub struct SimulateArgs {
     /// Output folder; files go to OUT/<split>/m{map}v{vehicles}p{pedestrians}s{seed}.hdf5.
     #[arg(long)]
     pub out: PathBuf,
-    /// train, val, test, or all (the default set: 92 / 20 / 20 snippets).
+    /// train, val, test, or all (the default set: 140 / 30 / 30 snippets).
     #[arg(long, default_value = "all")]
     pub split: String,
-    /// Snippets per split (default: 92 train, 20 val, 20 test).
+    /// Snippets per split (default: 140 train, 30 val, 30 test).
     #[arg(long)]
     pub snippets: Option<usize>,
     #[arg(long, default_value_t = 125)]

@@ -10,9 +10,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::SimulateArgs;
 
-/// Default snippets per split (≈ 6000 / 1300 / 1300 pairs, the paper's Table I).
+/// Default snippets per split: ~43 pairs each gives ≈ 6000 / 1300 / 1300 pairs, the paper's Table I.
 fn default_count(split: &str) -> usize {
-    if split == "train" { 92 } else { 20 }
+    if split == "train" { 140 } else { 30 }
 }
 
 pub fn run(a: &SimulateArgs) -> Result<()> {
