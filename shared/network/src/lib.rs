@@ -12,6 +12,7 @@ pub mod matching;
 pub mod model;
 pub mod pipeline;
 pub mod pth;
+pub mod train;
 pub mod weights;
 
 pub use error::{Error, Result};

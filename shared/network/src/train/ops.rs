@@ -1,0 +1,538 @@
+//! Forward and backward of the network's operations.
+//!
+//! Rows may carry multiplicities: the ball query repeats a group's first hit, and training-mode
+//! BatchNorm counts every copy (spec §1 "BN in training"). A unique row with multiplicity m stands for
+//! m identical rows, and the gradient it receives is the sum over its copies; the BatchNorm statistics
+//! and backward below weight rows accordingly, which is exact.
+
+use num_traits::Float;
+
+/// The scalar types the ops run on.
+pub trait Real: Float + std::iter::Sum + std::ops::AddAssign + std::fmt::Debug + Send + Sync + 'static {
+    /// `c[m×n] = a[m×k] · b`, with `b` given by element strides (`rsb`, `csb`).
+    fn gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[Self],
+        b: &[Self],
+        rsb: isize,
+        csb: isize,
+        c: &mut [Self],
+        accumulate: bool,
+    );
+    fn cast(v: f64) -> Self;
+}
+
+macro_rules! real_impl {
+    ($t:ty, $f:ident) => {
+        impl Real for $t {
+            fn gemm(
+                m: usize,
+                k: usize,
+                n: usize,
+                a: &[Self],
+                b: &[Self],
+                rsb: isize,
+                csb: isize,
+                c: &mut [Self],
+                accumulate: bool,
+            ) {
+                assert!(a.len() >= m * k && c.len() >= m * n);
+                if m == 0 || n == 0 {
+                    return;
+                }
+                // SAFETY: `a` holds m×k row-major and `c` m×n row-major (asserted); the caller passes
+                // strides that stay inside `b` for k×n elements.
+                unsafe {
+                    matrixmultiply::$f(
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        a.as_ptr(),
+                        k as isize,
+                        1,
+                        b.as_ptr(),
+                        rsb,
+                        csb,
+                        if accumulate { 1.0 } else { 0.0 },
+                        c.as_mut_ptr(),
+                        n as isize,
+                        1,
+                    );
+                }
+            }
+            fn cast(v: f64) -> Self {
+                v as $t
+            }
+        }
+    };
+}
+real_impl!(f32, sgemm);
+real_impl!(f64, dgemm);
+
+/// `y = x Wᵀ + b` for `x` `[rows × inp]`, `W` `[out × inp]`.
+pub fn linear<T: Real>(x: &[T], rows: usize, w: &[T], b: Option<&[T]>, inp: usize, out: usize) -> Vec<T> {
+    let mut y = vec![T::zero(); rows * out];
+    T::gemm(rows, inp, out, x, w, 1, inp as isize, &mut y, false);
+    if let Some(b) = b {
+        for r in y.chunks_mut(out) {
+            for (v, bb) in r.iter_mut().zip(b) {
+                *v += *bb;
+            }
+        }
+    }
+    y
+}
+
+/// Gradients of [`linear`]: `(dx, dW, db)`.
+pub fn linear_backward<T: Real>(
+    x: &[T],
+    dy: &[T],
+    rows: usize,
+    w: &[T],
+    inp: usize,
+    out: usize,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let mut dx = vec![T::zero(); rows * inp];
+    T::gemm(rows, out, inp, dy, w, inp as isize, 1, &mut dx, false); // dy · W
+    // dW[out×inp] = dyᵀ · x: treat dyᵀ as a strided matrix by transposing explicitly
+    let mut dyt = vec![T::zero(); out * rows];
+    for r in 0..rows {
+        for o in 0..out {
+            dyt[o * rows + r] = dy[r * out + o];
+        }
+    }
+    let mut dw = vec![T::zero(); out * inp];
+    T::gemm(out, rows, inp, &dyt, x, inp as isize, 1, &mut dw, false);
+    let mut db = vec![T::zero(); out];
+    for r in dy.chunks(out) {
+        for (d, v) in db.iter_mut().zip(r) {
+            *d += *v;
+        }
+    }
+    (dx, dw, db)
+}
+
+/// What training-mode BatchNorm keeps for its backward pass and the running statistics.
+#[derive(Clone, Debug)]
+pub struct BnCache<T> {
+    pub xhat: Vec<T>,
+    pub inv_std: Vec<T>,
+    pub mean: Vec<T>,
+    /// Biased batch variance (used to normalise).
+    pub var: Vec<T>,
+    /// Effective row count Σ m.
+    pub count: T,
+}
+
+/// Training-mode BatchNorm over rows with multiplicities `mult` (`None`: all 1): statistics over the
+/// virtual batch, biased variance, `y = γ x̂ + β`.
+pub fn batchnorm_train<T: Real>(
+    x: &[T],
+    c: usize,
+    mult: Option<&[T]>,
+    gamma: &[T],
+    beta: &[T],
+    eps: T,
+) -> (Vec<T>, BnCache<T>) {
+    let rows = x.len() / c;
+    let m = |r: usize| mult.map_or(T::one(), |m| m[r]);
+    let count: T = (0..rows).map(m).sum();
+    let mut mean = vec![T::zero(); c];
+    for r in 0..rows {
+        for k in 0..c {
+            mean[k] += m(r) * x[r * c + k];
+        }
+    }
+    mean.iter_mut().for_each(|v| *v = *v / count);
+    let mut var = vec![T::zero(); c];
+    for r in 0..rows {
+        for k in 0..c {
+            let d = x[r * c + k] - mean[k];
+            var[k] += m(r) * d * d;
+        }
+    }
+    var.iter_mut().for_each(|v| *v = *v / count);
+    let inv_std: Vec<T> = var.iter().map(|v| T::one() / (*v + eps).sqrt()).collect();
+    let mut xhat = vec![T::zero(); x.len()];
+    let mut y = vec![T::zero(); x.len()];
+    for r in 0..rows {
+        for k in 0..c {
+            let h = (x[r * c + k] - mean[k]) * inv_std[k];
+            xhat[r * c + k] = h;
+            y[r * c + k] = gamma[k] * h + beta[k];
+        }
+    }
+    (y, BnCache { xhat, inv_std, mean, var, count })
+}
+
+/// Gradients of [`batchnorm_train`]: `(dx, dγ, dβ)`; `dy` of a unique row is the sum over its copies,
+/// and so is the returned `dx`.
+pub fn batchnorm_train_backward<T: Real>(
+    dy: &[T],
+    c: usize,
+    mult: Option<&[T]>,
+    gamma: &[T],
+    cache: &BnCache<T>,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let rows = dy.len() / c;
+    let m = |r: usize| mult.map_or(T::one(), |m| m[r]);
+    let (mut dgamma, mut dbeta) = (vec![T::zero(); c], vec![T::zero(); c]);
+    for r in 0..rows {
+        for k in 0..c {
+            dgamma[k] += dy[r * c + k] * cache.xhat[r * c + k];
+            dbeta[k] += dy[r * c + k];
+        }
+    }
+    // dx_u = γ·inv_std/N · (N·G_u − m_u·Σ G − m_u·x̂_u·Σ G x̂)
+    let n = cache.count;
+    let mut dx = vec![T::zero(); dy.len()];
+    for r in 0..rows {
+        for k in 0..c {
+            let g = dy[r * c + k];
+            dx[r * c + k] =
+                gamma[k] * cache.inv_std[k] / n * (n * g - m(r) * dbeta[k] - m(r) * cache.xhat[r * c + k] * dgamma[k]);
+        }
+    }
+    (dx, dgamma, dbeta)
+}
+
+/// ReLU in place; returns the mask of positive entries for the backward pass.
+pub fn relu<T: Real>(x: &mut [T]) -> Vec<bool> {
+    x.iter_mut()
+        .map(|v| {
+            let on = *v > T::zero();
+            if !on {
+                *v = T::zero();
+            }
+            on
+        })
+        .collect()
+}
+
+pub fn relu_backward<T: Real>(dy: &mut [T], mask: &[bool]) {
+    for (d, &on) in dy.iter_mut().zip(mask) {
+        if !on {
+            *d = T::zero();
+        }
+    }
+}
+
+/// Max over row segments `seg[s]..seg[s+1]`; returns the maxima and the winning row per (segment,
+/// channel), the first one on ties (as PyTorch's max).
+pub fn segment_max<T: Real>(x: &[T], c: usize, seg: &[usize]) -> (Vec<T>, Vec<u32>) {
+    let s = seg.len().saturating_sub(1);
+    let mut out = vec![T::zero(); s * c];
+    let mut arg = vec![0u32; s * c];
+    for g in 0..s {
+        for k in 0..c {
+            let (mut best, mut bi) = (T::neg_infinity(), seg[g]);
+            for r in seg[g]..seg[g + 1] {
+                if x[r * c + k] > best {
+                    best = x[r * c + k];
+                    bi = r;
+                }
+            }
+            out[g * c + k] = if seg[g + 1] > seg[g] { best } else { T::zero() };
+            arg[g * c + k] = bi as u32;
+        }
+    }
+    (out, arg)
+}
+
+/// Gradient of [`segment_max`]: the winning row of each (segment, channel) receives it.
+pub fn segment_max_backward<T: Real>(dy: &[T], c: usize, arg: &[u32], seg: &[usize], rows: usize) -> Vec<T> {
+    let mut dx = vec![T::zero(); rows * c];
+    for g in 0..seg.len().saturating_sub(1) {
+        if seg[g + 1] == seg[g] {
+            continue;
+        }
+        for k in 0..c {
+            dx[arg[g * c + k] as usize * c + k] += dy[g * c + k];
+        }
+    }
+    dx
+}
+
+/// `y = x / (‖x‖₂ + 1e-6)` per row of width `c`.
+pub fn l2_normalise<T: Real>(x: &[T], c: usize) -> Vec<T> {
+    x.chunks(c)
+        .flat_map(|r| {
+            let n = r.iter().map(|v| *v * *v).sum::<T>().sqrt() + T::cast(1e-6);
+            r.iter().map(move |v| *v / n)
+        })
+        .collect()
+}
+
+/// Gradient of [`l2_normalise`]: `dx = dy/s − x (xᵀdy)/(s² ‖x‖)`, `s = ‖x‖ + 1e-6`.
+pub fn l2_normalise_backward<T: Real>(x: &[T], dy: &[T], c: usize) -> Vec<T> {
+    let mut dx = vec![T::zero(); x.len()];
+    for ((xr, dyr), dxr) in x.chunks(c).zip(dy.chunks(c)).zip(dx.chunks_mut(c)) {
+        let n = xr.iter().map(|v| *v * *v).sum::<T>().sqrt();
+        let s = n + T::cast(1e-6);
+        let dot: T = xr.iter().zip(dyr).map(|(a, b)| *a * *b).sum();
+        for k in 0..c {
+            dxr[k] = dyr[k] / s - if n > T::zero() { xr[k] * dot / (s * s * n) } else { T::zero() };
+        }
+    }
+    dx
+}
+
+#[inline]
+fn sigmoid<T: Real>(x: T) -> T {
+    T::one() / (T::one() + (-x).exp())
+}
+
+#[inline]
+fn softplus<T: Real>(x: T) -> T {
+    if x > T::cast(20.0) { x } else { x.exp().ln_1p() }
+}
+
+/// The CGConv gate with max aggregation (spec §2): `aggr[i] = max_{j ∈ edges[i]} σ(af_i + bf_j) ·
+/// softplus(as_i + bs_j)`, 0 for a node without edges. `af`, `as` are the target halves (bias
+/// included), `bf`, `bs` the source halves. Returns the aggregate and the winning source per (i, c).
+pub fn gate_max<T: Real>(af: &[T], as_: &[T], bf: &[T], bs: &[T], edges: &[Vec<u32>], d: usize) -> (Vec<T>, Vec<u32>) {
+    let n = edges.len();
+    let mut out = vec![T::zero(); n * d];
+    let mut arg = vec![u32::MAX; n * d];
+    for i in 0..n {
+        for c in 0..d {
+            let mut best = T::neg_infinity();
+            for &j in &edges[i] {
+                let j = j as usize;
+                let m = sigmoid(af[i * d + c] + bf[j * d + c]) * softplus(as_[i * d + c] + bs[j * d + c]);
+                if m > best {
+                    best = m;
+                    arg[i * d + c] = j as u32;
+                }
+            }
+            if !edges[i].is_empty() {
+                out[i * d + c] = best;
+            }
+        }
+    }
+    (out, arg)
+}
+
+/// Gradients of [`gate_max`]: `(d af, d as, d bf, d bs)`.
+pub fn gate_max_backward<T: Real>(
+    af: &[T],
+    as_: &[T],
+    bf: &[T],
+    bs: &[T],
+    arg: &[u32],
+    dy: &[T],
+    d: usize,
+    n_src: usize,
+) -> [Vec<T>; 4] {
+    let n = af.len() / d;
+    let (mut daf, mut das) = (vec![T::zero(); n * d], vec![T::zero(); n * d]);
+    let (mut dbf, mut dbs) = (vec![T::zero(); n_src * d], vec![T::zero(); n_src * d]);
+    for i in 0..n {
+        for c in 0..d {
+            let j = arg[i * d + c];
+            if j == u32::MAX {
+                continue;
+            }
+            let j = j as usize;
+            let (zf, zs) = (af[i * d + c] + bf[j * d + c], as_[i * d + c] + bs[j * d + c]);
+            let (sg, sp) = (sigmoid(zf), softplus(zs));
+            let g = dy[i * d + c];
+            let dzf = g * sg * (T::one() - sg) * sp;
+            let dzs = g * sg * if zs > T::cast(20.0) { T::one() } else { sigmoid(zs) };
+            daf[i * d + c] += dzf;
+            dbf[j * d + c] += dzf;
+            das[i * d + c] += dzs;
+            dbs[j * d + c] += dzs;
+        }
+    }
+    [daf, das, dbf, dbs]
+}
+
+/// The official matching loss (spec §3) over one pair: `P = softmax_rows(F0 F1ᵀ / T)`;
+/// `loss = −mean_{pos} P + λ · mean_{neg} P` where row i's positive is `gt[i]` (rows without one are
+/// skipped) and its negatives are the other columns. Returns `(loss, dF0, dF1, positives)`; `None` when
+/// no row has a correspondence (the official code would produce NaN).
+pub fn match_loss<T: Real>(
+    f0: &[T],
+    f1: &[T],
+    d: usize,
+    gt: &[Option<u32>],
+    temperature: T,
+    lambda: T,
+) -> Option<(T, Vec<T>, Vec<T>, usize)> {
+    let (n0, n1) = (f0.len() / d, f1.len() / d);
+    let npos = gt.iter().filter(|g| g.is_some()).count();
+    if npos == 0 || n1 < 2 {
+        return None;
+    }
+    let mut s = vec![T::zero(); n0 * n1];
+    T::gemm(n0, d, n1, f0, f1, 1, d as isize, &mut s, false);
+    let nneg = T::cast((npos * (n1 - 1)) as f64);
+    let npos_t = T::cast(npos as f64);
+    let mut loss = T::zero();
+    let mut ds = vec![T::zero(); n0 * n1];
+    for i in 0..n0 {
+        let Some(j) = gt[i] else { continue };
+        let row = &s[i * n1..(i + 1) * n1];
+        let mx = row.iter().fold(T::neg_infinity(), |a, &b| a.max(b));
+        let e: Vec<T> = row.iter().map(|v| ((*v - mx) / temperature).exp()).collect();
+        let z: T = e.iter().copied().sum();
+        let p: Vec<T> = e.iter().map(|v| *v / z).collect();
+        // dL/dP: −1/npos at the positive, λ/nneg elsewhere
+        let dp: Vec<T> = (0..n1).map(|k| if k == j as usize { -T::one() / npos_t } else { lambda / nneg }).collect();
+        for k in 0..n1 {
+            loss += if k == j as usize { -p[k] / npos_t } else { lambda * p[k] / nneg };
+        }
+        let dot: T = p.iter().zip(&dp).map(|(a, b)| *a * *b).sum();
+        for k in 0..n1 {
+            ds[i * n1 + k] = p[k] * (dp[k] - dot) / temperature;
+        }
+    }
+    let mut df0 = vec![T::zero(); n0 * d];
+    T::gemm(n0, n1, d, &ds, f1, d as isize, 1, &mut df0, false);
+    let mut dst = vec![T::zero(); n1 * n0];
+    for i in 0..n0 {
+        for k in 0..n1 {
+            dst[k * n0 + i] = ds[i * n1 + k];
+        }
+    }
+    let mut df1 = vec![T::zero(); n1 * d];
+    T::gemm(n1, n0, d, &dst, f0, d as isize, 1, &mut df1, false);
+    Some((loss, df0, df1, npos))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fastreg_registration::rng::SplitMix;
+
+    fn rand(n: usize, r: &mut SplitMix) -> Vec<f64> {
+        (0..n).map(|_| r.unit() * 2.0 - 1.0).collect()
+    }
+
+    /// Central differences of a scalar function against an analytic gradient.
+    fn check(name: &str, x: &[f64], grad: &[f64], f: &dyn Fn(&[f64]) -> f64) {
+        let h = 1e-6;
+        let mut worst = 0f64;
+        for i in 0..x.len() {
+            let mut a = x.to_vec();
+            let mut b = x.to_vec();
+            a[i] += h;
+            b[i] -= h;
+            let num = (f(&a) - f(&b)) / (2.0 * h);
+            let err = (num - grad[i]).abs() / (1e-6 + num.abs().max(grad[i].abs()));
+            worst = worst.max(if num.abs().max(grad[i].abs()) < 1e-7 { 0.0 } else { err });
+        }
+        assert!(worst < 1e-4, "{name}: worst relative gradient error {worst:e}");
+    }
+
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        a.iter().zip(b).map(|(x, y)| x * y).sum()
+    }
+
+    #[test]
+    fn linear_gradients() {
+        let mut r = SplitMix::new(1);
+        let (rows, inp, out) = (7, 5, 4);
+        let (x, w, b, up) =
+            (rand(rows * inp, &mut r), rand(out * inp, &mut r), rand(out, &mut r), rand(rows * out, &mut r));
+        let (dx, dw, db) = linear_backward(&x, &up, rows, &w, inp, out);
+        check("linear dx", &x, &dx, &|x| dot(&linear(x, rows, &w, Some(&b), inp, out), &up));
+        check("linear dW", &w, &dw, &|w| dot(&linear(&x, rows, w, Some(&b), inp, out), &up));
+        check("linear db", &b, &db, &|b| dot(&linear(&x, rows, &w, Some(b), inp, out), &up));
+    }
+
+    #[test]
+    fn batchnorm_gradients_with_multiplicities_equal_the_expanded_batch() {
+        let mut r = SplitMix::new(2);
+        let (rows, c) = (6, 3);
+        let x = rand(rows * c, &mut r);
+        let mult = vec![1.0, 3.0, 1.0, 2.0, 1.0, 4.0];
+        let (g, b, up) = (rand(c, &mut r), rand(c, &mut r), rand(rows * c, &mut r));
+        let f = |x: &[f64], g: &[f64], b: &[f64]| {
+            // Σ_u up_u·y_u is the virtual batch's loss when the copies of row u share the upstream
+            // gradient up_u between them (all copies have the same output)
+            let (y, _) = batchnorm_train(x, c, Some(&mult), g, b, 1e-5);
+            dot(&y, &up)
+        };
+        let (_, cache) = batchnorm_train(&x, c, Some(&mult), &g, &b, 1e-5);
+        let (dx, dg, db) = batchnorm_train_backward(&up, c, Some(&mult), &g, &cache);
+        check("bn dγ", &g, &dg, &|g| f(&x, g, &b));
+        check("bn dβ", &b, &db, &|b| f(&x, &g, b));
+        check("bn dx", &x, &dx, &|x| f(x, &g, &b));
+        // multiplicities equal the explicit duplicated batch
+        let mut xe = Vec::new();
+        for (k, m) in mult.iter().enumerate() {
+            for _ in 0..*m as usize {
+                xe.extend_from_slice(&x[k * c..(k + 1) * c]);
+            }
+        }
+        let (ye, ce) = batchnorm_train(&xe, c, None, &g, &b, 1e-5);
+        let (y, cm) = batchnorm_train(&x, c, Some(&mult), &g, &b, 1e-5);
+        assert!((ce.mean[1] - cm.mean[1]).abs() < 1e-12 && (ce.var[2] - cm.var[2]).abs() < 1e-12);
+        assert!((ye[3 * c] - y[c]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn relu_max_and_normalise_gradients() {
+        let mut r = SplitMix::new(3);
+        let c = 4;
+        let seg = vec![0, 3, 3, 7, 8];
+        let x = rand(8 * c, &mut r);
+        let up = rand(4 * c, &mut r);
+        let (_, arg) = segment_max(&x, c, &seg);
+        let dx = segment_max_backward(&up, c, &arg, &seg, 8);
+        check("segment max", &x, &dx, &|x| dot(&segment_max(x, c, &seg).0, &up));
+        let x = rand(5 * c, &mut r);
+        let up = rand(5 * c, &mut r);
+        let dx = l2_normalise_backward(&x, &up, c);
+        check("l2 normalise", &x, &dx, &|x| dot(&l2_normalise(x, c), &up));
+        let mut y = x.clone();
+        let mask = relu(&mut y);
+        let mut d = up.clone();
+        relu_backward(&mut d, &mask);
+        check("relu", &x, &d, &|x| {
+            let mut y = x.to_vec();
+            relu(&mut y);
+            dot(&y, &up)
+        });
+    }
+
+    #[test]
+    fn gate_gradients() {
+        let mut r = SplitMix::new(4);
+        let (d, nt, ns) = (3, 4, 5);
+        let edges: Vec<Vec<u32>> = vec![vec![0, 2, 4], vec![1], vec![], vec![3, 0]];
+        let (af, as_, bf, bs) =
+            (rand(nt * d, &mut r), rand(nt * d, &mut r), rand(ns * d, &mut r), rand(ns * d, &mut r));
+        let up = rand(nt * d, &mut r);
+        let (_, arg) = gate_max(&af, &as_, &bf, &bs, &edges, d);
+        let [daf, das, dbf, dbs] = gate_max_backward(&af, &as_, &bf, &bs, &arg, &up, d, ns);
+        let f = |a: &[f64], s: &[f64], b: &[f64], t: &[f64]| dot(&gate_max(a, s, b, t, &edges, d).0, &up);
+        check("gate d af", &af, &daf, &|v| f(v, &as_, &bf, &bs));
+        check("gate d as", &as_, &das, &|v| f(&af, v, &bf, &bs));
+        check("gate d bf", &bf, &dbf, &|v| f(&af, &as_, v, &bs));
+        check("gate d bs", &bs, &dbs, &|v| f(&af, &as_, &bf, v));
+    }
+
+    #[test]
+    fn match_loss_gradients_and_identity() {
+        let mut r = SplitMix::new(5);
+        let (d, n0, n1) = (4, 6, 7);
+        let f0 = l2_normalise(&rand(n0 * d, &mut r), d);
+        let f1 = l2_normalise(&rand(n1 * d, &mut r), d);
+        let gt = vec![Some(2), None, Some(0), Some(6), None, Some(2)];
+        let t = 0.5; // a soft temperature keeps finite differences well conditioned
+        let (loss, df0, df1, npos) = match_loss(&f0, &f1, d, &gt, t, 10.0).expect("has positives");
+        assert_eq!(npos, 4);
+        check("match dF0", &f0, &df0, &|v| match_loss(v, &f1, d, &gt, t, 10.0).map_or(0.0, |x| x.0));
+        check("match dF1", &f1, &df1, &|v| match_loss(&f0, v, d, &gt, t, 10.0).map_or(0.0, |x| x.0));
+        // spec §3: the negative term is (1 + loss_pos)/(N − 1) exactly
+        let lpos = match_loss(&f0, &f1, d, &gt, t, 0.0).expect("pos").0;
+        assert!((loss - (lpos + 10.0 * (1.0 + lpos) / (n1 as f64 - 1.0))).abs() < 1e-12);
+        assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0).is_none(), "no correspondence: skipped, not NaN");
+    }
+}
