@@ -16,7 +16,7 @@ use crate::weights::FEATURE_DIM;
 pub const K: usize = 32;
 const D: usize = FEATURE_DIM;
 
-use crate::fastmath::{sigmoid, softplus};
+use crate::fastmath::gate;
 
 crate::simd_dispatch! {
     gate_max(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
@@ -25,7 +25,7 @@ crate::simd_dispatch! {
             let j = j as usize;
             let (bj, tj) = (&bf[j * D..(j + 1) * D], &bs[j * D..(j + 1) * D]);
             for c in 0..D {
-                let m = sigmoid(ai[c] + bj[c]) * softplus(si[c] + tj[c]);
+                let m = gate(ai[c] + bj[c], si[c] + tj[c]);
                 aggr[c] = aggr[c].max(m);
             }
         }

@@ -69,6 +69,16 @@ pub fn softplus(x: f32) -> f32 {
     if x > 20.0 { x } else { s }
 }
 
+/// `σ(a) · softplus(s)` as one quotient, `softplus(s) / (1 + e⁻ᵃ)`, with `log1p(y)` taken as
+/// `ln(1 + y)` (absolute error ≤ 2⁻²⁴): one division instead of three, which dominate the vector cost.
+#[inline(always)]
+pub fn gate(a: f32, s: f32) -> f32 {
+    let y = exp(-s.abs());
+    let sp = s.max(0.0) + ln(1.0 + y);
+    let sp = if s > 20.0 { s } else { sp };
+    sp / (1.0 + exp(-a))
+}
+
 /// Runs `f` compiled for the widest vector unit this CPU has (AVX-512, AVX2+FMA, or the baseline),
 /// chosen at run time: users build without `target-cpu=native`.
 #[macro_export]
@@ -125,6 +135,21 @@ mod tests {
             x *= 1.000_91;
         }
         assert!(worst.0 < 5e-7 && worst.1 < 5e-7, "exp {:e}, ln {:e}", worst.0, worst.1);
+    }
+
+    #[test]
+    fn fused_gate_matches_reference() {
+        let mut a = -30.0f32;
+        while a < 30.0 {
+            let mut s = -30.0f32;
+            while s < 30.0 {
+                let sp = if s > 20.0 { s } else { s.exp().ln_1p() };
+                let want = sp / (1.0 + (-a).exp());
+                assert!((gate(a, s) - want).abs() <= 1e-6 * want.abs() + 1e-7, "gate({a}, {s})");
+                s += 0.37;
+            }
+            a += 0.41;
+        }
     }
 
     #[test]
