@@ -9,8 +9,10 @@
 
 pub mod cycles;
 pub mod filter;
+pub mod fleet;
 pub mod graph;
 pub mod lie;
 
 pub use filter::{AgentFilter, FilterConfig, TrackStatus};
+pub use fleet::{AgentState, FleetFusion, FrameReport, PairEstimate, merge_clouds};
 pub use graph::{Edge, EdgeVerdict, FusedPose, PoseGraph, Solution, SolveConfig};

@@ -155,3 +155,53 @@ fn filter_coasts_through_three_missing_frames() {
     }
     assert_eq!(f.status(), TrackStatus::Lost);
 }
+
+#[test]
+fn fleet_fusion_tracks_agents_over_frames_and_bridges_a_gap() {
+    use fastreg_fusion::{FleetFusion, PairEstimate, merge_clouds};
+    let mut r = SplitMix::new(11);
+    let mut fusion = FleetFusion::new(0, SolveConfig::default(), FilterConfig::default());
+    fusion.add_agent(3); // joins, never registered
+    // agents 1 and 2 drive ahead of the ego at constant body twists
+    let start = [
+        Pose::identity(),
+        exp(&Vector6::new(0.0, 0.0, 0.1, 12.0, 3.0, 0.0)),
+        exp(&Vector6::new(0.0, 0.0, -0.2, -8.0, 10.0, 0.0)),
+    ];
+    let twist = [
+        Vector6::new(0.0, 0.0, 0.0, 6.0, 0.0, 0.0),
+        Vector6::new(0.0, 0.0, 0.05, 7.0, 0.0, 0.0),
+        Vector6::new(0.0, 0.0, -0.05, 5.0, 0.0, 0.0),
+    ];
+    let pose_at = |a: usize, t: f64| start[a] * exp(&(twist[a] * t));
+    for k in 0..30 {
+        let t = k as f64 * 0.2;
+        let x: Vec<Pose> = (0..3).map(|a| pose_at(a, t)).collect();
+        let ego = x[0];
+        let rel: Vec<Pose> = x.iter().map(|p| ego.inverse() * p).collect(); // ego_from_agent
+        let mut est = Vec::new();
+        let gap = (12..15).contains(&k); // agent 2's registrations fail for three frames
+        for (s, tg) in [(1usize, 0usize), (2, 0), (2, 1)] {
+            if gap && s == 2 {
+                continue;
+            }
+            let z = noisy(&(rel[tg].inverse() * rel[s]), &mut r, 0.03, 0.1);
+            let info = Matrix6::from_diagonal(&Vector6::new(3e5, 3e5, 3e5, 1100.0, 1100.0, 1100.0));
+            est.push(PairEstimate { source: s as u32, target: tg as u32, target_from_source: z, information: info });
+        }
+        let rep = fusion.step(t, &est);
+        let a3 = rep.agents.iter().find(|a| a.agent == 3).expect("agent 3 listed");
+        assert_eq!(a3.status, TrackStatus::Unknown);
+        assert!(a3.ego_from_agent.is_none());
+        let a2 = rep.agents.iter().find(|a| a.agent == 2).expect("agent 2");
+        assert_eq!(a2.status, if gap { TrackStatus::Predicted } else { TrackStatus::Registered }, "frame {k}");
+        if k > 3 {
+            let (et, er) = distance(&a2.ego_from_agent.expect("pose"), &rel[2]);
+            assert!(et < 0.3 && er < 1.0, "frame {k}: agent 2 off by {et} m {er}°");
+        }
+    }
+    let rep = fusion.step(6.0, &[]);
+    let cloud = vec![(1u32, vec![[1.0f32, 0.0, 0.0, 0.5]]), (3, vec![[0.0; 4]])];
+    let merged = merge_clouds(&cloud, &rep.agents);
+    assert_eq!(merged.len(), 1, "the unknown agent's cloud is left out");
+}
