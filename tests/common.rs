@@ -19,12 +19,7 @@ pub fn run(name: &str, args: &[&str]) -> Output {
 
 /// The reference folder (`FASTREG_REFERENCE`); `None` (with a note) outside CI when it is not set.
 pub fn reference() -> Option<PathBuf> {
-    let dir = fastreg_registration::reference_dir();
-    if dir.is_none() {
-        assert!(std::env::var_os("CI").is_none(), "FASTREG_REFERENCE is not set: CI must point it at ../shared");
-        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
-    }
-    dir
+    fastreg_registration::reference_or_skip()
 }
 
 pub fn temp_dir(tag: &str) -> PathBuf {

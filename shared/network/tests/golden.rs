@@ -6,15 +6,10 @@ use fastreg_network::attention::spatial_knn_graph;
 use fastreg_network::matching::{argmax_matches, l2_normalise};
 use fastreg_network::weights::Weights;
 use fastreg_registration::voxel::voxel_downsample;
-use fastreg_registration::{io, reference_dir};
+use fastreg_registration::io;
 
 fn reference() -> Option<std::path::PathBuf> {
-    let dir = reference_dir();
-    if dir.is_none() {
-        assert!(std::env::var_os("CI").is_none(), "FASTREG_REFERENCE is not set: CI must point it at ../shared");
-        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
-    }
-    dir
+    fastreg_registration::reference_or_skip()
 }
 
 struct Golden(Weights);

@@ -4,15 +4,10 @@ use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::weights::{Tensor, TensorData, Weights, init_official};
 use fastreg_network::{Error, FastReg, Network};
 use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
-use fastreg_registration::{Point, PointCloud, io, reference_dir, transform};
+use fastreg_registration::{Point, PointCloud, io, transform};
 
 fn reference() -> Option<std::path::PathBuf> {
-    let dir = reference_dir();
-    if dir.is_none() {
-        assert!(std::env::var_os("CI").is_none(), "FASTREG_REFERENCE is not set: CI must point it at ../shared");
-        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
-    }
-    dir
+    fastreg_registration::reference_or_skip()
 }
 
 fn tmp(name: &str) -> std::path::PathBuf {

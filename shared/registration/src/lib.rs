@@ -28,3 +28,17 @@ pub use transform::Pose;
 pub fn reference_dir() -> Option<std::path::PathBuf> {
     std::env::var_os("FASTREG_REFERENCE").map(std::path::PathBuf::from).filter(|p| p.is_dir())
 }
+
+/// For tests: the reference folder, or `None` with a note on stderr when `FASTREG_REFERENCE` is not set.
+/// Under CI (`CI` set) a missing folder is a failure, not a skip.
+pub fn reference_or_skip() -> Option<std::path::PathBuf> {
+    let dir = reference_dir();
+    if dir.is_none() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "FASTREG_REFERENCE is not set or not a folder: CI must point it at ../shared"
+        );
+        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
+    }
+    dir
+}

@@ -4,18 +4,10 @@ use fastreg_registration::icp::{IcpConfig, IcpMethod, icp};
 use fastreg_registration::metrics::{rotation_error_deg, translation_error};
 use fastreg_registration::transform::{self, from_translation_rotvec};
 use fastreg_registration::voxel::voxel_downsample;
-use fastreg_registration::{KdIndex, Pose, io, reference_dir};
+use fastreg_registration::{KdIndex, Pose, io};
 
 fn reference() -> Option<std::path::PathBuf> {
-    let dir = reference_dir();
-    if dir.is_none() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "FASTREG_REFERENCE is not set or not a folder: CI must point it at ../shared"
-        );
-        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
-    }
-    dir
+    fastreg_registration::reference_or_skip()
 }
 
 fn refine(src: &str, tgt: &str, gt: &Pose, voxel: f64) -> Pose {
