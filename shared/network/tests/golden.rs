@@ -5,8 +5,8 @@ use fastreg_network::Network;
 use fastreg_network::attention::spatial_knn_graph;
 use fastreg_network::matching::{argmax_matches, l2_normalise};
 use fastreg_network::weights::Weights;
-use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::io;
+use fastreg_registration::voxel::voxel_downsample;
 
 fn reference() -> Option<std::path::PathBuf> {
     fastreg_registration::reference_or_skip()
