@@ -18,8 +18,8 @@ const D: usize = FEATURE_DIM;
 
 use crate::fastmath::gate;
 
-crate::simd_dispatch! {
-    gate_max(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+fastreg_registration::simd_dispatch! {
+    fn gate_max(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
         let (ai, si) = (&ai[..D], &si[..D]);
         for &j in edges {
             let j = j as usize;

@@ -93,8 +93,15 @@ fn split(idx: &mut [u32], pts: &[[f32; 3]], leaves: &mut Vec<(usize, usize)>, of
     split(r, pts, leaves, offset + half);
 }
 
-/// Exact FPS (see the module docs). Returns `m` indices into `points` (none if `points` is empty).
-pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+crate::simd_dispatch! {
+    /// Exact FPS (see the module docs). Returns `m` indices into `points` (none if `points` is empty).
+    pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+        fps_bucketed(points, m)
+    }
+}
+
+#[inline(always)]
+fn fps_bucketed(points: &[[f32; 3]], m: usize) -> Vec<u32> {
     let n = points.len();
     if n == 0 || m == 0 {
         return Vec::new();
@@ -106,6 +113,8 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
     let mut ranges = Vec::with_capacity(n / LEAF + 1);
     split(&mut order, points, &mut ranges, 0);
     let xyz: Vec<[f32; 3]> = order.iter().map(|&i| points[i as usize]).collect();
+    let (xs, ys, zs): (Vec<f32>, Vec<f32>, Vec<f32>) =
+        (xyz.iter().map(|p| p[0]).collect(), xyz.iter().map(|p| p[1]).collect(), xyz.iter().map(|p| p[2]).collect());
     let mut temp = vec![INIT; n];
     let bbox = |s: usize, e: usize| {
         let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
@@ -155,12 +164,19 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
                 if l.lower_bound(c) >= l.max {
                     continue;
                 }
-                let (mut best, mut besti) = (-1.0f32, 0u32);
-                for k in l.start..l.end {
-                    let t = dist2(xyz[k], c).min(temp[k]);
-                    temp[k] = t;
-                    if better(t, order[k], best, besti) {
-                        best = t;
+                // pass 1 (vectorised): the golden d² and the running minimum, and the leaf's maximum
+                let (s, e) = (l.start, l.end);
+                let mut best = -1.0f32;
+                for ((t, x), (y, z)) in temp[s..e].iter_mut().zip(&xs[s..e]).zip(ys[s..e].iter().zip(&zs[s..e])) {
+                    let (dx, dy, dz) = (x - c[0], y - c[1], z - c[2]);
+                    let v = ((dx * dx + dy * dy) + dz * dz).min(*t);
+                    *t = v;
+                    best = best.max(v);
+                }
+                // pass 2: the lowest original index holding the maximum
+                let mut besti = u32::MAX;
+                for k in s..e {
+                    if temp[k] == best && order[k] < besti {
                         besti = order[k];
                     }
                 }
