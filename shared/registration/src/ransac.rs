@@ -315,7 +315,13 @@ mod tests {
         let b = pool.install(|| ransac(&s, &t, &cfg)).expect("ok");
         assert_eq!(a, b);
         let c = ransac(&s, &t, &RansacConfig { seed: 43, ..cfg }).expect("ok");
-        assert_ne!(a.iterations + a.inliers as u64 * 1000, 0);
+        // with the refit both seeds end on the same least-squares fit of the same inliers; without it
+        // the winning 3-point hypotheses differ, so the seed is really used
+        assert_eq!(a.target_from_source, c.target_from_source);
+        let raw = RansacConfig { refit: false, ..cfg.clone() };
+        let (ra, rc) =
+            (ransac(&s, &t, &raw).expect("ok"), ransac(&s, &t, &RansacConfig { seed: 43, ..raw.clone() }).expect("ok"));
+        assert_ne!(ra.target_from_source, rc.target_from_source, "another seed draws other samples");
         assert!(err(&a.target_from_source, &c.target_from_source).0 < 0.05);
     }
 
