@@ -11,7 +11,8 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.3, 88.7);
     // round to nearest with the 1.5·2²³ trick: `round()` would be a libm call without SSE4.1
-    let n = (x * LOG2E + 12_582_912.0) - 12_582_912.0;
+    let y = x * LOG2E + 12_582_912.0;
+    let n = y - 12_582_912.0;
     let r = x - n * LN2_HI - n * LN2_LO;
     // e^r on |r| ≤ ln2/2
     let p = 1.987_569_1e-4f32;
@@ -21,7 +22,8 @@ pub fn exp(x: f32) -> f32 {
     let p = p * r + 0.166_666_65;
     let p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2ⁿ from y's low mantissa bits (y = 1.5·2²³ + n): integer ops only, no float→int conversion
+    let scale = f32::from_bits(y.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23);
     e * scale
 }
 
