@@ -36,7 +36,7 @@ pub struct EncoderOutput {
     pub features: Vec<f32>,
 }
 
-#[inline]
+#[inline(always)]
 fn relu_bias(row: &mut [f32], b: &[f32]) {
     for (v, bb) in row.iter_mut().zip(b) {
         *v = (*v + bb).max(0.0);
@@ -59,7 +59,7 @@ fn set_abstraction(
     let c1 = l0.out;
     debug_assert_eq!(l0.inp, 3 + cin);
     // Split W0 = [W_xyz (c1×3) | W_f (c1×cin)] and precompute P = feat · W_fᵀ per point.
-    let wx: Vec<[f32; 3]> = (0..c1).map(|o| [l0.w[o * l0.inp], l0.w[o * l0.inp + 1], l0.w[o * l0.inp + 2]]).collect();
+    let wx: [Vec<f32>; 3] = std::array::from_fn(|a| (0..c1).map(|o| l0.w[o * l0.inp + a]).collect());
     let wf: Vec<f32> = (0..c1).flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied()).collect();
     let mut pf = vec![0f32; xyz.len() * c1];
     pf.par_chunks_mut(256 * c1).enumerate().for_each(|(ci, out)| {
@@ -71,53 +71,77 @@ fn set_abstraction(
     let cout = layer.mlp.last().map(|l| l.out).unwrap_or(c1);
     let cmax = layer.mlp.iter().map(|l| l.out).max().unwrap_or(c1);
     let mut out = vec![0f32; centres.len() * cout];
+    let ctx = SaCtx { layer, xyz, centres: &centres, groups: &groups, pf: &pf, wx: &wx, ns, c1, cout };
     out.par_chunks_mut(CHUNK * cout).enumerate().for_each_init(
         || (vec![0f32; CHUNK * ns * cmax], vec![0f32; CHUNK * ns * cmax], Vec::with_capacity(CHUNK + 1)),
-        |(a, b, seg): &mut (Vec<f32>, Vec<f32>, Vec<usize>), (chunk, o)| {
-            let first = chunk * CHUNK;
-            let count = o.len() / cout;
-            seg.clear();
-            seg.push(0);
-            let mut rows = 0;
-            for c in first..first + count {
-                let g = &groups[c * ns..(c + 1) * ns];
-                let uniq = 1 + g[1..].iter().take_while(|&&x| x != g[0]).count();
-                let ctr = centres[c];
-                for &n in &g[..uniq] {
-                    let p = xyz[n as usize];
-                    let d = [p[0] - ctr[0], p[1] - ctr[1], p[2] - ctr[2]];
-                    let prow = &pf[n as usize * c1..(n as usize + 1) * c1];
-                    let row = &mut a[rows * c1..(rows + 1) * c1];
-                    for oc in 0..c1 {
-                        let w = wx[oc];
-                        row[oc] = (prow[oc] + (w[0] * d[0] + w[1] * d[1] + w[2] * d[2]) + l0.b[oc]).max(0.0);
-                    }
-                    rows += 1;
-                }
-                seg.push(rows);
-            }
-            let mut width = c1;
-            let (mut src, mut dst) = (a, b);
-            for l in &layer.mlp[1..] {
-                matmul_wt(&src[..rows * width], rows, width, &l.w, l.out, &mut dst[..rows * l.out]);
-                for r in 0..rows {
-                    relu_bias(&mut dst[r * l.out..(r + 1) * l.out], &l.b);
-                }
-                width = l.out;
-                std::mem::swap(&mut src, &mut dst);
-            }
-            for k in 0..count {
-                let orow = &mut o[k * cout..(k + 1) * cout];
-                orow.copy_from_slice(&src[seg[k] * cout..(seg[k] + 1) * cout]);
-                for r in seg[k] + 1..seg[k + 1] {
-                    for (m, v) in orow.iter_mut().zip(&src[r * cout..(r + 1) * cout]) {
-                        *m = m.max(*v);
-                    }
-                }
-            }
-        },
+        |(a, b, seg): &mut (Vec<f32>, Vec<f32>, Vec<usize>), (chunk, o)| sa_chunk(&ctx, chunk * CHUNK, o, a, b, seg),
     );
     (idx, centres, out)
+}
+
+/// What every chunk of an SA layer reads.
+struct SaCtx<'a> {
+    layer: &'a SetAbstraction,
+    xyz: &'a [[f32; 3]],
+    centres: &'a [[f32; 3]],
+    groups: &'a [u32],
+    /// Per input point, the first layer's feature part `W_f · f` (`n × c1`).
+    pf: &'a [f32],
+    /// The first layer's relative-xyz columns, one vector per axis.
+    wx: &'a [Vec<f32>; 3],
+    ns: usize,
+    c1: usize,
+    cout: usize,
+}
+
+fastreg_registration::simd_dispatch! {
+    /// The centres `first..first + o.len()/cout` of an SA layer: gather the distinct group rows through
+    /// the first layer, run the remaining layers as GEMMs, max-pool into `o`. Compiled for the widest
+    /// vector unit (the gather, bias/ReLU and max loops are elementwise).
+    fn sa_chunk(ctx: &SaCtx, first: usize, o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) {
+        let (ns, c1, cout) = (ctx.ns, ctx.c1, ctx.cout);
+        let l0 = &ctx.layer.mlp[0];
+        let count = o.len() / cout;
+        seg.clear();
+        seg.push(0);
+        let mut rows = 0;
+        let (w0, w1, w2, b0) = (&ctx.wx[0][..c1], &ctx.wx[1][..c1], &ctx.wx[2][..c1], &l0.b[..c1]);
+        for c in first..first + count {
+            let g = &ctx.groups[c * ns..(c + 1) * ns];
+            let uniq = 1 + g[1..].iter().take_while(|&&x| x != g[0]).count();
+            let ctr = ctx.centres[c];
+            for &n in &g[..uniq] {
+                let p = ctx.xyz[n as usize];
+                let d = [p[0] - ctr[0], p[1] - ctr[1], p[2] - ctr[2]];
+                let prow = &ctx.pf[n as usize * c1..(n as usize + 1) * c1];
+                let row = &mut a[rows * c1..(rows + 1) * c1];
+                for oc in 0..c1 {
+                    row[oc] = (prow[oc] + (w0[oc] * d[0] + w1[oc] * d[1] + w2[oc] * d[2]) + b0[oc]).max(0.0);
+                }
+                rows += 1;
+            }
+            seg.push(rows);
+        }
+        let mut width = c1;
+        let (mut src, mut dst) = (a, b);
+        for l in &ctx.layer.mlp[1..] {
+            matmul_wt(&src[..rows * width], rows, width, &l.w, l.out, &mut dst[..rows * l.out]);
+            for r in 0..rows {
+                relu_bias(&mut dst[r * l.out..(r + 1) * l.out], &l.b);
+            }
+            width = l.out;
+            std::mem::swap(&mut src, &mut dst);
+        }
+        for k in 0..count {
+            let orow = &mut o[k * cout..(k + 1) * cout];
+            orow.copy_from_slice(&src[seg[k] * cout..(seg[k] + 1) * cout]);
+            for r in seg[k] + 1..seg[k + 1] {
+                for (m, v) in orow.iter_mut().zip(&src[r * cout..(r + 1) * cout]) {
+                    *m = m.max(*v);
+                }
+            }
+        }
+    }
 }
 
 /// The CUDA `three_nn`: three nearest by f32 d², strict `<` insertion (ties to the lower index).
