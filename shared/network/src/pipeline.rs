@@ -132,6 +132,17 @@ impl FastReg {
 
     /// The whole pipeline from raw clouds; `with_icp` refines on the voxelised clouds.
     pub fn register(&self, src: &PointCloud, tgt: &PointCloud, with_icp: bool) -> Result<PairResult> {
+        Ok(self.register_keeping_voxels(src, tgt, with_icp)?.0)
+    }
+
+    /// [`register`](Self::register), also returning the two voxelised clouds (for evaluation: the
+    /// overlap ratio is measured on them), so callers do not voxelise again.
+    pub fn register_keeping_voxels(
+        &self,
+        src: &PointCloud,
+        tgt: &PointCloud,
+        with_icp: bool,
+    ) -> Result<(PairResult, PointCloud, PointCloud)> {
         let wall = Instant::now();
         // The two clouds are independent until cross attention: prepare and encode them side by side.
         let one = |c: &PointCloud| -> Result<(PointCloud, f64, EncodedCloud)> {
@@ -156,6 +167,6 @@ impl FastReg {
             r.icp = Some(res);
         }
         r.wall_ms = ms(wall);
-        Ok(r)
+        Ok((r, vs, vt))
     }
 }

@@ -35,17 +35,14 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
-    let r = fr.register(&src, &tgt, a.icp)?;
+    let (r, vs, vt) = fr.register_keeping_voxels(&src, &tgt, a.icp)?;
     let t = &r.times;
     let errs = gt.map(|g| {
         let (te, re) = (translation_error(&r.target_from_source, &g), rotation_error_deg(&r.target_from_source, &g));
         (te, re, is_success(te, re))
     });
     // overlap ratio under the ground truth, on the voxelised clouds (spec §6)
-    let overlap = match &gt {
-        Some(g) => Some(overlap_ratio(&fr.prepare(&src)?.xyz(), &fr.prepare(&tgt)?.xyz(), g, OVERLAP_GAMMA)),
-        None => None,
-    };
+    let overlap = gt.as_ref().map(|g| overlap_ratio(&vs.xyz(), &vt.xyz(), g, OVERLAP_GAMMA));
     if a.json {
         let v = json!({
             "target_from_source": pose_json(&r.target_from_source),
