@@ -34,6 +34,8 @@ pub struct EncoderOutput {
     pub sa4_xyz: Vec<[f32; 3]>,
     /// Encoder output `f3 + fp1(...)`, `512 × 128`.
     pub features: Vec<f32>,
+    /// Multiply-adds the encoding performed (duplicate ball-query rows skipped), for GFLOP/s figures.
+    pub macs: u64,
 }
 
 #[inline(always)]
@@ -49,7 +51,7 @@ fn set_abstraction(
     xyz: &[[f32; 3]],
     feat: &[f32],
     cin: usize,
-) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>) {
+) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>, u64) {
     let idx = farthest_point_sampling(xyz, layer.npoint);
     let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
     let ns = layer.nsample;
@@ -76,7 +78,12 @@ fn set_abstraction(
         || (vec![0f32; CHUNK * ns * cmax], vec![0f32; CHUNK * ns * cmax], Vec::with_capacity(CHUNK + 1)),
         |(a, b, seg): &mut (Vec<f32>, Vec<f32>, Vec<usize>), (chunk, o)| sa_chunk(&ctx, chunk * CHUNK, o, a, b, seg),
     );
-    (idx, centres, out)
+    // multiply-adds performed: the per-point feature product, then per distinct group row the
+    // relative-xyz columns and the remaining layers
+    let rows: usize = groups.chunks(ns).map(|g| 1 + g[1..].iter().take_while(|&&x| x != g[0]).count()).sum();
+    let per_row = 3 * c1 + layer.mlp[1..].iter().map(|l| l.inp * l.out).sum::<usize>();
+    let macs = (xyz.len() * cin * c1 + rows * per_row) as u64;
+    (idx, centres, out, macs)
 }
 
 /// What every chunk of an SA layer reads.
@@ -219,9 +226,11 @@ impl Network {
         let mut level_xyz = xyz.to_vec();
         let mut level_feat = intensity.to_vec();
         let mut cin = 1;
+        let mut macs = 0u64;
         let mut xyz_levels = Vec::with_capacity(4);
         for layer in &self.sa {
-            let (idx, centres, feat) = set_abstraction(layer, &level_xyz, &level_feat, cin);
+            let (idx, centres, feat, m) = set_abstraction(layer, &level_xyz, &level_feat, cin);
+            macs += m;
             cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);
             sa_idx.push(idx);
             xyz_levels.push(centres.clone());
@@ -232,6 +241,7 @@ impl Network {
         let keypoints = xyz_levels[2].clone();
         let sa4_xyz = xyz_levels[3].clone();
         let features = feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
-        Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features })
+        macs += (keypoints.len() * self.fp.iter().map(|l| l.inp * l.out).sum::<usize>()) as u64;
+        Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features, macs })
     }
 }

@@ -22,6 +22,8 @@ pub struct EncodedCloud {
     /// Milliseconds spent in the encoder and in self attention.
     pub encode_ms: f64,
     pub self_attention_ms: f64,
+    /// Multiply-adds of the encoder for this cloud.
+    pub encoder_macs: u64,
 }
 
 /// Per-stage wall time of one pair (ms).
@@ -105,7 +107,13 @@ impl FastReg {
         let encode_ms = ms(t);
         let t = Instant::now();
         let features = self.net.self_attention(&enc.keypoints, &enc.features);
-        Ok(EncodedCloud { keypoints: enc.keypoints, features, encode_ms, self_attention_ms: ms(t) })
+        Ok(EncodedCloud {
+            keypoints: enc.keypoints,
+            features,
+            encode_ms,
+            self_attention_ms: ms(t),
+            encoder_macs: enc.macs,
+        })
     }
 
     /// The pair half: cross attention, matching and RANSAC on two encoded clouds.

@@ -21,6 +21,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let names =
         ["voxel", "encode", "self_attention", "cross_attention", "match", "ransac", "pair_cached", "pair_total"];
     let mut t: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    let mut macs = 0u64;
     for it in 0..=n {
         let t0 = Instant::now();
         let (vs, vt) = (fr.prepare(&src)?, fr.prepare(&tgt)?);
@@ -30,6 +31,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         let r = fr.register_encoded(&es, &et)?;
         let cached = t1.elapsed().as_secs_f64() * 1e3;
         let total = t0.elapsed().as_secs_f64() * 1e3;
+        macs = (es.encoder_macs + et.encoder_macs) / 2;
         if it == 0 {
             continue; // warm-up
         }
@@ -48,6 +50,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         }
     }
     let rows: Vec<(&str, (f64, f64, f64))> = names.iter().zip(t.iter_mut()).map(|(n, v)| (*n, summary(v))).collect();
+    // encoder throughput: 2 flops per multiply-add over the p50 encode time of one cloud
+    let gflops = 2.0 * macs as f64 / (rows[1].1.1 * 1e-3) / 1e9;
     if a.json {
         let v: serde_json::Map<String, serde_json::Value> = rows
             .iter()
@@ -63,6 +67,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         for (k, (mean, p50, min)) in rows {
             println!("{k:<16} {mean:>9.2} {p50:>9.2} {min:>9.2}");
         }
+        println!("encoder: {:.3} G multiply-adds per cloud, {gflops:.1} GFLOP/s at the p50 time", macs as f64 / 1e9);
     }
     Ok(())
 }
