@@ -1,7 +1,7 @@
 //! A bounding-volume hierarchy over triangles (binned surface-area heuristic), so a ray tests a few
 //! dozen triangles instead of every object in the town.
 
-use super::mesh::{Label, Mesh, Triangle, V3, intersect};
+use super::mesh::{Label, Mesh, Triangle, V3, intersect, slab};
 
 #[derive(Clone, Copy, Debug)]
 struct Aabb {
@@ -28,20 +28,7 @@ impl Aabb {
     /// Slab test: entry distance if the ray meets the box before `tmax`.
     #[inline]
     fn hit(&self, o: &V3, inv: &V3, tmax: f64) -> Option<f64> {
-        let mut t0 = 0.0f64;
-        let mut t1 = tmax;
-        for a in 0..3 {
-            let (mut n, mut f) = ((self.lo[a] - o[a]) * inv[a], (self.hi[a] - o[a]) * inv[a]);
-            if n > f {
-                std::mem::swap(&mut n, &mut f);
-            }
-            t0 = t0.max(n);
-            t1 = t1.min(f);
-            if t0 > t1 {
-                return None;
-            }
-        }
-        Some(t0)
+        slab(&self.lo, &self.hi, o, inv, 0.0, tmax)
     }
 }
 

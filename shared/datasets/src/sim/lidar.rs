@@ -9,7 +9,7 @@ use fastreg_registration::Point;
 use fastreg_registration::rng::SplitMix;
 
 use super::bvh::Bvh;
-use super::mesh::{Label, V3};
+use super::mesh::{Label, V3, slab};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct LidarModel {
@@ -58,20 +58,8 @@ impl Obb {
         let rel = o - self.c;
         let lo = V3::new(c * rel.x + s * rel.y, -s * rel.x + c * rel.y, rel.z - self.h.z);
         let ld = V3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
-        let (mut t0, mut t1) = (1e-6f64, tmax);
-        for a in 0..3 {
-            let inv = 1.0 / ld[a];
-            let (mut n, mut f) = ((-self.h[a] - lo[a]) * inv, (self.h[a] - lo[a]) * inv);
-            if n > f {
-                std::mem::swap(&mut n, &mut f);
-            }
-            t0 = t0.max(n);
-            t1 = t1.min(f);
-            if t0 > t1 {
-                return None;
-            }
-        }
-        Some(t0)
+        let inv = V3::new(1.0 / ld.x, 1.0 / ld.y, 1.0 / ld.z);
+        slab(&(-self.h), &self.h, &lo, &inv, 1e-6, tmax)
     }
 }
 

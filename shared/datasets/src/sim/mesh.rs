@@ -119,6 +119,25 @@ pub fn intersect(o: &V3, dir: &V3, t: &Triangle, tmax: f64) -> Option<f64> {
     (d > 1e-6 && d < tmax).then_some(d)
 }
 
+/// Slab test of a ray `o + t·d` (`inv` = 1/d per axis) against the box `[lo, hi]`: the entry distance
+/// within `[tmin, tmax]`, if the ray meets the box there.
+#[inline]
+pub fn slab(lo: &V3, hi: &V3, o: &V3, inv: &V3, tmin: f64, tmax: f64) -> Option<f64> {
+    let (mut t0, mut t1) = (tmin, tmax);
+    for a in 0..3 {
+        let (mut n, mut f) = ((lo[a] - o[a]) * inv[a], (hi[a] - o[a]) * inv[a]);
+        if n > f {
+            std::mem::swap(&mut n, &mut f);
+        }
+        t0 = t0.max(n);
+        t1 = t1.min(f);
+        if t0 > t1 {
+            return None;
+        }
+    }
+    Some(t0)
+}
+
 pub fn point(v: &V3) -> Point3<f64> {
     Point3::from(*v)
 }
