@@ -178,22 +178,20 @@ fn png_size(bytes: &[u8]) -> (u32, u32) {
 #[test]
 fn simulate_then_dataset_stats() {
     let d = temp_dir("cli-sim");
-    let out = run(
-        "fastreg",
-        &[
-            "simulate",
-            "--out",
-            d.to_str().expect("utf8"),
-            "--split",
-            "val",
-            "--snippets",
-            "1",
-            "--frames",
-            "26",
-            "--vehicles",
-            "5",
-        ],
-    );
+    let sim_args = [
+        "simulate",
+        "--out",
+        d.to_str().expect("utf8"),
+        "--split",
+        "val",
+        "--snippets",
+        "1",
+        "--frames",
+        "26",
+        "--vehicles",
+        "5",
+    ];
+    let out = run("fastreg", &sim_args);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let files: Vec<_> =
         std::fs::read_dir(d.join("val")).expect("val folder").map(|e| e.expect("entry").path()).collect();
@@ -201,23 +199,11 @@ fn simulate_then_dataset_stats() {
     let name = files[0].file_name().and_then(|n| n.to_str()).expect("name").to_string();
     assert!(name.starts_with("m17v5p") && name.ends_with(".hdf5"), "{name}");
     // a second run keeps the existing file (resumable)
-    let again = run(
-        "fastreg",
-        &[
-            "simulate",
-            "--out",
-            d.to_str().expect("utf8"),
-            "--split",
-            "val",
-            "--snippets",
-            "1",
-            "--frames",
-            "26",
-            "--vehicles",
-            "5",
-        ],
-    );
+    let written = std::fs::metadata(&files[0]).and_then(|m| m.modified()).expect("mtime");
+    let again = run("fastreg", &sim_args);
     assert!(again.status.success());
+    let kept = std::fs::metadata(&files[0]).and_then(|m| m.modified()).expect("mtime");
+    assert_eq!(written, kept, "an existing snippet is kept, not rewritten");
     let png = d.join("stats.png");
     let out =
         run("fastreg", &["dataset-stats", d.to_str().expect("utf8"), "--plot", png.to_str().expect("utf8"), "--json"]);
