@@ -222,24 +222,25 @@ impl Network {
             return Err(Error::Input(format!("point {i} has a non-finite intensity")));
         }
         let mut sa_idx = Vec::with_capacity(4);
-        let mut sa_feat = Vec::with_capacity(4);
-        let mut level_xyz = xyz.to_vec();
-        let mut level_feat = intensity.to_vec();
+        let mut sa_feat: Vec<Vec<f32>> = Vec::with_capacity(4);
+        let mut xyz_levels: Vec<Vec<[f32; 3]>> = Vec::with_capacity(4);
         let mut cin = 1;
         let mut macs = 0u64;
-        let mut xyz_levels = Vec::with_capacity(4);
         for layer in &self.sa {
-            let (idx, centres, feat, m) = set_abstraction(layer, &level_xyz, &level_feat, cin);
+            // each level reads the previous level's centres and features (the input for SA1)
+            let (lx, lf) = match (xyz_levels.last(), sa_feat.last()) {
+                (Some(x), Some(f)) => (x.as_slice(), f.as_slice()),
+                _ => (xyz, intensity),
+            };
+            let (idx, centres, feat, m) = set_abstraction(layer, lx, lf, cin);
             macs += m;
             cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);
             sa_idx.push(idx);
-            xyz_levels.push(centres.clone());
-            sa_feat.push(feat.clone());
-            level_xyz = centres;
-            level_feat = feat;
+            xyz_levels.push(centres);
+            sa_feat.push(feat);
         }
-        let keypoints = xyz_levels[2].clone();
-        let sa4_xyz = xyz_levels[3].clone();
+        let sa4_xyz = xyz_levels.pop().unwrap_or_default();
+        let keypoints = xyz_levels.pop().unwrap_or_default();
         let features = feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
         macs += (keypoints.len() * self.fp.iter().map(|l| l.inp * l.out).sum::<usize>()) as u64;
         Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features, macs })
