@@ -53,24 +53,6 @@ pub fn ln(x: f32) -> f32 {
     f + y + ef * LN2_LO + ef * LN2_HI
 }
 
-/// `1 / (1 + e⁻ˣ)`.
-#[inline(always)]
-pub fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + exp(-x))
-}
-
-/// PyTorch softplus (β = 1, threshold 20): `x` above 20, else `ln(1 + eˣ)`, evaluated as
-/// `max(x, 0) + log1p(e^−|x|)` with log1p corrected for the rounding of `1 + y` (Goldberg's trick).
-#[inline(always)]
-pub fn softplus(x: f32) -> f32 {
-    let y = exp(-x.abs());
-    let u = 1.0 + y;
-    let d = u - 1.0;
-    let l1p = if d == 0.0 { y } else { ln(u) * (y / d) };
-    let s = x.max(0.0) + l1p;
-    if x > 20.0 { x } else { s }
-}
-
 /// `σ(a) · softplus(s)` as one quotient, `softplus(s) / (1 + e⁻ᵃ)`, with `log1p(y)` taken as
 /// `ln(1 + y)` (absolute error ≤ 2⁻²⁴): one division instead of three, which dominate the vector cost.
 #[inline(always)]
@@ -122,22 +104,6 @@ mod tests {
                 s += 0.37;
             }
             a += 0.41;
-        }
-    }
-
-    #[test]
-    fn gates_match_reference() {
-        let mut x = -40.0f32;
-        while x < 40.0 {
-            let sp = if x > 20.0 { x } else { x.exp().ln_1p() };
-            assert!(
-                (softplus(x) - sp).abs() <= 1e-6 * sp.abs().max(1e-30) + 1e-12,
-                "softplus({x}): {} vs {sp}",
-                softplus(x)
-            );
-            let sg = 1.0 / (1.0 + (-x).exp());
-            assert!((sigmoid(x) - sg).abs() <= 3e-7 * sg + 1e-30, "sigmoid({x})");
-            x += 0.003_1;
         }
     }
 }
