@@ -217,3 +217,52 @@ fn simulate_then_dataset_stats() {
     assert!(v["distance_m"]["max"].as_f64().expect("max") <= 30.0);
     assert_eq!(png_size(&std::fs::read(&png).expect("png")), (1500, 450));
 }
+
+/// Tensors of a safetensors file (metadata ignored: it records when and how the file was made).
+fn tensors(path: &std::path::Path) -> std::collections::BTreeMap<String, fastreg_network::weights::Tensor> {
+    fastreg_network::Weights::load(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).tensors
+}
+
+/// `fastreg train` on a generated set: logs and curves are written, and a run interrupted after two
+/// batches and resumed ends bit-identical to an uninterrupted one.
+#[test]
+fn train_logs_and_resumes_exactly() {
+    let d = temp_dir("cli-train");
+    let ds = d.to_str().expect("utf8");
+    for split in ["train", "val"] {
+        let args = ["simulate", "--out", ds, "--split", split, "--snippets", "1", "--frames", "26", "--vehicles", "8"];
+        let out = run("fastreg", &[&args[..], &["--only-pair-frames"]].concat());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let train = |out: &str, extra: &[&str]| {
+        let base = ["train", ds, "--out", out, "--batch", "2", "--epochs", "3", "--val-pairs", "2", "--quiet"];
+        let o = run("fastreg", &[&base[..], extra].concat());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let (a, b) = (d.join("a"), d.join("b"));
+    let (a_s, b_s) = (a.to_str().expect("utf8"), b.to_str().expect("utf8"));
+    train(a_s, &["--max-batches", "3", "--val-every", "3"]);
+    train(b_s, &["--max-batches", "2"]);
+    let log = train(b_s, &["--resume", "--max-batches", "3", "--val-every", "3"]);
+    assert!(log.contains("stopped after 3 batches"), "{log}");
+    let (ta, tb) = (tensors(&a.join("last.safetensors")), tensors(&b.join("last.safetensors")));
+    assert_eq!(ta.len(), tb.len());
+    for (name, t) in &ta {
+        assert_eq!(Some(t), tb.get(name), "{name} differs after resume");
+    }
+    // a fresh initialisation would differ: the run did train
+    let init = tensors(&a.join("checkpoint.safetensors"));
+    assert!(init.contains_key("adam.m") && init.contains_key("adam.v"));
+    let batches = std::fs::read_to_string(a.join("batches.csv")).expect("batches.csv");
+    assert_eq!(batches.lines().count(), 1 + 3, "{batches}");
+    let csv = std::fs::read_to_string(a.join("log.csv")).expect("log.csv");
+    let row: Vec<&str> = csv.lines().nth(1).expect("a validation row").split(',').collect();
+    assert_eq!(row.len(), 9);
+    let recall: f64 = row[6].parse().expect("recall");
+    assert!((0.0..=1.0).contains(&recall));
+    assert_eq!(png_size(&std::fs::read(a.join("curves.png")).expect("png")), (1400, 500));
+    assert!(a.join("best.safetensors").is_file());
+    // the trained weights load into the inference network
+    fastreg_network::Network::load(a.join("best.safetensors")).expect("inference network from trained weights");
+}

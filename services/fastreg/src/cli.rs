@@ -35,6 +35,8 @@ pub enum Command {
     Bench(BenchArgs),
     /// Generate CODD-layout snippets from the built-in simulator (one HDF5 file per snippet).
     Simulate(SimulateArgs),
+    /// Train the network on a CODD-layout data set (`DATA/train`, `DATA/val`) with the official recipe.
+    Train(TrainArgs),
     /// Distributions of relative distance, rotation and overlap of a CODD-layout folder's pairs.
     DatasetStats {
         dir: PathBuf,
@@ -100,6 +102,48 @@ pub struct RegisterArgs {
     pub no_refit: bool,
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// A folder with `train/` and `val/` CODD-layout snippets (what `fastreg simulate` writes).
+    pub data: PathBuf,
+    /// Run folder: checkpoint, best/last weights, `log.csv`, `batches.csv`, `curves.png`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file of training settings (unknown keys refused); flags below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Continue from `OUT/checkpoint.safetensors` exactly where it stopped.
+    #[arg(long)]
+    pub resume: bool,
+    /// Start from these weights (ours or official `.pth`) instead of a fresh initialisation.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Attention variant: one-way (official), symmetric, none ("FastReg − Att").
+    #[arg(long)]
+    pub attention: Option<String>,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Stop after this many batches in total (resume continues past it).
+    #[arg(long)]
+    pub max_batches: Option<usize>,
+    /// Validation pairs per validation (0: all).
+    #[arg(long)]
+    pub val_pairs: Option<usize>,
+    /// Also validate every N batches (0: only at the end of each epoch).
+    #[arg(long, default_value_t = 0)]
+    pub val_every: usize,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Only measure training throughput: N batches, then print pairs/s and exit.
+    #[arg(long)]
+    pub bench: Option<usize>,
+    /// No progress bar (log lines instead).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, clap::Args)]

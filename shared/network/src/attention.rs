@@ -9,7 +9,7 @@ use fastreg_registration::search::dist2;
 use rayon::prelude::*;
 
 use crate::gemm::{matmul_abt, matmul_wt};
-use crate::model::{CgConv, Network};
+use crate::model::{AttentionMode, CgConv, Network};
 use crate::weights::FEATURE_DIM;
 
 /// Neighbours per node in both graphs.
@@ -38,11 +38,16 @@ pub type Edges = Vec<Vec<u32>>;
 /// Self graph: each keypoint's 32 nearest keypoints by f32 d² (a stable sort of the 33 nearest, ties
 /// to the lower index, self removed), as torch_cluster `knn_graph(k=32)`.
 pub fn spatial_knn_graph(xyz: &[[f32; 3]]) -> Edges {
+    spatial_knn_graph_k(xyz, K)
+}
+
+/// [`spatial_knn_graph`] with `k` neighbours.
+pub fn spatial_knn_graph_k(xyz: &[[f32; 3]], k: usize) -> Edges {
     xyz.par_iter()
         .enumerate()
         .map(|(i, q)| {
             let mut d: Vec<(f32, u32)> = xyz.iter().enumerate().map(|(j, p)| (dist2(*q, *p), j as u32)).collect();
-            let take = (K + 1).min(d.len());
+            let take = (k + 1).min(d.len());
             if take < d.len() {
                 d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             }
@@ -57,17 +62,22 @@ pub fn spatial_knn_graph(xyz: &[[f32; 3]]) -> Edges {
 /// `1 − x·y/(‖x‖‖y‖)` on the un-normalised features (torch_cluster `knn(f1, f0, cosine=True)`),
 /// nearest first, ties to the lower index. Returns the `n_src × 32` table.
 pub fn cosine_knn(src: &[f32], tgt: &[f32]) -> Vec<Vec<u32>> {
-    let (ns, nt) = (src.len() / D, tgt.len() / D);
+    cosine_knn_k(src, tgt, D, K)
+}
+
+/// [`cosine_knn`] for width-`d` features and `k` neighbours.
+pub fn cosine_knn_k(src: &[f32], tgt: &[f32], dim: usize, k: usize) -> Vec<Vec<u32>> {
+    let (ns, nt) = (src.len() / dim, tgt.len() / dim);
     let mut dots = vec![0f32; ns * nt];
-    matmul_abt(src, ns, tgt, nt, D, &mut dots);
-    let norm = |f: &[f32]| -> Vec<f32> { f.chunks(D).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt()).collect() };
+    matmul_abt(src, ns, tgt, nt, dim, &mut dots);
+    let norm = |f: &[f32]| -> Vec<f32> { f.chunks(dim).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt()).collect() };
     let (n0, n1) = (norm(src), norm(tgt));
     dots.par_chunks(nt)
         .enumerate()
         .map(|(j, row)| {
             let mut d: Vec<(f32, u32)> =
                 row.iter().enumerate().map(|(i, dot)| (1.0 - dot / (n0[j] * n1[i]), i as u32)).collect();
-            let take = K.min(d.len());
+            let take = k.min(d.len());
             if take < d.len() {
                 d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             }
@@ -143,6 +153,9 @@ pub struct CrossOutput {
 impl Network {
     /// Self attention (conv1) over one cloud's keypoints and encoder features.
     pub fn self_attention(&self, keypoints: &[[f32; 3]], features: &[f32]) -> Vec<f32> {
+        if self.attention == AttentionMode::None {
+            return features.to_vec();
+        }
         let edges = spatial_knn_graph(keypoints);
         self.conv1.forward(features, features, &edges)
     }
@@ -150,6 +163,9 @@ impl Network {
     /// Cross attention (conv2): messages flow from source nodes to target nodes only (spec §2); a source
     /// node receives none, so its output is `x + BN2(0)`.
     pub fn cross_attention(&self, src: &[f32], tgt: &[f32]) -> CrossOutput {
+        if self.attention == AttentionMode::None {
+            return CrossOutput { src: src.to_vec(), tgt: tgt.to_vec(), knn: Vec::new() };
+        }
         let knn = cosine_knn(src, tgt);
         self.cross_attention_with(src, tgt, knn)
     }
@@ -158,7 +174,13 @@ impl Network {
     pub fn cross_attention_with(&self, src: &[f32], tgt: &[f32], knn: Vec<Vec<u32>>) -> CrossOutput {
         let edges = incoming(&knn, tgt.len() / D);
         let tgt_out = self.conv2.forward(tgt, src, &edges);
-        let src_out = src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect();
+        let src_out = if self.attention == AttentionMode::Symmetric {
+            // both clouds receive messages: source node j from the target nodes that have j among
+            // their k cosine-nearest source nodes
+            self.conv2.forward(src, tgt, &incoming(&cosine_knn(tgt, src), src.len() / D))
+        } else {
+            src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect()
+        };
         CrossOutput { src: src_out, tgt: tgt_out, knn }
     }
 }

@@ -152,7 +152,7 @@ fastreg_registration::simd_dispatch! {
 }
 
 /// The CUDA `three_nn`: three nearest by f32 d², strict `<` insertion (ties to the lower index).
-fn three_nn(q: [f32; 3], pts: &[[f32; 3]]) -> ([usize; 3], [f32; 3]) {
+pub(crate) fn three_nn(q: [f32; 3], pts: &[[f32; 3]]) -> ([usize; 3], [f32; 3]) {
     let (mut b, mut i) = ([1e40f64 as f32; 3], [0usize; 3]);
     let mut best = [f64::INFINITY; 3];
     for (k, p) in pts.iter().enumerate() {

@@ -1,6 +1,8 @@
 //! The network's parameters in inference form: every conv + eval-mode BN folded into one affine map,
 //! `W' = W·γ/√(σ² + ε)`, `b' = β − μ·γ/√(σ² + ε)` (computed in f64), ε = 1e-5 (spec §1).
 
+use serde::{Deserialize, Serialize};
+
 use crate::Result;
 use crate::weights::{FEATURE_DIM, FP_CHANNELS, SA_LAYERS, Weights};
 
@@ -40,6 +42,32 @@ pub struct CgConv {
     pub bn: Affine,
 }
 
+/// Which attention layers run (issue 5 variants).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AttentionMode {
+    /// The official wiring: self attention, then cross attention from cloud 0 to cloud 1 only.
+    #[default]
+    OneWay,
+    /// Cross attention in both directions (both clouds receive messages).
+    Symmetric,
+    /// "FastReg − Att": encoder features only.
+    None,
+}
+
+impl AttentionMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::OneWay => "one-way",
+            Self::Symmetric => "symmetric",
+            Self::None => "none",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        [Self::OneWay, Self::Symmetric, Self::None].into_iter().find(|m| m.as_str() == s)
+    }
+}
+
 /// The whole network, inference form.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Network {
@@ -47,6 +75,9 @@ pub struct Network {
     pub fp: Vec<Linear>,
     pub conv1: CgConv,
     pub conv2: CgConv,
+    /// Which attention layers run; weights record it in their `fastreg.attention` metadata (absent:
+    /// the official one-way wiring).
+    pub attention: AttentionMode,
 }
 
 fn bn_affine(w: &Weights, prefix: &str, c: usize) -> Result<(Vec<f64>, Vec<f64>)> {
@@ -105,7 +136,13 @@ impl Network {
         let fp = (0..2)
             .map(|k| conv_bn(w, &format!("enc.fp1.mlp.layer{k}"), FP_CHANNELS[k], FP_CHANNELS[k + 1]))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { sa, fp, conv1: cgconv(w, "gnn.conv1")?, conv2: cgconv(w, "gnn.conv2")? })
+        let attention = match w.metadata.get("fastreg.attention") {
+            None => AttentionMode::OneWay,
+            Some(s) => AttentionMode::parse(s).ok_or_else(|| {
+                crate::Error::tensor("<metadata fastreg.attention>", format!("unknown attention mode `{s}`"))
+            })?,
+        };
+        Ok(Self { sa, fp, conv1: cgconv(w, "gnn.conv1")?, conv2: cgconv(w, "gnn.conv2")?, attention })
     }
 
     pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {

@@ -11,6 +11,7 @@ mod info;
 mod register;
 mod simulate;
 mod stats;
+mod train;
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -21,6 +22,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Features { cloud, weights, out } => register::features(&cloud, weights.as_deref(), &out),
         Command::Bench(a) => bench::run(&a),
         Command::Simulate(a) => simulate::run(&a),
+        Command::Train(a) => train::run(&a),
         Command::DatasetStats { dir, plot, json } => stats::run(&dir, plot.as_deref(), json),
     }
 }

@@ -4,3 +4,9 @@
 //! finite-difference checks in the tests).
 
 pub mod ops;
+
+pub mod adam;
+pub mod config;
+pub mod model;
+#[cfg(test)]
+mod tests;

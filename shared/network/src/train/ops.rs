@@ -6,6 +6,11 @@
 //! and backward below weight rows accordingly, which is exact.
 
 use num_traits::Float;
+use rayon::prelude::*;
+
+/// Rows per parallel task in the row-parallel ops; partial sums are reduced in chunk order, so results
+/// do not depend on the thread count.
+pub const ROW_CHUNK: usize = 4096;
 
 /// The scalar types the ops run on.
 pub trait Real: Float + std::iter::Sum + std::ops::AddAssign + std::fmt::Debug + Send + Sync + 'static {
@@ -20,30 +25,66 @@ pub trait Real: Float + std::iter::Sum + std::ops::AddAssign + std::fmt::Debug +
         csb: isize,
         c: &mut [Self],
         accumulate: bool,
+    ) {
+        Self::gemm_strided(m, k, n, a, k as isize, 1, b, rsb, csb, c, accumulate)
+    }
+    /// `c[m×n] = a · b` with both operands given by element strides.
+    fn gemm_strided(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[Self],
+        rsa: isize,
+        csa: isize,
+        b: &[Self],
+        rsb: isize,
+        csb: isize,
+        c: &mut [Self],
+        accumulate: bool,
     );
     fn cast(v: f64) -> Self;
+    /// `self as f64`.
+    fn f64(self) -> f64;
+    /// The CGConv message `σ(zf) · softplus(zs)`.
+    fn gate(zf: Self, zs: Self) -> Self {
+        sigmoid(zf) * softplus(zs)
+    }
 }
 
 macro_rules! real_impl {
-    ($t:ty, $f:ident) => {
+    ($t:ty, $f:ident, fast) => {
+        real_impl!($t, $f, {
+            // the inference kernel's fused gate (`fastmath::gate`, error ≤ 2⁻²⁴ absolute in log1p)
+            #[inline(always)]
+            fn gate(zf: Self, zs: Self) -> Self {
+                crate::fastmath::gate(zf, zs)
+            }
+        });
+    };
+    ($t:ty, $f:ident, exact) => {
+        real_impl!($t, $f, {});
+    };
+    ($t:ty, $f:ident, { $($extra:tt)* }) => {
         impl Real for $t {
-            fn gemm(
+            fn gemm_strided(
                 m: usize,
                 k: usize,
                 n: usize,
                 a: &[Self],
+                rsa: isize,
+                csa: isize,
                 b: &[Self],
                 rsb: isize,
                 csb: isize,
                 c: &mut [Self],
                 accumulate: bool,
             ) {
-                assert!(a.len() >= m * k && c.len() >= m * n);
+                assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
                 if m == 0 || n == 0 {
                     return;
                 }
-                // SAFETY: `a` holds m×k row-major and `c` m×n row-major (asserted); the caller passes
-                // strides that stay inside `b` for k×n elements.
+                // SAFETY: `c` holds m×n row-major (asserted); the caller passes strides that stay inside
+                // `a` for m×k and `b` for k×n elements (both at least that long, asserted).
                 unsafe {
                     matrixmultiply::$f(
                         m,
@@ -51,8 +92,8 @@ macro_rules! real_impl {
                         n,
                         1.0,
                         a.as_ptr(),
-                        k as isize,
-                        1,
+                        rsa,
+                        csa,
                         b.as_ptr(),
                         rsb,
                         csb,
@@ -66,11 +107,16 @@ macro_rules! real_impl {
             fn cast(v: f64) -> Self {
                 v as $t
             }
+            #[inline(always)]
+            fn f64(self) -> f64 {
+                self as f64
+            }
+            $($extra)*
         }
     };
 }
-real_impl!(f32, sgemm);
-real_impl!(f64, dgemm);
+real_impl!(f32, sgemm, fast);
+real_impl!(f64, dgemm, exact);
 
 /// `y = x Wᵀ + b` for `x` `[rows × inp]`, `W` `[out × inp]`.
 pub fn linear<T: Real>(x: &[T], rows: usize, w: &[T], b: Option<&[T]>, inp: usize, out: usize) -> Vec<T> {
@@ -97,15 +143,9 @@ pub fn linear_backward<T: Real>(
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let mut dx = vec![T::zero(); rows * inp];
     T::gemm(rows, out, inp, dy, w, inp as isize, 1, &mut dx, false); // dy · W
-    // dW[out×inp] = dyᵀ · x: treat dyᵀ as a strided matrix by transposing explicitly
-    let mut dyt = vec![T::zero(); out * rows];
-    for r in 0..rows {
-        for o in 0..out {
-            dyt[o * rows + r] = dy[r * out + o];
-        }
-    }
+    // dW[out×inp] = dyᵀ · x, dyᵀ read through strides
     let mut dw = vec![T::zero(); out * inp];
-    T::gemm(out, rows, inp, &dyt, x, inp as isize, 1, &mut dw, false);
+    T::gemm_strided(out, rows, inp, dy, 1, out as isize, x, inp as isize, 1, &mut dw, false);
     let mut db = vec![T::zero(); out];
     for r in dy.chunks(out) {
         for (d, v) in db.iter_mut().zip(r) {
@@ -137,35 +177,67 @@ pub fn batchnorm_train<T: Real>(
     beta: &[T],
     eps: T,
 ) -> (Vec<T>, BnCache<T>) {
-    let rows = x.len() / c;
+    batchnorm_train_act(x, c, mult, gamma, beta, eps, false)
+}
+
+/// [`batchnorm_train`] with the following ReLU fused in when `relu` (one pass over the data for the
+/// statistics, with f64 sums, and one for the output).
+pub fn batchnorm_train_act<T: Real>(
+    x: &[T],
+    c: usize,
+    mult: Option<&[T]>,
+    gamma: &[T],
+    beta: &[T],
+    eps: T,
+    relu: bool,
+) -> (Vec<T>, BnCache<T>) {
     let m = |r: usize| mult.map_or(T::one(), |m| m[r]);
-    let count: T = (0..rows).map(m).sum();
-    let mut mean = vec![T::zero(); c];
-    for r in 0..rows {
+    let parts: Vec<(Vec<f64>, Vec<f64>, f64)> = x
+        .par_chunks(ROW_CHUNK * c)
+        .enumerate()
+        .map(|(b, block)| {
+            let (mut s1, mut s2, mut n) = (vec![0f64; c], vec![0f64; c], 0f64);
+            let (a1, a2) = (&mut s1[..c], &mut s2[..c]);
+            for (i, row) in block.chunks_exact(c).enumerate() {
+                let w = m(b * ROW_CHUNK + i).f64();
+                n += w;
+                for ((p, q), v) in a1.iter_mut().zip(a2.iter_mut()).zip(row) {
+                    let v = v.f64();
+                    *p += w * v;
+                    *q += w * v * v;
+                }
+            }
+            (s1, s2, n)
+        })
+        .collect();
+    let (mut s1, mut s2, mut count) = (vec![0f64; c], vec![0f64; c], 0f64);
+    for (a, b, n) in parts {
+        count += n;
         for k in 0..c {
-            mean[k] += m(r) * x[r * c + k];
+            s1[k] += a[k];
+            s2[k] += b[k];
         }
     }
-    mean.iter_mut().for_each(|v| *v = *v / count);
-    let mut var = vec![T::zero(); c];
-    for r in 0..rows {
-        for k in 0..c {
-            let d = x[r * c + k] - mean[k];
-            var[k] += m(r) * d * d;
-        }
-    }
-    var.iter_mut().for_each(|v| *v = *v / count);
-    let inv_std: Vec<T> = var.iter().map(|v| T::one() / (*v + eps).sqrt()).collect();
+    let mean64: Vec<f64> = s1.iter().map(|v| v / count).collect();
+    let var64: Vec<f64> = s2.iter().zip(&mean64).map(|(q, mu)| (q / count - mu * mu).max(0.0)).collect();
+    let mean: Vec<T> = mean64.iter().map(|v| T::cast(*v)).collect();
+    let var: Vec<T> = var64.iter().map(|v| T::cast(*v)).collect();
+    let inv_std: Vec<T> = var64.iter().map(|v| T::cast(1.0 / (v + eps.to_f64().unwrap_or(1e-5)).sqrt())).collect();
     let mut xhat = vec![T::zero(); x.len()];
     let mut y = vec![T::zero(); x.len()];
-    for r in 0..rows {
-        for k in 0..c {
-            let h = (x[r * c + k] - mean[k]) * inv_std[k];
-            xhat[r * c + k] = h;
-            y[r * c + k] = gamma[k] * h + beta[k];
-        }
-    }
-    (y, BnCache { xhat, inv_std, mean, var, count })
+    xhat.par_chunks_mut(ROW_CHUNK * c).zip(y.par_chunks_mut(ROW_CHUNK * c)).zip(x.par_chunks(ROW_CHUNK * c)).for_each(
+        |((h, y), x)| {
+            let floor = if relu { T::zero() } else { T::neg_infinity() };
+            let (mean, inv_std, gamma, beta) = (&mean[..c], &inv_std[..c], &gamma[..c], &beta[..c]);
+            for ((h, y), x) in h.chunks_exact_mut(c).zip(y.chunks_exact_mut(c)).zip(x.chunks_exact(c)) {
+                for (((hk, yk), xk), k) in h.iter_mut().zip(y.iter_mut()).zip(x).zip(0..c) {
+                    *hk = (*xk - mean[k]) * inv_std[k];
+                    *yk = (gamma[k] * *hk + beta[k]).max(floor);
+                }
+            }
+        },
+    );
+    (y, BnCache { xhat, inv_std, mean, var, count: T::cast(count) })
 }
 
 /// Gradients of [`batchnorm_train`]: `(dx, dγ, dβ)`; `dy` of a unique row is the sum over its copies,
@@ -177,25 +249,63 @@ pub fn batchnorm_train_backward<T: Real>(
     gamma: &[T],
     cache: &BnCache<T>,
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
-    let rows = dy.len() / c;
+    batchnorm_train_act_backward(dy, c, mult, gamma, None, cache)
+}
+
+/// Gradients of [`batchnorm_train_act`]: with `relu_beta = Some(β)` the upstream gradient is first
+/// masked where `γ x̂ + β ≤ 0` (the fused ReLU), without writing the mask.
+pub fn batchnorm_train_act_backward<T: Real>(
+    dy: &[T],
+    c: usize,
+    mult: Option<&[T]>,
+    gamma: &[T],
+    relu_beta: Option<&[T]>,
+    cache: &BnCache<T>,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
     let m = |r: usize| mult.map_or(T::one(), |m| m[r]);
+    // the ReLU passes where γ x̂ + β > 0; without one, a threshold of +∞ passes everything
+    let thr: Vec<T> = relu_beta.map_or_else(|| vec![T::infinity(); c], |b| b[..c].to_vec());
+    let (thr, gamma) = (&thr[..c], &gamma[..c]);
+    let parts: Vec<(Vec<T>, Vec<T>)> = dy
+        .par_chunks(ROW_CHUNK * c)
+        .enumerate()
+        .map(|(b, block)| {
+            let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
+            let (sg_, sb_) = (&mut sg[..c], &mut sb[..c]);
+            for (i, g) in block.chunks_exact(c).enumerate() {
+                let r = b * ROW_CHUNK + i;
+                let h = &cache.xhat[r * c..(r + 1) * c];
+                for ((((a, s), g), h), k) in sg_.iter_mut().zip(sb_.iter_mut()).zip(g).zip(h).zip(0..c) {
+                    let g = if gamma[k] * *h + thr[k] > T::zero() { *g } else { T::zero() };
+                    *a += g * *h;
+                    *s += g;
+                }
+            }
+            (sg, sb)
+        })
+        .collect();
     let (mut dgamma, mut dbeta) = (vec![T::zero(); c], vec![T::zero(); c]);
-    for r in 0..rows {
+    for (a, b) in parts {
         for k in 0..c {
-            dgamma[k] += dy[r * c + k] * cache.xhat[r * c + k];
-            dbeta[k] += dy[r * c + k];
+            dgamma[k] += a[k];
+            dbeta[k] += b[k];
         }
     }
     // dx_u = γ·inv_std/N · (N·G_u − m_u·Σ G − m_u·x̂_u·Σ G x̂)
     let n = cache.count;
     let mut dx = vec![T::zero(); dy.len()];
-    for r in 0..rows {
-        for k in 0..c {
-            let g = dy[r * c + k];
-            dx[r * c + k] =
-                gamma[k] * cache.inv_std[k] / n * (n * g - m(r) * dbeta[k] - m(r) * cache.xhat[r * c + k] * dgamma[k]);
+    let a: Vec<T> = (0..c).map(|k| gamma[k] * cache.inv_std[k] / n).collect();
+    let (a, dg, db) = (&a[..c], &dgamma[..c], &dbeta[..c]);
+    dx.par_chunks_mut(ROW_CHUNK * c).enumerate().for_each(|(b, out)| {
+        for (i, o) in out.chunks_exact_mut(c).enumerate() {
+            let r = b * ROW_CHUNK + i;
+            let (g, h, w) = (&dy[r * c..(r + 1) * c], &cache.xhat[r * c..(r + 1) * c], m(r));
+            for (((o, g), h), k) in o.iter_mut().zip(g).zip(h).zip(0..c) {
+                let gk = if gamma[k] * *h + thr[k] > T::zero() { *g } else { T::zero() };
+                *o = a[k] * (n * gk - w * db[k] - w * *h * dg[k]);
+            }
         }
-    }
+    });
     (dx, dgamma, dbeta)
 }
 
@@ -226,19 +336,22 @@ pub fn segment_max<T: Real>(x: &[T], c: usize, seg: &[usize]) -> (Vec<T>, Vec<u3
     let s = seg.len().saturating_sub(1);
     let mut out = vec![T::zero(); s * c];
     let mut arg = vec![0u32; s * c];
-    for g in 0..s {
-        for k in 0..c {
-            let (mut best, mut bi) = (T::neg_infinity(), seg[g]);
-            for r in seg[g]..seg[g + 1] {
-                if x[r * c + k] > best {
-                    best = x[r * c + k];
-                    bi = r;
+    out.par_chunks_mut(c).zip(arg.par_chunks_mut(c)).enumerate().for_each(|(g, (o, a))| {
+        if seg[g + 1] == seg[g] {
+            a.iter_mut().for_each(|v| *v = seg[g] as u32);
+            return;
+        }
+        o.copy_from_slice(&x[seg[g] * c..(seg[g] + 1) * c]);
+        a.iter_mut().for_each(|v| *v = seg[g] as u32);
+        for r in seg[g] + 1..seg[g + 1] {
+            for ((v, om), am) in x[r * c..(r + 1) * c].iter().zip(o.iter_mut()).zip(a.iter_mut()) {
+                if *v > *om {
+                    *om = *v;
+                    *am = r as u32;
                 }
             }
-            out[g * c + k] = if seg[g + 1] > seg[g] { best } else { T::zero() };
-            arg[g * c + k] = bi as u32;
         }
-    }
+    });
     (out, arg)
 }
 
@@ -297,22 +410,24 @@ pub fn gate_max<T: Real>(af: &[T], as_: &[T], bf: &[T], bs: &[T], edges: &[Vec<u
     let n = edges.len();
     let mut out = vec![T::zero(); n * d];
     let mut arg = vec![u32::MAX; n * d];
-    for i in 0..n {
-        for c in 0..d {
-            let mut best = T::neg_infinity();
-            for &j in &edges[i] {
-                let j = j as usize;
-                let m = sigmoid(af[i * d + c] + bf[j * d + c]) * softplus(as_[i * d + c] + bs[j * d + c]);
-                if m > best {
-                    best = m;
-                    arg[i * d + c] = j as u32;
+    out.par_chunks_mut(d).zip(arg.par_chunks_mut(d)).enumerate().for_each(|(i, (o, a))| {
+        if edges[i].is_empty() {
+            return;
+        }
+        o.iter_mut().for_each(|v| *v = T::neg_infinity());
+        let (ai, si) = (&af[i * d..(i + 1) * d], &as_[i * d..(i + 1) * d]);
+        for &j in &edges[i] {
+            let j = j as usize;
+            let (bj, tj) = (&bf[j * d..(j + 1) * d], &bs[j * d..(j + 1) * d]);
+            for (((((om, am), a_), b_), s_), t_) in o.iter_mut().zip(a.iter_mut()).zip(ai).zip(bj).zip(si).zip(tj) {
+                let m = T::gate(*a_ + *b_, *s_ + *t_);
+                if m > *om {
+                    *om = m;
+                    *am = j as u32;
                 }
             }
-            if !edges[i].is_empty() {
-                out[i * d + c] = best;
-            }
         }
-    }
+    });
     (out, arg)
 }
 

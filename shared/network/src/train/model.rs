@@ -1,0 +1,971 @@
+//! The trainable FastReg network: the forward pass in training mode (BatchNorm on batch statistics,
+//! spec §1-2) and its backward pass, over a batch of pairs, built from [`super::ops`].
+//!
+//! Layout of a batch: cloud `2b` is pair b's source, `2b + 1` its target (spec §1 "Input"). BatchNorm
+//! pools every cloud of the batch (SA/FP: all grouped rows, duplicates counted by multiplicity); the
+//! self-attention conv runs once over the sources and once over the targets (two BN batches, running
+//! stats updated twice); the cross conv runs over all nodes, cloud-0 nodes aggregating 0 (spec §2).
+
+use std::collections::{BTreeMap, HashMap};
+
+use fastreg_registration::Pose;
+use fastreg_registration::fps::farthest_point_sampling;
+use fastreg_registration::rng::SplitMix;
+use fastreg_registration::search::ball_query_points;
+use rayon::prelude::*;
+
+use super::ops::{
+    BnCache, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
+    batchnorm_train_backward, gate_max, gate_max_backward, l2_normalise, l2_normalise_backward, linear,
+    linear_backward, match_loss, segment_max, segment_max_backward,
+};
+use crate::attention::{Edges, cosine_knn_k, spatial_knn_graph_k};
+use crate::encoder::three_nn;
+pub use crate::model::AttentionMode;
+use crate::weights::{FP_CHANNELS, SA_LAYERS, Tensor, TensorData, Weights};
+use crate::{Error, Result};
+
+/// One SA layer's shape.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SaSpec {
+    pub npoint: usize,
+    pub radius: f32,
+    pub nsample: usize,
+    /// Conv channels including the 3 relative-xyz inputs.
+    pub channels: Vec<usize>,
+}
+
+/// A trainable architecture: the official one, or a smaller one of the same form (tests).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Arch {
+    pub sa: Vec<SaSpec>,
+    /// FP channels `[c4 + D, hidden, D]`.
+    pub fp: [usize; 3],
+    /// Neighbours in both attention graphs.
+    pub k: usize,
+    pub attention: AttentionMode,
+}
+
+impl Arch {
+    /// Spec §1-2: 4 SA + FP, 512 keypoints × 128, k = 32.
+    pub fn official(attention: AttentionMode) -> Self {
+        Self {
+            sa: SA_LAYERS
+                .iter()
+                .map(|(npoint, radius, nsample, ch)| SaSpec {
+                    npoint: *npoint,
+                    radius: *radius,
+                    nsample: *nsample,
+                    channels: ch.to_vec(),
+                })
+                .collect(),
+            fp: FP_CHANNELS,
+            k: crate::attention::K,
+            attention,
+        }
+    }
+
+    /// A small network of the same form (64 → 32 → 16 → 8 points, 16-d features) for tests.
+    pub fn tiny(attention: AttentionMode) -> Self {
+        let sa = |npoint, radius, nsample, ch: &[usize]| SaSpec { npoint, radius, nsample, channels: ch.to_vec() };
+        Self {
+            sa: vec![
+                sa(64, 1.6, 12, &[4, 8, 16]),
+                sa(32, 3.2, 8, &[19, 16]),
+                sa(16, 6.4, 8, &[19, 16]),
+                sa(8, 10.0, 8, &[19, 24]),
+            ],
+            fp: [40, 24, 16],
+            k: 4,
+            attention,
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.fp[2]
+    }
+    pub fn keypoints(&self) -> usize {
+        self.sa[2].npoint
+    }
+
+    /// Checks that the channel lists chain (each SA input is 3 + the previous output; FP fits SA3/SA4).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |w: String| Err(Error::Input(format!("architecture: {w}")));
+        if self.sa.len() != 4 {
+            return bad(format!("{} SA layers, expected 4", self.sa.len()));
+        }
+        let mut cin = 1;
+        for (l, s) in self.sa.iter().enumerate() {
+            if s.channels.len() < 2 || s.channels[0] != 3 + cin {
+                return bad(format!("SA{} channels {:?} do not take 3 + {cin} inputs", l + 1, s.channels));
+            }
+            cin = s.channels[s.channels.len() - 1];
+        }
+        let c3 = self.sa[2].channels[self.sa[2].channels.len() - 1];
+        if self.fp[0] != cin + c3 || self.fp[2] != c3 {
+            return bad(format!("FP channels {:?} do not fit SA4 {cin} and SA3 {c3}", self.fp));
+        }
+        if self.k == 0 || self.k >= self.keypoints() {
+            return bad(format!("k = {} with {} keypoints", self.k, self.keypoints()));
+        }
+        Ok(())
+    }
+
+    fn sa_prefix(l: usize, k: usize) -> String {
+        format!("enc.sa{}.mlps.0.layer{k}", l + 1)
+    }
+    fn fp_prefix(k: usize) -> String {
+        format!("enc.fp1.mlp.layer{k}")
+    }
+
+    /// Trainable tensors (official names and shapes) and BatchNorm prefixes with their widths.
+    fn layout(&self) -> (Vec<NamedShape>, Vec<(String, usize)>) {
+        let (mut p, mut bn) = (Vec::new(), Vec::new());
+        let mut conv = |p: &mut Vec<(String, Vec<usize>)>, prefix: String, cin: usize, cout: usize| {
+            p.push((format!("{prefix}.conv.weight"), vec![cout, cin, 1, 1]));
+            p.push((format!("{prefix}.bn.bn.weight"), vec![cout]));
+            p.push((format!("{prefix}.bn.bn.bias"), vec![cout]));
+            bn.push((format!("{prefix}.bn.bn"), cout));
+        };
+        for (l, s) in self.sa.iter().enumerate() {
+            for k in 0..s.channels.len() - 1 {
+                conv(&mut p, Self::sa_prefix(l, k), s.channels[k], s.channels[k + 1]);
+            }
+        }
+        for k in 0..2 {
+            conv(&mut p, Self::fp_prefix(k), self.fp[k], self.fp[k + 1]);
+        }
+        let d = self.dim();
+        for c in 1..=2 {
+            for lin in ["lin_f", "lin_s"] {
+                p.push((format!("gnn.conv{c}.{lin}.weight"), vec![d, 2 * d]));
+                p.push((format!("gnn.conv{c}.{lin}.bias"), vec![d]));
+            }
+            p.push((format!("gnn.conv{c}.bn.weight"), vec![d]));
+            p.push((format!("gnn.conv{c}.bn.bias"), vec![d]));
+            bn.push((format!("gnn.conv{c}.bn"), d));
+        }
+        (p, bn)
+    }
+}
+
+/// A tensor name and its shape.
+type NamedShape = (String, Vec<usize>);
+
+/// Running BatchNorm statistics (PyTorch semantics: unbiased variance, momentum 0.1).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunningStats {
+    pub mean: Vec<f32>,
+    pub var: Vec<f32>,
+    pub batches: i64,
+}
+
+/// One trainable tensor's place in the flat parameter vector.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Slot {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub offset: usize,
+    pub len: usize,
+}
+
+/// Parameters as one flat vector (what Adam updates) plus the BatchNorm running statistics.
+#[derive(Clone, Debug)]
+pub struct TrainModel<T> {
+    pub arch: Arch,
+    pub params: Vec<T>,
+    pub slots: Vec<Slot>,
+    index: HashMap<String, usize>,
+    pub stats: BTreeMap<String, RunningStats>,
+}
+
+/// A BN layer's batch statistics from one forward pass, to fold into the running statistics.
+#[derive(Clone, Debug)]
+pub struct BatchStats {
+    pub prefix: String,
+    pub mean: Vec<f64>,
+    /// Biased batch variance and the batch's row count (PyTorch stores `var · n/(n−1)`).
+    pub var: Vec<f64>,
+    pub count: f64,
+}
+
+impl<T: Real> TrainModel<T> {
+    /// The official initialisation (spec §1-2): conv Kaiming-normal (fan-in), BN γ = 1, β = 0; CGConv
+    /// linears U(±1/√fan_in); running mean 0, variance 1.
+    pub fn init(arch: Arch, seed: u64) -> Result<Self> {
+        arch.validate()?;
+        let mut rng = SplitMix::new(seed);
+        let (layout, bns) = arch.layout();
+        let mut m = Self::empty(arch, &layout, &bns);
+        for s in m.slots.clone() {
+            let v = &mut m.params[s.offset..s.offset + s.len];
+            if s.name.ends_with("conv.weight") {
+                let std = (2.0 / s.shape[1] as f64).sqrt();
+                v.iter_mut().for_each(|x| *x = T::cast(rng.normal() * std));
+            } else if s.name.contains(".lin_") {
+                let bound = 1.0 / (s.shape.get(1).copied().unwrap_or(2 * m.arch.dim()) as f64).sqrt();
+                let bound = if s.name.ends_with("bias") { 1.0 / (2.0 * m.arch.dim() as f64).sqrt() } else { bound };
+                v.iter_mut().for_each(|x| *x = T::cast((rng.unit() * 2.0 - 1.0) * bound));
+            } else if s.name.ends_with(".weight") {
+                v.iter_mut().for_each(|x| *x = T::one());
+            }
+        }
+        Ok(m)
+    }
+
+    fn empty(arch: Arch, layout: &[NamedShape], bns: &[(String, usize)]) -> Self {
+        let mut slots = Vec::new();
+        let mut offset = 0;
+        for (name, shape) in layout {
+            let len = shape.iter().product();
+            slots.push(Slot { name: name.clone(), shape: shape.clone(), offset, len });
+            offset += len;
+        }
+        let index = slots.iter().enumerate().map(|(i, s)| (s.name.clone(), i)).collect();
+        let stats = bns
+            .iter()
+            .map(|(p, c)| (p.clone(), RunningStats { mean: vec![0.0; *c], var: vec![1.0; *c], batches: 0 }))
+            .collect();
+        Self { arch, params: vec![T::zero(); offset], slots, index, stats }
+    }
+
+    /// Starts from named weights (ours or the official ones): every trainable tensor and running
+    /// statistic must be present with its shape.
+    pub fn from_weights(arch: Arch, w: &Weights) -> Result<Self> {
+        arch.validate()?;
+        let (layout, bns) = arch.layout();
+        let mut m = Self::empty(arch, &layout, &bns);
+        for s in m.slots.clone() {
+            let v = w.get(&s.name, &s.shape)?;
+            for (p, x) in m.params[s.offset..s.offset + s.len].iter_mut().zip(v) {
+                *p = T::cast(f64::from(*x));
+            }
+        }
+        for (prefix, st) in m.stats.iter_mut() {
+            let c = st.mean.len();
+            st.mean = w.get(&format!("{prefix}.running_mean"), &[c])?.to_vec();
+            st.var = w.get(&format!("{prefix}.running_var"), &[c])?.to_vec();
+            st.batches = w
+                .tensors
+                .get(&format!("{prefix}.num_batches_tracked"))
+                .and_then(|t| t.as_i64())
+                .and_then(|v| v.first().copied())
+                .unwrap_or(0);
+        }
+        Ok(m)
+    }
+
+    /// Official-named weights (what `Network::from_weights` and PyTorch read), attention mode in the
+    /// metadata.
+    pub fn to_weights(&self) -> Weights {
+        let mut w = Weights::default();
+        for s in &self.slots {
+            let v = self.params[s.offset..s.offset + s.len].iter().map(|x| x.to_f32().unwrap_or(f32::NAN)).collect();
+            w.tensors.insert(s.name.clone(), Tensor::f32(s.shape.clone(), v));
+        }
+        for (prefix, st) in &self.stats {
+            let c = st.mean.len();
+            w.tensors.insert(format!("{prefix}.running_mean"), Tensor::f32(vec![c], st.mean.clone()));
+            w.tensors.insert(format!("{prefix}.running_var"), Tensor::f32(vec![c], st.var.clone()));
+            w.tensors.insert(
+                format!("{prefix}.num_batches_tracked"),
+                Tensor { shape: vec![], data: TensorData::I64(vec![st.batches]) },
+            );
+        }
+        w.metadata.insert("fastreg.attention".into(), self.arch.attention.as_str().into());
+        w
+    }
+
+    fn slot(&self, name: &str) -> &Slot {
+        // names come from `Arch::layout`, which built the index
+        &self.slots[self.index[name]]
+    }
+
+    pub fn p(&self, name: &str) -> &[T] {
+        let s = self.slot(name);
+        &self.params[s.offset..s.offset + s.len]
+    }
+
+    fn add_grad(&self, grads: &mut [T], name: &str, g: &[T]) {
+        let s = self.slot(name);
+        for (a, b) in grads[s.offset..s.offset + s.len].iter_mut().zip(g) {
+            *a += *b;
+        }
+    }
+
+    /// Folds a forward pass's batch statistics into the running ones: `r ← (1−m) r + m·s`, with the
+    /// unbiased variance (PyTorch BatchNorm).
+    pub fn apply_stats(&mut self, stats: &[BatchStats], momentum: f64) {
+        for b in stats {
+            if let Some(st) = self.stats.get_mut(&b.prefix) {
+                let unbias = if b.count > 1.0 { b.count / (b.count - 1.0) } else { 1.0 };
+                for k in 0..st.mean.len() {
+                    st.mean[k] = ((1.0 - momentum) * f64::from(st.mean[k]) + momentum * b.mean[k]) as f32;
+                    st.var[k] = ((1.0 - momentum) * f64::from(st.var[k]) + momentum * b.var[k] * unbias) as f32;
+                }
+                st.batches += 1;
+            }
+        }
+    }
+}
+
+/// The geometry of one cloud that does not depend on the weights: FPS centres, ball-query groups,
+/// FP three-NN weights and the self-attention graph.
+#[derive(Clone, Debug)]
+pub struct CloudGeometry {
+    /// The input points (level 0).
+    pub input: Vec<[f32; 3]>,
+    /// Per SA level, the centres.
+    pub centres: Vec<Vec<[f32; 3]>>,
+    /// Per SA level, `npoint × nsample` indices into the previous level (level 0: the input).
+    pub groups: Vec<Vec<u32>>,
+    /// Per keypoint, the three nearest SA4 centres and their normalised inverse-distance weights.
+    pub fp_nn: Vec<([usize; 3], [f32; 3])>,
+    /// Incoming edges of the spatial kNN graph over the keypoints.
+    pub self_edges: Edges,
+}
+
+impl CloudGeometry {
+    pub fn new(arch: &Arch, xyz: &[[f32; 3]]) -> Result<Self> {
+        if xyz.is_empty() {
+            return Err(Error::Input("cannot train on an empty cloud".into()));
+        }
+        if let Some(i) = xyz.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+            return Err(Error::Input(format!("point {i} has a non-finite coordinate")));
+        }
+        let (mut centres, mut groups) = (Vec::new(), Vec::new());
+        let mut prev: Vec<[f32; 3]> = xyz.to_vec();
+        for s in &arch.sa {
+            let idx = farthest_point_sampling(&prev, s.npoint);
+            let c: Vec<[f32; 3]> = idx.iter().map(|&i| prev[i as usize]).collect();
+            groups.push(ball_query_points(&prev, &c, s.radius, s.nsample));
+            prev = c.clone();
+            centres.push(c);
+        }
+        let fp_nn = centres[2]
+            .iter()
+            .map(|q| {
+                let (ii, d2) = three_nn(*q, &centres[3]);
+                let w: [f32; 3] = d2.map(|d| 1.0 / (d.sqrt() + 1e-8));
+                let s = (w[0] + w[1]) + w[2];
+                (ii, w.map(|v| v / s))
+            })
+            .collect();
+        let self_edges = spatial_knn_graph_k(&centres[2], arch.k);
+        Ok(Self { input: xyz.to_vec(), centres, groups, fp_nn, self_edges })
+    }
+
+    pub fn keypoints(&self) -> &[[f32; 3]] {
+        &self.centres[2]
+    }
+}
+
+/// One training pair, ready for the network.
+#[derive(Clone, Debug)]
+pub struct PreparedPair {
+    /// Source and target: geometry and per-point intensity.
+    pub clouds: [(CloudGeometry, Vec<f32>); 2],
+    /// Ground-truth target keypoint per source keypoint (spec §3: NN of `T·kp0` among kp1, < 1.6 m).
+    pub gt: Vec<Option<u32>>,
+}
+
+impl PreparedPair {
+    pub fn new(
+        arch: &Arch,
+        source: (&[[f32; 3]], &[f32]),
+        target: (&[[f32; 3]], &[f32]),
+        target_from_source: &Pose,
+        radius: f64,
+    ) -> Result<Self> {
+        for (name, (x, i)) in [("source", source), ("target", target)] {
+            if x.len() != i.len() {
+                return Err(Error::Input(format!("{name}: {} positions but {} intensities", x.len(), i.len())));
+            }
+        }
+        let (gs, gt_) = rayon::join(|| CloudGeometry::new(arch, source.0), || CloudGeometry::new(arch, target.0));
+        let (gs, gtg) = (gs?, gt_?);
+        let gt = ground_truth(gs.keypoints(), gtg.keypoints(), target_from_source, radius);
+        Ok(Self { clouds: [(gs, source.1.to_vec()), (gtg, target.1.to_vec())], gt })
+    }
+
+    pub fn positives(&self) -> usize {
+        self.gt.iter().filter(|g| g.is_some()).count()
+    }
+}
+
+/// Spec §3: for each source keypoint, the nearest target keypoint to `T·kp0` (Euclidean) if closer
+/// than `radius` (strict).
+pub fn ground_truth(kp0: &[[f32; 3]], kp1: &[[f32; 3]], target_from_source: &Pose, radius: f64) -> Vec<Option<u32>> {
+    let m = fastreg_registration::transform::to_rows(target_from_source);
+    kp0.par_iter()
+        .map(|p| {
+            let p = p.map(f64::from);
+            let q: [f64; 3] = std::array::from_fn(|r| m[r][0] * p[0] + m[r][1] * p[1] + m[r][2] * p[2] + m[r][3]);
+            let (mut best, mut bi) = (f64::INFINITY, 0u32);
+            for (j, t) in kp1.iter().enumerate() {
+                let d = (0..3).map(|a| (q[a] - f64::from(t[a])).powi(2)).sum::<f64>();
+                if d < best {
+                    best = d;
+                    bi = j as u32;
+                }
+            }
+            (best.sqrt() < radius).then_some(bi)
+        })
+        .collect()
+}
+
+/// Loss settings (spec §3).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LossConfig {
+    pub temperature: f64,
+    pub lambda: f64,
+    pub bn_eps: f64,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self { temperature: 0.01, lambda: 10.0, bn_eps: crate::model::BN_EPS }
+    }
+}
+
+/// The outcome of one forward + backward pass over a batch.
+#[derive(Clone, Debug)]
+pub struct StepOutput<T> {
+    /// The official batch loss: `−ΣP_pos/N_pos + λ ΣP_neg/N_neg` over the whole batch.
+    pub loss: f64,
+    /// Gradient of `loss` in the layout of [`TrainModel::params`].
+    pub grads: Vec<T>,
+    /// Rows with a ground-truth match, and those whose argmax is that match.
+    pub positives: usize,
+    pub correct: usize,
+    pub stats: Vec<BatchStats>,
+    /// Wall seconds: encoder forward, attention + loss forward, attention backward, encoder backward.
+    pub times: [f64; 4],
+}
+
+/// An SA layer's forward state.
+struct SaCache<T> {
+    x0: Vec<T>,
+    src: Vec<u32>,
+    mult: Vec<T>,
+    seg: Vec<usize>,
+    bn: Vec<BnCache<T>>,
+    arg: Vec<u32>,
+    rows: usize,
+}
+
+struct FpCache<T> {
+    x: Vec<T>,
+    bn: [BnCache<T>; 2],
+}
+
+struct CgCache<T> {
+    x: Vec<T>,
+    af: Vec<T>,
+    as_: Vec<T>,
+    bf: Vec<T>,
+    bs: Vec<T>,
+    arg: Vec<u32>,
+    bn: BnCache<T>,
+}
+
+/// Row-parallel `y = x Wᵀ` (no bias).
+fn plinear<T: Real>(x: &[T], rows: usize, w: &[T], inp: usize, out: usize) -> Vec<T> {
+    let mut y = vec![T::zero(); rows * out];
+    y.par_chunks_mut(ROW_CHUNK * out).zip(x.par_chunks(ROW_CHUNK * inp)).for_each(|(yc, xc)| {
+        T::gemm(xc.len() / inp, inp, out, xc, w, 1, inp as isize, yc, false);
+    });
+    y
+}
+
+/// A linear layer's input in its backward pass: stored rows, or `relu(γ x̂ + β)` recomputed from the
+/// previous BatchNorm's cache block by block (never materialised whole).
+#[derive(Clone, Copy)]
+enum Input<'a, T> {
+    Rows(&'a [T]),
+    BnRelu(&'a BnCache<T>, &'a [T], &'a [T]),
+}
+
+/// Row-parallel gradients of [`plinear`]: `(dx, dW)` (dx empty unless `need_dx`); dW summed over
+/// blocks in order.
+fn plinear_backward<T: Real>(
+    x: Input<T>,
+    dy: &[T],
+    w: &[T],
+    inp: usize,
+    out: usize,
+    need_dx: bool,
+) -> (Vec<T>, Vec<T>) {
+    let rows = dy.len() / out;
+    let mut dx = if need_dx { vec![T::zero(); rows * inp] } else { Vec::new() };
+    let block = |b: usize, dxc: Option<&mut [T]>| -> Vec<T> {
+        let (r0, r1) = (b * ROW_CHUNK, ((b + 1) * ROW_CHUNK).min(rows));
+        let dc = &dy[r0 * out..r1 * out];
+        let xc: std::borrow::Cow<[T]> = match x {
+            Input::Rows(v) => std::borrow::Cow::Borrowed(&v[r0 * inp..r1 * inp]),
+            Input::BnRelu(bn, g, be) => std::borrow::Cow::Owned(
+                bn.xhat[r0 * inp..r1 * inp]
+                    .chunks_exact(inp)
+                    .flat_map(|h| (0..inp).map(move |k| (g[k] * h[k] + be[k]).max(T::zero())))
+                    .collect(),
+            ),
+        };
+        let n = r1 - r0;
+        let mut dw = vec![T::zero(); out * inp];
+        T::gemm_strided(out, n, inp, dc, 1, out as isize, &xc, inp as isize, 1, &mut dw, false);
+        if let Some(dxc) = dxc {
+            T::gemm(n, out, inp, dc, w, inp as isize, 1, dxc, false);
+        }
+        dw
+    };
+    let parts: Vec<Vec<T>> = if need_dx {
+        dx.par_chunks_mut(ROW_CHUNK * inp).enumerate().map(|(b, dxc)| block(b, Some(dxc))).collect()
+    } else {
+        (0..rows.div_ceil(ROW_CHUNK)).into_par_iter().map(|b| block(b, None)).collect()
+    };
+    let mut dw = vec![T::zero(); out * inp];
+    for p in parts {
+        for (s, v) in dw.iter_mut().zip(p) {
+            *s += v;
+        }
+    }
+    (dx, dw)
+}
+
+fn record<T: Real>(stats: &mut Vec<BatchStats>, prefix: String, bn: &BnCache<T>) {
+    let f = |v: &[T]| v.iter().map(|x| x.to_f64().unwrap_or(f64::NAN)).collect();
+    stats.push(BatchStats { prefix, mean: f(&bn.mean), var: f(&bn.var), count: bn.count.to_f64().unwrap_or(0.0) });
+}
+
+/// `[W_top | W_bot]` (`d × 2d`) split into two contiguous `d × d` halves.
+fn halves<T: Real>(w: &[T], d: usize) -> (Vec<T>, Vec<T>) {
+    let top = (0..d).flat_map(|o| w[o * 2 * d..o * 2 * d + d].iter().copied()).collect();
+    let bot = (0..d).flat_map(|o| w[o * 2 * d + d..(o + 1) * 2 * d].iter().copied()).collect();
+    (top, bot)
+}
+
+fn join_halves<T: Real>(top: &[T], bot: &[T], d: usize) -> Vec<T> {
+    (0..d).flat_map(|o| top[o * d..(o + 1) * d].iter().chain(&bot[o * d..(o + 1) * d]).copied()).collect()
+}
+
+fn to_t<T: Real>(v: &[f32]) -> Vec<T> {
+    v.iter().map(|x| T::cast(f64::from(*x))).collect()
+}
+
+impl<T: Real> TrainModel<T> {
+    /// SA layer `l` over every cloud: gather `[x_nbr − centre, f_nbr]` for each group's distinct rows
+    /// (multiplicity = copies), (conv + BN + ReLU)*, max over the group.
+    fn sa_forward(
+        &self,
+        l: usize,
+        geo: &[&CloudGeometry],
+        prev_xyz: &[&[[f32; 3]]],
+        feat: &[T],
+        cin: usize,
+        stats: &mut Vec<BatchStats>,
+    ) -> (Vec<T>, SaCache<T>) {
+        let spec = &self.arch.sa[l];
+        let (ns, width) = (spec.nsample, 3 + cin);
+        let (mut x0, mut src, mut mult, mut seg) = (Vec::new(), Vec::new(), Vec::new(), vec![0usize]);
+        let mut offset = 0;
+        for (c, g) in geo.iter().enumerate() {
+            let pts = prev_xyz[c];
+            for (k, ctr) in g.centres[l].iter().enumerate() {
+                let grp = &g.groups[l][k * ns..(k + 1) * ns];
+                let uniq = 1 + grp[1..].iter().take_while(|&&x| x != grp[0]).count();
+                for (u, &n) in grp[..uniq].iter().enumerate() {
+                    let p = pts[n as usize];
+                    x0.extend((0..3).map(|a| T::cast(f64::from(p[a] - ctr[a]))));
+                    let row = offset + n as usize;
+                    x0.extend_from_slice(&feat[row * cin..(row + 1) * cin]);
+                    src.push(row as u32);
+                    mult.push(T::cast(if u == 0 { (ns - uniq + 1) as f64 } else { 1.0 }));
+                }
+                seg.push(src.len());
+            }
+            offset += pts.len();
+        }
+        let rows = src.len();
+        let mut bn = Vec::new();
+        let mut x: Vec<T> = Vec::new();
+        let mut w_in = width;
+        let eps = T::cast(LossConfig::default().bn_eps);
+        for k in 0..spec.channels.len() - 1 {
+            let prefix = Arch::sa_prefix(l, k);
+            let cout = spec.channels[k + 1];
+            let h = plinear(if k == 0 { &x0 } else { &x }, rows, self.p(&format!("{prefix}.conv.weight")), w_in, cout);
+            let (g, b) = (self.p(&format!("{prefix}.bn.bn.weight")), self.p(&format!("{prefix}.bn.bn.bias")));
+            let (y, cache) = batchnorm_train_act(&h, cout, Some(&mult), g, b, eps, true);
+            record(stats, format!("{prefix}.bn.bn"), &cache);
+            bn.push(cache);
+            x = y;
+            w_in = cout;
+        }
+        let (out, arg) = segment_max(&x, w_in, &seg);
+        (out, SaCache { x0, src, mult, seg, bn, arg, rows })
+    }
+
+    /// Backward of [`sa_forward`](Self::sa_forward); returns d(previous level's features) when
+    /// `need_input` (the input intensities need none).
+    fn sa_backward(
+        &self,
+        l: usize,
+        cache: &SaCache<T>,
+        dout: &[T],
+        cin: usize,
+        n_prev: usize,
+        need_input: bool,
+        grads: &mut [T],
+    ) -> Option<Vec<T>> {
+        let spec = &self.arch.sa[l];
+        let nl = spec.channels.len() - 1;
+        let rows = cache.rows;
+        let mut dy = segment_max_backward(dout, spec.channels[nl], &cache.arg, &cache.seg, rows);
+        for k in (0..nl).rev() {
+            let prefix = Arch::sa_prefix(l, k);
+            let (cin_k, cout) = (spec.channels[k], spec.channels[k + 1]);
+            let (g, b) = (self.p(&format!("{prefix}.bn.bn.weight")), self.p(&format!("{prefix}.bn.bn.bias")));
+            let (dh, dg, db) = batchnorm_train_act_backward(&dy, cout, Some(&cache.mult), g, Some(b), &cache.bn[k]);
+            self.add_grad(grads, &format!("{prefix}.bn.bn.weight"), &dg);
+            self.add_grad(grads, &format!("{prefix}.bn.bn.bias"), &db);
+            if k == 0 && !need_input {
+                // dW only: the input needs no gradient
+                let w = self.p(&format!("{prefix}.conv.weight"));
+                let (_, dw) = plinear_backward(Input::Rows(&cache.x0), &dh, w, cin_k, cout, false);
+                self.add_grad(grads, &format!("{prefix}.conv.weight"), &dw);
+                return None;
+            }
+            let input = if k == 0 {
+                Input::Rows(&cache.x0)
+            } else {
+                let pp = Arch::sa_prefix(l, k - 1);
+                Input::BnRelu(
+                    &cache.bn[k - 1],
+                    self.p(&format!("{pp}.bn.bn.weight")),
+                    self.p(&format!("{pp}.bn.bn.bias")),
+                )
+            };
+            let (dx, dw) = plinear_backward(input, &dh, self.p(&format!("{prefix}.conv.weight")), cin_k, cout, true);
+            self.add_grad(grads, &format!("{prefix}.conv.weight"), &dw);
+            dy = dx;
+        }
+        // dy: d x0; scatter the feature columns to the source rows (a unique row's gradient already sums
+        // its copies)
+        let width = 3 + cin;
+        let mut df = vec![T::zero(); n_prev * cin];
+        for (r, &s) in cache.src.iter().enumerate() {
+            let s = s as usize;
+            for c in 0..cin {
+                df[s * cin + c] += dy[r * width + 3 + c];
+            }
+        }
+        Some(df)
+    }
+
+    /// FP over every cloud: three-NN interpolation of SA4 onto the keypoints, `[interp, f3]` →
+    /// 2 × (conv + BN + ReLU), plus `f3`.
+    fn fp_forward(
+        &self,
+        geo: &[&CloudGeometry],
+        f3: &[T],
+        f4: &[T],
+        stats: &mut Vec<BatchStats>,
+    ) -> (Vec<T>, FpCache<T>) {
+        let [cin, hid, d] = self.arch.fp;
+        let c4 = cin - d;
+        let (n3, n4) = (self.arch.sa[2].npoint, self.arch.sa[3].npoint);
+        let rows = geo.len() * n3;
+        let mut x = vec![T::zero(); rows * cin];
+        for (c, g) in geo.iter().enumerate() {
+            for (i, (ii, w)) in g.fp_nn.iter().enumerate() {
+                let r = c * n3 + i;
+                let row = &mut x[r * cin..(r + 1) * cin];
+                for k in 0..3 {
+                    let wk = T::cast(f64::from(w[k]));
+                    let src = &f4[(c * n4 + ii[k]) * c4..(c * n4 + ii[k] + 1) * c4];
+                    for ch in 0..c4 {
+                        row[ch] += wk * src[ch];
+                    }
+                }
+                row[c4..].copy_from_slice(&f3[r * d..(r + 1) * d]);
+            }
+        }
+        let eps = T::cast(LossConfig::default().bn_eps);
+        let (p0, p1) = (Arch::fp_prefix(0), Arch::fp_prefix(1));
+        let h0 = plinear(&x, rows, self.p(&format!("{p0}.conv.weight")), cin, hid);
+        let (g0, b0) = (self.p(&format!("{p0}.bn.bn.weight")), self.p(&format!("{p0}.bn.bn.bias")));
+        let (a1, bn0) = batchnorm_train_act(&h0, hid, None, g0, b0, eps, true);
+        let h1 = plinear(&a1, rows, self.p(&format!("{p1}.conv.weight")), hid, d);
+        let (mut out, bn1) = batchnorm_train(
+            &h1,
+            d,
+            None,
+            self.p(&format!("{p1}.bn.bn.weight")),
+            self.p(&format!("{p1}.bn.bn.bias")),
+            eps,
+        );
+        for (o, f) in out.iter_mut().zip(f3) {
+            *o = o.max(T::zero()) + *f;
+        }
+        record(stats, format!("{p0}.bn.bn"), &bn0);
+        record(stats, format!("{p1}.bn.bn"), &bn1);
+        (out, FpCache { x, bn: [bn0, bn1] })
+    }
+
+    /// Backward of [`fp_forward`](Self::fp_forward): `(d f3, d f4)`.
+    fn fp_backward(&self, geo: &[&CloudGeometry], cache: &FpCache<T>, dout: &[T], grads: &mut [T]) -> (Vec<T>, Vec<T>) {
+        let [cin, hid, d] = self.arch.fp;
+        let c4 = cin - d;
+        let (n3, n4) = (self.arch.sa[2].npoint, self.arch.sa[3].npoint);
+        let (p0, p1) = (Arch::fp_prefix(0), Arch::fp_prefix(1));
+        let (g0, b0) = (self.p(&format!("{p0}.bn.bn.weight")), self.p(&format!("{p0}.bn.bn.bias")));
+        let (g1, b1) = (self.p(&format!("{p1}.bn.bn.weight")), self.p(&format!("{p1}.bn.bn.bias")));
+        let mut df3 = dout.to_vec();
+        let (dh1, dg1, db1) = batchnorm_train_act_backward(dout, d, None, g1, Some(b1), &cache.bn[1]);
+        self.add_grad(grads, &format!("{p1}.bn.bn.weight"), &dg1);
+        self.add_grad(grads, &format!("{p1}.bn.bn.bias"), &db1);
+        let w1 = self.p(&format!("{p1}.conv.weight"));
+        let (da1, dw1) = plinear_backward(Input::BnRelu(&cache.bn[0], g0, b0), &dh1, w1, hid, d, true);
+        self.add_grad(grads, &format!("{p1}.conv.weight"), &dw1);
+        let (dh0, dg0, db0) = batchnorm_train_act_backward(&da1, hid, None, g0, Some(b0), &cache.bn[0]);
+        self.add_grad(grads, &format!("{p0}.bn.bn.weight"), &dg0);
+        self.add_grad(grads, &format!("{p0}.bn.bn.bias"), &db0);
+        let (dx, dw0) =
+            plinear_backward(Input::Rows(&cache.x), &dh0, self.p(&format!("{p0}.conv.weight")), cin, hid, true);
+        self.add_grad(grads, &format!("{p0}.conv.weight"), &dw0);
+        let mut df4 = vec![T::zero(); geo.len() * n4 * c4];
+        for (c, g) in geo.iter().enumerate() {
+            for (i, (ii, w)) in g.fp_nn.iter().enumerate() {
+                let r = c * n3 + i;
+                for k in 0..3 {
+                    let wk = T::cast(f64::from(w[k]));
+                    let dst = (c * n4 + ii[k]) * c4;
+                    for ch in 0..c4 {
+                        df4[dst + ch] += wk * dx[r * cin + ch];
+                    }
+                }
+                for ch in 0..d {
+                    df3[r * d + ch] += dx[r * cin + c4 + ch];
+                }
+            }
+        }
+        (df3, df4)
+    }
+
+    /// CGConv (spec §2) with sources = targets = the rows of `x`: `out_i = BN(max_{j→i} σ(lin_f
+    /// [x_i‖x_j]) softplus(lin_s [x_i‖x_j])) + x_i`, 0 aggregated by nodes without edges.
+    fn cg_forward(&self, conv: usize, x: &[T], edges: &Edges, stats: &mut Vec<BatchStats>) -> (Vec<T>, CgCache<T>) {
+        let d = self.arch.dim();
+        let n = x.len() / d;
+        let pre = format!("gnn.conv{conv}");
+        let (ft, fb) = halves(self.p(&format!("{pre}.lin_f.weight")), d);
+        let (st, sb) = halves(self.p(&format!("{pre}.lin_s.weight")), d);
+        let af = linear(x, n, &ft, Some(self.p(&format!("{pre}.lin_f.bias"))), d, d);
+        let as_ = linear(x, n, &st, Some(self.p(&format!("{pre}.lin_s.bias"))), d, d);
+        let bf = linear(x, n, &fb, None, d, d);
+        let bs = linear(x, n, &sb, None, d, d);
+        let (aggr, arg) = gate_max(&af, &as_, &bf, &bs, edges, d);
+        let eps = T::cast(LossConfig::default().bn_eps);
+        let (mut y, bn) = batchnorm_train(
+            &aggr,
+            d,
+            None,
+            self.p(&format!("{pre}.bn.weight")),
+            self.p(&format!("{pre}.bn.bias")),
+            eps,
+        );
+        for (o, v) in y.iter_mut().zip(x) {
+            *o += *v;
+        }
+        record(stats, format!("{pre}.bn"), &bn);
+        (y, CgCache { x: x.to_vec(), af, as_, bf, bs, arg, bn })
+    }
+
+    fn cg_backward(&self, conv: usize, cache: &CgCache<T>, dout: &[T], grads: &mut [T]) -> Vec<T> {
+        let d = self.arch.dim();
+        let n = cache.x.len() / d;
+        let pre = format!("gnn.conv{conv}");
+        let (daggr, dg, db) = batchnorm_train_backward(dout, d, None, self.p(&format!("{pre}.bn.weight")), &cache.bn);
+        self.add_grad(grads, &format!("{pre}.bn.weight"), &dg);
+        self.add_grad(grads, &format!("{pre}.bn.bias"), &db);
+        let [daf, das, dbf, dbs] =
+            gate_max_backward(&cache.af, &cache.as_, &cache.bf, &cache.bs, &cache.arg, &daggr, d, n);
+        let mut dx = dout.to_vec();
+        for (lin, da, dbb) in [("lin_f", &daf, &dbf), ("lin_s", &das, &dbs)] {
+            let (top, bot) = halves(self.p(&format!("{pre}.{lin}.weight")), d);
+            let (dx1, dwt, dbias) = linear_backward(&cache.x, da, n, &top, d, d);
+            let (dx2, dwb, _) = linear_backward(&cache.x, dbb, n, &bot, d, d);
+            self.add_grad(grads, &format!("{pre}.{lin}.weight"), &join_halves(&dwt, &dwb, d));
+            self.add_grad(grads, &format!("{pre}.{lin}.bias"), &dbias);
+            for ((o, a), b) in dx.iter_mut().zip(dx1).zip(dx2) {
+                *o += a + b;
+            }
+        }
+        dx
+    }
+
+    /// Forward and backward over a batch; `None` when no pair has a ground-truth correspondence (the
+    /// official code would divide by zero, spec §3).
+    pub fn step(&self, batch: &[PreparedPair], loss_cfg: &LossConfig) -> Option<StepOutput<T>> {
+        let npos_total: usize = batch.iter().map(PreparedPair::positives).sum();
+        if npos_total == 0 || batch.is_empty() {
+            return None;
+        }
+        let geo: Vec<&CloudGeometry> = batch.iter().flat_map(|p| p.clouds.iter().map(|c| &c.0)).collect();
+        let nc = geo.len();
+        let (n3, d) = (self.arch.keypoints(), self.arch.dim());
+        let mut stats = Vec::new();
+        let mut clock = std::time::Instant::now();
+        let mut times = [0f64; 4];
+        let mut lap = |slot: usize| {
+            times[slot] = clock.elapsed().as_secs_f64();
+            clock = std::time::Instant::now();
+        };
+
+        // encoder
+        let inten: Vec<T> = batch.iter().flat_map(|p| p.clouds.iter().flat_map(|c| to_t::<T>(&c.1))).collect();
+        let mut levels: Vec<Vec<T>> = Vec::new();
+        let mut caches = Vec::new();
+        let mut cin = 1;
+        let inputs: Vec<&[[f32; 3]]> =
+            batch.iter().flat_map(|p| p.clouds.iter().map(|c| c.0.input.as_slice())).collect();
+        for l in 0..4 {
+            let prev_xyz: Vec<&[[f32; 3]]> =
+                if l == 0 { inputs.clone() } else { geo.iter().map(|g| g.centres[l - 1].as_slice()).collect() };
+            let feat = if l == 0 { &inten } else { &levels[l - 1] };
+            let (out, cache) = self.sa_forward(l, &geo, &prev_xyz, feat, cin, &mut stats);
+            cin = *self.arch.sa[l].channels.last().unwrap_or(&cin);
+            levels.push(out);
+            caches.push(cache);
+        }
+        let (fenc, fp_cache) = self.fp_forward(&geo, &levels[2], &levels[3], &mut stats);
+        lap(0);
+
+        // attention
+        let attention = self.arch.attention;
+        let mut f = fenc.clone();
+        let mut self_caches = Vec::new();
+        let mut cross_cache = None;
+        if attention != AttentionMode::None {
+            for side in 0..2 {
+                let rows: Vec<usize> = (0..nc).filter(|c| c % 2 == side).collect();
+                let x: Vec<T> = rows.iter().flat_map(|&c| f[c * n3 * d..(c + 1) * n3 * d].iter().copied()).collect();
+                let mut edges: Edges = Vec::with_capacity(rows.len() * n3);
+                for (k, &c) in rows.iter().enumerate() {
+                    edges.extend(geo[c].self_edges.iter().map(|e| e.iter().map(|j| j + (k * n3) as u32).collect()));
+                }
+                let (y, cache) = self.cg_forward(1, &x, &edges, &mut stats);
+                for (k, &c) in rows.iter().enumerate() {
+                    f[c * n3 * d..(c + 1) * n3 * d].copy_from_slice(&y[k * n3 * d..(k + 1) * n3 * d]);
+                }
+                self_caches.push((rows, cache));
+            }
+            let ff32: Vec<f32> = f.iter().map(|v| v.to_f32().unwrap_or(f32::NAN)).collect();
+            let mut edges: Edges = vec![Vec::new(); nc * n3];
+            for b in 0..batch.len() {
+                let (s, t) = (2 * b, 2 * b + 1);
+                let fs = &ff32[s * n3 * d..(s + 1) * n3 * d];
+                let ft = &ff32[t * n3 * d..(t + 1) * n3 * d];
+                let mut link = |from: usize, to: usize, table: Vec<Vec<u32>>| {
+                    for (j, row) in table.iter().enumerate() {
+                        for &i in row {
+                            edges[to * n3 + i as usize].push((from * n3 + j) as u32);
+                        }
+                    }
+                };
+                link(s, t, cosine_knn_k(fs, ft, d, self.arch.k));
+                if attention == AttentionMode::Symmetric {
+                    link(t, s, cosine_knn_k(ft, fs, d, self.arch.k));
+                }
+            }
+            let (y, cache) = self.cg_forward(2, &f, &edges, &mut stats);
+            f = y;
+            cross_cache = Some(cache);
+        }
+
+        // loss (spec §3), batch-normalised: pair b's loss weighs npos_b / N_pos
+        let norm = l2_normalise(&f, d);
+        let mut dnorm = vec![T::zero(); f.len()];
+        let (mut loss, mut correct) = (0f64, 0usize);
+        for (b, pair) in batch.iter().enumerate() {
+            let (s, t) = (2 * b, 2 * b + 1);
+            let fs = &norm[s * n3 * d..(s + 1) * n3 * d];
+            let ft = &norm[t * n3 * d..(t + 1) * n3 * d];
+            let Some((lb, d0, d1, npos)) =
+                match_loss(fs, ft, d, &pair.gt, T::cast(loss_cfg.temperature), T::cast(loss_cfg.lambda))
+            else {
+                continue;
+            };
+            let w = npos as f64 / npos_total as f64;
+            loss += w * lb.to_f64().unwrap_or(f64::NAN);
+            let wt = T::cast(w);
+            for (o, v) in dnorm[s * n3 * d..(s + 1) * n3 * d].iter_mut().zip(d0) {
+                *o = v * wt;
+            }
+            for (o, v) in dnorm[t * n3 * d..(t + 1) * n3 * d].iter_mut().zip(d1) {
+                *o = v * wt;
+            }
+            correct += count_correct(fs, ft, d, &pair.gt);
+        }
+
+        lap(1);
+
+        // backward
+        let mut grads = vec![T::zero(); self.params.len()];
+        let mut df = l2_normalise_backward(&f, &dnorm, d);
+        if let Some(cache) = &cross_cache {
+            df = self.cg_backward(2, cache, &df, &mut grads);
+        }
+        for (rows, cache) in self_caches.iter().rev() {
+            let dy: Vec<T> = rows.iter().flat_map(|&c| df[c * n3 * d..(c + 1) * n3 * d].iter().copied()).collect();
+            let dx = self.cg_backward(1, cache, &dy, &mut grads);
+            for (k, &c) in rows.iter().enumerate() {
+                df[c * n3 * d..(c + 1) * n3 * d].copy_from_slice(&dx[k * n3 * d..(k + 1) * n3 * d]);
+            }
+        }
+        lap(2);
+        let (df3, df4) = self.fp_backward(&geo, &fp_cache, &df, &mut grads);
+        let mut dlevel = [None, None, Some(df3), Some(df4)];
+        for l in (0..4).rev() {
+            let Some(dout) = dlevel[l].take() else { continue };
+            let cin_l = if l == 0 { 1 } else { *self.arch.sa[l - 1].channels.last().unwrap_or(&1) };
+            let n_prev: usize =
+                if l == 0 { inputs.iter().map(|x| x.len()).sum() } else { nc * self.arch.sa[l - 1].npoint };
+            let dprev = self.sa_backward(l, &caches[l], &dout, cin_l, n_prev, l > 0, &mut grads);
+            if l > 0 {
+                let dprev = dprev.unwrap_or_default();
+                dlevel[l - 1] = Some(match dlevel[l - 1].take() {
+                    Some(mut acc) => {
+                        for (a, v) in acc.iter_mut().zip(dprev) {
+                            *a += v;
+                        }
+                        acc
+                    }
+                    None => dprev,
+                });
+            }
+        }
+        lap(3);
+        Some(StepOutput { loss, grads, positives: npos_total, correct, stats, times })
+    }
+}
+
+/// Rows whose argmax similarity is the ground-truth match.
+fn count_correct<T: Real>(f0: &[T], f1: &[T], d: usize, gt: &[Option<u32>]) -> usize {
+    let n1 = f1.len() / d;
+    gt.iter()
+        .enumerate()
+        .filter(|(i, g)| {
+            let Some(j) = g else { return false };
+            let row = &f0[i * d..(i + 1) * d];
+            let mut best = (T::neg_infinity(), 0usize);
+            for k in 0..n1 {
+                let s: T = row.iter().zip(&f1[k * d..(k + 1) * d]).map(|(a, b)| *a * *b).sum();
+                if s > best.0 {
+                    best = (s, k);
+                }
+            }
+            best.1 == *j as usize
+        })
+        .count()
+}
