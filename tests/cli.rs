@@ -266,3 +266,50 @@ fn train_logs_and_resumes_exactly() {
     // the trained weights load into the inference network
     fastreg_network::Network::load(a.join("best.safetensors")).expect("inference network from trained weights");
 }
+
+/// `fastreg eval` on a generated test split with the shipped weights: the summary table is recomputed
+/// here from the per-pair records (buckets, means, recall), and the files and plots are written.
+#[test]
+fn eval_summary_matches_its_records() {
+    let d = temp_dir("cli-eval");
+    let ds = d.to_str().expect("utf8");
+    let sim = ["simulate", "--out", ds, "--split", "test", "--snippets", "1", "--frames", "26", "--vehicles", "8"];
+    let out = run("fastreg", &[&sim[..], &["--only-pair-frames"]].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let o = d.join("eval");
+    let out = run("fastreg", &["eval", ds, "--json", "--out", o.to_str().expect("utf8"), "--quiet"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let pairs = v["pairs"].as_array().expect("pairs");
+    let summary = v["summary"].as_array().expect("summary");
+    assert!(!pairs.is_empty());
+    let f = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
+    for r in pairs {
+        let ok = f(r, "te_m") < 0.6 && f(r, "re_deg") < 5.0;
+        assert_eq!(r["success"].as_bool(), Some(ok), "{r}");
+        assert!((0.0..=1.0).contains(&f(r, "overlap")));
+    }
+    let methods = ["fastreg", "fastreg+icp", "icp"];
+    assert_eq!(summary.len(), methods.len() * 4);
+    for s in summary {
+        let (m, b) = (s["method"].as_str().expect("method"), f(s, "overlap_above"));
+        assert!(methods.contains(&m) && [0.6, 0.5, 0.4, 0.0].contains(&b));
+        let rs: Vec<&serde_json::Value> = pairs.iter().filter(|r| r["method"] == m && f(r, "overlap") > b).collect();
+        assert_eq!(s["pairs"].as_u64(), Some(rs.len() as u64), "{s}");
+        if rs.is_empty() {
+            continue;
+        }
+        let n = rs.len() as f64;
+        let mte = rs.iter().map(|r| f(r, "te_m")).sum::<f64>() / n;
+        let mre = rs.iter().map(|r| f(r, "re_deg")).sum::<f64>() / n;
+        let recall = rs.iter().filter(|r| r["success"] == true).count() as f64 / n;
+        let time = rs.iter().map(|r| f(r, "total_ms")).sum::<f64>() / n;
+        assert!((f(s, "mte_m") - mte).abs() < 1e-9 && (f(s, "mre_deg") - mre).abs() < 1e-9, "{s}");
+        assert!((f(s, "recall") - recall).abs() < 1e-12 && (f(s, "time_ms") - time).abs() < 1e-6, "{s}");
+    }
+    let csv = std::fs::read_to_string(o.join("pairs.csv")).expect("pairs.csv");
+    assert_eq!(csv.lines().count(), 1 + pairs.len());
+    assert_eq!(png_size(&std::fs::read(o.join("ecdf.png")).expect("ecdf")), (1500, 450));
+    let (w, h) = png_size(&std::fs::read(o.join("pairs.png")).expect("pairs.png"));
+    assert!(w == 1000 && h % 500 == 0 && h >= 500, "{w}×{h}");
+}

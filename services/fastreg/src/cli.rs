@@ -35,6 +35,28 @@ pub enum Command {
     Bench(BenchArgs),
     /// Generate CODD-layout snippets from the built-in simulator (one HDF5 file per snippet).
     Simulate(SimulateArgs),
+    /// The paper's evaluation (Table II) on a CODD-layout split: per-pair records, summary, plots.
+    Eval(EvalArgs),
+    /// The README's main job: the fleet (ingest, encoder, matcher, fusion processes over iceoryx2) on the
+    /// built-in simulated scene with 4 agents and the shipped weights.
+    Demo(DemoArgs),
+    /// Run a fleet description (`deploy/fleet.toml`): start, supervise, restart, stop on Ctrl-C.
+    Fleet {
+        #[command(subcommand)]
+        command: FleetCommand,
+    },
+    /// Fleet process: lidar ingest (also installed as `fastreg-ingest`).
+    #[command(hide = true)]
+    Ingest(fastreg_ingest::Args),
+    /// Fleet process: feature encoder (`fastreg-encoder`).
+    #[command(hide = true)]
+    Encoder(fastreg_encoder::Args),
+    /// Fleet process: matcher (`fastreg-matcher`).
+    #[command(hide = true)]
+    Matcher(fastreg_matcher::Args),
+    /// Fleet process: pose fusion (`fastreg-fusion`).
+    #[command(hide = true)]
+    Fusion(fastreg_fusion_service::Args),
     /// Train the network on a CODD-layout data set (`DATA/train`, `DATA/val`) with the official recipe.
     Train(TrainArgs),
     /// Distributions of relative distance, rotation and overlap of a CODD-layout folder's pairs.
@@ -102,6 +124,85 @@ pub struct RegisterArgs {
     pub no_refit: bool,
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum FleetCommand {
+    /// Start every process of FILE and supervise them until Ctrl-C.
+    Up {
+        file: PathBuf,
+        /// Write each process's log to DIR/<name>.log.
+        #[arg(long)]
+        logs: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Frames each agent publishes.
+    #[arg(long, default_value_t = 8)]
+    pub frames: usize,
+    /// Sensor rate (Hz).
+    #[arg(long, default_value_t = 2.0)]
+    pub rate_hz: f64,
+    /// The frame at which agent 3 joins.
+    #[arg(long, default_value_t = 3)]
+    pub late_frame: usize,
+    /// Simulated town (21-24: the test towns).
+    #[arg(long, default_value_t = 21)]
+    pub map: u32,
+    #[arg(long, default_value_t = 3)]
+    pub seed: u64,
+    /// Seconds to keep collecting after ingest finished.
+    #[arg(long, default_value_t = 3.0)]
+    pub drain_s: f64,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 120.0)]
+    pub timeout_s: f64,
+    /// Fault injection: `PROCESS:SECONDS` kills that process with SIGKILL so many seconds in; the
+    /// supervisor restarts it.
+    #[arg(long)]
+    pub kill: Option<String>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// A folder with CODD-layout split folders (`train/`, `val/`, `test/`).
+    pub data: PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// FastReg weights (default: `FASTREG_WEIGHTS`, else the shipped model).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
+    #[arg(long)]
+    pub weights_no_att: Option<PathBuf>,
+    /// Evaluate this many pairs, evenly spread over the split (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub max_pairs: usize,
+    /// RANSAC seed (results are deterministic for a seed).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Skip the ICP-from-identity baseline.
+    #[arg(long)]
+    pub no_icp_baseline: bool,
+    /// Also measure fleet throughput at 1, 2, 4 and 8 remote agents: features cached per agent versus
+    /// recomputed per pair (on the first frame of the split with at least 9 vehicles).
+    #[arg(long)]
+    pub throughput: bool,
+    /// Print the summary and every pair as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Write the per-pair records as CSV here.
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+    /// Write records, tables and plots (ECDFs, bird's-eye views) into this folder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, clap::Args)]

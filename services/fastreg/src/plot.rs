@@ -155,3 +155,65 @@ pub fn line_png(path: &Path, panels: &[LinePanel], width: u32, height: u32) -> R
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
 }
+
+/// A bird's-eye (x–y) view of named clouds.
+pub struct ScatterPanel {
+    pub title: String,
+    pub clouds: Vec<(String, Vec<[f32; 3]>)>,
+}
+
+/// Draws bird's-eye panels in a grid of `columns`, each `size × size` pixels; axes are equal and span
+/// the first cloud (the target), so the views before and after share a frame.
+pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u32) -> Result<()> {
+    register_font();
+    let columns = columns.max(1);
+    let rows = panels.len().div_ceil(columns).max(1);
+    let root = BitMapBackend::new(path, (size * columns as u32, size * rows as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let areas = root.split_evenly((rows, columns));
+    for (area, p) in areas.iter().zip(panels) {
+        let frame = p.clouds.first().map(|c| c.1.as_slice()).unwrap_or(&[]);
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for q in frame {
+            for a in 0..2 {
+                lo[a] = lo[a].min(f64::from(q[a]));
+                hi[a] = hi[a].max(f64::from(q[a]));
+            }
+        }
+        if !lo[0].is_finite() {
+            (lo, hi) = ([-1.0, -1.0], [1.0, 1.0]);
+        }
+        let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+        let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0).max(1.0);
+        let mut chart = ChartBuilder::on(area)
+            .caption(&p.title, ("sans-serif", 18))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d((c[0] - half)..(c[0] + half), (c[1] - half)..(c[1] + half))
+            .map_err(|e| anyhow!("{e}"))?;
+        chart.configure_mesh().label_style(("sans-serif", 12)).draw().map_err(|e| anyhow!("{e}"))?;
+        for (k, (name, pts)) in p.clouds.iter().enumerate() {
+            let col = COLOURS[k % COLOURS.len()];
+            // at most ~20k points per cloud keep the PNG readable and small
+            let step = (pts.len() / 20_000).max(1);
+            chart
+                .draw_series(
+                    pts.iter().step_by(step).map(|q| Pixel::new((f64::from(q[0]), f64::from(q[1])), col.mix(0.6))),
+                )
+                .map_err(|e| anyhow!("{e}"))?
+                .label(name.clone())
+                .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 12, y + 4)], col.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    Ok(())
+}

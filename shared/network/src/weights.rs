@@ -228,3 +228,19 @@ impl Weights {
             .sum()
     }
 }
+
+/// The weights a tool uses: the given path, else `FASTREG_WEIGHTS`, else the shipped model
+/// (`models/fastreg-sim.safetensors` of the workspace).
+pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
+    if let Some(p) = flag {
+        return Ok(p.to_path_buf());
+    }
+    if let Some(p) = std::env::var_os("FASTREG_WEIGHTS") {
+        return Ok(p.into());
+    }
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
+    if shipped.is_file() {
+        return Ok(shipped);
+    }
+    Err(Error::Input("no weights: pass --weights FILE (.safetensors or .pth), or set FASTREG_WEIGHTS".into()))
+}

@@ -1,11 +1,15 @@
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use fastreg_registration::{Pose, transform};
 
 use crate::cli::{Cli, Command};
 
 mod bench;
+mod data;
+mod demo;
+mod eval;
+mod fleet;
 mod icp;
 mod info;
 mod register;
@@ -23,8 +27,22 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench::run(&a),
         Command::Simulate(a) => simulate::run(&a),
         Command::Train(a) => train::run(&a),
+        Command::Eval(a) => eval::run(&a),
+        Command::Demo(a) => demo::run(&a),
+        Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => fleet::up(&file, logs.as_deref()),
+        Command::Ingest(a) => service(|| fastreg_ingest::run(&a)),
+        Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),
+        Command::Matcher(a) => service(|| fastreg_matcher::run(&a)),
+        Command::Fusion(a) => service(|| fastreg_fusion_service::run(&a)),
         Command::DatasetStats { dir, plot, json } => stats::run(&dir, plot.as_deref(), json),
     }
+}
+
+/// A fleet process run as `fastreg <process>` (what the supervisor starts when the separate binaries
+/// are not installed beside `fastreg`).
+fn service(f: impl FnOnce() -> Result<()>) -> Result<()> {
+    fastreg_messages::log::init();
+    f()
 }
 
 /// A transform given on the command line: a file path, or the numbers themselves.
@@ -43,15 +61,5 @@ pub fn pose_json(p: &Pose) -> serde_json::Value {
 
 /// The weights to use: the flag, else `FASTREG_WEIGHTS`, else the shipped model.
 pub fn weights_path(flag: Option<&Path>) -> Result<PathBuf> {
-    if let Some(p) = flag {
-        return Ok(p.to_path_buf());
-    }
-    if let Some(p) = std::env::var_os("FASTREG_WEIGHTS") {
-        return Ok(PathBuf::from(p));
-    }
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
-    if shipped.is_file() {
-        return Ok(shipped);
-    }
-    bail!("no weights: pass --weights FILE (.safetensors or .pth), or set FASTREG_WEIGHTS")
+    Ok(fastreg_network::weights::resolve(flag)?)
 }

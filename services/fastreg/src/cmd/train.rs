@@ -5,14 +5,12 @@
 //! cloud's yaw is drawn from (seed, e, pair, side); so a checkpoint needs only the weights, Adam's
 //! state and the position (epoch, batch) to continue exactly.
 
-use std::collections::HashMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::mpsc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use fastreg_datasets::codd::{CoddFile, Pair, pairs};
 use fastreg_network::train::adam::Adam;
 use fastreg_network::train::config::TrainConfig;
 use fastreg_network::train::model::{Arch, AttentionMode, LossConfig, PreparedPair, TrainModel, ground_truth};
@@ -22,71 +20,13 @@ use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
 use fastreg_registration::rng::{SplitMix, splitmix64 as mix};
 use fastreg_registration::transform::yaw;
-use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{PointCloud, Pose};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
+use super::data::{Reader, Split};
 use crate::cli::TrainArgs;
 use crate::plot::{LinePanel, line_png};
-
-/// Every pair of a split: (file index, pair).
-struct Split {
-    files: Vec<PathBuf>,
-    pairs: Vec<(usize, Pair)>,
-}
-
-impl Split {
-    fn load(dir: &Path) -> Result<Self> {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .with_context(|| format!("reading {}", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|e| e == "hdf5" || e == "h5"))
-            .collect();
-        files.sort();
-        let mut out = Vec::new();
-        for (i, f) in files.iter().enumerate() {
-            let c = CoddFile::open(f).with_context(|| format!("opening {}", f.display()))?;
-            out.extend(pairs(&c)?.into_iter().map(|p| (i, p)));
-        }
-        if out.is_empty() {
-            bail!("{}: no pairs (expected CODD-layout .hdf5 snippets)", dir.display());
-        }
-        Ok(Self { files, pairs: out })
-    }
-}
-
-/// Reads one pair's two voxelised clouds.
-struct Reader<'a> {
-    split: &'a Split,
-    open: HashMap<usize, CoddFile>,
-    voxel: f64,
-}
-
-impl<'a> Reader<'a> {
-    fn new(split: &'a Split, voxel: f64) -> Self {
-        Self { split, open: HashMap::new(), voxel }
-    }
-
-    fn clouds(&mut self, k: usize) -> Result<(PointCloud, PointCloud, Pose)> {
-        let (fi, p) = &self.split.pairs[k];
-        let path = &self.split.files[*fi];
-        if !self.open.contains_key(fi) {
-            if self.open.len() > 16 {
-                self.open.clear();
-            }
-            self.open.insert(*fi, CoddFile::open(path)?);
-        }
-        let f = &self.open[fi];
-        let frame = f.read_frame(p.frame).with_context(|| format!("{} frame {}", path.display(), p.frame))?;
-        let s = voxel_downsample(&frame[p.source], self.voxel)?;
-        let t = voxel_downsample(&frame[p.target], self.voxel)?;
-        if s.is_empty() || t.is_empty() {
-            bail!("{} frame {} pair {}→{}: empty cloud", path.display(), p.frame, p.source, p.target);
-        }
-        Ok((s, t, p.target_from_source))
-    }
-}
 
 fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     let mut r = SplitMix::new(mix(seed ^ mix(epoch as u64 + 1)));

@@ -1,0 +1,211 @@
+//! Feature encoding: every agent's cloud is encoded once (encoder + self attention, both per cloud,
+//! spec §1-2) and its 512 keypoints with features are published on `fastreg/agent/<id>/features`, so
+//! the matcher reuses them for every pair the agent is in.
+//!
+//! Agents are discovered by scanning for `fastreg/agent/*/cloud` services and join at run time; an
+//! agent whose service is gone and that sent nothing for `--stale-s` leaves. Each wake-up encodes only
+//! the newest cloud per agent (older ones are dropped: latency over completeness). A malformed
+//! message is counted and dropped.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
+use fastreg_messages::{FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, MAX_CLOUD_POINTS, Stage, now_ns};
+use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
+use fastreg_registration::{Point, PointCloud};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+#[derive(Debug, Clone, clap::Parser)]
+#[command(about = "Encodes every agent's cloud once and publishes its features")]
+pub struct Args {
+    /// Weights (default: `FASTREG_WEIGHTS`, else the shipped model).
+    #[arg(long)]
+    pub weights: Option<std::path::PathBuf>,
+    /// Milliseconds between discovery scans.
+    #[arg(long, default_value_t = 300)]
+    pub discovery_ms: u64,
+    /// An agent whose cloud service is gone and that sent nothing for this long leaves (s).
+    #[arg(long, default_value_t = 3.0)]
+    pub stale_s: f64,
+    /// Exit after this many seconds without any cloud (0: run until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0.0)]
+    pub idle_exit_s: f64,
+}
+
+struct AgentPorts {
+    _clouds: CloudService,
+    subscriber: Subscriber<Svc, [fastreg_messages::WirePoint], Header>,
+    _cloud_events: EventService,
+    listener: Listener<Svc>,
+    _features: FeatureService,
+    publisher: Publisher<Svc, [FeatureRow], Header>,
+    _feature_events: EventService,
+    notifier: Notifier<Svc>,
+    last_seen: Instant,
+    encoded: u64,
+}
+
+fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
+    let e = |what: &str| format!("agent {agent}: {what}");
+    let clouds = ipc::cloud_service(node, agent)?;
+    let subscriber = clouds
+        .subscriber_builder()
+        .history_request(1)
+        .create()
+        .map_err(|x| anyhow::anyhow!("{}: {x:?}", e("subscriber")))?;
+    let cloud_events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
+    let listener = cloud_events.listener_builder().create().map_err(|x| anyhow::anyhow!("{}: {x:?}", e("listener")))?;
+    let features = ipc::features_service(node, agent)?;
+    let publisher = features
+        .publisher_builder()
+        .initial_max_slice_len(KEYPOINTS)
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|x| anyhow::anyhow!("{}: {x:?}", e("features publisher")))?;
+    let feature_events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
+    let notifier =
+        feature_events.notifier_builder().create().map_err(|x| anyhow::anyhow!("{}: {x:?}", e("notifier")))?;
+    Ok(AgentPorts {
+        _clouds: clouds,
+        subscriber,
+        _cloud_events: cloud_events,
+        listener,
+        _features: features,
+        publisher,
+        _feature_events: feature_events,
+        notifier,
+        last_seen: Instant::now(),
+        encoded: 0,
+    })
+}
+
+/// Why a cloud message was dropped.
+fn check(h: &Header, pts: &[fastreg_messages::WirePoint], agent: u32) -> std::result::Result<(), String> {
+    if h.layout != LAYOUT_VERSION {
+        return Err(format!("layout {} (expected {LAYOUT_VERSION})", h.layout));
+    }
+    if h.agent != agent {
+        return Err(format!("header names agent {} on agent {agent}'s service", h.agent));
+    }
+    if pts.is_empty() || pts.len() > MAX_CLOUD_POINTS {
+        return Err(format!("{} points (1..={MAX_CLOUD_POINTS} accepted)", pts.len()));
+    }
+    if let Some(i) = pts.iter().position(|p| ![p.x, p.y, p.z, p.intensity].iter().all(|v| v.is_finite())) {
+        return Err(format!("point {i} is not finite"));
+    }
+    Ok(())
+}
+
+pub fn run(a: &Args) -> Result<()> {
+    let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
+    let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display()))?;
+    let fr = FastReg::new(net, FastRegConfig::default());
+    let config = ipc::config()?;
+    let node = ipc::node("encoder", &config)?;
+    let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let mut agents: BTreeMap<u32, AgentPorts> = BTreeMap::new();
+    let mut last_scan: Option<Instant> = None;
+    let mut last_cloud = Instant::now();
+    let mut dropped = 0u64;
+    tracing::info!(weights = %weights.display(), "encoder up");
+    loop {
+        if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
+            last_scan = Some(Instant::now());
+            let listed = ipc::list_agents(&config, "cloud")?;
+            for &id in &listed {
+                if let std::collections::btree_map::Entry::Vacant(v) = agents.entry(id) {
+                    match open_agent(&node, id) {
+                        Ok(p) => {
+                            v.insert(p);
+                            tracing::info!(agent = id, agents = agents.len(), "agent joined");
+                        }
+                        Err(e) => tracing::warn!(agent = id, "cannot open agent: {e:#}"),
+                    }
+                }
+            }
+            let stale: Vec<u32> = agents
+                .iter()
+                .filter(|(id, p)| !listed.contains(id) || p.last_seen.elapsed().as_secs_f64() > a.stale_s)
+                .filter(|(_, p)| p.last_seen.elapsed().as_secs_f64() > a.stale_s)
+                .map(|(id, _)| *id)
+                .collect();
+            for id in stale {
+                agents.remove(&id);
+                tracing::info!(agent = id, agents = agents.len(), "agent left");
+            }
+        }
+        let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
+        if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {
+            tracing::info!("termination requested");
+            return Ok(());
+        }
+        for (&id, p) in agents.iter_mut() {
+            // the newest cloud only
+            let mut newest = None;
+            loop {
+                match p.subscriber.receive() {
+                    Ok(Some(s)) => newest = Some(s),
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(agent = id, "receive failed: {e:?}");
+                        break;
+                    }
+                }
+            }
+            let Some(sample) = newest else { continue };
+            p.last_seen = Instant::now();
+            last_cloud = Instant::now();
+            let received = now_ns();
+            let h = *sample.user_header();
+            if let Err(why) = check(&h, sample.payload(), id) {
+                dropped += 1;
+                tracing::warn!(agent = id, dropped, "dropped a malformed cloud: {why}");
+                continue;
+            }
+            let cloud =
+                PointCloud::new(sample.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
+            drop(sample);
+            let enc = match fr.encode(&cloud) {
+                Ok(e) => e,
+                Err(e) => {
+                    dropped += 1;
+                    tracing::warn!(agent = id, dropped, "encoding failed: {e}");
+                    continue;
+                }
+            };
+            let mut out = match p.publisher.loan_slice_uninit(KEYPOINTS) {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!(agent = id, "cannot loan a features sample: {e:?}");
+                    continue;
+                }
+            };
+            let mut hh = h;
+            hh.stamps_ns[Stage::EncoderIn as usize] = received;
+            *out.user_header_mut() = hh;
+            let mut out = out.write_from_fn(|i| {
+                let mut r = FeatureRow { xyz: enc.keypoints[i], ..Default::default() };
+                r.f.copy_from_slice(&enc.features[i * FEATURE_DIM..(i + 1) * FEATURE_DIM]);
+                r
+            });
+            out.user_header_mut().stamps_ns[Stage::EncoderOut as usize] = now_ns();
+            if let Err(e) = out.send() {
+                tracing::warn!(agent = id, "sending features failed: {e:?}");
+                continue;
+            }
+            let _ = p.notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+            p.encoded += 1;
+            tracing::debug!(agent = id, seq = h.seq, ms = enc.encode_ms + enc.self_attention_ms, "encoded");
+        }
+        if a.idle_exit_s > 0.0 && last_cloud.elapsed().as_secs_f64() > a.idle_exit_s {
+            tracing::info!(agents = agents.len(), dropped, "idle; exiting");
+            return Ok(());
+        }
+    }
+}

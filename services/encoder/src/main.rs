@@ -1,0 +1,14 @@
+//! `fastreg-encoder`: a thin main; the logic is `fastreg_encoder::run`, testable in-process.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    fastreg_messages::log::init();
+    match fastreg_encoder::run(&fastreg_encoder::Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("fastreg-encoder: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,244 @@
+//! `fastreg demo`: the fleet on the built-in simulated scene — ingest (4 agents, one joining late),
+//! encoder, matcher and fusion as separate processes over iceoryx2 with the shipped weights. Prints
+//! each pair's estimate against ground truth, the fused poses and the latency of every stage.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, bail};
+use fastreg_messages::ipc;
+use fastreg_messages::{PairMsg, PoseMsg, Rows, STAGES, Stage};
+use fastreg_registration::Pose;
+use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
+
+use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
+use crate::cli::DemoArgs;
+
+fn pose_of(r: &Rows) -> Pose {
+    let m = nalgebra::Matrix4::from_fn(|i, j| {
+        if i < 3 {
+            r[i * 4 + j]
+        } else if j == 3 {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    fastreg_registration::transform::from_matrix(&m).unwrap_or_else(|_| Pose::identity())
+}
+
+fn pct(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)]
+}
+
+/// Per-stage latency rows (ms) from messages' stage stamps: `(name, from, to)`.
+const SPANS: [(&str, Stage, Stage); 9] = [
+    ("ingest (voxelise + publish)", Stage::Sensor, Stage::Ingest),
+    ("ingest → encoder", Stage::Ingest, Stage::EncoderIn),
+    ("encode + self attention", Stage::EncoderIn, Stage::EncoderOut),
+    ("encoder → matcher", Stage::EncoderOut, Stage::MatcherIn),
+    ("match (cross att. + RANSAC)", Stage::MatcherIn, Stage::MatcherOut),
+    ("matcher → fusion", Stage::MatcherOut, Stage::FusionIn),
+    ("fuse", Stage::FusionIn, Stage::FusionOut),
+    ("sensor → pair estimate", Stage::Sensor, Stage::MatcherOut),
+    ("sensor → fused pose", Stage::Sensor, Stage::FusionOut),
+];
+
+pub fn latency_table(stamps: &[[u64; STAGES]]) -> String {
+    let mut s = format!("{:<30} {:>6} {:>8} {:>8} {:>8} {:>8}\n", "stage", "n", "p50 ms", "p95 ms", "p99 ms", "max ms");
+    for (name, a, b) in SPANS {
+        let mut v: Vec<f64> = stamps
+            .iter()
+            .filter(|st| st[a as usize] > 0 && st[b as usize] >= st[a as usize])
+            .map(|st| (st[b as usize] - st[a as usize]) as f64 * 1e-6)
+            .collect();
+        let n = v.len();
+        let (p50, p95, p99) = (pct(&mut v, 0.5), pct(&mut v, 0.95), pct(&mut v, 0.99));
+        let max = v.last().copied().unwrap_or(f64::NAN);
+        s += &format!("{name:<30} {n:>6} {p50:>8.1} {p95:>8.1} {p99:>8.1} {max:>8.1}\n");
+    }
+    s
+}
+
+pub fn run(a: &DemoArgs) -> Result<()> {
+    let weights = super::weights_path(a.weights.as_deref())?;
+    let prefix = format!("demo{}_", std::process::id());
+    let late = format!("3:{}", a.late_frame);
+    let rate = format!("{}", a.rate_hz);
+    let frames = format!("{}", a.frames);
+    let map = format!("{}", a.map);
+    let seed = format!("{}", a.seed);
+    let spec = |name: &str, binary: &str, args: &[&str], delay: f64| ProcessSpec {
+        name: name.into(),
+        binary: binary.into(),
+        args: args.iter().map(|s| s.to_string()).collect(),
+        restart: if name == "ingest" { Restart::Never } else { Restart::OnFailure },
+        start_delay_s: delay,
+    };
+    let fleet = FleetFile {
+        prefix: prefix.clone(),
+        weights: Some(weights.clone()),
+        processes: vec![
+            spec("fusion", "fastreg-fusion", &["--ego", "0"], 0.0),
+            spec("matcher", "fastreg-matcher", &["--ego", "0"], 0.0),
+            spec("encoder", "fastreg-encoder", &[], 0.3),
+            spec(
+                "ingest",
+                "fastreg-ingest",
+                &[
+                    "--agents",
+                    "0,1,2,3",
+                    "--vehicles",
+                    "4",
+                    "--late",
+                    &late,
+                    "--frames",
+                    &frames,
+                    "--rate-hz",
+                    &rate,
+                    "--map",
+                    &map,
+                    "--seed",
+                    &seed,
+                    "--start-delay-s",
+                    "1.5",
+                ],
+                0.0,
+            ),
+        ],
+    };
+    // this process's own node joins the demo's deployment (read by `ipc::config`)
+    // SAFETY: set before any other thread exists; nothing else reads the environment concurrently.
+    unsafe {
+        std::env::set_var(ipc::PREFIX_ENV, &prefix);
+    }
+    let config = ipc::config()?;
+    let node = ipc::node("demo", &config)?;
+    let pairs_svc = ipc::pairs_service(&node)?;
+    let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
+    let poses_svc = ipc::poses_service(&node)?;
+    let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
+    let log_dir = std::env::temp_dir().join(format!("fastreg-demo-{}", std::process::id()));
+    catch_signals();
+    println!(
+        "fastreg demo: 4 agents on simulated town {} (agent 3 joins at frame {}), {} frames at {} Hz, weights {}",
+        a.map,
+        a.late_frame,
+        a.frames,
+        a.rate_hz,
+        weights.display()
+    );
+    let kill = match &a.kill {
+        Some(k) => {
+            let (name, secs) =
+                k.split_once(':').ok_or_else(|| anyhow::anyhow!("--kill {k}: expected PROCESS:SECONDS"))?;
+            anyhow::ensure!(fleet.processes.iter().any(|p| p.name == name), "--kill {k}: no process `{name}`");
+            Some((name.to_string(), secs.parse::<f64>().map_err(|e| anyhow::anyhow!("--kill {k}: {e}"))?))
+        }
+        None => None,
+    };
+    let mut killed = false;
+    let mut sup = Supervisor::start(&fleet, Some(&log_dir))?;
+    let mut got_pairs: Vec<PairMsg> = Vec::new();
+    let mut got_poses: Vec<PoseMsg> = Vec::new();
+    let mut done_at: Option<Instant> = None;
+    let started = Instant::now();
+    println!("{:>5} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}", "frame", "pair", "TE m", "RE °", "ok", "inliers", "e2e ms");
+    while !stop_requested() {
+        sup.poll()?;
+        if let Some((name, at)) = &kill
+            && !killed
+            && started.elapsed().as_secs_f64() >= *at
+            && let Some(pid) = sup.pid(name)
+        {
+            // SAFETY: kill(2) on a child of ours.
+            unsafe {
+                libc::kill(pid as libc::pid_t, libc::SIGKILL);
+            }
+            killed = true;
+            println!("demo: killed {name} (pid {pid}) with SIGKILL");
+        }
+        while let Ok(Some(s)) = pairs.receive() {
+            let m = *s;
+            let (est, gt) = (pose_of(&m.target_from_source), pose_of(&m.gt_target_from_source));
+            let (te, re) = (translation_error(&est, &gt), rotation_error_deg(&est, &gt));
+            let e2e = (m.stamps_ns[Stage::MatcherOut as usize].saturating_sub(m.stamps_ns[Stage::Sensor as usize]))
+                as f64
+                * 1e-6;
+            println!(
+                "{:>5} {:>8} {:>8.3} {:>8.3} {:>8} {:>8} {:>9.1}",
+                m.target_seq,
+                format!("{}→{}", m.source, m.target),
+                te,
+                re,
+                if m.has_gt == 1 { if is_success(te, re) { "yes" } else { "no" } } else { "?" },
+                m.inliers,
+                e2e
+            );
+            got_pairs.push(m);
+        }
+        while let Ok(Some(s)) = poses.receive() {
+            got_poses.push(*s);
+        }
+        if done_at.is_none() && sup.finished("ingest") {
+            done_at = Some(Instant::now());
+        }
+        if done_at.is_some_and(|t| t.elapsed() > Duration::from_secs_f64(a.drain_s)) {
+            break;
+        }
+        if started.elapsed() > Duration::from_secs_f64(a.timeout_s) {
+            eprintln!("demo: timed out after {} s", a.timeout_s);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    sup.stop(Duration::from_secs(3));
+    let restarts: Vec<_> = sup.restarts().into_iter().filter(|r| r.1 > 0).collect();
+    drop(sup);
+    // fused poses of the last fused frame, against ground truth from that frame's pairs
+    if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
+        println!("\nfused poses in agent 0's frame at frame {last}:");
+        let gt: BTreeMap<u32, Pose> = got_pairs
+            .iter()
+            .filter(|p| p.target == 0 && p.target_seq == last && p.has_gt == 1)
+            .map(|p| (p.source, pose_of(&p.gt_target_from_source)))
+            .collect();
+        for p in got_poses.iter().filter(|p| p.seq == last) {
+            let est = pose_of(&p.ego_from_agent);
+            let status = ["unknown", "registered", "predicted", "lost"].get(p.status as usize).copied().unwrap_or("?");
+            match gt.get(&p.agent) {
+                Some(g) => println!(
+                    "  agent {}: {status:<10} TE {:.3} m, RE {:.3}°",
+                    p.agent,
+                    translation_error(&est, g),
+                    rotation_error_deg(&est, g)
+                ),
+                None => println!("  agent {}: {status}", p.agent),
+            }
+        }
+    }
+    let with_gt: Vec<&PairMsg> = got_pairs.iter().filter(|p| p.has_gt == 1).collect();
+    let ok = with_gt
+        .iter()
+        .filter(|p| {
+            let (e, g) = (pose_of(&p.target_from_source), pose_of(&p.gt_target_from_source));
+            is_success(translation_error(&e, &g), rotation_error_deg(&e, &g))
+        })
+        .count();
+    println!("\n{} pair estimates, {ok} within 0.6 m / 5° of ground truth", got_pairs.len());
+    let mut stamps: Vec<[u64; STAGES]> = got_poses.iter().map(|p| p.stamps_ns).collect();
+    stamps.extend(got_pairs.iter().map(|p| p.stamps_ns));
+    println!("\nlatency per stage (pairs and fused poses):\n{}", latency_table(&stamps));
+    for (name, n) in &restarts {
+        println!("restarted: {name} ×{n}");
+    }
+    println!("process logs: {}", log_dir.display());
+    if got_pairs.is_empty() {
+        bail!("no pair estimate arrived (see the process logs in {})", log_dir.display());
+    }
+    Ok(())
+}

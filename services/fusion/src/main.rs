@@ -1,0 +1,14 @@
+//! `fastreg-fusion`: a thin main; the logic is `fastreg_fusion_service::run`, testable in-process.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    fastreg_messages::log::init();
+    match fastreg_fusion_service::run(&fastreg_fusion_service::Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("fastreg-fusion: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,209 @@
+//! Lidar ingest: reads agents' sweeps from a source, voxelises them (0.3 m, spec §4) and publishes
+//! each agent's cloud on `fastreg/agent/<id>/cloud` at sensor rate (or as fast as possible).
+//!
+//! Sources: `sim` (the built-in simulator: a town of the test split, vehicles driving its roads, one
+//! CODD lidar each; the sweeps are cast at start-up, then streamed), or `codd:PATH` (a CODD-layout
+//! snippet; agents are its vehicle indices).
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use fastreg_datasets::codd::{CoddFile, get_transform};
+use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
+use fastreg_datasets::sim::town::Town;
+use fastreg_datasets::sim::{TOWN_HALF, map_style};
+use fastreg_messages::ipc::{self, EV_DATA};
+use fastreg_messages::{Header, MAX_CLOUD_POINTS, Rows, Stage, WirePoint, now_ns};
+use fastreg_registration::voxel::voxel_downsample;
+use fastreg_registration::{PointCloud, Pose};
+use iceoryx2::prelude::*;
+
+#[derive(Debug, Clone, clap::Parser)]
+#[command(about = "Publishes voxelised agent clouds over iceoryx2")]
+pub struct Args {
+    /// Agents this process publishes (vehicle indices of the source).
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2,3")]
+    pub agents: Vec<u32>,
+    /// `sim` or `codd:PATH`.
+    #[arg(long, default_value = "sim")]
+    pub source: String,
+    /// Simulator town (map number; 21-24 are the test towns).
+    #[arg(long, default_value_t = 21)]
+    pub map: u32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Frames per second; 0 publishes as fast as possible.
+    #[arg(long, default_value_t = 5.0)]
+    pub rate_hz: f64,
+    #[arg(long, default_value_t = 10)]
+    pub frames: usize,
+    /// Voxel size (m).
+    #[arg(long, default_value_t = 0.3)]
+    pub voxel: f64,
+    /// Seconds to wait before the first frame (lets subscribers connect; the demo's late joiner).
+    #[arg(long, default_value_t = 1.0)]
+    pub start_delay_s: f64,
+    /// First frame of the source to publish.
+    #[arg(long, default_value_t = 0)]
+    pub first_frame: usize,
+    /// Vehicles in the simulated scene (default: the highest agent + 1).
+    #[arg(long)]
+    pub vehicles: Option<usize>,
+    /// Agents that join late, as `AGENT:FRAME`: the agent's publisher appears only at that frame
+    /// (runtime membership).
+    #[arg(long, value_delimiter = ',')]
+    pub late: Vec<String>,
+}
+
+/// Frames of every published agent: clouds and ground-truth poses.
+struct Source {
+    /// `[frame][agent index in Args::agents]`.
+    clouds: Vec<Vec<PointCloud>>,
+    poses: Vec<Vec<Option<Pose>>>,
+}
+
+fn load(a: &Args) -> Result<Source> {
+    let need = a.agents.iter().copied().max().map_or(0, |m| m as usize + 1);
+    if a.source == "sim" {
+        let town = Town::generate(map_style(a.map), u64::from(a.map), TOWN_HALF);
+        let cfg = SnippetConfig {
+            frames: a.first_frame + a.frames,
+            fps: if a.rate_hz > 0.0 { a.rate_hz } else { 5.0 },
+            vehicles: Some(a.vehicles.unwrap_or(need).max(need).max(2)),
+            pedestrians: Some(4),
+            seed: a.seed,
+            ..Default::default()
+        };
+        let s = simulate(&town, &cfg, &|_| {});
+        let mut clouds = Vec::new();
+        let mut poses = Vec::new();
+        for f in a.first_frame..a.first_frame + a.frames {
+            clouds.push(a.agents.iter().map(|&v| PointCloud::new(s.clouds[f][v as usize].clone())).collect());
+            poses.push(a.agents.iter().map(|&v| get_transform(&s.lidar_pose[f][v as usize]).ok()).collect());
+        }
+        return Ok(Source { clouds, poses });
+    }
+    let Some(path) = a.source.strip_prefix("codd:") else {
+        bail!("unknown source `{}`: use sim or codd:PATH", a.source);
+    };
+    let f = CoddFile::open(std::path::Path::new(path))?;
+    if need > f.vehicles {
+        bail!("{path} has {} vehicles; agent {} asked for", f.vehicles, need - 1);
+    }
+    let mut clouds = Vec::new();
+    let mut poses = Vec::new();
+    for fr in a.first_frame..(a.first_frame + a.frames).min(f.frames) {
+        let all = f.read_frame(fr)?;
+        clouds.push(a.agents.iter().map(|&v| all[v as usize].clone()).collect());
+        poses.push(a.agents.iter().map(|&v| get_transform(&f.lidar_pose(fr, v as usize)).ok()).collect());
+    }
+    Ok(Source { clouds, poses })
+}
+
+type Ports = (
+    u32,
+    ipc::CloudService,
+    iceoryx2::port::publisher::Publisher<ipc::Svc, [WirePoint], Header>,
+    ipc::EventService,
+    iceoryx2::port::notifier::Notifier<ipc::Svc>,
+);
+
+fn rows(p: &Pose) -> Rows {
+    let m = p.to_homogeneous();
+    std::array::from_fn(|i| m[(i / 4, i % 4)])
+}
+
+pub fn run(a: &Args) -> Result<()> {
+    let t0 = Instant::now();
+    let src = load(a).context("loading the source")?;
+    tracing::info!(
+        agents = ?a.agents,
+        frames = src.clouds.len(),
+        secs = t0.elapsed().as_secs_f64(),
+        "source ready"
+    );
+    let config = ipc::config()?;
+    let node = ipc::node(&format!("ingest_{}", a.agents.first().copied().unwrap_or(0)), &config)?;
+    let largest = src.clouds.iter().flatten().map(PointCloud::len).max().unwrap_or(1).clamp(1, MAX_CLOUD_POINTS);
+    let mut late = std::collections::BTreeMap::new();
+    for l in &a.late {
+        let (ag, fr) = l.split_once(':').with_context(|| format!("--late {l}: expected AGENT:FRAME"))?;
+        late.insert(
+            ag.parse::<u32>().with_context(|| format!("--late {l}"))?,
+            fr.parse::<usize>().with_context(|| format!("--late {l}"))?,
+        );
+    }
+    let open = |agent: u32| -> Result<Ports> {
+        let svc = ipc::cloud_service(&node, agent)?;
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(largest)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| anyhow::anyhow!("cloud publisher of agent {agent}: {e:?}"))?;
+        let ev = ipc::event_service(&node, &fastreg_messages::cloud_service(agent))?;
+        let notifier = ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
+        Ok((agent, svc, publisher, ev, notifier))
+    };
+    let mut ports: Vec<Option<Ports>> = Vec::new();
+    for &agent in &a.agents {
+        ports.push(if late.contains_key(&agent) { None } else { Some(open(agent)?) });
+    }
+    std::thread::sleep(Duration::from_secs_f64(a.start_delay_s.max(0.0)));
+    let start = Instant::now();
+    let start_ns = now_ns();
+    let period = if a.rate_hz > 0.0 { 1.0 / a.rate_hz } else { 0.0 };
+    for (k, (clouds, poses)) in src.clouds.iter().zip(&src.poses).enumerate() {
+        let due = Duration::from_secs_f64(period * k as f64);
+        if let Some(wait) = due.checked_sub(start.elapsed()) {
+            std::thread::sleep(wait);
+        }
+        let sensor_ns = start_ns + due.as_nanos() as u64;
+        for (i, &agent) in a.agents.iter().enumerate() {
+            if ports[i].is_none() && late.get(&agent).is_some_and(|&f| k >= f) {
+                ports[i] = Some(open(agent)?);
+                tracing::info!(agent, frame = k, "agent joins");
+            }
+        }
+        for (port, (cloud, pose)) in ports.iter().zip(clouds.iter().zip(poses)) {
+            let Some((agent, _, publisher, _, notifier)) = port else { continue };
+            let mut c = cloud.clone();
+            c.retain_finite();
+            let v = match voxel_downsample(&c, a.voxel) {
+                Ok(v) if !v.is_empty() && v.len() <= MAX_CLOUD_POINTS => v,
+                Ok(v) => {
+                    tracing::warn!(agent, frame = k, points = v.len(), "cloud empty or too large; not published");
+                    continue;
+                }
+                Err(e) => {
+                    tracing::warn!(agent, frame = k, "voxelising failed: {e}");
+                    continue;
+                }
+            };
+            let mut sample = publisher
+                .loan_slice_uninit(v.len())
+                .map_err(|e| anyhow::anyhow!("loaning {} points for agent {agent}: {e:?}", v.len()))?;
+            let mut h = Header { agent: *agent, seq: (a.first_frame + k) as u64, ..Default::default() };
+            h.stamps_ns[Stage::Sensor as usize] = sensor_ns;
+            if let Some(p) = pose {
+                h.gt_world_from_sensor = rows(p);
+                h.has_gt = 1;
+            }
+            *sample.user_header_mut() = h;
+            let pts = &v.points;
+            let mut sample = sample.write_from_fn(|i| {
+                let p = pts[i];
+                WirePoint { x: p.x, y: p.y, z: p.z, intensity: p.intensity }
+            });
+            sample.user_header_mut().stamps_ns[Stage::Ingest as usize] = now_ns();
+            sample.send().map_err(|e| anyhow::anyhow!("sending agent {agent}'s cloud: {e:?}"))?;
+            let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+        }
+        tracing::debug!(frame = k, "published");
+    }
+    tracing::info!(frames = src.clouds.len(), "done");
+    // keep the publishers a moment so late subscribers can take the last frame from history
+    std::thread::sleep(Duration::from_millis(500));
+    Ok(())
+}

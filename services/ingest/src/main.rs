@@ -1,0 +1,14 @@
+//! `fastreg-ingest`: a thin main; the logic is `fastreg_ingest::run`, testable in-process.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    fastreg_messages::log::init();
+    match fastreg_ingest::run(&fastreg_ingest::Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("fastreg-ingest: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,14 @@
+//! `fastreg-matcher`: a thin main; the logic is `fastreg_matcher::run`, testable in-process.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    fastreg_messages::log::init();
+    match fastreg_matcher::run(&fastreg_matcher::Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("fastreg-matcher: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

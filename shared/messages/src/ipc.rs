@@ -1,0 +1,177 @@
+//! Opening the fleet's services the same way in every process (so `open_or_create` never meets a QoS
+//! mismatch), discovery by scan, and the per-deployment prefix (`FASTREG_IOX2_PREFIX`).
+
+use core::time::Duration;
+
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
+use iceoryx2::waitset::WaitSetRunResult;
+
+use crate::{FeatureRow, Header, PairMsg, PoseMsg, WirePoint, agent_of};
+
+pub type Svc = ipc::Service;
+pub type CloudService = publish_subscribe::PortFactory<Svc, [WirePoint], Header>;
+pub type FeatureService = publish_subscribe::PortFactory<Svc, [FeatureRow], Header>;
+pub type PairService = publish_subscribe::PortFactory<Svc, PairMsg, ()>;
+pub type PoseService = publish_subscribe::PortFactory<Svc, PoseMsg, ()>;
+pub type EventService = event::PortFactory<Svc>;
+
+/// Event ids on every service's event twin.
+pub const EV_DATA: usize = 1;
+pub const EV_PUB_CREATED: usize = 10;
+pub const EV_PUB_DROPPED: usize = 11;
+pub const EV_PUB_DEAD: usize = 12;
+
+/// The environment variable naming a deployment's iceoryx2 prefix: processes with different prefixes
+/// never see each other (tests and parallel fleets).
+pub const PREFIX_ENV: &str = "FASTREG_IOX2_PREFIX";
+
+#[derive(Debug, thiserror::Error)]
+#[error("{what}: {detail}")]
+pub struct IpcError {
+    pub what: String,
+    pub detail: String,
+}
+
+pub type Result<T> = std::result::Result<T, IpcError>;
+
+fn fail<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
+    let what = what.into();
+    move |e| IpcError { what, detail: format!("{e:?}") }
+}
+
+/// The iceoryx2 config of this deployment (`FASTREG_IOX2_PREFIX`, default `fastreg_`).
+pub fn config() -> Result<Config> {
+    // the defaults, not `global_config()`: that one looks for config files relative to the working
+    // directory and warns on every start when there is none
+    let mut c = Config::default();
+    let prefix = std::env::var(PREFIX_ENV).unwrap_or_else(|_| "fastreg_".into());
+    c.global.prefix = FileName::new(prefix.as_bytes()).map_err(fail(format!("prefix `{prefix}`")))?;
+    Ok(c)
+}
+
+pub fn node(name: &str, config: &Config) -> Result<Node<Svc>> {
+    NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(fail(format!("node name `{name}`")))?)
+        .config(config)
+        .create::<Svc>()
+        .map_err(fail(format!("creating node `{name}`")))
+}
+
+fn name(s: &str) -> Result<ServiceName> {
+    ServiceName::new(s).map_err(fail(format!("service name `{s}`")))
+}
+
+/// One agent's cloud stream: one publisher, a few subscribers, the newest frame wins (safe overflow),
+/// one frame of history for late joiners.
+pub fn cloud_service(node: &Node<Svc>, agent: u32) -> Result<CloudService> {
+    let n = crate::cloud_service(agent);
+    node.service_builder(&name(&n)?)
+        .publish_subscribe::<[WirePoint]>()
+        .user_header::<Header>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(2)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(fail(format!("opening {n}")))
+}
+
+/// One agent's encoded features (same QoS as the clouds).
+pub fn features_service(node: &Node<Svc>, agent: u32) -> Result<FeatureService> {
+    let n = crate::features_service(agent);
+    node.service_builder(&name(&n)?)
+        .publish_subscribe::<[FeatureRow]>()
+        .user_header::<Header>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(2)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(fail(format!("opening {n}")))
+}
+
+/// Pair estimates: a queue deep enough for every pair of a frame of a large fleet.
+pub fn pairs_service(node: &Node<Svc>) -> Result<PairService> {
+    node.service_builder(&name(crate::PAIRS_SERVICE)?)
+        .publish_subscribe::<PairMsg>()
+        .max_publishers(2)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(256)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(fail(format!("opening {}", crate::PAIRS_SERVICE)))
+}
+
+pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
+    node.service_builder(&name(crate::POSES_SERVICE)?)
+        .publish_subscribe::<PoseMsg>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(256)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(fail(format!("opening {}", crate::POSES_SERVICE)))
+}
+
+/// The event twin of a service (same name, event pattern): data and publisher-lifecycle events.
+pub fn event_service(node: &Node<Svc>, service: &str) -> Result<EventService> {
+    node.service_builder(&name(service)?)
+        .event()
+        .max_notifiers(8)
+        .max_listeners(8)
+        .notifier_created_event(EventId::new(EV_PUB_CREATED))
+        .notifier_dropped_event(EventId::new(EV_PUB_DROPPED))
+        .notifier_dead_event(EventId::new(EV_PUB_DEAD))
+        .open_or_create()
+        .map_err(fail(format!("opening the event service {service}")))
+}
+
+/// Agents that currently have a publish-subscribe service of `kind` (`cloud` or `features`): a scan of
+/// the deployment's services (iceoryx2 has no creation notification; callers poll on an interval).
+pub fn list_agents(config: &Config, kind: &str) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    Svc::list(config, |d| {
+        if matches!(d.static_details.messaging_pattern(), MessagingPattern::PublishSubscribe(_))
+            && let Some(a) = agent_of(d.static_details.name().as_str(), kind)
+        {
+            out.push(a);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(fail("listing services"))?;
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
+/// Waits until one of `listeners` fires or `timeout` passes; `Ok(false)` on SIGINT/SIGTERM.
+pub fn wait_any(
+    waitset: &WaitSet<Svc>,
+    listeners: &[&iceoryx2::port::listener::Listener<Svc>],
+    timeout: Duration,
+) -> Result<bool> {
+    let guards = listeners
+        .iter()
+        .map(|l| waitset.attach_notification(*l))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(fail("attaching a listener"))?;
+    // an interval keeps the WaitSet valid with no listener attached (no agents yet)
+    let tick = waitset.attach_interval(timeout).map_err(fail("attaching the interval"))?;
+    let r =
+        waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(fail("waiting"))?;
+    drop(tick);
+    drop(guards);
+    for l in listeners {
+        // drain, or the fd stays readable and the WaitSet spins (notes §7)
+        let _ = l.try_wait(|_| {});
+    }
+    Ok(!matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt))
+}

@@ -1,0 +1,239 @@
+//! Wire types of the fleet: `#[repr(C)]`, `ZeroCopySend`, with stable type names, so every process
+//! maps the same bytes in shared memory (iceoryx2 0.10, `../shared/spec/iceoryx2-0.10-notes.md`).
+//!
+//! Services (one publish-subscribe service and an event service of the same name each):
+//! - `fastreg/agent/<id>/cloud`: header + `[WirePoint]`, the voxelised cloud (ingest → encoder);
+//! - `fastreg/agent/<id>/features`: header + `[FeatureRow]`, 512 keypoints with their self-attended
+//!   features (encoder → matcher);
+//! - `fastreg/pairs`: [`PairMsg`] (matcher → fusion);
+//! - `fastreg/poses`: [`PoseMsg`] (fusion → consumers).
+
+use iceoryx2::prelude::*;
+
+pub mod ipc;
+pub mod log;
+
+/// Bumped whenever a wire type changes; receivers drop messages of another layout.
+pub const LAYOUT_VERSION: u32 = 1;
+/// Feature width and keypoints per cloud (spec §1).
+pub const FEATURE_DIM: usize = 128;
+pub const KEYPOINTS: usize = 512;
+/// The largest cloud a publisher pre-sizes for (points after voxelisation).
+pub const MAX_CLOUD_POINTS: usize = 200_000;
+
+/// Stages a message passed, in order; `Header::stamps_ns[stage]` is CLOCK_MONOTONIC at that point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(usize)]
+pub enum Stage {
+    /// The sensor sweep was taken (the simulator's frame time, mapped onto the monotonic clock).
+    Sensor = 0,
+    /// Ingest published the voxelised cloud.
+    Ingest = 1,
+    /// The encoder received it, and published the features.
+    EncoderIn = 2,
+    EncoderOut = 3,
+    /// The matcher received the features, and published the pair.
+    MatcherIn = 4,
+    MatcherOut = 5,
+    /// Fusion received the pair, and published the poses.
+    FusionIn = 6,
+    FusionOut = 7,
+}
+
+pub const STAGES: usize = 8;
+pub const STAGE_NAMES: [&str; STAGES] =
+    ["sensor", "ingest", "encoder in", "encoder out", "matcher in", "matcher out", "fusion in", "fusion out"];
+
+/// A rigid transform as the first three rows of its matrix, row-major (m).
+pub type Rows = [f64; 12];
+
+pub const IDENTITY: Rows = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+
+/// The header every cloud and feature message carries.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::Header")]
+pub struct Header {
+    pub layout: u32,
+    pub agent: u32,
+    /// Frame sequence number of the agent's sensor.
+    pub seq: u64,
+    pub stamps_ns: [u64; STAGES],
+    /// Ground truth `world_from_sensor` when the source knows it (simulator, CODD); `has_gt` says so.
+    pub gt_world_from_sensor: Rows,
+    pub has_gt: u32,
+    pub _reserved: u32,
+}
+
+impl Default for Header {
+    fn default() -> Self {
+        Self {
+            layout: LAYOUT_VERSION,
+            agent: 0,
+            seq: 0,
+            stamps_ns: [0; STAGES],
+            gt_world_from_sensor: IDENTITY,
+            has_gt: 0,
+            _reserved: 0,
+        }
+    }
+}
+
+/// One point of a cloud, laid out as `fastreg_registration::Point` (x, y, z, intensity; 16 bytes).
+#[repr(C)]
+#[repr(align(16))]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("fastreg::WirePoint")]
+pub struct WirePoint {
+    pub x: f32,
+    pub y: f32,
+    pub z: f32,
+    pub intensity: f32,
+}
+
+/// One keypoint with its features after self attention (not normalised).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::FeatureRow")]
+pub struct FeatureRow {
+    pub xyz: [f32; 3],
+    pub _pad: f32,
+    pub f: [f32; FEATURE_DIM],
+}
+
+impl Default for FeatureRow {
+    fn default() -> Self {
+        Self { xyz: [0.0; 3], _pad: 0.0, f: [0.0; FEATURE_DIM] }
+    }
+}
+
+/// One pairwise registration (matcher → fusion).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::PairMsg")]
+pub struct PairMsg {
+    pub layout: u32,
+    pub source: u32,
+    pub target: u32,
+    pub inliers: u32,
+    pub source_seq: u64,
+    pub target_seq: u64,
+    pub target_from_source: Rows,
+    /// RANSAC inlier fraction over the 512 matches.
+    pub fitness: f64,
+    /// The newer of the two clouds' header stamps, with the matcher's stages filled in.
+    pub stamps_ns: [u64; STAGES],
+    /// Matcher compute time: cross attention + matching + RANSAC (ms).
+    pub match_ms: f64,
+    /// Ground truth `target_from_source` when both clouds carried one; `has_gt` says so.
+    pub gt_target_from_source: Rows,
+    pub has_gt: u32,
+    pub _reserved: u32,
+}
+
+impl Default for PairMsg {
+    fn default() -> Self {
+        Self {
+            layout: LAYOUT_VERSION,
+            source: 0,
+            target: 0,
+            inliers: 0,
+            source_seq: 0,
+            target_seq: 0,
+            target_from_source: IDENTITY,
+            fitness: 0.0,
+            stamps_ns: [0; STAGES],
+            match_ms: 0.0,
+            gt_target_from_source: IDENTITY,
+            has_gt: 0,
+            _reserved: 0,
+        }
+    }
+}
+
+/// One agent's fused pose in the ego frame (fusion → consumers).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::PoseMsg")]
+pub struct PoseMsg {
+    pub layout: u32,
+    pub ego: u32,
+    pub agent: u32,
+    /// 0 unknown, 1 tracking, 2 coasting, 3 lost (see `fastreg_fusion::filter::TrackStatus`).
+    pub status: u32,
+    pub seq: u64,
+    pub ego_from_agent: Rows,
+    /// Diagonal of the 6×6 covariance over (ωx, ωy, ωz, tx, ty, tz).
+    pub covariance_diag: [f64; 6],
+    pub age_s: f64,
+    pub stamps_ns: [u64; STAGES],
+}
+
+impl Default for PoseMsg {
+    fn default() -> Self {
+        Self {
+            layout: LAYOUT_VERSION,
+            ego: 0,
+            agent: 0,
+            status: 0,
+            seq: 0,
+            ego_from_agent: IDENTITY,
+            covariance_diag: [0.0; 6],
+            age_s: 0.0,
+            stamps_ns: [0; STAGES],
+        }
+    }
+}
+
+/// `CLOCK_MONOTONIC` in nanoseconds: one clock for every process of the host, so stage stamps taken
+/// in different processes subtract.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Service names.
+pub fn cloud_service(agent: u32) -> String {
+    format!("fastreg/agent/{agent}/cloud")
+}
+pub fn features_service(agent: u32) -> String {
+    format!("fastreg/agent/{agent}/features")
+}
+pub const PAIRS_SERVICE: &str = "fastreg/pairs";
+pub const POSES_SERVICE: &str = "fastreg/poses";
+
+/// The agent id in an agent service name `fastreg/agent/<id>/<kind>`.
+pub fn agent_of(service: &str, kind: &str) -> Option<u32> {
+    service.strip_prefix("fastreg/agent/")?.strip_suffix(&format!("/{kind}"))?.parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wire_point_matches_the_registration_point_layout() {
+        assert_eq!(std::mem::size_of::<WirePoint>(), 16);
+        assert_eq!(std::mem::align_of::<WirePoint>(), 16);
+        assert_eq!(std::mem::size_of::<FeatureRow>(), 16 + 4 * FEATURE_DIM);
+    }
+
+    #[test]
+    fn names_round_trip() {
+        assert_eq!(agent_of(&cloud_service(7), "cloud"), Some(7));
+        assert_eq!(agent_of(&features_service(12), "features"), Some(12));
+        assert_eq!(agent_of("fastreg/agent/x/cloud", "cloud"), None);
+        assert_eq!(agent_of(&cloud_service(7), "features"), None);
+    }
+
+    #[test]
+    fn monotonic_clock_advances() {
+        let a = now_ns();
+        let b = now_ns();
+        assert!(a > 0 && b >= a);
+    }
+}
