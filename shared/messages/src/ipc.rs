@@ -43,10 +43,14 @@ fn fail<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcErr
 
 /// The iceoryx2 config of this deployment (`FASTREG_IOX2_PREFIX`, default `fastreg_`).
 pub fn config() -> Result<Config> {
+    config_with_prefix(&std::env::var(PREFIX_ENV).unwrap_or_else(|_| "fastreg_".into()))
+}
+
+/// The iceoryx2 config of the deployment named `prefix`.
+pub fn config_with_prefix(prefix: &str) -> Result<Config> {
     // the defaults, not `global_config()`: that one looks for config files relative to the working
     // directory and warns on every start when there is none
     let mut c = Config::default();
-    let prefix = std::env::var(PREFIX_ENV).unwrap_or_else(|_| "fastreg_".into());
     c.global.prefix = FileName::new(prefix.as_bytes()).map_err(fail(format!("prefix `{prefix}`")))?;
     Ok(c)
 }
@@ -174,4 +178,19 @@ pub fn wait_any(
         let _ = l.try_wait(|_| {});
     }
     Ok(!matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt))
+}
+
+/// Removes what a finished deployment leaves in `/dev/shm` (iceoryx2 keeps one small
+/// `<prefix>…global_mgmt` file per prefix forever, notes §7). Call only after every process of the
+/// deployment has stopped.
+pub fn remove_leftovers(prefix: &str) {
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with(prefix) && name.ends_with("global_mgmt") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
 }

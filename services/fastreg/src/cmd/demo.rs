@@ -199,6 +199,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     sup.stop(Duration::from_secs(3));
     let restarts: Vec<_> = sup.restarts().into_iter().filter(|r| r.1 > 0).collect();
     drop(sup);
+    drop((pairs, poses, pairs_svc, poses_svc, node));
+    ipc::remove_leftovers(&prefix);
     // fused poses of the last fused frame, against ground truth from that frame's pairs
     if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
         println!("\nfused poses in agent 0's frame at frame {last}:");

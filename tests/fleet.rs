@@ -1,0 +1,134 @@
+//! Cross-process tests of the fleet: real ingest, encoder, matcher and fusion processes over
+//! iceoryx2, each test in its own deployment prefix.
+
+mod common;
+
+use common::run;
+
+fn demo(extra: &[&str]) -> String {
+    let base = ["demo", "--frames", "7", "--late-frame", "3", "--rate-hz", "2", "--drain-s", "3"];
+    let out = run("fastreg", &[&base[..], extra].concat());
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    text
+}
+
+/// Rows of the demo's pair table: (frame, source, target, ok).
+fn pairs(text: &str) -> Vec<(u64, u32, u32, bool)> {
+    text.lines()
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            let (s, t) = f.get(1)?.split_once('→')?;
+            Some((f[0].parse().ok()?, s.parse().ok()?, t.parse().ok()?, f.get(4)? == &"yes"))
+        })
+        .collect()
+}
+
+/// The demo fleet registers agents against simulator ground truth, a late agent joins within two
+/// frames, and every stage's latency is reported.
+#[test]
+fn demo_registers_pairs_and_a_late_agent_joins() {
+    let text = demo(&[]);
+    let p = pairs(&text);
+    assert!(!p.is_empty(), "{text}");
+    assert!(p.iter().all(|&(_, _, t, _)| t == 0), "ego policy: every pair targets agent 0\n{text}");
+    assert!(p.iter().any(|&(_, s, _, ok)| s == 1 && ok), "agent 1 (near the ego) is registered\n{text}");
+    let first3 = p.iter().filter(|r| r.1 == 3).map(|r| r.0).min();
+    assert!(first3.is_some_and(|f| (3..=5).contains(&f)), "agent 3 joins at frame 3: first pair {first3:?}\n{text}");
+    assert!(!p.iter().any(|r| r.1 == 3 && r.0 < 3), "agent 3 is not registered before it joins\n{text}");
+    for stage in ["encode + self attention", "match (cross att. + RANSAC)", "sensor → fused pose"] {
+        let row = text.lines().find(|l| l.starts_with(stage)).unwrap_or_else(|| panic!("no `{stage}` row\n{text}"));
+        let n: usize = row[30..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("count");
+        assert!(n > 0, "{row}");
+    }
+}
+
+/// `kill -9` of the encoder: the supervisor restarts it and pairs keep coming; nothing else restarts.
+#[test]
+fn killed_encoder_is_restarted_and_the_fleet_recovers() {
+    let text = demo(&["--kill", "encoder:3"]);
+    assert!(text.contains("killed encoder"), "{text}");
+    let restarted: Vec<&str> = text.lines().filter(|l| l.starts_with("restarted:")).collect();
+    assert_eq!(restarted, vec!["restarted: encoder ×1"], "{text}");
+    let p = pairs(&text);
+    let last = p.iter().map(|r| r.0).max().expect("pairs");
+    assert!(last >= 5, "pairs continue after the restart (last frame {last})\n{text}");
+}
+
+/// Malformed and oversized clouds sent to a running encoder are counted and dropped; the encoder
+/// stays up and encodes the next valid cloud.
+#[test]
+fn encoder_drops_malformed_and_oversized_clouds() {
+    use fastreg_messages::ipc;
+    use fastreg_messages::{Header, WirePoint};
+    use iceoryx2::prelude::*;
+    use std::time::{Duration, Instant};
+
+    let prefix = format!("mal{}_", std::process::id());
+    let log = common::temp_dir("fleet-malformed").join("encoder.log");
+    let log_file = std::fs::File::create(&log).expect("log");
+    let mut encoder = std::process::Command::new(common::bin("fastreg"))
+        .args(["encoder", "--idle-exit-s", "6"])
+        .env(ipc::PREFIX_ENV, &prefix)
+        .stderr(log_file)
+        .spawn()
+        .expect("encoder");
+    let config = ipc::config_with_prefix(&prefix).expect("config");
+    let node = ipc::node("malformed_test", &config).expect("node");
+    let svc = ipc::cloud_service(&node, 9).expect("cloud service");
+    let publisher = svc
+        .publisher_builder()
+        .initial_max_slice_len(250_000)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .expect("publisher");
+    let ev = ipc::event_service(&node, &fastreg_messages::cloud_service(9)).expect("events");
+    let notifier = ev.notifier_builder().create().expect("notifier");
+    let features = ipc::features_service(&node, 9).expect("features service");
+    let sub = features.subscriber_builder().history_request(1).create().expect("subscriber");
+    std::thread::sleep(Duration::from_millis(2500)); // the encoder loads its weights and discovers agent 9
+    let good = |i: usize| {
+        let a = i as f32 * 0.618;
+        WirePoint {
+            x: 30.0 * (a % 1.0) - 15.0,
+            y: 30.0 * ((a * 7.3) % 1.0) - 15.0,
+            z: (i % 7) as f32 * 0.3,
+            intensity: 0.5,
+        }
+    };
+    let send = |n: usize, header: Header, f: &dyn Fn(usize) -> WirePoint| {
+        let mut s = publisher.loan_slice_uninit(n).expect("loan");
+        *s.user_header_mut() = header;
+        s.write_from_fn(f).send().expect("send");
+        notifier.notify_with_custom_event_id(EventId::new(ipc::EV_DATA)).expect("notify");
+        std::thread::sleep(Duration::from_millis(600));
+    };
+    let h = Header { agent: 9, ..Default::default() };
+    send(5000, Header { layout: 99, ..h }, &good);
+    send(5000, h, &|i| if i == 17 { WirePoint { x: f32::NAN, ..good(i) } } else { good(i) });
+    send(250_000, h, &good);
+    send(5000, Header { agent: 4, ..h }, &good);
+    send(8000, Header { seq: 42, ..h }, &good);
+    let t = Instant::now();
+    let mut seq = None;
+    while t.elapsed() < Duration::from_secs(15) && seq.is_none() {
+        if let Ok(Some(s)) = sub.receive() {
+            if s.user_header().seq == 42 {
+                assert_eq!(s.payload().len(), fastreg_messages::KEYPOINTS);
+                seq = Some(42);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let status = encoder.wait().expect("encoder exit");
+    let text = std::fs::read_to_string(&log).expect("log");
+    assert_eq!(seq, Some(42), "the valid cloud after the bad ones was encoded\n{text}");
+    assert!(status.success(), "the encoder exits cleanly after the bad messages\n{text}");
+    let dropped = text.matches("dropped a malformed cloud").count();
+    assert_eq!(dropped, 4, "layout, NaN, oversized and wrong-agent clouds are each dropped\n{text}");
+    for why in ["layout 99", "point 17 is not finite", "250000 points", "names agent 4"] {
+        assert!(text.contains(why), "{why}\n{text}");
+    }
+    drop((sub, features, notifier, ev, publisher, svc, node));
+    ipc::remove_leftovers(&prefix);
+}
