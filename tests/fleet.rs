@@ -112,11 +112,11 @@ fn encoder_drops_malformed_and_oversized_clouds() {
     let t = Instant::now();
     let mut seq = None;
     while t.elapsed() < Duration::from_secs(15) && seq.is_none() {
-        if let Ok(Some(s)) = sub.receive() {
-            if s.user_header().seq == 42 {
-                assert_eq!(s.payload().len(), fastreg_messages::KEYPOINTS);
-                seq = Some(42);
-            }
+        if let Ok(Some(s)) = sub.receive()
+            && s.user_header().seq == 42
+        {
+            assert_eq!(s.payload().len(), fastreg_messages::KEYPOINTS);
+            seq = Some(42);
         }
         std::thread::sleep(Duration::from_millis(50));
     }
