@@ -132,3 +132,29 @@ fn encoder_drops_malformed_and_oversized_clouds() {
     drop((sub, features, notifier, ev, publisher, svc, node));
     ipc::remove_leftovers(&prefix);
 }
+
+/// `fastreg stats` watching a running demo reports every stage's latency and writes a valid trace.
+#[test]
+fn stats_watches_a_running_fleet_and_writes_a_trace() {
+    let prefix = format!("stats{}_", std::process::id());
+    let trace = common::temp_dir("fleet-stats").join("trace.json");
+    let stats = std::process::Command::new(common::bin("fastreg"))
+        .args(["stats", "--prefix", &prefix, "--duration-s", "14", "--quiet", "--trace"])
+        .arg(&trace)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("stats");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    demo(&["--prefix", &prefix]);
+    let out = stats.wait_with_output().expect("stats output");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    let row = text.lines().find(|l| l.starts_with("sensor → pair estimate ")).unwrap_or_else(|| panic!("{text}"));
+    let n: usize = row[30..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("count");
+    assert!(n > 0, "{text}");
+    assert!(text.lines().any(|l| l.starts_with("1 ")), "per-agent row for agent 1\n{text}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&trace).expect("trace")).expect("json");
+    let ev = v["traceEvents"].as_array().expect("events");
+    assert!(ev.iter().filter(|e| e["ph"] == "X").count() > 0 && ev.iter().all(|e| e["pid"].is_u64()));
+    fastreg_messages::ipc::remove_leftovers(&prefix);
+}

@@ -40,6 +40,9 @@ pub enum Command {
     /// The README's main job: the fleet (ingest, encoder, matcher, fusion processes over iceoryx2) on the
     /// built-in simulated scene with 4 agents and the shipped weights.
     Demo(DemoArgs),
+    /// Live latency of a running fleet: p50/p95/p99/max per stage and per agent; `--trace` writes a
+    /// Chrome/Perfetto trace.
+    Stats(StatsArgs),
     /// Run a fleet description (`deploy/fleet.toml`): start, supervise, restart, stop on Ctrl-C.
     Fleet {
         #[command(subcommand)]
@@ -138,6 +141,25 @@ pub enum FleetCommand {
 }
 
 #[derive(Debug, clap::Args)]
+pub struct StatsArgs {
+    /// The deployment's iceoryx2 prefix (default: `FASTREG_IOX2_PREFIX`, else `fastreg_`).
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Seconds between tables.
+    #[arg(long, default_value_t = 1.0)]
+    pub interval_s: f64,
+    /// Stop after this many seconds (0: at Ctrl-C).
+    #[arg(long, default_value_t = 0.0)]
+    pub duration_s: f64,
+    /// Write a Chrome/Perfetto trace (JSON) of every message seen.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+    /// Only the final table.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, clap::Args)]
 pub struct DemoArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
@@ -161,6 +183,23 @@ pub struct DemoArgs {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 120.0)]
     pub timeout_s: f64,
+    /// Agents in the scene (the last one joins late).
+    #[arg(long, default_value_t = 4)]
+    pub agents: u32,
+    /// Matcher policy: `ego` (every agent against agent 0) or `all` (every pair; fusion then has
+    /// cycles to reject outliers with).
+    #[arg(long, default_value = "ego")]
+    pub policy: String,
+    /// Write the last fused frame's merged cloud in agent 0's frame (.pcd or .ply).
+    #[arg(long)]
+    pub merged_cloud: Option<PathBuf>,
+    /// Write a Chrome/Perfetto trace (JSON) of the run's messages.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+    /// iceoryx2 prefix of the demo's deployment (default: unique per run), e.g. to watch it with
+    /// `fastreg stats --prefix`.
+    #[arg(long)]
+    pub prefix: Option<String>,
     /// Fault injection: `PROCESS:SECONDS` kills that process with SIGKILL so many seconds in; the
     /// supervisor restarts it.
     #[arg(long)]

@@ -13,6 +13,8 @@ use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_
 
 use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
 use crate::cli::DemoArgs;
+use fastreg_fusion::filter::TrackStatus;
+use fastreg_fusion::fleet::{AgentState, merge_clouds};
 
 fn pose_of(r: &Rows) -> Pose {
     let m = nalgebra::Matrix4::from_fn(|i, j| {
@@ -66,8 +68,12 @@ pub fn latency_table(stamps: &[[u64; STAGES]]) -> String {
 
 pub fn run(a: &DemoArgs) -> Result<()> {
     let weights = super::weights_path(a.weights.as_deref())?;
-    let prefix = format!("demo{}_", std::process::id());
-    let late = format!("3:{}", a.late_frame);
+    let prefix = a.prefix.clone().unwrap_or_else(|| format!("demo{}_", std::process::id()));
+    anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
+    let last_agent = a.agents - 1;
+    let late = format!("{last_agent}:{}", a.late_frame);
+    let agent_list = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
+    let vehicles = a.agents.to_string();
     let rate = format!("{}", a.rate_hz);
     let frames = format!("{}", a.frames);
     let map = format!("{}", a.map);
@@ -84,16 +90,16 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         weights: Some(weights.clone()),
         processes: vec![
             spec("fusion", "fastreg-fusion", &["--ego", "0"], 0.0),
-            spec("matcher", "fastreg-matcher", &["--ego", "0"], 0.0),
+            spec("matcher", "fastreg-matcher", &["--ego", "0", "--policy", &a.policy], 0.0),
             spec("encoder", "fastreg-encoder", &[], 0.3),
             spec(
                 "ingest",
                 "fastreg-ingest",
                 &[
                     "--agents",
-                    "0,1,2,3",
+                    &agent_list,
                     "--vehicles",
-                    "4",
+                    &vehicles,
                     "--late",
                     &late,
                     "--frames",
@@ -122,10 +128,21 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
     let poses_svc = ipc::poses_service(&node)?;
     let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
+    // the agents' clouds, kept (copied) for the merged cloud
+    let mut cloud_subs = Vec::new();
+    if a.merged_cloud.is_some() {
+        for id in 0..a.agents {
+            let svc = ipc::cloud_service(&node, id)?;
+            let sub = svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("cloud subscriber: {e:?}"))?;
+            cloud_subs.push((id, svc, sub));
+        }
+    }
+    let mut clouds: BTreeMap<(u32, u64), Vec<[f32; 4]>> = BTreeMap::new();
     let log_dir = std::env::temp_dir().join(format!("fastreg-demo-{}", std::process::id()));
     catch_signals();
     println!(
-        "fastreg demo: 4 agents on simulated town {} (agent 3 joins at frame {}), {} frames at {} Hz, weights {}",
+        "fastreg demo: {} agents on simulated town {} (agent {last_agent} joins at frame {}), {} frames at {} Hz, weights {}",
+        a.agents,
         a.map,
         a.late_frame,
         a.frames,
@@ -184,6 +201,17 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         while let Ok(Some(s)) = poses.receive() {
             got_poses.push(*s);
         }
+        for (id, _, sub) in &cloud_subs {
+            while let Ok(Some(s)) = sub.receive() {
+                let seq = s.user_header().seq;
+                clouds.insert((*id, seq), s.payload().iter().map(|p| [p.x, p.y, p.z, p.intensity]).collect());
+                // keep the last few frames only
+                while clouds.len() > 4 * a.agents as usize {
+                    let Some(k) = clouds.keys().next().copied() else { break };
+                    clouds.remove(&k);
+                }
+            }
+        }
         if done_at.is_none() && sup.finished("ingest") {
             done_at = Some(Instant::now());
         }
@@ -199,6 +227,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     sup.stop(Duration::from_secs(3));
     let restarts: Vec<_> = sup.restarts().into_iter().filter(|r| r.1 > 0).collect();
     drop(sup);
+    drop(cloud_subs);
     drop((pairs, poses, pairs_svc, poses_svc, node));
     ipc::remove_leftovers(&prefix);
     // fused poses of the last fused frame, against ground truth from that frame's pairs
@@ -223,6 +252,32 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             }
         }
     }
+    if let (Some(path), Some(last)) = (&a.merged_cloud, got_poses.iter().map(|p| p.seq).max()) {
+        let states: Vec<AgentState> = got_poses
+            .iter()
+            .filter(|p| p.seq == last && (p.status == 1 || p.status == 2))
+            .map(|p| AgentState {
+                agent: p.agent,
+                ego_from_agent: Some(pose_of(&p.ego_from_agent)),
+                covariance: nalgebra::Matrix6::zeros(),
+                status: TrackStatus::Registered,
+                age: p.age_s,
+            })
+            .collect();
+        let frame: Vec<(u32, Vec<[f32; 4]>)> =
+            clouds.iter().filter(|((_, seq), _)| *seq == last).map(|((id, _), c)| (*id, c.clone())).collect();
+        let merged = merge_clouds(&frame, &states);
+        let cloud = fastreg_registration::PointCloud::new(
+            merged.iter().map(|p| fastreg_registration::Point::new(p[0], p[1], p[2], p[3])).collect(),
+        );
+        fastreg_registration::io::write_by_extension(path, &cloud)?;
+        println!(
+            "merged cloud of frame {last} ({} agents with a pose, {} points) written to {}",
+            states.len(),
+            cloud.len(),
+            path.display()
+        );
+    }
     let with_gt: Vec<&PairMsg> = got_pairs.iter().filter(|p| p.has_gt == 1).collect();
     let ok = with_gt
         .iter()
@@ -232,6 +287,15 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         })
         .count();
     println!("\n{} pair estimates, {ok} within 0.6 m / 5° of ground truth", got_pairs.len());
+    if let Some(path) = &a.trace {
+        let t0 = got_pairs.iter().map(|p| p.stamps_ns[Stage::Sensor as usize]).filter(|&v| v > 0).min().unwrap_or(0);
+        let mut ev = Vec::new();
+        for p in &got_pairs {
+            super::live::trace_events(&mut ev, p.source, &format!("pair {}→{}", p.source, p.target), &p.stamps_ns, t0);
+        }
+        std::fs::write(path, format!("{{\"traceEvents\":[\n{}\n]}}\n", ev.join(",\n")))?;
+        println!("trace written to {}", path.display());
+    }
     let mut stamps: Vec<[u64; STAGES]> = got_poses.iter().map(|p| p.stamps_ns).collect();
     stamps.extend(got_pairs.iter().map(|p| p.stamps_ns));
     println!("\nlatency per stage (pairs and fused poses):\n{}", latency_table(&stamps));

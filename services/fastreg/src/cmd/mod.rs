@@ -12,6 +12,7 @@ mod eval;
 mod fleet;
 mod icp;
 mod info;
+mod live;
 mod register;
 mod simulate;
 mod stats;
@@ -29,6 +30,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::run(&a),
         Command::Eval(a) => eval::run(&a),
         Command::Demo(a) => demo::run(&a),
+        Command::Stats(a) => live::run(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => fleet::up(&file, logs.as_deref()),
         Command::Ingest(a) => service(|| fastreg_ingest::run(&a)),
         Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),

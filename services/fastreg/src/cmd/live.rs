@@ -1,0 +1,113 @@
+//! `fastreg stats`: live latency of a running fleet — p50 / p95 / p99 / max per stage and per agent,
+//! end to end from sensor time — from the stage stamps the messages carry; optionally a Chrome /
+//! Perfetto trace (`chrome://tracing`, ui.perfetto.dev) of every message seen.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use fastreg_messages::ipc;
+use fastreg_messages::{STAGE_NAMES, STAGES, Stage};
+
+use super::demo::latency_table;
+use super::fleet::{catch_signals, stop_requested};
+use crate::cli::StatsArgs;
+
+/// Chrome trace events (`ph: "X"` complete events, µs) for one message's stamps: one span per
+/// stage interval, on the process that did it, one thread per agent.
+pub fn trace_events(out: &mut Vec<String>, agent: u32, label: &str, st: &[u64; STAGES], t0: u64) {
+    const SPANS: [(Stage, Stage, u32); 7] = [
+        (Stage::Sensor, Stage::Ingest, 1),
+        (Stage::Ingest, Stage::EncoderIn, 2),
+        (Stage::EncoderIn, Stage::EncoderOut, 2),
+        (Stage::EncoderOut, Stage::MatcherIn, 3),
+        (Stage::MatcherIn, Stage::MatcherOut, 3),
+        (Stage::MatcherOut, Stage::FusionIn, 4),
+        (Stage::FusionIn, Stage::FusionOut, 4),
+    ];
+    for (a, b, pid) in SPANS {
+        let (sa, sb) = (st[a as usize], st[b as usize]);
+        if sa == 0 || sb < sa || sa < t0 {
+            continue;
+        }
+        let name = format!("{} → {}", STAGE_NAMES[a as usize], STAGE_NAMES[b as usize]);
+        out.push(format!(
+            r#"{{"name":"{name}","cat":"{label}","ph":"X","ts":{:.3},"dur":{:.3},"pid":{pid},"tid":{agent}}}"#,
+            (sa - t0) as f64 / 1e3,
+            (sb - sa) as f64 / 1e3
+        ));
+    }
+}
+
+fn per_agent(stamps: &BTreeMap<u32, Vec<f64>>) -> String {
+    let mut s = format!("{:<8} {:>6} {:>8} {:>8} {:>8}\n", "agent", "pairs", "p50 ms", "p95 ms", "max ms");
+    for (a, v) in stamps {
+        let mut v = v.clone();
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+        let _ = writeln!(s, "{a:<8} {:>6} {:>8.1} {:>8.1} {:>8.1}", v.len(), q(0.5), q(0.95), v[v.len() - 1]);
+    }
+    s
+}
+
+pub fn run(a: &StatsArgs) -> Result<()> {
+    let config = match &a.prefix {
+        Some(p) => ipc::config_with_prefix(p)?,
+        None => ipc::config()?,
+    };
+    let node = ipc::node("stats", &config)?;
+    let pairs_svc = ipc::pairs_service(&node)?;
+    let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
+    let poses_svc = ipc::poses_service(&node)?;
+    let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
+    catch_signals();
+    let start = Instant::now();
+    let t0 = fastreg_messages::now_ns();
+    let mut all: Vec<[u64; STAGES]> = Vec::new();
+    let mut e2e: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+    let mut trace = Vec::new();
+    let mut last_print = Instant::now();
+    while !stop_requested() && (a.duration_s <= 0.0 || start.elapsed().as_secs_f64() < a.duration_s) {
+        while let Ok(Some(s)) = pairs.receive() {
+            let st = s.stamps_ns;
+            if st[Stage::MatcherOut as usize] >= st[Stage::Sensor as usize] && st[Stage::Sensor as usize] > 0 {
+                let ms = (st[Stage::MatcherOut as usize] - st[Stage::Sensor as usize]) as f64 * 1e-6;
+                e2e.entry(s.source).or_default().push(ms);
+            }
+            if a.trace.is_some() {
+                trace_events(&mut trace, s.source, &format!("pair {}→{}", s.source, s.target), &st, t0);
+            }
+            all.push(st);
+        }
+        while let Ok(Some(s)) = poses.receive() {
+            all.push(s.stamps_ns);
+        }
+        if last_print.elapsed().as_secs_f64() >= a.interval_s {
+            last_print = Instant::now();
+            if !a.quiet {
+                println!(
+                    "--- {:.0} s, {} messages\n{}\nsensor → pair estimate, per source agent:\n{}",
+                    start.elapsed().as_secs_f64(),
+                    all.len(),
+                    latency_table(&all),
+                    per_agent(&e2e)
+                );
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    println!("{}\nsensor → pair estimate, per source agent:\n{}", latency_table(&all), per_agent(&e2e));
+    if let Some(p) = &a.trace {
+        let names = [(1, "ingest"), (2, "encoder"), (3, "matcher"), (4, "fusion")];
+        let meta: Vec<String> = names
+            .iter()
+            .map(|(pid, n)| format!(r#"{{"name":"process_name","ph":"M","pid":{pid},"args":{{"name":"{n}"}}}}"#))
+            .collect();
+        let body = meta.into_iter().chain(trace).collect::<Vec<_>>().join(",\n");
+        std::fs::write(p, format!("{{\"traceEvents\":[\n{body}\n]}}\n"))
+            .with_context(|| format!("writing {}", p.display()))?;
+        println!("trace written to {}", p.display());
+    }
+    Ok(())
+}
