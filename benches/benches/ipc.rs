@@ -27,8 +27,11 @@ fn ipc_overhead(c: &mut Criterion) {
     let sub = ipc::cloud_service(&rx, 1).expect("service").subscriber_builder().create().expect("subscriber");
     let ev = ipc::event_service(&tx, &fastreg_messages::cloud_service(1)).expect("events");
     let notifier = ev.notifier_builder().create().expect("notifier");
-    let listener =
-        ipc::event_service(&rx, &fastreg_messages::cloud_service(1)).expect("events").listener_builder().create().expect("l");
+    let listener = ipc::event_service(&rx, &fastreg_messages::cloud_service(1))
+        .expect("events")
+        .listener_builder()
+        .create()
+        .expect("l");
     let points: Vec<WirePoint> = (0..n).map(|i| WirePoint { x: i as f32, y: 1.0, z: 2.0, intensity: 0.5 }).collect();
     g.bench_function("cloud 120k points: loan + copy in + send + notify + wake + receive", |b| {
         b.iter(|| {

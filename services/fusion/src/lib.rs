@@ -124,7 +124,7 @@ pub fn run(a: &Args) -> Result<()> {
         }
         let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
         fused += 1;
-        tracing::debug!(seq, pairs = est.len(), fused, "fused a frame");
+        tracing::debug!(seq, pairs = est.len(), fused, verdicts = ?report.verdicts, updates = ?report.updates, "fused a frame");
     };
     loop {
         if !ipc::wait_any(&waitset, &[&listener], Duration::from_millis(a.settle_ms.max(10)))? {

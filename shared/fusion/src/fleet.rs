@@ -37,6 +37,8 @@ pub struct FrameReport {
     pub agents: Vec<AgentState>,
     /// Per input estimate, in order.
     pub verdicts: Vec<EdgeVerdict>,
+    /// What each agent's filter did with this frame's graph pose (agents the graph placed).
+    pub updates: Vec<(u32, Update)>,
 }
 
 #[derive(Clone, Debug)]
@@ -89,11 +91,12 @@ impl FleetFusion {
             });
         }
         let sol = g.solve(&self.solve);
+        let mut updates = Vec::new();
         for (k, id) in ids.iter().enumerate().skip(1) {
             if let (Some(p), Some(f)) = (&sol.poses[k], self.filters.get_mut(id)) {
                 // a pose fixed only by rejected edges has no information: skip it
                 if p.covariance.iter().all(|v| v.is_finite()) && p.covariance.trace() > 0.0 {
-                    let _: Update = f.update(&p.ego_from_agent, &p.covariance);
+                    updates.push((*id, f.update(&p.ego_from_agent, &p.covariance)));
                 }
             }
         }
@@ -113,7 +116,7 @@ impl FleetFusion {
                 age: f.age(),
             });
         }
-        FrameReport { agents, verdicts: sol.verdicts }
+        FrameReport { agents, verdicts: sol.verdicts, updates }
     }
 }
 

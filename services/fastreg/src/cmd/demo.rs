@@ -287,6 +287,32 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         })
         .count();
     println!("\n{} pair estimates, {ok} within 0.6 m / 5° of ground truth", got_pairs.len());
+    // fused poses against the direct pairwise estimates of the same agent and frame (issue 7's check)
+    let gt_of: BTreeMap<(u32, u64), Pose> = got_pairs
+        .iter()
+        .filter(|p| p.target == 0 && p.has_gt == 1 && p.source_seq == p.target_seq)
+        .map(|p| ((p.source, p.target_seq), pose_of(&p.gt_target_from_source)))
+        .collect();
+    let direct: BTreeMap<(u32, u64), Pose> = got_pairs
+        .iter()
+        .filter(|p| p.target == 0 && p.source_seq == p.target_seq)
+        .map(|p| ((p.source, p.target_seq), pose_of(&p.target_from_source)))
+        .collect();
+    let (mut n, mut fused_ok, mut direct_ok) = (0usize, 0usize, 0usize);
+    for p in got_poses.iter().filter(|p| p.agent != 0 && (p.status == 1 || p.status == 2)) {
+        let Some(g) = gt_of.get(&(p.agent, p.seq)) else { continue };
+        n += 1;
+        let f = pose_of(&p.ego_from_agent);
+        fused_ok += usize::from(is_success(translation_error(&f, g), rotation_error_deg(&f, g)));
+        if let Some(d) = direct.get(&(p.agent, p.seq)) {
+            direct_ok += usize::from(is_success(translation_error(d, g), rotation_error_deg(d, g)));
+        }
+    }
+    if n > 0 {
+        println!(
+            "fused poses: {fused_ok}/{n} within 0.6 m / 5° (the direct agent→ego estimates of the same frames: {direct_ok}/{n})"
+        );
+    }
     if let Some(path) = &a.trace {
         let t0 = got_pairs.iter().map(|p| p.stamps_ns[Stage::Sensor as usize]).filter(|&v| v > 0).min().unwrap_or(0);
         let mut ev = Vec::new();
