@@ -158,3 +158,92 @@ fn stats_watches_a_running_fleet_and_writes_a_trace() {
     assert!(ev.iter().filter(|e| e["ph"] == "X").count() > 0 && ev.iter().all(|e| e["pid"].is_u64()));
     fastreg_messages::ipc::remove_leftovers(&prefix);
 }
+
+/// `fastreg fleet up` on a fleet description whose ingest reads a folder per agent (two real KITTI
+/// scans, official KITTI weights from the reference folder): the matcher's estimate of the real pair
+/// is within the recall thresholds of the KITTI ground truth, and Ctrl-C stops the fleet cleanly.
+#[test]
+fn fleet_up_registers_a_real_kitti_pair_from_a_folder_source() {
+    use fastreg_messages::ipc;
+    use std::time::{Duration, Instant};
+
+    let Some(reference) = common::reference() else { return };
+    let real = reference.join("data/real/kitti-ppp");
+    let d = common::temp_dir("fleet-folder");
+    for (agent, scan) in [(0, "000000.bin"), (1, "000005.bin")] {
+        let sub = d.join("scans").join(agent.to_string());
+        std::fs::create_dir_all(&sub).expect("dir");
+        std::fs::copy(real.join(scan), sub.join(scan)).expect("copy scan");
+    }
+    let prefix = format!("folder{}_", std::process::id());
+    let weights = reference.join("checkpoints/fastreg-kitti-checkpoint.pth");
+    let fleet = format!(
+        r#"prefix = "{prefix}"
+weights = "{}"
+
+[[process]]
+name = "matcher"
+binary = "fastreg-matcher"
+args = ["--ego", "0"]
+
+[[process]]
+name = "encoder"
+binary = "fastreg-encoder"
+start_delay_s = 0.3
+
+[[process]]
+name = "ingest"
+binary = "fastreg-ingest"
+args = ["--agents", "0,1", "--source", "folder:{}", "--frames", "1", "--rate-hz", "0", "--start-delay-s", "2"]
+restart = "never"
+"#,
+        weights.display(),
+        d.join("scans").display()
+    );
+    let file = d.join("fleet.toml");
+    std::fs::write(&file, fleet).expect("fleet file");
+    let config = ipc::config_with_prefix(&prefix).expect("config");
+    let node = ipc::node("folder_test", &config).expect("node");
+    let svc = ipc::pairs_service(&node).expect("pairs");
+    let sub = svc.subscriber_builder().create().expect("subscriber");
+    let mut up = std::process::Command::new(common::bin("fastreg"))
+        .args(["fleet", "up"])
+        .arg(&file)
+        .arg("--logs")
+        .arg(d.join("logs"))
+        .spawn()
+        .expect("fleet up");
+    let t = Instant::now();
+    let mut got = None;
+    while got.is_none() && t.elapsed() < Duration::from_secs(60) {
+        if let Ok(Some(s)) = sub.receive() {
+            got = Some(*s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // SAFETY: kill(2) on our child: SIGINT is Ctrl-C for the supervisor.
+    unsafe {
+        libc_kill(up.id() as i32, 2);
+    }
+    let status = up.wait().expect("fleet exit");
+    let m = got.unwrap_or_else(|| panic!("no pair estimate; logs in {}", d.join("logs").display()));
+    assert_eq!((m.source, m.target), (1, 0));
+    let gt = std::fs::read_to_string(real.join("target_from_source_000005_to_000000.txt")).expect("gt");
+    let g: Vec<f64> = gt.split_whitespace().map(|v| v.parse().expect("number")).collect();
+    let te = ((m.target_from_source[3] - g[3]).powi(2)
+        + (m.target_from_source[7] - g[7]).powi(2)
+        + (m.target_from_source[11] - g[11]).powi(2))
+    .sqrt();
+    // trace(R_estᵀ R_gt)
+    let tr: f64 = (0..3).map(|i| (0..3).map(|k| m.target_from_source[k * 4 + i] * g[k * 4 + i]).sum::<f64>()).sum();
+    let re = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    assert!(te < 0.6 && re < 5.0, "TE {te:.3} m, RE {re:.3}° (inliers {})", m.inliers);
+    assert!(status.success(), "the supervisor stops cleanly on SIGINT: {status}");
+    drop((sub, svc, node));
+    ipc::remove_leftovers(&prefix);
+}
+
+unsafe extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}

@@ -168,6 +168,8 @@ pub fn run(a: &Args) -> Result<()> {
                 tracing::warn!(agent = id, dropped, "dropped a malformed cloud: {why}");
                 continue;
             }
+            let _span =
+                tracing::debug_span!("encode", agent = id, seq = h.seq, points = sample.payload().len()).entered();
             let cloud =
                 PointCloud::new(sample.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
             drop(sample);

@@ -98,6 +98,7 @@ pub fn run(a: &Args) -> Result<()> {
     tracing::info!(ego = a.ego, "fusion up");
     let mut flush = |pending: &mut Option<(u64, Vec<PairEstimate>, [u64; STAGES], Instant)>| {
         let Some((seq, est, stamps, _)) = pending.take() else { return };
+        let _span = tracing::debug_span!("fuse", seq, pairs = est.len()).entered();
         let t = stamps[Stage::Sensor as usize] as f64 * 1e-9;
         let report = fusion.step(t, &est);
         let mut stamps = stamps;

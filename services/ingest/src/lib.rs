@@ -1,9 +1,14 @@
 //! Lidar ingest: reads agents' sweeps from a source, voxelises them (0.3 m, spec §4) and publishes
 //! each agent's cloud on `fastreg/agent/<id>/cloud` at sensor rate (or as fast as possible).
 //!
-//! Sources: `sim` (the built-in simulator: a town of the test split, vehicles driving its roads, one
-//! CODD lidar each; the sweeps are cast at start-up, then streamed), or `codd:PATH` (a CODD-layout
-//! snippet; agents are its vehicle indices).
+//! Sources:
+//! - `sim`: the built-in simulator (a town of the test split, vehicles driving its roads, one CODD
+//!   lidar each; the sweeps are cast at start-up, then streamed);
+//! - `codd:PATH`: a CODD-layout snippet; agents are its vehicle indices;
+//! - `kitti:ROOT:SEQ`: a KITTI odometry sequence; agent a is the car `a × --agent-offset` frames
+//!   ahead in time (the usual way to make multi-agent pairs from one drive), with ground truth;
+//! - `folder:DIR`: `.bin`/`.pcd`/`.ply` files in name order (no ground truth): `DIR/<agent>/` per
+//!   agent when such folders exist, else the files of `DIR` for every listed agent.
 
 use std::time::{Duration, Instant};
 
@@ -49,6 +54,9 @@ pub struct Args {
     /// Vehicles in the simulated scene (default: the highest agent + 1).
     #[arg(long)]
     pub vehicles: Option<usize>,
+    /// KITTI: frames between consecutive agents.
+    #[arg(long, default_value_t = 10)]
+    pub agent_offset: usize,
     /// Agents that join late, as `AGENT:FRAME`: the agent's publisher appears only at that frame
     /// (runtime membership).
     #[arg(long, value_delimiter = ',')]
@@ -83,8 +91,67 @@ fn load(a: &Args) -> Result<Source> {
         }
         return Ok(Source { clouds, poses });
     }
+    if let Some(rest) = a.source.strip_prefix("kitti:") {
+        let (root, seq) = rest.rsplit_once(':').context("kitti:ROOT:SEQ")?;
+        let s = fastreg_datasets::kitti::Sequence::open(
+            std::path::Path::new(root),
+            seq.parse().context("sequence number")?,
+        )?;
+        let mut clouds = Vec::new();
+        let mut poses = Vec::new();
+        for k in 0..a.frames {
+            let mut cs = Vec::new();
+            let mut ps = Vec::new();
+            for &ag in &a.agents {
+                let f = a.first_frame + k + ag as usize * a.agent_offset;
+                if f >= s.poses.len() {
+                    bail!("kitti sequence {seq} has {} frames; agent {ag} needs frame {f}", s.poses.len());
+                }
+                cs.push(s.scan(f)?);
+                ps.push(Some(s.poses[f] * s.velo_to_cam));
+            }
+            clouds.push(cs);
+            poses.push(ps);
+        }
+        return Ok(Source { clouds, poses });
+    }
+    if let Some(dir) = a.source.strip_prefix("folder:") {
+        let list = |d: &std::path::Path| -> Result<Vec<std::path::PathBuf>> {
+            let mut v: Vec<_> = std::fs::read_dir(d)
+                .with_context(|| format!("reading {}", d.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e == "bin" || e == "pcd" || e == "ply"))
+                .collect();
+            v.sort();
+            Ok(v)
+        };
+        let root = std::path::Path::new(dir);
+        let per_agent: Vec<Vec<std::path::PathBuf>> = a
+            .agents
+            .iter()
+            .map(|ag| {
+                let sub = root.join(ag.to_string());
+                if sub.is_dir() { list(&sub) } else { list(root) }
+            })
+            .collect::<Result<_>>()?;
+        let n = per_agent.iter().map(Vec::len).min().unwrap_or(0).saturating_sub(a.first_frame).min(a.frames);
+        if n == 0 {
+            bail!("{dir}: no .bin/.pcd/.ply files");
+        }
+        let mut clouds = Vec::new();
+        for k in 0..n {
+            clouds.push(
+                per_agent
+                    .iter()
+                    .map(|files| Ok(fastreg_registration::io::read(&files[a.first_frame + k])?.0))
+                    .collect::<Result<Vec<_>>>()?,
+            );
+        }
+        let poses = vec![vec![None; a.agents.len()]; n];
+        return Ok(Source { clouds, poses });
+    }
     let Some(path) = a.source.strip_prefix("codd:") else {
-        bail!("unknown source `{}`: use sim or codd:PATH", a.source);
+        bail!("unknown source `{}`: use sim, codd:PATH, kitti:ROOT:SEQ or folder:DIR", a.source);
     };
     let f = CoddFile::open(std::path::Path::new(path))?;
     if need > f.vehicles {
@@ -160,6 +227,7 @@ pub fn run(a: &Args) -> Result<()> {
             std::thread::sleep(wait);
         }
         let sensor_ns = start_ns + due.as_nanos() as u64;
+        let _span = tracing::debug_span!("ingest", frame = a.first_frame + k).entered();
         for (i, &agent) in a.agents.iter().enumerate() {
             if ports[i].is_none() && late.get(&agent).is_some_and(|&f| k >= f) {
                 ports[i] = Some(open(agent)?);

@@ -202,6 +202,7 @@ pub fn run(a: &Args) -> Result<()> {
             if skew > a.max_skew_ms * 1e6 {
                 continue;
             }
+            let _span = tracing::debug_span!("match", source = s, target = t, seq = ht.seq).entered();
             let t0 = Instant::now();
             let r = match fr.register_encoded(es, et) {
                 Ok(r) => r,
