@@ -3,7 +3,7 @@
 //! the matcher reuses them for every pair the agent is in.
 //!
 //! Agents are discovered by scanning for `fastreg/agent/*/cloud` services and join at run time; an
-//! agent whose service is gone and that sent nothing for `--stale-s` leaves. Each wake-up encodes only
+//! agent that sent nothing for `--stale-s` leaves. Each wake-up encodes only
 //! the newest cloud per agent (older ones are dropped: latency over completeness). A malformed
 //! message is counted and dropped.
 
@@ -30,7 +30,7 @@ pub struct Args {
     /// Milliseconds between discovery scans.
     #[arg(long, default_value_t = 300)]
     pub discovery_ms: u64,
-    /// An agent whose cloud service is gone and that sent nothing for this long leaves (s).
+    /// An agent that sent nothing for this long leaves (s).
     #[arg(long, default_value_t = 3.0)]
     pub stale_s: f64,
     /// Exit after this many seconds without any cloud (0: run until SIGINT/SIGTERM).
@@ -118,27 +118,12 @@ pub fn run(a: &Args) -> Result<()> {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());
             let listed = ipc::list_agents(&config, "cloud")?;
-            for &id in &listed {
-                if let std::collections::btree_map::Entry::Vacant(v) = agents.entry(id) {
-                    match open_agent(&node, id) {
-                        Ok(p) => {
-                            v.insert(p);
-                            tracing::info!(agent = id, agents = agents.len(), "agent joined");
-                        }
-                        Err(e) => tracing::warn!(agent = id, "cannot open agent: {e:#}"),
-                    }
-                }
-            }
-            let stale: Vec<u32> = agents
-                .iter()
-                .filter(|(id, p)| !listed.contains(id) || p.last_seen.elapsed().as_secs_f64() > a.stale_s)
-                .filter(|(_, p)| p.last_seen.elapsed().as_secs_f64() > a.stale_s)
-                .map(|(id, _)| *id)
-                .collect();
-            for id in stale {
-                agents.remove(&id);
-                tracing::info!(agent = id, agents = agents.len(), "agent left");
-            }
+            ipc::sync_members(
+                &mut agents,
+                &listed,
+                |id| open_agent(&node, id).map_err(|e| Box::new(format!("{e:#}")) as _),
+                |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
+            );
         }
         let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
         if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {

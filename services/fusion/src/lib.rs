@@ -11,9 +11,9 @@ use fastreg_fusion::filter::{FilterConfig, TrackStatus};
 use fastreg_fusion::fleet::{FleetFusion, PairEstimate};
 use fastreg_fusion::graph::SolveConfig;
 use fastreg_messages::ipc::{self, EV_DATA, Svc};
-use fastreg_messages::{LAYOUT_VERSION, PairMsg, PoseMsg, Rows, STAGES, Stage, now_ns};
+use fastreg_messages::{LAYOUT_VERSION, PairMsg, PoseMsg, STAGES, Stage, now_ns, pose_of, rows_of};
 use iceoryx2::prelude::*;
-use nalgebra::{Isometry3, Matrix4, Matrix6, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::Matrix6;
 
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Fuses pairwise registrations into every agent's pose in the ego frame")]
@@ -30,28 +30,6 @@ pub struct Args {
     /// Exit after this many seconds without any pair (0: run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0.0)]
     pub idle_exit_s: f64,
-}
-
-fn pose_of(r: &Rows) -> Isometry3<f64> {
-    let m = Matrix4::from_fn(|i, j| {
-        if i < 3 {
-            r[i * 4 + j]
-        } else if j == 3 {
-            1.0
-        } else {
-            0.0
-        }
-    });
-    let rot = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
-    Isometry3::from_parts(
-        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-        UnitQuaternion::from_rotation_matrix(&rot),
-    )
-}
-
-fn rows_of(p: &Isometry3<f64>) -> Rows {
-    let m = p.to_homogeneous();
-    std::array::from_fn(|i| m[(i / 4, i % 4)])
 }
 
 /// Information of one RANSAC estimate over (ω, t): isotropic, growing with the inlier count
@@ -136,11 +114,11 @@ pub fn run(a: &Args) -> Result<()> {
         while let Ok(Some(s)) = subscriber.receive() {
             let m: PairMsg = *s;
             last_pair = Instant::now();
-            if m.layout != LAYOUT_VERSION || !m.target_from_source.iter().all(|v| v.is_finite()) {
+            let Some(target_from_source) = pose_of(&m.target_from_source).filter(|_| m.layout == LAYOUT_VERSION) else {
                 dropped += 1;
                 tracing::warn!(dropped, "dropped a malformed pair message");
                 continue;
-            }
+            };
             if m.inliers < a.min_inliers {
                 continue;
             }
@@ -155,7 +133,7 @@ pub fn run(a: &Args) -> Result<()> {
                 p.1.push(PairEstimate {
                     source: m.source,
                     target: m.target,
-                    target_from_source: pose_of(&m.target_from_source),
+                    target_from_source,
                     information: information(m.inliers),
                 });
                 p.3 = Instant::now();

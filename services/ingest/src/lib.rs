@@ -18,7 +18,7 @@ use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style};
 use fastreg_messages::ipc::{self, EV_DATA};
-use fastreg_messages::{Header, MAX_CLOUD_POINTS, Rows, Stage, WirePoint, now_ns};
+use fastreg_messages::{Header, MAX_CLOUD_POINTS, Stage, WirePoint, now_ns};
 use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{PointCloud, Pose};
 use iceoryx2::prelude::*;
@@ -175,11 +175,6 @@ type Ports = (
     iceoryx2::port::notifier::Notifier<ipc::Svc>,
 );
 
-fn rows(p: &Pose) -> Rows {
-    let m = p.to_homogeneous();
-    std::array::from_fn(|i| m[(i / 4, i % 4)])
-}
-
 pub fn run(a: &Args) -> Result<()> {
     let t0 = Instant::now();
     let src = load(a).context("loading the source")?;
@@ -255,7 +250,7 @@ pub fn run(a: &Args) -> Result<()> {
             let mut h = Header { agent: *agent, seq: (a.first_frame + k) as u64, ..Default::default() };
             h.stamps_ns[Stage::Sensor as usize] = sensor_ns;
             if let Some(p) = pose {
-                h.gt_world_from_sensor = rows(p);
+                h.gt_world_from_sensor = fastreg_messages::rows_of(p);
                 h.has_gt = 1;
             }
             *sample.user_header_mut() = h;

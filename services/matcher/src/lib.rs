@@ -8,9 +8,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
-use fastreg_messages::{FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, PairMsg, Rows, Stage, now_ns};
+use fastreg_messages::{
+    FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, PairMsg, Stage, now_ns, pose_of, rows_of,
+};
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
-use fastreg_registration::Pose;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -67,24 +68,6 @@ fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
     })
 }
 
-fn pose_of(r: &Rows) -> Pose {
-    let m = nalgebra::Matrix4::from_fn(|i, j| {
-        if i < 3 {
-            r[i * 4 + j]
-        } else if j == 3 {
-            1.0
-        } else {
-            0.0
-        }
-    });
-    fastreg_registration::transform::from_matrix(&m).unwrap_or_else(|_| Pose::identity())
-}
-
-fn rows_of(p: &Pose) -> Rows {
-    let m = p.to_homogeneous();
-    std::array::from_fn(|i| m[(i / 4, i % 4)])
-}
-
 /// The pairs (source, target) to match when `changed` has new features.
 pub fn pairs_for(policy: &str, ego: u32, changed: u32, present: &[u32]) -> Vec<(u32, u32)> {
     match policy {
@@ -125,27 +108,12 @@ pub fn run(a: &Args) -> Result<()> {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());
             let listed = ipc::list_agents(&config, "features")?;
-            for &id in &listed {
-                if let std::collections::btree_map::Entry::Vacant(v) = agents.entry(id) {
-                    match open_agent(&node, id) {
-                        Ok(p) => {
-                            v.insert(p);
-                            tracing::info!(agent = id, agents = agents.len(), "agent joined");
-                        }
-                        Err(e) => tracing::warn!(agent = id, "cannot open agent: {e:#}"),
-                    }
-                }
-            }
-            let stale: Vec<u32> = agents
-                .iter()
-                .filter(|(_, p)| p.last_seen.elapsed().as_secs_f64() > a.stale_s)
-                .filter(|(id, _)| !listed.contains(id))
-                .map(|(id, _)| *id)
-                .collect();
-            for id in stale {
-                agents.remove(&id);
-                tracing::info!(agent = id, agents = agents.len(), "agent left");
-            }
+            ipc::sync_members(
+                &mut agents,
+                &listed,
+                |id| open_agent(&node, id).map_err(|e| Box::new(format!("{e:#}")) as _),
+                |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
+            );
         }
         let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
         if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {
@@ -228,8 +196,11 @@ pub fn run(a: &Args) -> Result<()> {
                 match_ms: t0.elapsed().as_secs_f64() * 1e3,
                 ..Default::default()
             };
-            if hs.has_gt == 1 && ht.has_gt == 1 {
-                let gt = pose_of(&ht.gt_world_from_sensor).inverse() * pose_of(&hs.gt_world_from_sensor);
+            if hs.has_gt == 1
+                && ht.has_gt == 1
+                && let (Some(wt), Some(ws)) = (pose_of(&ht.gt_world_from_sensor), pose_of(&hs.gt_world_from_sensor))
+            {
+                let gt = wt.inverse() * ws;
                 m.gt_target_from_source = rows_of(&gt);
                 m.has_gt = 1;
             }

@@ -194,3 +194,36 @@ pub fn remove_leftovers(prefix: &str) {
         }
     }
 }
+
+/// Brings a process's per-agent ports in line with a discovery scan: opens every newly listed agent
+/// (runtime join) and drops an agent that has been `silent` (stopped or died; it joins again when it
+/// publishes and is listed).
+/// Logs joins and departures with the member count.
+pub fn sync_members<T>(
+    members: &mut std::collections::BTreeMap<u32, T>,
+    listed: &[u32],
+    mut open: impl FnMut(u32) -> anyhow_like::Result<T>,
+    silent: impl Fn(&T) -> bool,
+) {
+    for &id in listed {
+        if let std::collections::btree_map::Entry::Vacant(v) = members.entry(id) {
+            match open(id) {
+                Ok(p) => {
+                    v.insert(p);
+                    tracing::info!(agent = id, agents = members.len(), "agent joined");
+                }
+                Err(e) => tracing::warn!(agent = id, "cannot open agent: {e}"),
+            }
+        }
+    }
+    let gone: Vec<u32> = members.iter().filter(|(_, p)| silent(p)).map(|(id, _)| *id).collect();
+    for id in gone {
+        members.remove(&id);
+        tracing::info!(agent = id, agents = members.len(), "agent left");
+    }
+}
+
+/// Errors of a port opener, shown in the log.
+pub mod anyhow_like {
+    pub type Result<T> = std::result::Result<T, Box<dyn std::fmt::Display>>;
+}

@@ -49,6 +49,27 @@ pub type Rows = [f64; 12];
 
 pub const IDENTITY: Rows = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
 
+/// A pose as wire rows.
+pub fn rows_of(p: &fastreg_registration::Pose) -> Rows {
+    let m = p.to_homogeneous();
+    std::array::from_fn(|i| m[(i / 4, i % 4)])
+}
+
+/// Wire rows as a pose (the rotation block projected onto the nearest rotation); `None` when the rows
+/// are not finite or not close to a rigid transform (nothing from the wire is trusted).
+pub fn pose_of(r: &Rows) -> Option<fastreg_registration::Pose> {
+    if !r.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().take(3).enumerate() {
+        row.copy_from_slice(&r[i * 4..i * 4 + 4]);
+    }
+    m[3][3] = 1.0;
+    let m = nalgebra::Matrix4::from_fn(|i, j| m[i][j]);
+    fastreg_registration::transform::from_matrix(&m).ok()
+}
+
 /// The header every cloud and feature message carries.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -220,6 +241,17 @@ mod tests {
         assert_eq!(std::mem::size_of::<WirePoint>(), 16);
         assert_eq!(std::mem::align_of::<WirePoint>(), 16);
         assert_eq!(std::mem::size_of::<FeatureRow>(), 16 + 4 * FEATURE_DIM);
+    }
+
+    #[test]
+    fn poses_round_trip_and_garbage_is_refused() {
+        let p = fastreg_registration::transform::from_translation_rotvec([1.0, -2.0, 0.5], [0.1, 0.2, -0.3]);
+        let q = pose_of(&rows_of(&p)).expect("a rigid transform");
+        assert!((q.translation.vector - p.translation.vector).norm() < 1e-12);
+        assert!(q.rotation.angle_to(&p.rotation) < 1e-9);
+        let mut bad = rows_of(&p);
+        bad[5] = f64::NAN;
+        assert!(pose_of(&bad).is_none());
     }
 
     #[test]

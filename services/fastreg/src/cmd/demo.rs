@@ -8,6 +8,11 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, bail};
 use fastreg_messages::ipc;
 use fastreg_messages::{PairMsg, PoseMsg, Rows, STAGES, Stage};
+
+/// Wire rows as a pose (identity for rows that are not a rigid transform; printed as a failure).
+fn pose_of(r: &Rows) -> Pose {
+    fastreg_messages::pose_of(r).unwrap_or_else(Pose::identity)
+}
 use fastreg_registration::Pose;
 use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
 
@@ -15,19 +20,6 @@ use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, s
 use crate::cli::DemoArgs;
 use fastreg_fusion::filter::TrackStatus;
 use fastreg_fusion::fleet::{AgentState, merge_clouds};
-
-fn pose_of(r: &Rows) -> Pose {
-    let m = nalgebra::Matrix4::from_fn(|i, j| {
-        if i < 3 {
-            r[i * 4 + j]
-        } else if j == 3 {
-            1.0
-        } else {
-            0.0
-        }
-    });
-    fastreg_registration::transform::from_matrix(&m).unwrap_or_else(|_| Pose::identity())
-}
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
