@@ -67,12 +67,14 @@ fn name(s: &str) -> Result<ServiceName> {
     ServiceName::new(s).map_err(fail(format!("service name `{s}`")))
 }
 
-/// One agent's cloud stream: one publisher, a few subscribers, the newest frame wins (safe overflow),
-/// one frame of history for late joiners.
-pub fn cloud_service(node: &Node<Svc>, agent: u32) -> Result<CloudService> {
-    let n = crate::cloud_service(agent);
-    node.service_builder(&name(&n)?)
-        .publish_subscribe::<[WirePoint]>()
+/// One agent's stream of `[T]` slices with a [`Header`]: one publisher, a few subscribers, the newest
+/// frame wins (safe overflow), one frame of history for late joiners.
+fn agent_stream<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    node: &Node<Svc>,
+    service: &str,
+) -> Result<publish_subscribe::PortFactory<Svc, [T], Header>> {
+    node.service_builder(&name(service)?)
+        .publish_subscribe::<[T]>()
         .user_header::<Header>()
         .max_publishers(1)
         .max_subscribers(4)
@@ -81,23 +83,17 @@ pub fn cloud_service(node: &Node<Svc>, agent: u32) -> Result<CloudService> {
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(fail(format!("opening {n}")))
+        .map_err(fail(format!("opening {service}")))
 }
 
-/// One agent's encoded features (same QoS as the clouds).
+/// One agent's voxelised clouds.
+pub fn cloud_service(node: &Node<Svc>, agent: u32) -> Result<CloudService> {
+    agent_stream(node, &crate::cloud_service(agent))
+}
+
+/// One agent's encoded features.
 pub fn features_service(node: &Node<Svc>, agent: u32) -> Result<FeatureService> {
-    let n = crate::features_service(agent);
-    node.service_builder(&name(&n)?)
-        .publish_subscribe::<[FeatureRow]>()
-        .user_header::<Header>()
-        .max_publishers(1)
-        .max_subscribers(4)
-        .subscriber_max_buffer_size(2)
-        .subscriber_max_borrowed_samples(2)
-        .history_size(1)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(fail(format!("opening {n}")))
+    agent_stream(node, &crate::features_service(agent))
 }
 
 /// Pair estimates: a queue deep enough for every pair of a frame of a large fleet.
