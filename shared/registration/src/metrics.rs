@@ -32,10 +32,20 @@ pub fn is_success(te: f64, re_deg: f64) -> bool {
 /// One-sided overlap ratio: the fraction of `source` points that, moved by `target_from_source`, have a
 /// target point closer than `gamma` (strict). Pass the voxelised (0.3 m) clouds, padding removed.
 pub fn overlap_ratio(source: &[[f32; 3]], target: &[[f32; 3]], target_from_source: &Pose, gamma: f32) -> f64 {
+    overlap_ratio_indexed(source, &KdIndex::new(target), target_from_source, gamma)
+}
+
+/// [`overlap_ratio`] against a target index the caller already has (evaluation builds one per pair
+/// for ICP as well).
+pub fn overlap_ratio_indexed(
+    source: &[[f32; 3]],
+    index: &impl NearestSearch,
+    target_from_source: &Pose,
+    gamma: f32,
+) -> f64 {
     if source.is_empty() {
         return 0.0;
     }
-    let index = KdIndex::new(target);
     let m = to_f32_rows(target_from_source);
     let g2 = gamma * gamma;
     let hits = source.par_iter().filter(|p| index.nearest_within(apply_f32(&m, **p), g2).is_some()).count();

@@ -11,7 +11,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::{FastReg, Network};
-use fastreg_registration::metrics::{OVERLAP_GAMMA, is_success, overlap_ratio, rotation_error_deg, translation_error};
+use fastreg_registration::metrics::{
+    OVERLAP_GAMMA, is_success, overlap_ratio_indexed, rotation_error_deg, translation_error,
+};
 use fastreg_registration::{IcpConfig, KdIndex, Pose, icp};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -267,7 +269,11 @@ pub fn run(a: &EvalArgs) -> Result<()> {
         let (fi, p) = &split.pairs[k];
         let file = split.files[*fi].file_name().and_then(|f| f.to_str()).unwrap_or("?").to_string();
         let (sx, tx) = (s.xyz(), t.xyz());
-        let overlap = overlap_ratio(&sx, &tx, &gt, OVERLAP_GAMMA);
+        // one target index per pair: the overlap (untimed) and both ICP methods (each charged its build)
+        let t0 = Instant::now();
+        let index = KdIndex::new(&tx);
+        let index_ms = ms(t0);
+        let overlap = overlap_ratio_indexed(&sx, &index, &gt, OVERLAP_GAMMA);
         let rec = |method: &str, est: &Pose, enc: f64, pair: f64, icp_ms: f64| {
             let (te, re) = (translation_error(est, &gt), rotation_error_deg(est, &gt));
             Record {
@@ -300,18 +306,16 @@ pub fn run(a: &EvalArgs) -> Result<()> {
         let (est, enc, pair) = run_fastreg(&main)?;
         records.push(rec("fastreg", &est, enc, pair, 0.0));
         let t0 = Instant::now();
-        let index = KdIndex::new(&tx);
         let refined = icp(&sx, &index, &est, &icp_cfg)?;
-        records.push(rec("fastreg+icp", &refined.target_from_source, enc, pair, ms(t0)));
+        records.push(rec("fastreg+icp", &refined.target_from_source, enc, pair, index_ms + ms(t0)));
         if let Some(fr) = &no_att {
             let (e, enc, pair) = run_fastreg(fr)?;
             records.push(rec("fastreg-att", &e, enc, pair, 0.0));
         }
         if !a.no_icp_baseline {
             let t0 = Instant::now();
-            let index = KdIndex::new(&tx);
             let r = icp(&sx, &index, &Pose::identity(), &icp_cfg)?;
-            records.push(rec("icp", &r.target_from_source, 0.0, 0.0, ms(t0)));
+            records.push(rec("icp", &r.target_from_source, 0.0, 0.0, index_ms + ms(t0)));
         }
         done += 1;
         ok_main += usize::from(records.iter().rev().find(|r| r.method == "fastreg").is_some_and(|r| r.success));

@@ -337,13 +337,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         let mut last_ckpt = Instant::now();
         let run_start = Instant::now();
         let wall0 = st.wall_s;
-        let mut bench_t: Option<(Instant, usize)> = None;
-        let mut pairs_done = 0usize;
+        // --bench: batches stepped, and the clock and pair count from the end of the first (warm-up)
+        let (mut bench_batches, mut bench_start, mut bench_pairs) = (0usize, Instant::now(), 0usize);
         for (epoch, b, batch, bad) in rx.iter() {
             if cfg.max_batches > 0 && st.total >= cfg.max_batches {
                 break;
             }
-            if bench.is_some_and(|n| bench_t.is_some_and(|(_, k)| k > n)) {
+            if bench.is_some_and(|n| bench_batches > n) {
                 break;
             }
             st.skipped += bad;
@@ -369,15 +369,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                     st.sums.2 += out.positives;
                     st.sums.3 += 1;
                     st.batch_log.push((st.total, out.loss, acc));
-                    pairs_done += batch.len();
-                    if bench.is_some() {
-                        // the first batch warms up; time from the end of it
-                        let k = bench_t.map_or(0, |(_, k)| k) + 1;
-                        let t0 = if k == 1 { Instant::now() } else { bench_t.map_or_else(Instant::now, |(t, _)| t) };
-                        if k == 1 {
-                            pairs_done = 0;
-                        }
-                        bench_t = Some((t0, k));
+                    bench_batches += 1;
+                    if bench_batches == 1 {
+                        bench_start = Instant::now();
+                    } else {
+                        bench_pairs += batch.len();
                     }
                     let n = st.sums.3.max(1) as f64;
                     bar.set_message(format!(
@@ -442,14 +438,14 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
         drop(rx);
         bar.finish_and_clear();
-        if let Some((t0, k)) = bench_t {
-            let s = t0.elapsed().as_secs_f64();
+        if bench.is_some() {
+            let s = bench_start.elapsed().as_secs_f64();
+            let timed = bench_batches.saturating_sub(1);
             println!(
-                "training throughput: {:.2} pairs/s ({} batches of {} after one warm-up, {:.2} s/batch; forward + backward + Adam)",
-                pairs_done as f64 / s,
-                k.saturating_sub(1),
+                "training throughput: {:.2} pairs/s ({timed} batches of {} after one warm-up, {:.2} s/batch; forward + backward + Adam)",
+                bench_pairs as f64 / s,
                 cfg.batch,
-                s / k.saturating_sub(1).max(1) as f64
+                s / timed.max(1) as f64
             );
         } else {
             save_checkpoint(&a.out, &model, &adam, &st, &cfg)?;
