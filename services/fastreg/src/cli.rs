@@ -60,6 +60,22 @@ pub enum Command {
     /// Fleet process: pose fusion (`fastreg-fusion`).
     #[command(hide = true)]
     Fusion(fastreg_fusion_service::Args),
+    /// Fleet process: the zenoh link between vehicles (`fastreg-link`).
+    #[command(hide = true)]
+    Link(fastreg_link::Args),
+    /// Make a fleet's link certificates: a CA (reused when DIR has one) and one certificate per vehicle
+    /// whose common name is the vehicle's name.
+    LinkCerts {
+        /// Output folder (`ca.pem`, `ca.key`, `<vehicle>.pem`, `<vehicle>.key`).
+        #[arg(long)]
+        out: PathBuf,
+        /// Vehicle names, comma separated.
+        #[arg(long, value_delimiter = ',', required = true)]
+        vehicles: Vec<String>,
+        /// Validity (days).
+        #[arg(long, default_value_t = 365)]
+        days: u32,
+    },
     /// Train the network on a CODD-layout data set (`DATA/train`, `DATA/val`) with the official recipe.
     Train(TrainArgs),
     /// Distributions of relative distance, rotation and overlap of a CODD-layout folder's pairs.

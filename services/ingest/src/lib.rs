@@ -61,6 +61,11 @@ pub struct Args {
     /// (runtime membership).
     #[arg(long, value_delimiter = ',')]
     pub late: Vec<String>,
+    /// A sensor clock shared by vehicles: frame k is the sweep taken at `EPOCH + k / rate` (Unix
+    /// seconds, CLOCK_REALTIME), and frames already past when the source is ready are skipped, so
+    /// vehicles given one epoch replay one consistent world in step (the link's two-vehicle runs).
+    #[arg(long)]
+    pub epoch_unix_s: Option<f64>,
 }
 
 /// Frames of every published agent: clouds and ground-truth poses.
@@ -216,12 +221,24 @@ pub fn run(a: &Args) -> Result<()> {
     let start = Instant::now();
     let start_ns = now_ns();
     let period = if a.rate_hz > 0.0 { 1.0 / a.rate_hz } else { 0.0 };
+    let epoch_ns = a.epoch_unix_s.filter(|_| period > 0.0).map(|e| (e * 1e9) as i64);
     for (k, (clouds, poses)) in src.clouds.iter().zip(&src.poses).enumerate() {
-        let due = Duration::from_secs_f64(period * k as f64);
-        if let Some(wait) = due.checked_sub(start.elapsed()) {
-            std::thread::sleep(wait);
-        }
-        let sensor_ns = start_ns + due.as_nanos() as u64;
+        let sensor_ns = if let Some(e) = epoch_ns {
+            let due = e + (period * 1e9 * k as f64) as i64;
+            let wait = due - fastreg_messages::realtime_ns();
+            if wait < 0 {
+                continue; // this sweep's time has passed
+            }
+            std::thread::sleep(Duration::from_nanos(wait as u64));
+            // the same instant on the monotonic clock the stage stamps use
+            (due - (fastreg_messages::realtime_ns() - now_ns() as i64)).max(1) as u64
+        } else {
+            let due = Duration::from_secs_f64(period * k as f64);
+            if let Some(wait) = due.checked_sub(start.elapsed()) {
+                std::thread::sleep(wait);
+            }
+            start_ns + due.as_nanos() as u64
+        };
         let _span = tracing::debug_span!("ingest", frame = a.first_frame + k).entered();
         for (i, &agent) in a.agents.iter().enumerate() {
             if ports[i].is_none() && late.get(&agent).is_some_and(|&f| k >= f) {

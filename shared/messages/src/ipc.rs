@@ -8,13 +8,14 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use crate::{FeatureRow, Header, PairMsg, PoseMsg, WirePoint, agent_of};
+use crate::{FeatureRow, Header, LinkStatusMsg, PairMsg, PoseMsg, WirePoint, agent_of};
 
 pub type Svc = ipc::Service;
 pub type CloudService = publish_subscribe::PortFactory<Svc, [WirePoint], Header>;
 pub type FeatureService = publish_subscribe::PortFactory<Svc, [FeatureRow], Header>;
 pub type PairService = publish_subscribe::PortFactory<Svc, PairMsg, ()>;
 pub type PoseService = publish_subscribe::PortFactory<Svc, PoseMsg, ()>;
+pub type LinkService = publish_subscribe::PortFactory<Svc, LinkStatusMsg, ()>;
 pub type EventService = event::PortFactory<Svc>;
 
 /// Event ids on every service's event twin.
@@ -119,6 +120,19 @@ pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(fail(format!("opening {}", crate::POSES_SERVICE)))
+}
+
+/// The link's status: the newest one in history for a late `fastreg stats`.
+pub fn link_service(node: &Node<Svc>) -> Result<LinkService> {
+    node.service_builder(&name(crate::LINK_SERVICE)?)
+        .publish_subscribe::<LinkStatusMsg>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(4)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(fail(format!("opening {}", crate::LINK_SERVICE)))
 }
 
 /// The event twin of a service (same name, event pattern): data and publisher-lifecycle events.

@@ -6,7 +6,8 @@
 //! - `fastreg/agent/<id>/features`: header + `[FeatureRow]`, 512 keypoints with their self-attended
 //!   features (encoder → matcher);
 //! - `fastreg/pairs`: [`PairMsg`] (matcher → fusion);
-//! - `fastreg/poses`: [`PoseMsg`] (fusion → consumers).
+//! - `fastreg/poses`: [`PoseMsg`] (fusion → consumers);
+//! - `fastreg/link`: [`LinkStatusMsg`] (the zenoh link's peers, clock offsets and counters → `fastreg stats`).
 
 use iceoryx2::prelude::*;
 
@@ -206,6 +207,99 @@ impl Default for PoseMsg {
     }
 }
 
+/// Peers a [`LinkStatusMsg`] describes at most.
+pub const MAX_LINK_PEERS: usize = 16;
+
+/// One remote vehicle as the link sees it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::LinkPeer")]
+pub struct LinkPeer {
+    /// The vehicle's name (its certificate's common name), NUL-padded UTF-8.
+    pub name: [u8; 32],
+    /// 1 when a clock estimate exists.
+    pub has_clock: u32,
+    /// 1 when a message arrived within the link's age bound.
+    pub alive: u32,
+    /// Estimated `clock_peer − clock_local` (CLOCK_REALTIME, ns) and its bound (half the round trip).
+    pub offset_ns: i64,
+    pub offset_bound_ns: i64,
+    /// Seconds since the last accepted message (−1: never).
+    pub last_rx_s: f64,
+    /// Feature frames injected into the local bus.
+    pub injected: u64,
+    /// Arrival latency of the last frame: remote publish to local bus (offset-corrected, ms).
+    pub last_latency_ms: f64,
+    /// Wire bytes of the last frame.
+    pub last_bytes: u64,
+}
+
+impl Default for LinkPeer {
+    fn default() -> Self {
+        Self {
+            name: [0; 32],
+            has_clock: 0,
+            alive: 0,
+            offset_ns: 0,
+            offset_bound_ns: 0,
+            last_rx_s: -1.0,
+            injected: 0,
+            last_latency_ms: 0.0,
+            last_bytes: 0,
+        }
+    }
+}
+
+impl LinkPeer {
+    pub fn name_str(&self) -> String {
+        let n = self.name.iter().position(|&b| b == 0).unwrap_or(self.name.len());
+        String::from_utf8_lossy(&self.name[..n]).into_owned()
+    }
+}
+
+/// Why the link rejected a message (indices into [`LinkStatusMsg::rejected`]).
+pub const LINK_REJECT_REASONS: [&str; 8] =
+    ["unknown sender", "malformed", "oversized", "replayed", "stale", "out of order", "unmapped agent", "bad key"];
+
+/// The link's state, published once a second.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::LinkStatusMsg")]
+pub struct LinkStatusMsg {
+    pub layout: u32,
+    pub peers_len: u32,
+    pub peers: [LinkPeer; MAX_LINK_PEERS],
+    /// Frames and bytes this vehicle sent.
+    pub sent: u64,
+    pub sent_bytes: u64,
+    /// Rejected messages by reason ([`LINK_REJECT_REASONS`]).
+    pub rejected: [u64; 8],
+}
+
+impl Default for LinkStatusMsg {
+    fn default() -> Self {
+        Self {
+            layout: LAYOUT_VERSION,
+            peers_len: 0,
+            peers: [LinkPeer::default(); MAX_LINK_PEERS],
+            sent: 0,
+            sent_bytes: 0,
+            rejected: [0; 8],
+        }
+    }
+}
+
+/// `CLOCK_REALTIME` in nanoseconds since the Unix epoch: the clock vehicles share (GNSS/PTP
+/// disciplined on a real fleet); the link's wire times use it.
+pub fn realtime_ns() -> i64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_REALTIME, &mut ts);
+    }
+    ts.tv_sec * 1_000_000_000 + ts.tv_nsec
+}
+
 /// `CLOCK_MONOTONIC` in nanoseconds: one clock for every process of the host, so stage stamps taken
 /// in different processes subtract.
 pub fn now_ns() -> u64 {
@@ -226,6 +320,7 @@ pub fn features_service(agent: u32) -> String {
 }
 pub const PAIRS_SERVICE: &str = "fastreg/pairs";
 pub const POSES_SERVICE: &str = "fastreg/poses";
+pub const LINK_SERVICE: &str = "fastreg/link";
 
 /// The agent id in an agent service name `fastreg/agent/<id>/<kind>`.
 pub fn agent_of(service: &str, kind: &str) -> Option<u32> {

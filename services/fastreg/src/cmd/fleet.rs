@@ -83,7 +83,7 @@ pub fn command(name: &str) -> Command {
         return Command::new(p);
     }
     match (name.strip_prefix("fastreg-"), std::env::current_exe().ok()) {
-        (Some(sub @ ("ingest" | "encoder" | "matcher" | "fusion")), Some(exe)) => {
+        (Some(sub @ ("ingest" | "encoder" | "matcher" | "fusion" | "link")), Some(exe)) => {
             let mut c = Command::new(exe);
             c.arg(sub);
             c

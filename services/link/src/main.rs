@@ -1,0 +1,14 @@
+//! `fastreg-link`: a thin main; the logic is `fastreg_link::run`, testable in-process.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    fastreg_messages::log::init();
+    match fastreg_link::run(&fastreg_link::Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("fastreg-link: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
