@@ -61,11 +61,15 @@ pub struct Args {
     /// (runtime membership).
     #[arg(long, value_delimiter = ',')]
     pub late: Vec<String>,
-    /// A sensor clock shared by vehicles: frame k is the sweep taken at `EPOCH + k / rate` (Unix
-    /// seconds, CLOCK_REALTIME), and frames already past when the source is ready are skipped, so
-    /// vehicles given one epoch replay one consistent world in step (the link's two-vehicle runs).
+    /// A sensor clock shared by vehicles: sweeps are taken at ticks `EPOCH + n / rate` (Unix seconds,
+    /// CLOCK_REALTIME) and tick n shows frame `n mod frames` of the source, so vehicles given one
+    /// epoch replay one consistent, looping world in step without talking to each other (the
+    /// two-vehicle deployment uses 0). Publishing starts at the next tick.
     #[arg(long)]
     pub epoch_unix_s: Option<f64>,
+    /// Publish the source's frames this many times over (a looping scene; 0: forever).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
 }
 
 /// Frames of every published agent: clouds and ground-truth poses.
@@ -183,6 +187,9 @@ type Ports = (
 pub fn run(a: &Args) -> Result<()> {
     let t0 = Instant::now();
     let src = load(a).context("loading the source")?;
+    if src.clouds.is_empty() {
+        bail!("the source has no frames from frame {}", a.first_frame);
+    }
     tracing::info!(
         agents = ?a.agents,
         frames = src.clouds.len(),
@@ -222,9 +229,18 @@ pub fn run(a: &Args) -> Result<()> {
     let start_ns = now_ns();
     let period = if a.rate_hz > 0.0 { 1.0 / a.rate_hz } else { 0.0 };
     let epoch_ns = a.epoch_unix_s.filter(|_| period > 0.0).map(|e| (e * 1e9) as i64);
-    for (k, (clouds, poses)) in src.clouds.iter().zip(&src.poses).enumerate() {
+    let n_frames = src.clouds.len().max(1);
+    let first_tick = epoch_ns.map_or(0, |e| {
+        let p = (period * 1e9) as i64;
+        (fastreg_messages::realtime_ns() - e).max(0) / p + 1
+    });
+    let steps = if a.repeat == 0 { usize::MAX } else { n_frames.saturating_mul(a.repeat) };
+    for step in 0..steps {
+        let tick = first_tick as usize + step;
+        let k = if epoch_ns.is_some() { tick % n_frames } else { step % n_frames };
+        let (clouds, poses) = (&src.clouds[k], &src.poses[k]);
         let sensor_ns = if let Some(e) = epoch_ns {
-            let due = e + (period * 1e9 * k as f64) as i64;
+            let due = e + (period * 1e9 * tick as f64) as i64;
             let wait = due - fastreg_messages::realtime_ns();
             if wait < 0 {
                 continue; // this sweep's time has passed
@@ -233,15 +249,16 @@ pub fn run(a: &Args) -> Result<()> {
             // the same instant on the monotonic clock the stage stamps use
             (due - (fastreg_messages::realtime_ns() - now_ns() as i64)).max(1) as u64
         } else {
-            let due = Duration::from_secs_f64(period * k as f64);
+            let due = Duration::from_secs_f64(period * step as f64);
             if let Some(wait) = due.checked_sub(start.elapsed()) {
                 std::thread::sleep(wait);
             }
             start_ns + due.as_nanos() as u64
         };
+        let seq = if epoch_ns.is_some() { tick as u64 } else { (a.first_frame + step) as u64 };
         let _span = tracing::debug_span!("ingest", frame = a.first_frame + k).entered();
         for (i, &agent) in a.agents.iter().enumerate() {
-            if ports[i].is_none() && late.get(&agent).is_some_and(|&f| k >= f) {
+            if ports[i].is_none() && late.get(&agent).is_some_and(|&f| step >= f) {
                 ports[i] = Some(open(agent)?);
                 tracing::info!(agent, frame = k, "agent joins");
             }
@@ -264,7 +281,7 @@ pub fn run(a: &Args) -> Result<()> {
             let mut sample = publisher
                 .loan_slice_uninit(v.len())
                 .map_err(|e| anyhow::anyhow!("loaning {} points for agent {agent}: {e:?}", v.len()))?;
-            let mut h = Header { agent: *agent, seq: (a.first_frame + k) as u64, ..Default::default() };
+            let mut h = Header { agent: *agent, seq, ..Default::default() };
             h.stamps_ns[Stage::Sensor as usize] = sensor_ns;
             if let Some(p) = pose {
                 h.gt_world_from_sensor = fastreg_messages::rows_of(p);

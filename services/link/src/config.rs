@@ -145,7 +145,7 @@ impl LinkConfig {
             "listen": { "endpoints": self.listen },
             "connect": {
                 "endpoints": self.connect,
-                "timeout_ms": 0,
+                "timeout_ms": -1, // with exit_on_failure false: keep retrying in the background
                 "exit_on_failure": false,
                 "retry": { "period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2 }
             },

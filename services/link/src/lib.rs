@@ -348,6 +348,63 @@ impl Link {
     }
 }
 
+/// Where remote agents enter the local bus: one features publisher per mapped agent, opened when
+/// its first frame arrives.
+pub struct Bus<'a> {
+    node: &'a Node<Svc>,
+    inbound: BTreeMap<u32, Inbound>,
+}
+
+impl std::fmt::Debug for Bus<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bus").field("agents", &self.inbound.keys().collect::<Vec<_>>()).finish()
+    }
+}
+
+impl<'a> Bus<'a> {
+    pub fn new(node: &'a Node<Svc>) -> Self {
+        Self { node, inbound: BTreeMap::new() }
+    }
+
+    /// Publishes an accepted frame on `fastreg/agent/<local>/features`; false (logged) when the
+    /// agent's service cannot be opened or the sample not sent.
+    pub fn inject(&mut self, d: &Delivery) -> bool {
+        let port = match self.inbound.entry(d.local_agent) {
+            std::collections::btree_map::Entry::Occupied(o) => o.into_mut(),
+            std::collections::btree_map::Entry::Vacant(slot) => match open_inbound(self.node, d.local_agent) {
+                Ok(p) => {
+                    tracing::info!(peer = %d.peer, agent = d.local_agent, "remote agent joins the local bus");
+                    slot.insert(p)
+                }
+                Err(e) => {
+                    tracing::warn!(peer = %d.peer, agent = d.local_agent, "{e:#}");
+                    return false;
+                }
+            },
+        };
+        let mut out = match port.publisher.loan_slice_uninit(KEYPOINTS) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!(agent = d.local_agent, "cannot loan a features sample: {e:?}");
+                return false;
+            }
+        };
+        *out.user_header_mut() = d.header;
+        let f = &d.features;
+        let out = out.write_from_fn(|i| {
+            let mut r = FeatureRow { xyz: [f.xyz[i * 3], f.xyz[i * 3 + 1], f.xyz[i * 3 + 2]], ..Default::default() };
+            r.f.copy_from_slice(&f.features[i * FEATURE_DIM..(i + 1) * FEATURE_DIM]);
+            r
+        });
+        if let Err(e) = out.send() {
+            tracing::warn!(agent = d.local_agent, "injecting features failed: {e:?}");
+            return false;
+        }
+        let _ = port.notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+        true
+    }
+}
+
 /// Why a local features sample is not sent.
 fn check_local(h: &Header, rows: &[FeatureRow], agent: u32) -> Option<String> {
     if h.layout != LAYOUT_VERSION || h.agent != agent || rows.len() != KEYPOINTS {
@@ -384,7 +441,7 @@ pub fn run(a: &Args) -> Result<()> {
     for &agent in &cfg.export {
         outbound.insert(agent, open_outbound(&node, agent).context("exported agent")?);
     }
-    let mut inbound: BTreeMap<u32, Inbound> = BTreeMap::new();
+    let mut bus = Bus::new(&node);
     let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
     let hello_every = Duration::from_millis(cfg.hello_ms.max(50));
     let mut link = Link::new(cfg);
@@ -416,39 +473,7 @@ pub fn run(a: &Args) -> Result<()> {
             let k = sample.key_expr().as_str().to_string();
             let bytes = sample.payload().to_bytes();
             let Some(d) = link.receive(&k, &bytes) else { continue };
-            let port = match inbound.entry(d.local_agent) {
-                std::collections::btree_map::Entry::Occupied(o) => o.into_mut(),
-                std::collections::btree_map::Entry::Vacant(slot) => match open_inbound(&node, d.local_agent) {
-                    Ok(p) => {
-                        tracing::info!(peer = %d.peer, agent = d.local_agent, "remote agent joins the local bus");
-                        slot.insert(p)
-                    }
-                    Err(e) => {
-                        tracing::warn!(peer = %d.peer, agent = d.local_agent, "{e:#}");
-                        continue;
-                    }
-                },
-            };
-            let mut out = match port.publisher.loan_slice_uninit(KEYPOINTS) {
-                Ok(s) => s,
-                Err(e) => {
-                    tracing::warn!(agent = d.local_agent, "cannot loan a features sample: {e:?}");
-                    continue;
-                }
-            };
-            *out.user_header_mut() = d.header;
-            let f = &d.features;
-            let out = out.write_from_fn(|i| {
-                let mut r =
-                    FeatureRow { xyz: [f.xyz[i * 3], f.xyz[i * 3 + 1], f.xyz[i * 3 + 2]], ..Default::default() };
-                r.f.copy_from_slice(&f.features[i * FEATURE_DIM..(i + 1) * FEATURE_DIM]);
-                r
-            });
-            if let Err(e) = out.send() {
-                tracing::warn!(agent = d.local_agent, "injecting features failed: {e:?}");
-                continue;
-            }
-            let _ = port.notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+            bus.inject(&d);
         }
         if last_hello.elapsed() >= hello_every {
             last_hello = Instant::now();

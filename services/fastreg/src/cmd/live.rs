@@ -51,6 +51,48 @@ fn per_agent(stamps: &BTreeMap<u32, Vec<f64>>) -> String {
     s
 }
 
+/// The link's peers: liveness, clock offset (± its bound), frames injected, arrival latency, frame
+/// size; then rejections by reason.
+pub fn link_table(l: &fastreg_messages::LinkStatusMsg) -> String {
+    let mut s = format!(
+        "link: sent {} frames ({:.1} kB each)\n{:<12} {:>5} {:>18} {:>9} {:>9} {:>11} {:>9}\n",
+        l.sent,
+        if l.sent > 0 { l.sent_bytes as f64 / l.sent as f64 / 1e3 } else { 0.0 },
+        "peer",
+        "alive",
+        "clock offset ms",
+        "last rx s",
+        "frames",
+        "latency ms",
+        "kB/frame"
+    );
+    for p in l.peers.iter().take((l.peers_len as usize).min(l.peers.len())) {
+        let clock = if p.has_clock == 1 {
+            format!("{:+.2} ± {:.2}", p.offset_ns as f64 * 1e-6, p.offset_bound_ns as f64 * 1e-6)
+        } else {
+            "unknown".into()
+        };
+        let rx = if p.last_rx_s < 0.0 { "never".into() } else { format!("{:.1}", p.last_rx_s) };
+        let _ = writeln!(
+            s,
+            "{:<12} {:>5} {clock:>18} {rx:>9} {:>9} {:>11.1} {:>9.1}",
+            p.name_str(),
+            if p.alive == 1 { "yes" } else { "no" },
+            p.injected,
+            p.last_latency_ms,
+            p.last_bytes as f64 / 1e3
+        );
+    }
+    let rej: Vec<String> = fastreg_messages::LINK_REJECT_REASONS
+        .iter()
+        .zip(l.rejected)
+        .filter(|(_, n)| *n > 0)
+        .map(|(r, n)| format!("{r} {n}"))
+        .collect();
+    let _ = write!(s, "rejected: {}", if rej.is_empty() { "none".into() } else { rej.join(", ") });
+    s
+}
+
 pub fn run(a: &StatsArgs) -> Result<()> {
     let config = match &a.prefix {
         Some(p) => ipc::config_with_prefix(p)?,
@@ -61,6 +103,9 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
     let poses_svc = ipc::poses_service(&node)?;
     let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
+    let link_svc = ipc::link_service(&node)?;
+    let link = link_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("link subscriber: {e:?}"))?;
+    let mut link_status: Option<fastreg_messages::LinkStatusMsg> = None;
     catch_signals();
     let start = Instant::now();
     let t0 = fastreg_messages::now_ns();
@@ -83,6 +128,9 @@ pub fn run(a: &StatsArgs) -> Result<()> {
         while let Ok(Some(s)) = poses.receive() {
             all.push(s.stamps_ns);
         }
+        while let Ok(Some(s)) = link.receive() {
+            link_status = Some(*s);
+        }
         if last_print.elapsed().as_secs_f64() >= a.interval_s {
             last_print = Instant::now();
             if !a.quiet {
@@ -93,11 +141,17 @@ pub fn run(a: &StatsArgs) -> Result<()> {
                     latency_table(&all),
                     per_agent(&e2e)
                 );
+                if let Some(l) = &link_status {
+                    println!("{}", link_table(l));
+                }
             }
         }
         std::thread::sleep(Duration::from_millis(20));
     }
     println!("{}\nsensor → pair estimate, per source agent:\n{}", latency_table(&all), per_agent(&e2e));
+    if let Some(l) = &link_status {
+        println!("{}", link_table(l));
+    }
     if let Some(p) = &a.trace {
         let names = [(1, "ingest"), (2, "encoder"), (3, "matcher"), (4, "fusion")];
         let meta: Vec<String> = names

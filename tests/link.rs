@@ -1,0 +1,332 @@
+//! Two vehicles, each a fleet on its own iceoryx2 prefix, linked over zenoh (mutual TLS on loopback):
+//! the remote vehicle's features are registered against the local ones within the simulator's
+//! ground truth; the remote link killed and restarted is recovered without restarting the local
+//! one, and the local fleet keeps registering meanwhile; a peer with a certificate of another CA
+//! gets nothing in; malformed, oversized, replayed, unmapped and mislabelled frames are counted
+//! and dropped.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use fastreg_link::config::LinkConfig;
+use fastreg_link::wire::{self, Body, Envelope, Features, Frame, Precision};
+use fastreg_link::zenoh::Wait;
+use fastreg_messages::{PairMsg, ipc};
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}
+
+fn write(path: &Path, text: &str) {
+    std::fs::write(path, text).expect("write");
+}
+
+fn link_toml(
+    me: &str,
+    export: u32,
+    peer: &str,
+    remote: u32,
+    certs: &Path,
+    listen: u16,
+    connect: Option<u16>,
+) -> String {
+    let connect = connect.map(|p| format!("\"tls/127.0.0.1:{p}\"")).unwrap_or_default();
+    format!(
+        r#"vehicle = "{me}"
+export = [{export}]
+max_age_ms = 1500
+hello_ms = 300
+listen = ["tls/127.0.0.1:{listen}"]
+connect = [{connect}]
+[tls]
+ca = "{c}/ca.pem"
+cert = "{c}/{me}.pem"
+key = "{c}/{me}.key"
+[[peer]]
+name = "{peer}"
+agents = [{{ remote = {remote}, local = {remote} }}]
+"#,
+        c = certs.display()
+    )
+}
+
+fn fleet_toml(prefix: &str, ego: Option<u32>, agents: &str, link: &Path) -> String {
+    let mut s = format!("prefix = \"{prefix}\"\n");
+    if let Some(e) = ego {
+        s += &format!(
+            "[[process]]\nname = \"matcher\"\nbinary = \"fastreg-matcher\"\nargs = [\"--ego\", \"{e}\", \"--max-skew-ms\", \"100\"]\n"
+        );
+    }
+    s += &format!(
+        r#"[[process]]
+name = "encoder"
+binary = "fastreg-encoder"
+start_delay_s = 0.3
+[[process]]
+name = "link"
+binary = "fastreg-link"
+args = ["--config", "{}"]
+restart = "always"
+[[process]]
+name = "ingest"
+binary = "fastreg-ingest"
+args = ["--agents", "{agents}", "--vehicles", "4", "--source", "sim", "--map", "21", "--seed", "3", "--rate-hz", "2", "--frames", "7", "--repeat", "0", "--epoch-unix-s", "0", "--start-delay-s", "0"]
+restart = "never"
+"#,
+        link.display()
+    );
+    s
+}
+
+/// A running `fastreg fleet up`, stopped with SIGINT when dropped (also when the test fails).
+struct Fleet(Child);
+
+impl Fleet {
+    fn up(file: &Path, logs: &Path) -> Self {
+        let c = Command::new(common::bin("fastreg"))
+            .args(["fleet", "up"])
+            .arg(file)
+            .arg("--logs")
+            .arg(logs)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .expect("fleet up");
+        Self(c)
+    }
+
+    fn stop(&mut self) -> std::process::ExitStatus {
+        // SAFETY: kill(2) on our child: SIGINT is Ctrl-C for the supervisor.
+        unsafe {
+            libc_kill(self.0.id() as i32, 2);
+        }
+        self.0.wait().expect("fleet exit")
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            self.stop();
+        }
+    }
+}
+
+/// The pid of a running `fastreg link --config PATH`.
+fn link_pid(config: &Path) -> Option<i32> {
+    let want = config.display().to_string();
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        if args.iter().any(|a| a == "link") && args.iter().any(|a| a == &want) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// TE (m) and RE (°) of an estimate against the ground truth the pair carries.
+fn errors(m: &PairMsg) -> (f64, f64) {
+    let (e, g) = (&m.target_from_source, &m.gt_target_from_source);
+    let te = ((e[3] - g[3]).powi(2) + (e[7] - g[7]).powi(2) + (e[11] - g[11]).powi(2)).sqrt();
+    let tr: f64 = (0..3).map(|i| (0..3).map(|k| e[k * 4 + i] * g[k * 4 + i]).sum::<f64>()).sum();
+    (te, ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees())
+}
+
+fn frame(vehicle: &str, boot: u64, seq: u64, agent: u32, frame_no: u64) -> Frame {
+    let now = fastreg_messages::realtime_ns();
+    Frame {
+        envelope: Envelope { boot, seq, sent_ns: now, vehicle: vehicle.into() },
+        body: Body::Features(Features {
+            agent,
+            frame: frame_no,
+            stamps_ns: [now, now, now, now],
+            gt_world_from_sensor: None,
+            xyz: vec![1.0; wire::KEYPOINTS * 3],
+            features: vec![0.1; wire::KEYPOINTS * wire::DIM],
+        }),
+    }
+}
+
+#[test]
+fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
+    let root = common::temp_dir("link");
+    let certs = root.join("certs");
+    let rogue = root.join("rogue");
+    let out =
+        common::run("fastreg", &["link-certs", "--out", &certs.display().to_string(), "--vehicles", "veh-a,veh-b"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = common::run("fastreg", &["link-certs", "--out", &rogue.display().to_string(), "--vehicles", "veh-b"]);
+    assert!(out.status.success());
+    let (pa, pb) = (free_port(), free_port());
+    let (link_a, link_b) = (root.join("link-a.toml"), root.join("link-b.toml"));
+    // veh-a connects to veh-b (so it is veh-a's link that must reconnect after the cut)
+    write(&link_a, &link_toml("veh-a", 0, "veh-b", 1, &certs, pa, Some(pb)));
+    write(&link_b, &link_toml("veh-b", 1, "veh-a", 0, &certs, pb, None));
+    let pid = std::process::id();
+    let (prefix_a, prefix_b) = (format!("lka{pid}_"), format!("lkb{pid}_"));
+    let (fleet_a, fleet_b) = (root.join("fleet-a.toml"), root.join("fleet-b.toml"));
+    // veh-a has two sensors of its own (0 and 2), veh-b one (1)
+    write(&fleet_a, &fleet_toml(&prefix_a, Some(0), "0,2", &link_a));
+    write(&fleet_b, &fleet_toml(&prefix_b, None, "1", &link_b));
+
+    let config = ipc::config_with_prefix(&prefix_a).expect("config");
+    let node = ipc::node("link_test", &config).expect("node");
+    let pairs_svc = ipc::pairs_service(&node).expect("pairs");
+    let pairs = pairs_svc.subscriber_builder().create().expect("subscriber");
+    let status_svc = ipc::link_service(&node).expect("link status");
+    let status = status_svc.subscriber_builder().create().expect("subscriber");
+    let remote_svc = ipc::features_service(&node, 1).expect("features");
+    let remote = remote_svc.subscriber_builder().create().expect("subscriber");
+    // what veh-b's encoder published, on veh-b's bus
+    let config_b = ipc::config_with_prefix(&prefix_b).expect("config");
+    let node_b = ipc::node("link_test_b", &config_b).expect("node");
+    let source_svc = ipc::features_service(&node_b, 1).expect("features");
+    let source = source_svc.subscriber_builder().create().expect("subscriber");
+    type Rows = Vec<([f32; 3], Vec<f32>)>;
+    let rows = |p: &[fastreg_messages::FeatureRow]| -> Rows { p.iter().map(|r| (r.xyz, r.f.to_vec())).collect() };
+    let mut sent_by_b: std::collections::BTreeMap<u64, Rows> = Default::default();
+    let mut arrived_at_a: std::collections::BTreeMap<u64, Rows> = Default::default();
+
+    let mut a = Fleet::up(&fleet_a, &root.join("logs-a"));
+    let mut b = Fleet::up(&fleet_b, &root.join("logs-b"));
+    let logs = format!("logs in {}", root.display());
+    let mut got: Vec<PairMsg> = Vec::new();
+    let mut seqs = Vec::new();
+    let mut last_status = None;
+    let mut poll = |got: &mut Vec<PairMsg>, seqs: &mut Vec<u64>, last: &mut Option<fastreg_messages::LinkStatusMsg>| {
+        while let Ok(Some(s)) = pairs.receive() {
+            got.push(*s);
+        }
+        while let Ok(Some(s)) = remote.receive() {
+            seqs.push(s.user_header().seq);
+            if arrived_at_a.len() < 20 {
+                arrived_at_a.insert(s.user_header().seq, rows(s.payload()));
+            }
+        }
+        while let Ok(Some(s)) = source.receive() {
+            if sent_by_b.len() < 40 {
+                sent_by_b.insert(s.user_header().seq, rows(s.payload()));
+            }
+        }
+        while let Ok(Some(s)) = status.receive() {
+            *last = Some(*s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let remote_pairs = |got: &[PairMsg]| got.iter().filter(|m| m.source == 1 && m.target == 0).count();
+    let t = Instant::now();
+    while remote_pairs(&got) < 3 && t.elapsed() < Duration::from_secs(120) {
+        poll(&mut got, &mut seqs, &mut last_status);
+    }
+    let remote_now: Vec<&PairMsg> = got.iter().filter(|m| m.source == 1 && m.target == 0).collect();
+    assert!(remote_now.len() >= 3, "remote agent 1 is registered against local agent 0 ({} pairs); {logs}", got.len());
+    assert!(remote_now.iter().all(|m| m.has_gt == 1), "ground truth crosses the link");
+    // bad frames from a session holding veh-b's (valid) certificate, and frames from a rogue CA
+    let mut cfg_b = LinkConfig::load(&link_b).expect("link b");
+    cfg_b.listen.clear();
+    cfg_b.connect = vec![format!("tls/127.0.0.1:{pa}")];
+    let mut cfg_r = cfg_b.clone();
+    if let Some(t) = &mut cfg_r.tls {
+        t.ca = rogue.join("ca.pem");
+        t.cert = rogue.join("veh-b.pem");
+        t.key = rogue.join("veh-b.key");
+    }
+    let fake = fastreg_link::open_session(&cfg_b).expect("session");
+    let rogue_s = fastreg_link::open_session(&cfg_r).expect("rogue session");
+    std::thread::sleep(Duration::from_millis(1500));
+    let k = fastreg_link::key("veh-b", "features");
+    let put = |s: &fastreg_link::zenoh::Session, bytes: Vec<u8>| s.put(k.clone(), bytes).wait().expect("put");
+    let good = wire::encode(&frame("veh-b", 77, 1, 1, 999_999), Precision::F16);
+    put(&rogue_s, good.clone()); // a valid frame, but no valid certificate: never arrives
+    put(&fake, b"garbage".to_vec());
+    put(&fake, good[..good.len() / 2].to_vec());
+    put(&fake, vec![0u8; wire::MAX_FRAME + 10]);
+    let unmapped = wire::encode(&frame("veh-b", 77, 2, 5, 1), Precision::F16);
+    put(&fake, unmapped.clone());
+    put(&fake, unmapped); // the same bytes again
+    put(&fake, wire::encode(&frame("veh-a", 78, 1, 1, 1), Precision::F16)); // veh-a's name on veh-b's key
+    let before = last_status.map_or([0; 8], |s| s.rejected);
+    let t = Instant::now();
+    let counted = |s: &Option<fastreg_messages::LinkStatusMsg>| {
+        s.is_some_and(|s| {
+            let d = |i: usize| s.rejected[i] - before[i];
+            d(1) >= 2 && d(2) >= 1 && d(3) >= 1 && d(6) >= 1 && d(7) >= 1
+        })
+    };
+    while !counted(&last_status) && t.elapsed() < Duration::from_secs(10) {
+        poll(&mut got, &mut seqs, &mut last_status);
+    }
+    let st = last_status.expect("link status");
+    assert!(counted(&last_status), "rejections by reason {:?} (before {before:?}); {logs}", st.rejected);
+    assert!(!seqs.contains(&999_999), "the rogue's frame never reaches the bus");
+    let p = &st.peers[0];
+    assert_eq!(p.name_str(), "veh-b");
+    assert!(p.has_clock == 1 && p.offset_ns.abs() <= p.offset_bound_ns + 2_000_000, "one host, one clock: {p:?}");
+    for s in [fake, rogue_s] {
+        s.close().wait().expect("close");
+    }
+
+    // the cut: veh-b's link dies; veh-a's local pair (2 → 0) keeps coming, and after the supervisor
+    // restarts veh-b's link, veh-a's link (never restarted) reconnects and remote pairs resume
+    let victim = link_pid(&link_b).expect("veh-b's link is running");
+    let a_link = link_pid(&link_a).expect("veh-a's link is running");
+    // SAFETY: kill(2) on a process this test started.
+    unsafe {
+        libc_kill(victim, 9);
+    }
+    let cut = Instant::now();
+    let n0 = got.len();
+    let last_remote = got.iter().filter(|m| m.source == 1).map(|m| m.source_seq).max().unwrap_or(0);
+    let resumed = |got: &[PairMsg]| got[n0..].iter().any(|m| m.source == 1 && m.source_seq > last_remote + 4);
+    while !resumed(&got) && cut.elapsed() < Duration::from_secs(60) {
+        poll(&mut got, &mut seqs, &mut last_status);
+    }
+    assert!(resumed(&got), "remote pairs resume after the cut; {logs}");
+    let local_during = got[n0..].iter().filter(|m| m.source == 2).count();
+    assert!(local_during >= 2, "the local pair keeps coming during the cut ({local_during}); {logs}");
+    assert_eq!(link_pid(&link_a), Some(a_link), "veh-a's link was not restarted");
+    assert_ne!(link_pid(&link_b), Some(victim), "veh-b's link was restarted by its supervisor");
+
+    // the remote features on veh-a's bus are veh-b's encoder output, frame for frame, within float16
+    let common: Vec<u64> = arrived_at_a.keys().filter(|k| sent_by_b.contains_key(k)).copied().collect();
+    assert!(common.len() >= 2, "frames seen on both buses: {common:?}");
+    for k in &common {
+        for ((xa, fa), (xb, fb)) in arrived_at_a[k].iter().zip(&sent_by_b[k]) {
+            for (a, b) in xa.iter().zip(xb).chain(fa.iter().zip(fb)) {
+                assert!((a - b).abs() <= b.abs() * 4.9e-4 + 1e-6, "frame {k}: {a} arrived for {b}");
+            }
+        }
+    }
+    // and they register against veh-a's own
+    let errs: Vec<(f64, f64, u64, u32)> = got
+        .iter()
+        .filter(|m| m.source == 1 && m.target == 0)
+        .map(|m| {
+            let (te, re) = errors(m);
+            (te, re, m.source_seq % 7, m.inliers)
+        })
+        .collect();
+    eprintln!("remote pairs (TE m, RE °, frame, inliers): {errs:?}");
+    assert!(
+        errs.iter().filter(|&&(te, re, ..)| te < 0.6 && re < 5.0).count() * 2 >= errs.len(),
+        "most remote pairs within 0.6 m / 5° of the ground truth: {errs:?}"
+    );
+
+    for f in [&mut a, &mut b] {
+        let st = f.stop();
+        assert!(st.success(), "supervisor stops cleanly: {st}");
+    }
+    drop((pairs_svc, status_svc, remote_svc, node, source_svc, node_b));
+    ipc::remove_leftovers(&prefix_a);
+    ipc::remove_leftovers(&prefix_b);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+unsafe extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}
