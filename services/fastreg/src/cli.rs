@@ -179,6 +179,9 @@ pub struct StatsArgs {
 pub struct DemoArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Print every fused pose against the direct estimate of the same agent and frame.
+    #[arg(long)]
+    pub fusion_table: bool,
     /// Frames each agent publishes.
     #[arg(long, default_value_t = 8)]
     pub frames: usize,
@@ -234,6 +237,10 @@ pub struct EvalArgs {
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
     pub weights_no_att: Option<PathBuf>,
+    /// Also evaluate "fastreg-f16link": the source cloud's keypoints and features sent through the
+    /// vehicle link's float16 wire format before matching (a remote agent against the local ego).
+    #[arg(long)]
+    pub link_f16: bool,
     /// Evaluate this many pairs, evenly spread over the split (0: all).
     #[arg(long, default_value_t = 0)]
     pub max_pairs: usize,

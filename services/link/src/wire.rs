@@ -348,6 +348,26 @@ pub fn decode(b: &[u8]) -> Result<Frame, WireError> {
     Ok(Frame { envelope, body })
 }
 
+/// Keypoints and features as a receiver gets them: encoded at `precision` and decoded (what the
+/// evaluation uses to measure the wire's effect on recall).
+pub fn through_wire(xyz: &[f32], features: &[f32], precision: Precision) -> Result<(Vec<f32>, Vec<f32>), WireError> {
+    let f = Frame {
+        envelope: Envelope { boot: 0, seq: 0, sent_ns: 0, vehicle: "eval".into() },
+        body: Body::Features(Features {
+            agent: 0,
+            frame: 0,
+            stamps_ns: [0; 4],
+            gt_world_from_sensor: None,
+            xyz: xyz.to_vec(),
+            features: features.to_vec(),
+        }),
+    };
+    match decode(&encode(&f, precision))?.body {
+        Body::Features(g) => Ok((g.xyz, g.features)),
+        Body::Hello(_) => Err(WireError::Kind(KIND_HELLO)),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -21,13 +21,34 @@ pub struct FilterConfig {
     pub gate: f64,
     /// After this many consecutive rejections the filter restarts at the measurement.
     pub max_rejections: usize,
+    /// Two consecutive rejected measurements that agree with each other — differ by no more than a
+    /// plausible relative motion in between, `agree_trans + agree_speed·dt` (m) and
+    /// `agree_rot + agree_turn·dt` (rad) — are a real manoeuvre the motion model missed, not
+    /// outliers (wrong registrations rarely agree): the filter restarts at the second.
+    pub agree_trans: f64,
+    pub agree_rot: f64,
+    pub agree_speed: f64,
+    pub agree_turn: f64,
     /// A track not updated for longer than this (s) is lost.
     pub max_coast: f64,
 }
 
 impl Default for FilterConfig {
     fn default() -> Self {
-        Self { accel_rot: 0.02, accel_trans: 1.0, gate: 22.46, max_rejections: 3, max_coast: 2.0 }
+        // The state is the relative pose of two vehicles, which both turn: white angular acceleration
+        // of 0.5 rad²/s³ is a 1σ yaw-rate change of 0.3 rad/s within 0.2 s-0.5 s frames; 4 m²/s³ a
+        // 1σ relative speed change of 1-1.4 m/s.
+        Self {
+            accel_rot: 0.5,
+            accel_trans: 4.0,
+            gate: 22.46,
+            max_rejections: 3,
+            agree_trans: 1.0,
+            agree_rot: 5f64.to_radians(),
+            agree_speed: 15.0,
+            agree_turn: 60f64.to_radians(),
+            max_coast: 2.0,
+        }
     }
 }
 
@@ -59,12 +80,23 @@ pub struct AgentFilter {
     p: M12,
     age: f64,
     rejections: usize,
+    /// The last rejected measurement and the time since it.
+    last_rejected: Option<(Pose, f64)>,
     updated: bool,
 }
 
 impl AgentFilter {
     pub fn new(cfg: FilterConfig) -> Self {
-        Self { cfg, pose: None, vel: Vector6::zeros(), p: M12::zeros(), age: 0.0, rejections: 0, updated: false }
+        Self {
+            cfg,
+            pose: None,
+            vel: Vector6::zeros(),
+            p: M12::zeros(),
+            age: 0.0,
+            rejections: 0,
+            last_rejected: None,
+            updated: false,
+        }
     }
 
     pub fn status(&self) -> TrackStatus {
@@ -97,6 +129,7 @@ impl AgentFilter {
         self.updated = false;
         let Some(x) = self.pose else { return };
         self.pose = Some(x * exp(&(self.vel * dt)));
+        self.last_rejected = self.last_rejected.map(|(z, t)| (z, t + dt));
         let mut f = M12::identity();
         for i in 0..6 {
             f[(i, i + 6)] = dt;
@@ -123,6 +156,7 @@ impl AgentFilter {
         }
         self.age = 0.0;
         self.rejections = 0;
+        self.last_rejected = None;
         self.updated = true;
     }
 
@@ -143,10 +177,17 @@ impl AgentFilter {
         let d2 = (y.transpose() * sinv * y)[0];
         if d2 > self.cfg.gate {
             self.rejections += 1;
-            if self.rejections >= self.cfg.max_rejections {
+            let c = &self.cfg;
+            let agrees = self.last_rejected.is_some_and(|(q, t)| {
+                let e = log(&(q.inverse() * z));
+                e.fixed_rows::<3>(0).norm() < c.agree_rot + c.agree_turn * t
+                    && (q.translation.vector - z.translation.vector).norm() < c.agree_trans + c.agree_speed * t
+            });
+            if agrees || self.rejections >= self.cfg.max_rejections {
                 self.reset(z, r);
                 return Update::Reinitialised;
             }
+            self.last_rejected = Some((*z, 0.0));
             return Update::Rejected { mahalanobis2: d2 };
         }
         // K = P Hᵀ S⁻¹ with H = [I 0]
@@ -161,6 +202,7 @@ impl AgentFilter {
         self.p = (M12::identity() - k * h) * self.p;
         self.age = 0.0;
         self.rejections = 0;
+        self.last_rejected = None;
         self.updated = true;
         Update::Accepted { mahalanobis2: d2 }
     }

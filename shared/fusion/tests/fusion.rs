@@ -205,3 +205,46 @@ fn fleet_fusion_tracks_agents_over_frames_and_bridges_a_gap() {
     let merged = merge_clouds(&cloud, &rep.agents);
     assert_eq!(merged.len(), 1, "the unknown agent's cloud is left out");
 }
+
+/// A manoeuvre the motion model cannot predict (a 72° heading change within one 0.5 s frame, as the
+/// simulator's vehicles make at junctions) is followed after two agreeing measurements; a single
+/// gross outlier among good measurements is rejected and does not restart the track.
+#[test]
+fn filter_follows_a_sudden_manoeuvre_but_not_a_single_outlier() {
+    let dt = 0.5;
+    let mut r = SplitMix::new(3);
+    let rcov = Matrix6::from_diagonal(&Vector6::new(3e-4, 3e-4, 3e-4, 0.04, 0.04, 0.04));
+    let mut f = AgentFilter::new(FilterConfig::default());
+    let mut gt = exp(&Vector6::new(0.0, 0.0, 0.2, 12.0, 3.0, 0.0));
+    let step = exp(&Vector6::new(0.0, 0.0, 0.0, 2.0, 0.0, 0.0)); // 4 m/s straight on
+    for k in 0..8 {
+        if k > 0 {
+            f.predict(dt);
+            gt *= step;
+        }
+        let u = f.update(&noisy(&gt, &mut r, 0.05, 0.2), &rcov);
+        assert!(k == 0 || matches!(u, Update::Accepted { .. }), "frame {k}: {u:?}");
+    }
+    // one gross outlier: rejected, the track keeps its course
+    f.predict(dt);
+    gt *= step;
+    let outlier = exp(&Vector6::new(0.0, 0.0, 2.5, 30.0, -20.0, 0.0)) * gt;
+    assert!(matches!(f.update(&outlier, &rcov), Update::Rejected { .. }));
+    f.predict(dt);
+    gt *= step;
+    assert!(matches!(f.update(&noisy(&gt, &mut r, 0.05, 0.2), &rcov), Update::Accepted { .. }));
+    // the snap: from now on the agent's relative heading is 72° off the prediction
+    let turn = exp(&Vector6::new(0.0, 0.0, 72f64.to_radians(), 0.0, 0.0, 0.0));
+    let mut followed = None;
+    for k in 0..4 {
+        f.predict(dt);
+        gt = gt * step * if k == 0 { turn } else { Pose::identity() };
+        let u = f.update(&noisy(&gt, &mut r, 0.05, 0.2), &rcov);
+        if followed.is_none() && !matches!(u, Update::Rejected { .. }) {
+            followed = Some(k);
+        }
+    }
+    assert!(followed.is_some_and(|k| k <= 1), "the manoeuvre is followed within two frames: {followed:?}");
+    let (et, er) = distance(&f.pose().expect("pose"), &gt);
+    assert!(et < 0.3 && er < 1.0, "on track after the manoeuvre: {et} m, {er}°");
+}

@@ -296,6 +296,21 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         n += 1;
         let f = pose_of(&p.ego_from_agent);
         fused_ok += usize::from(is_success(translation_error(&f, g), rotation_error_deg(&f, g)));
+        if a.fusion_table {
+            if n == 1 {
+                println!("{:>5} {:>5} {:>10} {:>13} {:>13}", "frame", "agent", "status", "fused m / °", "direct m / °");
+            }
+            let status = if p.status == 1 { "registered" } else { "predicted" };
+            let direct = direct
+                .get(&(p.agent, p.seq))
+                .map_or("-".into(), |d| format!("{:.2} / {:.1}", translation_error(d, g), rotation_error_deg(d, g)));
+            println!(
+                "{:>5} {:>5} {status:>10} {:>13} {direct:>13}",
+                p.seq,
+                p.agent,
+                format!("{:.2} / {:.1}", translation_error(&f, g), rotation_error_deg(&f, g))
+            );
+        }
         if let Some(d) = direct.get(&(p.agent, p.seq)) {
             direct_ok += usize::from(is_success(translation_error(d, g), rotation_error_deg(d, g)));
         }

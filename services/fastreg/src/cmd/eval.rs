@@ -9,8 +9,9 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use fastreg_link::wire::Precision;
 use fastreg_network::pipeline::FastRegConfig;
-use fastreg_network::{FastReg, Network};
+use fastreg_network::{EncodedCloud, FastReg, Network};
 use fastreg_registration::metrics::{
     OVERLAP_GAMMA, is_success, overlap_ratio_indexed, rotation_error_deg, translation_error,
 };
@@ -241,6 +242,9 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     if no_att.is_some() {
         methods.push("fastreg-att".into());
     }
+    if a.link_f16 {
+        methods.push("fastreg-f16link".into());
+    }
     if !a.no_icp_baseline {
         methods.push("icp".into());
     }
@@ -303,8 +307,26 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             let r = fr.register_encoded(&es, &et)?;
             Ok((r.target_from_source, enc, ms(t0)))
         };
-        let (est, enc, pair) = run_fastreg(&main)?;
+        let t0 = Instant::now();
+        let (es, et) = rayon::join(|| main.encode(&s), || main.encode(&t));
+        let (es, et) = (es?, et?);
+        let enc = ms(t0);
+        let t0 = Instant::now();
+        let est = main.register_encoded(&es, &et)?.target_from_source;
+        let pair = ms(t0);
         records.push(rec("fastreg", &est, enc, pair, 0.0));
+        if a.link_f16 {
+            let flat: Vec<f32> = es.keypoints.iter().flatten().copied().collect();
+            let (xyz, features) = fastreg_link::wire::through_wire(&flat, &es.features, Precision::F16)?;
+            let remote = EncodedCloud {
+                keypoints: xyz.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+                features,
+                ..es.clone()
+            };
+            let t0 = Instant::now();
+            let e = main.register_encoded(&remote, &et)?.target_from_source;
+            records.push(rec("fastreg-f16link", &e, enc, ms(t0), 0.0));
+        }
         let t0 = Instant::now();
         let refined = icp(&sx, &index, &est, &icp_cfg)?;
         records.push(rec("fastreg+icp", &refined.target_from_source, enc, pair, index_ms + ms(t0)));
