@@ -33,10 +33,11 @@ pub struct Args {
 }
 
 /// Information of one RANSAC estimate over (ω, t): isotropic, growing with the inlier count
-/// (σ_rot ≈ 1°, σ_t ≈ 0.2 m at 50 inliers).
+/// (σ_rot ≈ 0.5°, σ_t ≈ 0.1 m per axis at 50 inliers; 0.22 m at 10: what correct registrations of
+/// the simulated test towns show, docs/RESULTS.md; wrong ones are the gate's and the graph's job).
 pub fn information(inliers: u32) -> Matrix6<f64> {
     let k = f64::from(inliers.max(1)) / 50.0;
-    let (r, t) = (1f64.to_radians(), 0.2);
+    let (r, t) = (0.5f64.to_radians(), 0.1);
     Matrix6::from_diagonal(&nalgebra::Vector6::new(
         k / (r * r),
         k / (r * r),

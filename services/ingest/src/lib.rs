@@ -89,6 +89,8 @@ fn load(a: &Args) -> Result<Source> {
             vehicles: Some(a.vehicles.unwrap_or(need).max(need).max(2)),
             pedestrians: Some(4),
             seed: a.seed,
+            // the live scene turns smoothly (the data sets keep CODD-like snapped headings)
+            turn_smoothing_s: Some(1.0),
             ..Default::default()
         };
         let s = simulate(&town, &cfg, &|_| {});

@@ -119,3 +119,38 @@ fn pair_frames_only_gives_the_same_pairs() {
     assert_eq!(a.clouds[25], b.clouds[25]);
     assert!(b.clouds[1].iter().all(Vec::is_empty) && !a.clouds[1][0].is_empty());
 }
+
+/// Turn smoothing changes headings only: the same positions and traffic, and no vehicle turns more
+/// than 20° between frames (without it, headings snap at road-graph nodes).
+#[test]
+fn turn_smoothing_bounds_the_yaw_rate_and_keeps_the_trajectories() {
+    let town = Town::generate(TownStyle::Suburb, 11, 160.0);
+    let base = SnippetConfig {
+        frames: 60,
+        vehicles: Some(6),
+        pedestrians: Some(1),
+        seed: 5,
+        scan_frames: Some(vec![]),
+        ..Default::default()
+    };
+    let snap = simulate(&town, &base, &|_| {});
+    let smooth = simulate(&town, &SnippetConfig { turn_smoothing_s: Some(1.0), ..base }, &|_| {});
+    let step = |s: &fastreg_datasets::codd::Snippet| {
+        let mut worst = 0f32;
+        for f in 1..s.lidar_pose.len() {
+            for (a, b) in s.lidar_pose[f].iter().zip(&s.lidar_pose[f - 1]) {
+                let d = (a[4] - b[4] + 180.0).rem_euclid(360.0) - 180.0;
+                worst = worst.max(d.abs());
+            }
+        }
+        worst
+    };
+    // vehicle boxes: ground position x, y (the lidar's own position moves a little with the
+    // heading, through the pitch and roll of the ground under the vehicle)
+    for (a, b) in snap.vehicle_bbox.iter().flatten().zip(smooth.vehicle_bbox.iter().flatten()) {
+        assert!((a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4, "positions unchanged");
+    }
+    let (ws, wm) = (step(&snap), step(&smooth));
+    assert!(ws > 45.0, "the test needs a junction turn: worst snap {ws}°");
+    assert!(wm < 20.0, "smoothed: worst {wm}° per frame (snapped: {ws}°)");
+}

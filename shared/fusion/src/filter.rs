@@ -36,11 +36,12 @@ pub struct FilterConfig {
 impl Default for FilterConfig {
     fn default() -> Self {
         // The state is the relative pose of two vehicles, which both turn: white angular acceleration
-        // of 0.5 rad²/s³ is a 1σ yaw-rate change of 0.3 rad/s within 0.2 s-0.5 s frames; 4 m²/s³ a
-        // 1σ relative speed change of 1-1.4 m/s.
+        // of 0.5 rad²/s³ is a 1σ yaw-rate change of 0.3-0.5 rad/s within 0.2-0.5 s frames. The ego's
+        // turn swings the other vehicle's relative position with a lever arm (0.8 rad/s at 12 m is
+        // 10 m/s sideways), so 25 m²/s³: a 1σ relative speed change of 2-3.5 m/s per frame.
         Self {
             accel_rot: 0.5,
-            accel_trans: 4.0,
+            accel_trans: 25.0,
             gate: 22.46,
             max_rejections: 3,
             agree_trans: 1.0,

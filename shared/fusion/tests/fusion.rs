@@ -117,7 +117,8 @@ fn filter_coasts_through_three_missing_frames() {
     let twist = Vector6::new(0.0, 0.0, 0.1, 5.0, 0.0, 0.0); // 5 m/s, 0.1 rad/s
     let start = exp(&Vector6::new(0.0, 0.0, 0.3, 10.0, -4.0, 0.0));
     let mut r = SplitMix::new(7);
-    let mut f = AgentFilter::new(FilterConfig::default());
+    // one smooth arc: process noise far below the fleet default (which allows both vehicles to turn)
+    let mut f = AgentFilter::new(FilterConfig { accel_rot: 0.02, accel_trans: 1.0, ..FilterConfig::default() });
     assert_eq!(f.status(), TrackStatus::Unknown);
     assert!(f.pose().is_none());
     let rcov = Matrix6::from_diagonal(&Vector6::new(1e-5, 1e-5, 1e-5, 0.0025, 0.0025, 0.0025));

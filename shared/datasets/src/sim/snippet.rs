@@ -29,6 +29,11 @@ pub struct SnippetConfig {
     /// 0, 25, 50, 75, 100, so casting just those gives the same pairs ~25× faster; the other frames
     /// then hold empty clouds (poses and boxes are still recorded).
     pub scan_frames: Option<Vec<usize>>,
+    /// Vehicles follow the road graph's polylines and would snap their heading at every node (70-90°
+    /// within one frame at a junction). `Some(τ)` turns them smoothly instead: each vehicle's
+    /// heading is averaged over ±τ seconds of its trajectory (positions and traffic are unchanged).
+    /// `None` (the data sets, as generated so far) keeps the snap.
+    pub turn_smoothing_s: Option<f64>,
 }
 
 impl Default for SnippetConfig {
@@ -42,6 +47,29 @@ impl Default for SnippetConfig {
             lidar: LidarModel::default(),
             seed: 0,
             scan_frames: None,
+            turn_smoothing_s: None,
+        }
+    }
+}
+
+/// Each vehicle's heading averaged over ±`w` frames of its trajectory (unwrapped, so a turn through
+/// ±180° averages correctly).
+fn smooth_headings(traj: &mut [Vec<(f64, f64, f64)>], w: usize) {
+    let (n, m) = (traj.len(), traj.first().map_or(0, Vec::len));
+    if w == 0 || n < 2 {
+        return;
+    }
+    for i in 0..m {
+        let mut y = Vec::with_capacity(n);
+        for f in 0..n {
+            let raw = traj[f][i].2;
+            let prev: f64 = y.last().copied().unwrap_or(raw);
+            let d = (raw - prev + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+            y.push(prev + d);
+        }
+        for f in 0..n {
+            let (a, b) = (f.saturating_sub(w), (f + w).min(n - 1));
+            traj[f][i].2 = y[a..=b].iter().sum::<f64>() / (b - a + 1) as f64;
         }
     }
 }
@@ -174,12 +202,49 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
         .collect();
     let bvh = Bvh::new(&town.mesh);
     let dt = 1.0 / cfg.fps;
+    // the trajectories first (the random draws exactly as before), then the sweeps
+    let mut vtraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
+    let mut ptraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
+    for _ in 0..cfg.frames {
+        let vplace: Vec<(f64, f64, f64)> = vehicles.iter().map(|a| g.place(a)).collect();
+        ptraj.push(peds.iter().map(|a| g.place(a)).collect());
+        // Move: keep a gap to the vehicle ahead on the same lane, else drive at the desired speed.
+        let steps: Vec<f64> = (0..vehicles.len())
+            .map(|i| {
+                let (x, y, yaw) = vplace[i];
+                let (s, c) = yaw.sin_cos();
+                let gap = vplace
+                    .iter()
+                    .enumerate()
+                    .filter(|&(j, _)| j != i)
+                    .filter_map(|(_, q)| {
+                        let (dx, dy) = (q.0 - x, q.1 - y);
+                        let ahead = dx * c + dy * s;
+                        let side = (-dx * s + dy * c).abs();
+                        (ahead > 0.0 && side < 2.0).then_some(ahead)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                vehicles[i].speed * dt * ((gap - 6.0) / 10.0).clamp(0.0, 1.0)
+            })
+            .collect();
+        vtraj.push(vplace);
+        for (a, d) in vehicles.iter_mut().zip(steps) {
+            g.advance(a, d, &mut r);
+        }
+        for a in &mut peds {
+            let d = a.speed * dt;
+            g.advance(a, d, &mut r);
+        }
+    }
+    if let Some(tau) = cfg.turn_smoothing_s {
+        smooth_headings(&mut vtraj, (tau * cfg.fps).round() as usize);
+    }
     let mut snip = Snippet::default();
     for frame in 0..cfg.frames {
-        let vplace: Vec<(f64, f64, f64)> = vehicles.iter().map(|a| g.place(a)).collect();
+        let vplace = &vtraj[frame];
         let mut movers: Vec<Obb> = vehicles
             .iter()
-            .zip(&vplace)
+            .zip(vplace)
             .enumerate()
             .map(|(i, (a, p))| Obb {
                 id: i,
@@ -190,8 +255,7 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
             })
             .collect();
         let mut pbox = Vec::new();
-        for (k, a) in peds.iter().enumerate() {
-            let p = g.place(a);
+        for (k, (a, p)) in peds.iter().zip(&ptraj[frame]).enumerate() {
             let z = town.height(p.0, p.1);
             movers.push(Obb { id: 10_000 + k, c: V3::new(p.0, p.1, z), h: a.half, yaw: p.2, label: Label::Pedestrian });
             pbox.push([p.0 as f32, p.1 as f32, z as f32, p.2.to_degrees() as f32, 0.0, 0.5, 0.5, 1.8]);
@@ -199,7 +263,7 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
         let mut clouds = Vec::with_capacity(vehicles.len());
         let mut poses = Vec::with_capacity(vehicles.len());
         let mut vbox = Vec::with_capacity(vehicles.len());
-        for (i, (a, p)) in vehicles.iter().zip(&vplace).enumerate() {
+        for (i, (a, p)) in vehicles.iter().zip(vplace).enumerate() {
             let gp = ground_pose(town, p.0, p.1, p.2);
             let vehicle = get_transform(&gp.map(|v| v as f32)).unwrap_or_else(|_| Isometry3::identity());
             // CODD mount: z = 2·ext.z + max(ext.x, ext.y)·tan 25° above the vehicle origin
@@ -231,32 +295,6 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
         snip.vehicle_bbox.push(vbox);
         snip.pedestrian_bbox.push(pbox);
         progress(frame);
-        // Move: keep a gap to the vehicle ahead on the same lane, else drive at the desired speed.
-        let steps: Vec<f64> = (0..vehicles.len())
-            .map(|i| {
-                let (x, y, yaw) = vplace[i];
-                let (s, c) = yaw.sin_cos();
-                let gap = vplace
-                    .iter()
-                    .enumerate()
-                    .filter(|&(j, _)| j != i)
-                    .filter_map(|(_, q)| {
-                        let (dx, dy) = (q.0 - x, q.1 - y);
-                        let ahead = dx * c + dy * s;
-                        let side = (-dx * s + dy * c).abs();
-                        (ahead > 0.0 && side < 2.0).then_some(ahead)
-                    })
-                    .fold(f64::INFINITY, f64::min);
-                vehicles[i].speed * dt * ((gap - 6.0) / 10.0).clamp(0.0, 1.0)
-            })
-            .collect();
-        for (a, d) in vehicles.iter_mut().zip(steps) {
-            g.advance(a, d, &mut r);
-        }
-        for a in &mut peds {
-            let d = a.speed * dt;
-            g.advance(a, d, &mut r);
-        }
     }
     snip
 }
