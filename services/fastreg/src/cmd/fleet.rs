@@ -253,3 +253,42 @@ pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::FleetFile;
+    use std::path::Path;
+
+    fn deploy() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy")
+    }
+
+    /// Every fleet description the project ships parses, names known processes, and the two-vehicle
+    /// example's links agree with each other: what one vehicle exports, the other maps.
+    #[test]
+    fn shipped_fleet_files_and_links_are_consistent() {
+        let known = ["fastreg-ingest", "fastreg-encoder", "fastreg-matcher", "fastreg-fusion", "fastreg-link"];
+        let d = deploy();
+        let mut links = Vec::new();
+        for f in
+            [d.join("fleet.toml"), d.join("two-vehicles/veh-a/fleet.toml"), d.join("two-vehicles/veh-b/fleet.toml")]
+        {
+            let fleet = FleetFile::load(&f).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+            assert!(fleet.weights.as_ref().is_some_and(|w| w.is_file()), "{}: weights", f.display());
+            for p in &fleet.processes {
+                assert!(known.contains(&p.binary.as_str()), "{}: {}", f.display(), p.binary);
+                if p.binary == "fastreg-link" {
+                    let cfg = p.args.iter().skip_while(|a| *a != "--config").nth(1).expect("--config");
+                    let path = d.join("..").join(cfg);
+                    links.push(fastreg_link::config::LinkConfig::load(&path).unwrap_or_else(|e| panic!("{e:#}")));
+                }
+            }
+        }
+        assert_eq!(links.len(), 2);
+        for (a, b) in [(&links[0], &links[1]), (&links[1], &links[0])] {
+            for &agent in &a.export {
+                assert!(b.local_agent(&a.vehicle, agent).is_some(), "{} maps {}'s agent {agent}", b.vehicle, a.vehicle);
+            }
+        }
+    }
+}
