@@ -245,6 +245,8 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     put(&fake, b"garbage".to_vec());
     put(&fake, good[..good.len() / 2].to_vec());
     put(&fake, vec![0u8; wire::MAX_FRAME + 10]);
+    // beyond what zenoh reassembles for the link: dropped by zenoh before the link sees it
+    put(&fake, vec![0u8; 2 * fastreg_link::ZENOH_MAX_MESSAGE]);
     let unmapped = wire::encode(&frame("veh-b", 77, 2, 5, 1), Precision::F16);
     put(&fake, unmapped.clone());
     put(&fake, unmapped); // the same bytes again

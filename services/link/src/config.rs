@@ -150,6 +150,9 @@ impl LinkConfig {
                 "retry": { "period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2 }
             },
             "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+            // zenoh reassembles fragmented messages before this process sees them: cap that at
+            // 1 MiB (a frame is at most `wire::MAX_FRAME`, 270 kB) instead of zenoh's 1 GiB
+            "transport": { "link": { "rx": { "max_message_size": crate::ZENOH_MAX_MESSAGE } } },
         });
         if let Some(t) = &self.tls {
             for f in [&t.ca, &t.cert, &t.key] {
@@ -158,7 +161,7 @@ impl LinkConfig {
                 }
             }
             let s = |p: &PathBuf| p.display().to_string();
-            z["transport"] = json!({ "link": { "tls": {
+            z["transport"]["link"]["tls"] = json!({
                 "root_ca_certificate": s(&t.ca),
                 "listen_private_key": s(&t.key),
                 "listen_certificate": s(&t.cert),
@@ -168,7 +171,7 @@ impl LinkConfig {
                 // peers are addressed by IP; identity is the CA-signed certificate's CN (access control)
                 "verify_name_on_connect": false,
                 "close_link_on_expiration": true,
-            } } });
+            });
             let fleet: Vec<&str> = self.peers.iter().map(|p| p.name.as_str()).collect();
             let mut rules = vec![
                 json!({ "id": "subscribe", "messages": ["declare_subscriber"], "flows": ["egress", "ingress"],
@@ -224,6 +227,7 @@ agents = [{ remote = 0, local = 10 }, { remote = 1, local = 11 }]
         assert_eq!(c.precision, Precision::F16);
         let z: serde_json::Value = serde_json::from_str(&c.zenoh_json().expect("json")).expect("json");
         assert_eq!(z["mode"], "peer");
+        assert_eq!(z["transport"]["link"]["rx"]["max_message_size"], crate::ZENOH_MAX_MESSAGE);
     }
 
     #[test]

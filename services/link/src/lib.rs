@@ -36,6 +36,9 @@ use zenoh::Wait;
 use crate::config::LinkConfig;
 use crate::wire::{Body, Envelope, Features, Frame, WireError};
 
+/// The largest message zenoh reassembles for the link (bytes); larger ones are dropped by zenoh.
+pub const ZENOH_MAX_MESSAGE: usize = 1 << 20;
+
 /// The root of the link's zenoh keys.
 pub const KEY_ROOT: &str = "fastreg/link";
 
