@@ -237,20 +237,33 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     }
     let fake = fastreg_link::open_session(&cfg_b).expect("session");
     let rogue_s = fastreg_link::open_session(&cfg_r).expect("rogue session");
-    std::thread::sleep(Duration::from_millis(1500));
     let k = fastreg_link::key("veh-b", "features");
-    let put = |s: &fastreg_link::zenoh::Session, bytes: Vec<u8>| s.put(k.clone(), bytes).wait().expect("put");
+    // wait until veh-a's subscriber is visible to the fake session (TLS, access control, routing)
+    let probe = fake.declare_publisher(k.clone()).wait().expect("publisher");
+    let t = Instant::now();
+    while !probe.matching_status().wait().is_ok_and(|m| m.matching()) && t.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(probe.matching_status().wait().is_ok_and(|m| m.matching()), "the fake veh-b session reaches veh-a");
+    drop(probe);
+    // blocking puts: zenoh's default drops a put that meets a congested queue
+    let put = |s: &fastreg_link::zenoh::Session, bytes: Vec<u8>| {
+        s.put(k.clone(), bytes)
+            .congestion_control(fastreg_link::zenoh::qos::CongestionControl::Block)
+            .wait()
+            .expect("put")
+    };
     let good = wire::encode(&frame("veh-b", 77, 1, 1, 999_999), Precision::F16);
     put(&rogue_s, good.clone()); // a valid frame, but no valid certificate: never arrives
     put(&fake, b"garbage".to_vec());
     put(&fake, good[..good.len() / 2].to_vec());
     put(&fake, vec![0u8; wire::MAX_FRAME + 10]);
-    // beyond what zenoh reassembles for the link: dropped by zenoh before the link sees it
-    put(&fake, vec![0u8; 2 * fastreg_link::ZENOH_MAX_MESSAGE]);
     let unmapped = wire::encode(&frame("veh-b", 77, 2, 5, 1), Precision::F16);
     put(&fake, unmapped.clone());
     put(&fake, unmapped); // the same bytes again
     put(&fake, wire::encode(&frame("veh-a", 78, 1, 1, 1), Precision::F16)); // veh-a's name on veh-b's key
+    // beyond what zenoh reassembles for the link: dropped by zenoh before the link sees it
+    put(&fake, vec![0u8; 2 * fastreg_link::ZENOH_MAX_MESSAGE]);
     let before = last_status.map_or([0; 8], |s| s.rejected);
     let t = Instant::now();
     let counted = |s: &Option<fastreg_messages::LinkStatusMsg>| {
