@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fastreg_link::config::{AgentMap, LinkConfig, PeerConfig, TlsFiles};
+use fastreg_link::config::{AgentMap, LinkConfig, PeerConfig};
 use fastreg_link::wire::{self, Precision};
 use fastreg_link::zenoh::Wait;
 use fastreg_link::{Bus, Link, key};
@@ -18,26 +18,15 @@ use fastreg_messages::{FeatureRow, Header, KEYPOINTS, ipc, realtime_ns};
 const AGENTS: u32 = 8;
 
 fn cfg(dir: &std::path::Path, me: &str, peer: &str, listen: Option<u16>, connect: Option<u16>) -> LinkConfig {
-    let c = LinkConfig {
-        vehicle: me.into(),
-        export: if me == "veh-b" { (0..AGENTS).collect() } else { vec![] },
-        max_age_ms: 1000.0,
-        precision: Precision::F16,
-        hello_ms: 500,
-        alive_s: 2.0,
-        listen: listen.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect(),
-        connect: connect.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect(),
-        tls: Some(TlsFiles {
-            ca: dir.join("ca.pem"),
-            cert: dir.join(format!("{me}.pem")),
-            key: dir.join(format!("{me}.key")),
-        }),
-        allow_plaintext: false,
-        peers: vec![PeerConfig {
-            name: peer.into(),
-            agents: (0..AGENTS).map(|a| AgentMap { remote: a, local: 100 + a }).collect(),
-        }],
-    };
+    let mut c = LinkConfig::with_fleet_certs(me, dir);
+    c.export = if me == "veh-b" { (0..AGENTS).collect() } else { vec![] };
+    c.max_age_ms = 1000.0;
+    c.listen = listen.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect();
+    c.connect = connect.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect();
+    c.peers = vec![PeerConfig {
+        name: peer.into(),
+        agents: (0..AGENTS).map(|a| AgentMap { remote: a, local: 100 + a }).collect(),
+    }];
     c.validate().expect("valid");
     c
 }

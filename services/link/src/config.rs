@@ -81,6 +81,28 @@ pub struct AgentMap {
 }
 
 impl LinkConfig {
+    /// A configuration with the defaults, mutual TLS from a `fastreg link-certs` folder
+    /// (`ca.pem`, `<vehicle>.pem`, `<vehicle>.key`), and no endpoints, exports or peers yet.
+    pub fn with_fleet_certs(vehicle: &str, certs: &Path) -> Self {
+        Self {
+            vehicle: vehicle.into(),
+            export: Vec::new(),
+            max_age_ms: default_max_age_ms(),
+            precision: Precision::default(),
+            hello_ms: default_hello_ms(),
+            alive_s: default_alive_s(),
+            listen: Vec::new(),
+            connect: Vec::new(),
+            tls: Some(TlsFiles {
+                ca: certs.join("ca.pem"),
+                cert: certs.join(format!("{vehicle}.pem")),
+                key: certs.join(format!("{vehicle}.key")),
+            }),
+            allow_plaintext: false,
+            peers: Vec::new(),
+        }
+    }
+
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let mut c: Self = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;

@@ -3,7 +3,7 @@
 
 use std::time::{Duration, Instant};
 
-use fastreg_link::config::{AgentMap, LinkConfig, PeerConfig, TlsFiles};
+use fastreg_link::config::{AgentMap, LinkConfig, PeerConfig};
 use fastreg_link::zenoh::Wait;
 use fastreg_link::{certs, key, open_session};
 
@@ -12,27 +12,14 @@ fn free_port() -> u16 {
 }
 
 fn cfg(dir: &std::path::Path, me: &str, peers: &[&str], listen: Option<u16>, connect: Option<u16>) -> LinkConfig {
-    let c = LinkConfig {
-        vehicle: me.into(),
-        export: vec![],
-        max_age_ms: 500.0,
-        precision: Default::default(),
-        hello_ms: 500,
-        alive_s: 2.0,
-        listen: listen.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect(),
-        connect: connect.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect(),
-        tls: Some(TlsFiles {
-            ca: dir.join("ca.pem"),
-            cert: dir.join(format!("{me}.pem")),
-            key: dir.join(format!("{me}.key")),
-        }),
-        allow_plaintext: false,
-        peers: peers
-            .iter()
-            .enumerate()
-            .map(|(i, p)| PeerConfig { name: (*p).into(), agents: vec![AgentMap { remote: 0, local: 10 + i as u32 }] })
-            .collect(),
-    };
+    let mut c = LinkConfig::with_fleet_certs(me, dir);
+    c.listen = listen.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect();
+    c.connect = connect.map(|p| format!("tls/127.0.0.1:{p}")).into_iter().collect();
+    c.peers = peers
+        .iter()
+        .enumerate()
+        .map(|(i, p)| PeerConfig { name: (*p).into(), agents: vec![AgentMap { remote: 0, local: 10 + i as u32 }] })
+        .collect();
     c.validate().expect("valid");
     c
 }
