@@ -165,3 +165,31 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use fastreg_messages::{LinkPeer, LinkStatusMsg};
+
+    /// `fastreg stats` shows each peer's clock offset with its bound (or "unknown"), liveness,
+    /// frames and rejections by reason.
+    #[test]
+    fn link_table_shows_offsets_and_rejections() {
+        let mut m = LinkStatusMsg { sent: 10, sent_bytes: 1_342_380, peers_len: 2, ..Default::default() };
+        let mut b =
+            LinkPeer { has_clock: 1, alive: 1, offset_ns: -380_000, offset_bound_ns: 780_000, ..Default::default() };
+        b.name[..5].copy_from_slice(b"veh-b");
+        b.last_rx_s = 0.1;
+        b.injected = 7;
+        let mut c = LinkPeer::default();
+        c.name[..5].copy_from_slice(b"veh-c");
+        m.peers[0] = b;
+        m.peers[1] = c;
+        m.rejected[3] = 2;
+        let t = super::link_table(&m);
+        let row = |name: &str| t.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("{name} row in\n{t}"));
+        assert!(row("veh-b").contains("-0.38 ± 0.78") && row("veh-b").contains("yes"), "{t}");
+        assert!(row("veh-c").contains("unknown") && row("veh-c").contains("never"), "{t}");
+        assert!(t.contains("sent 10 frames (134.2 kB each)"), "{t}");
+        assert!(t.ends_with("rejected: replayed 2"), "{t}");
+    }
+}
