@@ -2,8 +2,8 @@
 //! the remote vehicle's features are registered against the local ones within the simulator's
 //! ground truth; the remote link killed and restarted is recovered without restarting the local
 //! one, and the local fleet keeps registering meanwhile; a peer with a certificate of another CA
-//! gets nothing in; malformed, oversized, replayed, unmapped and mislabelled frames are counted
-//! and dropped.
+//! gets nothing in; malformed, oversized, replayed, stale, late, unmapped and mislabelled frames
+//! are counted and dropped.
 
 mod common;
 
@@ -262,6 +262,12 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     put(&fake, unmapped.clone());
     put(&fake, unmapped); // the same bytes again
     put(&fake, wire::encode(&frame("veh-a", 78, 1, 1, 1), Precision::F16)); // veh-a's name on veh-b's key
+    // a frame sent 10 s ago (stale), and a late frame of a session that already sent a newer one
+    let mut old = frame("veh-b", 79, 1, 5, 1);
+    old.envelope.sent_ns -= 10_000_000_000;
+    put(&fake, wire::encode(&old, Precision::F16));
+    put(&fake, wire::encode(&frame("veh-b", 80, 10, 5, 1), Precision::F16));
+    put(&fake, wire::encode(&frame("veh-b", 80, 9, 5, 1), Precision::F16));
     // beyond what zenoh reassembles for the link: dropped by zenoh before the link sees it
     put(&fake, vec![0u8; 2 * fastreg_link::ZENOH_MAX_MESSAGE]);
     let before = last_status.map_or([0; 8], |s| s.rejected);
@@ -269,7 +275,7 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     let counted = |s: &Option<fastreg_messages::LinkStatusMsg>| {
         s.is_some_and(|s| {
             let d = |i: usize| s.rejected[i] - before[i];
-            d(1) >= 2 && d(2) >= 1 && d(3) >= 1 && d(6) >= 1 && d(7) >= 1
+            d(1) >= 2 && d(2) >= 1 && d(3) >= 1 && d(4) >= 1 && d(5) >= 1 && d(6) >= 2 && d(7) >= 1
         })
     };
     while !counted(&last_status) && t.elapsed() < Duration::from_secs(10) {
