@@ -81,6 +81,17 @@ restart = "never"
     s
 }
 
+/// Removes what the deployments leave in `/dev/shm` once everything else is dropped.
+struct Leftovers(Vec<String>);
+
+impl Drop for Leftovers {
+    fn drop(&mut self) {
+        for p in &self.0 {
+            ipc::remove_leftovers(p);
+        }
+    }
+}
+
 /// A running `fastreg fleet up`, stopped with SIGINT when dropped (also when the test fails).
 struct Fleet(Child);
 
@@ -168,6 +179,8 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     write(&link_b, &link_toml("veh-b", 1, "veh-a", 0, &certs, pb, None));
     let pid = std::process::id();
     let (prefix_a, prefix_b) = (format!("lka{pid}_"), format!("lkb{pid}_"));
+    // declared before the fleets and nodes, so dropped after them, also when the test fails
+    let _leftovers = Leftovers(vec![prefix_a.clone(), prefix_b.clone()]);
     let (fleet_a, fleet_b) = (root.join("fleet-a.toml"), root.join("fleet-b.toml"));
     // veh-a has two sensors of its own (0 and 2), veh-b one (1)
     write(&fleet_a, &fleet_toml(&prefix_a, Some(0), "0,2", &link_a));
@@ -341,9 +354,6 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
         let st = f.stop();
         assert!(st.success(), "supervisor stops cleanly: {st}");
     }
-    drop((pairs_svc, status_svc, remote_svc, node, source_svc, node_b));
-    ipc::remove_leftovers(&prefix_a);
-    ipc::remove_leftovers(&prefix_b);
     let _ = std::fs::remove_dir_all(&root);
 }
 
