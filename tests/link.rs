@@ -283,12 +283,19 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     put(&fake, wire::encode(&frame("veh-b", 80, 9, 5, 1), Precision::F16));
     // beyond what zenoh reassembles for the link: dropped by zenoh before the link sees it
     put(&fake, vec![0u8; 2 * fastreg_link::ZENOH_MAX_MESSAGE]);
-    let before = last_status.map_or([0; 8], |s| s.rejected);
+    let before = last_status.map_or([0; fastreg_messages::LINK_REJECT_KINDS], |s| s.rejected);
     let t = Instant::now();
     let counted = |s: &Option<fastreg_messages::LinkStatusMsg>| {
         s.is_some_and(|s| {
-            let d = |i: usize| s.rejected[i] - before[i];
-            d(1) >= 2 && d(2) >= 1 && d(3) >= 1 && d(4) >= 1 && d(5) >= 1 && d(6) >= 2 && d(7) >= 1
+            use fastreg_messages::LinkReject as R;
+            let d = |r: R| s.rejected[r as usize] - before[r as usize];
+            d(R::Malformed) >= 2
+                && d(R::Oversized) >= 1
+                && d(R::Replayed) >= 1
+                && d(R::Stale) >= 1
+                && d(R::OutOfOrder) >= 1
+                && d(R::Unmapped) >= 2
+                && d(R::BadKey) >= 1
         })
     };
     while !counted(&last_status) && t.elapsed() < Duration::from_secs(10) {

@@ -117,13 +117,13 @@ pub fn run(a: &Args) -> Result<()> {
     loop {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());
-            let listed = ipc::list_agents(&config, "cloud")?;
-            ipc::sync_members(
+            ipc::rediscover(
+                &config,
+                "cloud",
                 &mut agents,
-                &listed,
                 |id| open_agent(&node, id).map_err(|e| Box::new(format!("{e:#}")) as _),
                 |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
-            );
+            )?;
         }
         let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
         if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {

@@ -38,35 +38,32 @@ impl Gate {
     /// bound (a frame from more than `max_age_ns` in the future is stale too: a broken clock).
     /// Only features frames pass the order check (`ordered`); hellos just need to be fresh and new.
     pub fn check(&mut self, boot: u64, seq: u64, age_ns: i64, max_age_ns: i64, now_ns: i64, ordered: bool) -> Verdict {
-        let idx = self.sessions.iter().position(|s| s.boot == boot);
-        if let Some(i) = idx {
-            let s = &mut self.sessions[i];
+        let stale = age_ns > max_age_ns || age_ns < -max_age_ns;
+        if let Some(s) = self.sessions.iter_mut().find(|s| s.boot == boot) {
             if seq <= s.top {
                 let back = s.top - seq;
                 if back >= 64 || s.seen & (1 << back) != 0 {
                     return Verdict::Replayed;
                 }
-                if age_ns > max_age_ns || age_ns < -max_age_ns {
+                if stale {
                     return Verdict::Stale;
                 }
                 s.seen |= 1 << back;
                 if ordered {
                     return Verdict::OutOfOrder;
                 }
-                s.last_ns = now_ns;
-                return Verdict::Accept;
+            } else {
+                if stale {
+                    return Verdict::Stale;
+                }
+                let shift = seq - s.top;
+                s.seen = (if shift >= 64 { 0 } else { s.seen << shift }) | 1;
+                s.top = seq;
             }
-            if age_ns > max_age_ns || age_ns < -max_age_ns {
-                return Verdict::Stale;
-            }
-            let shift = seq - s.top;
-            s.seen = if shift >= 64 { 0 } else { s.seen << shift };
-            s.seen |= 1;
-            s.top = seq;
             s.last_ns = now_ns;
             return Verdict::Accept;
         }
-        if age_ns > max_age_ns || age_ns < -max_age_ns {
+        if stale {
             return Verdict::Stale;
         }
         if self.sessions.len() == SESSIONS

@@ -23,7 +23,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
-    FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, LinkPeer, LinkStatusMsg, Stage, now_ns, realtime_ns,
+    FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, LINK_REJECT_KINDS, LinkPeer, LinkReject, LinkStatusMsg,
+    Stage, now_ns, realtime_ns,
 };
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -60,19 +61,6 @@ pub fn open_session(cfg: &LinkConfig) -> Result<zenoh::Session> {
     let json = cfg.zenoh_json()?;
     let z = zenoh::Config::from_json5(&json).map_err(|e| anyhow::anyhow!("zenoh configuration: {e}"))?;
     zenoh::open(z).wait().map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
-}
-
-/// Rejection reasons, indices into `LinkStatusMsg::rejected` (`fastreg_messages::LINK_REJECT_REASONS`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Reject {
-    Unknown = 0,
-    Malformed = 1,
-    Oversized = 2,
-    Replayed = 3,
-    Stale = 4,
-    OutOfOrder = 5,
-    Unmapped = 6,
-    BadKey = 7,
 }
 
 /// What the link knows of one peer.
@@ -139,7 +127,7 @@ pub struct Link {
     peers: BTreeMap<String, Peer>,
     pub sent: u64,
     pub sent_bytes: u64,
-    pub rejected: [u64; 8],
+    pub rejected: [u64; LINK_REJECT_KINDS],
 }
 
 /// What to do with an accepted features frame.
@@ -156,11 +144,16 @@ impl Link {
         let peers = cfg.peers.iter().map(|p| (p.name.clone(), Peer::default())).collect();
         // a fresh session id per start: the receivers' replay windows are per session
         let boot = fastreg_registration::rng::splitmix64(realtime_ns() as u64 ^ u64::from(std::process::id()) << 32);
-        Self { cfg, boot, seq_features: 0, seq_hello: 0, peers, sent: 0, sent_bytes: 0, rejected: [0; 8] }
-    }
-
-    pub fn config(&self) -> &LinkConfig {
-        &self.cfg
+        Self {
+            cfg,
+            boot,
+            seq_features: 0,
+            seq_hello: 0,
+            peers,
+            sent: 0,
+            sent_bytes: 0,
+            rejected: [0; LINK_REJECT_KINDS],
+        }
     }
 
     fn envelope(&self, seq: u64) -> Envelope {
@@ -207,16 +200,11 @@ impl Link {
         wire::encode(&f, self.cfg.precision)
     }
 
-    fn reject(&mut self, why: Reject, key: &str, detail: &str) {
+    fn reject(&mut self, why: LinkReject, key: &str, detail: &str) {
         let n = &mut self.rejected[why as usize];
         *n += 1;
         if n.is_power_of_two() {
-            tracing::warn!(
-                key,
-                count = *n,
-                "rejected ({}): {detail}",
-                fastreg_messages::LINK_REJECT_REASONS[why as usize]
-            );
+            tracing::warn!(key, count = *n, "rejected ({}): {detail}", why.name());
         }
     }
 
@@ -228,30 +216,30 @@ impl Link {
         let (Some("fastreg"), Some("link"), Some(name), Some(kind), None) =
             (parts.next(), parts.next(), parts.next(), parts.next(), parts.next())
         else {
-            self.reject(Reject::BadKey, key, "not fastreg/link/<vehicle>/<kind>");
+            self.reject(LinkReject::BadKey, key, "not fastreg/link/<vehicle>/<kind>");
             return None;
         };
         if name == self.cfg.vehicle {
             return None; // our own publication
         }
         if !self.peers.contains_key(name) {
-            self.reject(Reject::Unknown, key, "not a configured peer");
+            self.reject(LinkReject::Unknown, key, "not a configured peer");
             return None;
         }
         let frame = match wire::decode(bytes) {
             Ok(f) => f,
             Err(e @ WireError::Oversized(_)) => {
-                self.reject(Reject::Oversized, key, &e.to_string());
+                self.reject(LinkReject::Oversized, key, &e.to_string());
                 return None;
             }
             Err(e) => {
-                self.reject(Reject::Malformed, key, &e.to_string());
+                self.reject(LinkReject::Malformed, key, &e.to_string());
                 return None;
             }
         };
         let kind_ok = matches!((&frame.body, kind), (Body::Features(_), "features") | (Body::Hello(_), "hello"));
         if frame.envelope.vehicle != name || !kind_ok {
-            self.reject(Reject::BadKey, key, &format!("frame of `{}` on another key", frame.envelope.vehicle));
+            self.reject(LinkReject::BadKey, key, &format!("frame of `{}` on another key", frame.envelope.vehicle));
             return None;
         }
         let max_age = (self.cfg.max_age_ms * 1e6) as i64;
@@ -264,7 +252,7 @@ impl Link {
                 // hellos set the clock, so they are not aged by it; a day bounds garbage
                 let v = peer.hello_gate.check(e.boot, e.seq, 0, 86_400_000_000_000, now_real, false);
                 if v != gate::Verdict::Accept {
-                    let why = if v == gate::Verdict::Replayed { Reject::Replayed } else { Reject::Stale };
+                    let why = if v == gate::Verdict::Replayed { LinkReject::Replayed } else { LinkReject::Stale };
                     self.reject(why, key, &format!("hello {v:?}"));
                     return None;
                 }
@@ -284,9 +272,9 @@ impl Link {
                 let v = peer.features_gate.check(e.boot, e.seq, age, max_age, now_real, true);
                 let why = match v {
                     gate::Verdict::Accept => None,
-                    gate::Verdict::Replayed => Some(Reject::Replayed),
-                    gate::Verdict::Stale => Some(Reject::Stale),
-                    gate::Verdict::OutOfOrder => Some(Reject::OutOfOrder),
+                    gate::Verdict::Replayed => Some(LinkReject::Replayed),
+                    gate::Verdict::Stale => Some(LinkReject::Stale),
+                    gate::Verdict::OutOfOrder => Some(LinkReject::OutOfOrder),
                 };
                 if let Some(why) = why {
                     self.reject(why, key, &format!("frame {} age {:.1} ms", e.seq, age as f64 * 1e-6));
@@ -295,11 +283,11 @@ impl Link {
                 // the sweep itself must be fresh too (a frame encoded long ago and sent now is stale)
                 let sensor_age = now_real - (f.stamps_ns[0] - offset);
                 if f.stamps_ns[0] != 0 && sensor_age > max_age * 4 {
-                    self.reject(Reject::Stale, key, &format!("sweep {:.0} ms old", sensor_age as f64 * 1e-6));
+                    self.reject(LinkReject::Stale, key, &format!("sweep {:.0} ms old", sensor_age as f64 * 1e-6));
                     return None;
                 }
                 let Some(local) = self.cfg.local_agent(name, f.agent) else {
-                    self.reject(Reject::Unmapped, key, &format!("agent {} is not mapped", f.agent));
+                    self.reject(LinkReject::Unmapped, key, &format!("agent {} is not mapped", f.agent));
                     return None;
                 };
                 peer.last_rx = Some(Instant::now());

@@ -408,6 +408,18 @@ mod tests {
     }
 
     #[test]
+    fn through_wire_returns_what_a_receiver_decodes() {
+        let Body::Features(f) = features(false).body else { panic!("kind") };
+        let (x16, f16s) = through_wire(&f.xyz, &f.features, Precision::F16).expect("f16");
+        assert_eq!((x16.len(), f16s.len()), (f.xyz.len(), f.features.len()));
+        assert!(f.features.iter().zip(&f16s).any(|(a, b)| a != b), "float16 rounds");
+        assert!(f.features.iter().zip(&f16s).all(|(a, b)| (a - b).abs() <= a.abs() * 4.9e-4 + 1e-7));
+        let (x32, f32s) = through_wire(&f.xyz, &f.features, Precision::F32).expect("f32");
+        assert_eq!((x32, f32s), (f.xyz.clone(), f.features.clone()));
+        assert!(through_wire(&f.xyz[..30], &f.features[..10 * DIM], Precision::F16).is_err(), "wrong shape");
+    }
+
+    #[test]
     fn every_corruption_is_an_error_not_a_panic() {
         let b = encode(&features(false), Precision::F16);
         // any single flipped byte

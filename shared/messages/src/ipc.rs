@@ -233,6 +233,20 @@ pub fn sync_members<T>(
     }
 }
 
+/// One discovery step of a per-agent process: scan for agents with a `kind` service and bring
+/// `members` in line ([`list_agents`], [`sync_members`]); a port that cannot be opened is logged.
+pub fn rediscover<T>(
+    config: &Config,
+    kind: &str,
+    members: &mut std::collections::BTreeMap<u32, T>,
+    open: impl FnMut(u32) -> anyhow_like::Result<T>,
+    silent: impl Fn(&T) -> bool,
+) -> Result<()> {
+    let listed = list_agents(config, kind)?;
+    sync_members(members, &listed, open, silent);
+    Ok(())
+}
+
 /// Errors of a port opener, shown in the log.
 pub mod anyhow_like {
     pub type Result<T> = std::result::Result<T, Box<dyn std::fmt::Display>>;

@@ -257,9 +257,50 @@ impl LinkPeer {
     }
 }
 
-/// Why the link rejected a message (indices into [`LinkStatusMsg::rejected`]).
-pub const LINK_REJECT_REASONS: [&str; 8] =
-    ["unknown sender", "malformed", "oversized", "replayed", "stale", "out of order", "unmapped agent", "bad key"];
+/// Why the link rejected a message; the index into [`LinkStatusMsg::rejected`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(usize)]
+pub enum LinkReject {
+    /// Not a configured peer (zenoh's access control stops these first when TLS is on).
+    Unknown = 0,
+    Malformed = 1,
+    Oversized = 2,
+    Replayed = 3,
+    Stale = 4,
+    OutOfOrder = 5,
+    /// A configured peer's agent that is not mapped onto a local agent.
+    Unmapped = 6,
+    /// The key does not name the frame's sender and kind.
+    BadKey = 7,
+}
+
+pub const LINK_REJECT_KINDS: usize = 8;
+
+impl LinkReject {
+    pub const ALL: [Self; LINK_REJECT_KINDS] = [
+        Self::Unknown,
+        Self::Malformed,
+        Self::Oversized,
+        Self::Replayed,
+        Self::Stale,
+        Self::OutOfOrder,
+        Self::Unmapped,
+        Self::BadKey,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Unknown => "unknown sender",
+            Self::Malformed => "malformed",
+            Self::Oversized => "oversized",
+            Self::Replayed => "replayed",
+            Self::Stale => "stale",
+            Self::OutOfOrder => "out of order",
+            Self::Unmapped => "unmapped agent",
+            Self::BadKey => "bad key",
+        }
+    }
+}
 
 /// The link's state, published once a second.
 #[repr(C)]
@@ -272,8 +313,8 @@ pub struct LinkStatusMsg {
     /// Frames and bytes this vehicle sent.
     pub sent: u64,
     pub sent_bytes: u64,
-    /// Rejected messages by reason ([`LINK_REJECT_REASONS`]).
-    pub rejected: [u64; 8],
+    /// Rejected messages, indexed by [`LinkReject`].
+    pub rejected: [u64; LINK_REJECT_KINDS],
 }
 
 impl Default for LinkStatusMsg {
@@ -284,7 +325,7 @@ impl Default for LinkStatusMsg {
             peers: [LinkPeer::default(); MAX_LINK_PEERS],
             sent: 0,
             sent_bytes: 0,
-            rejected: [0; 8],
+            rejected: [0; LINK_REJECT_KINDS],
         }
     }
 }
@@ -347,6 +388,13 @@ mod tests {
         let mut bad = rows_of(&p);
         bad[5] = f64::NAN;
         assert!(pose_of(&bad).is_none());
+    }
+
+    #[test]
+    fn link_rejections_index_their_own_counter() {
+        for (i, r) in LinkReject::ALL.iter().enumerate() {
+            assert_eq!(*r as usize, i, "{r:?}");
+        }
     }
 
     #[test]

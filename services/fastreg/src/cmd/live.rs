@@ -83,11 +83,11 @@ pub fn link_table(l: &fastreg_messages::LinkStatusMsg) -> String {
             p.last_bytes as f64 / 1e3
         );
     }
-    let rej: Vec<String> = fastreg_messages::LINK_REJECT_REASONS
+    let rej: Vec<String> = fastreg_messages::LinkReject::ALL
         .iter()
         .zip(l.rejected)
         .filter(|(_, n)| *n > 0)
-        .map(|(r, n)| format!("{r} {n}"))
+        .map(|(r, n)| format!("{} {n}", r.name()))
         .collect();
     let _ = write!(s, "rejected: {}", if rej.is_empty() { "none".into() } else { rej.join(", ") });
     s
@@ -184,7 +184,7 @@ mod tests {
         c.name[..5].copy_from_slice(b"veh-c");
         m.peers[0] = b;
         m.peers[1] = c;
-        m.rejected[3] = 2;
+        m.rejected[fastreg_messages::LinkReject::Replayed as usize] = 2;
         let t = super::link_table(&m);
         let row = |name: &str| t.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("{name} row in\n{t}"));
         assert!(row("veh-b").contains("-0.38 ± 0.78") && row("veh-b").contains("yes"), "{t}");
