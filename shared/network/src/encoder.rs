@@ -13,7 +13,9 @@
 use fastreg_registration::fps::farthest_point_sampling;
 use fastreg_registration::search::{ball_query_points, dist2};
 use rayon::prelude::*;
+use std::time::Instant;
 
+use crate::dense::dense_relu;
 use crate::gemm::matmul_wt;
 use crate::model::{Linear, Network, SetAbstraction};
 use crate::{Error, Result};
@@ -36,13 +38,31 @@ pub struct EncoderOutput {
     pub features: Vec<f32>,
     /// Multiply-adds the encoding performed (duplicate ball-query rows skipped), for GFLOP/s figures.
     pub macs: u64,
+    /// Wall time per step (ms), for the benchmark's per-stage split.
+    pub times: EncoderTimes,
 }
 
-#[inline(always)]
-fn relu_bias(row: &mut [f32], b: &[f32]) {
-    for (v, bb) in row.iter_mut().zip(b) {
-        *v = (*v + bb).max(0.0);
+/// Wall time (ms) of each step of one encoding; SA levels are indexed 0..4.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EncoderTimes {
+    /// Farthest point sampling per SA level.
+    pub fps: [f64; 4],
+    /// Ball query per SA level.
+    pub group: [f64; 4],
+    /// The shared MLP and max pool per SA level.
+    pub mlp: [f64; 4],
+    /// Three-NN interpolation and the FP MLP.
+    pub fp: f64,
+}
+
+impl EncoderTimes {
+    pub fn total(&self) -> f64 {
+        self.fps.iter().chain(&self.group).chain(&self.mlp).sum::<f64>() + self.fp
     }
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
 }
 
 /// One SA layer on `xyz` (n points) with `feat` (`n × cin`). Returns (FPS indices, centres, output).
@@ -51,11 +71,16 @@ fn set_abstraction(
     xyz: &[[f32; 3]],
     feat: &[f32],
     cin: usize,
-) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>, u64) {
+) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>, u64, [f64; 3]) {
+    let t = Instant::now();
     let idx = farthest_point_sampling(xyz, layer.npoint);
     let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
+    let t_fps = ms_since(t);
+    let t = Instant::now();
     let ns = layer.nsample;
     let groups = ball_query_points(xyz, &centres, layer.radius, ns);
+    let t_group = ms_since(t);
+    let t = Instant::now();
 
     let l0 = &layer.mlp[0];
     let c1 = l0.out;
@@ -83,7 +108,7 @@ fn set_abstraction(
     let rows: usize = groups.chunks(ns).map(|g| 1 + g[1..].iter().take_while(|&&x| x != g[0]).count()).sum();
     let per_row = 3 * c1 + layer.mlp[1..].iter().map(|l| l.inp * l.out).sum::<usize>();
     let macs = (xyz.len() * cin * c1 + rows * per_row) as u64;
-    (idx, centres, out, macs)
+    (idx, centres, out, macs, [t_fps, t_group, ms_since(t)])
 }
 
 /// What every chunk of an SA layer reads.
@@ -132,10 +157,7 @@ fastreg_registration::simd_dispatch! {
         let mut width = c1;
         let (mut src, mut dst) = (a, b);
         for l in &ctx.layer.mlp[1..] {
-            matmul_wt(&src[..rows * width], rows, width, &l.w, l.out, &mut dst[..rows * l.out]);
-            for r in 0..rows {
-                relu_bias(&mut dst[r * l.out..(r + 1) * l.out], &l.b);
-            }
+            dense_relu(l, &src[..rows * width], rows, &mut dst[..rows * l.out]);
             width = l.out;
             std::mem::swap(&mut src, &mut dst);
         }
@@ -191,12 +213,15 @@ fn feature_propagation(fp: &[Linear], xyz3: &[[f32; 3]], xyz4: &[[f32; 3]], f3: 
         }
         row[c4..].copy_from_slice(&f3[r * c3..(r + 1) * c3]);
     });
-    let mut h = vec![0f32; n * fp[0].out];
-    matmul_wt(&x, n, cin, &fp[0].w, fp[0].out, &mut h);
-    h.chunks_mut(fp[0].out).for_each(|r| relu_bias(r, &fp[0].b));
-    let mut out = vec![0f32; n * fp[1].out];
-    matmul_wt(&h, n, fp[0].out, &fp[1].w, fp[1].out, &mut out);
-    out.chunks_mut(fp[1].out).for_each(|r| relu_bias(r, &fp[1].b));
+    // two conv + BN + ReLU layers, 64 rows per task
+    let (c0, c1) = (fp[0].out, fp[1].out);
+    let mut out = vec![0f32; n * c1];
+    out.par_chunks_mut(64 * c1).zip(x.par_chunks(64 * cin)).for_each(|(o, xr)| {
+        let rows = xr.len() / cin;
+        let mut h = vec![0f32; rows * c0];
+        dense_relu(&fp[0], xr, rows, &mut h);
+        dense_relu(&fp[1], &h, rows, o);
+    });
     for (o, f) in out.iter_mut().zip(f3) {
         *o += f;
     }
@@ -226,13 +251,19 @@ impl Network {
         let mut xyz_levels: Vec<Vec<[f32; 3]>> = Vec::with_capacity(4);
         let mut cin = 1;
         let mut macs = 0u64;
-        for layer in &self.sa {
+        let mut times = EncoderTimes::default();
+        for (level, layer) in self.sa.iter().enumerate() {
             // each level reads the previous level's centres and features (the input for SA1)
             let (lx, lf) = match (xyz_levels.last(), sa_feat.last()) {
                 (Some(x), Some(f)) => (x.as_slice(), f.as_slice()),
                 _ => (xyz, intensity),
             };
-            let (idx, centres, feat, m) = set_abstraction(layer, lx, lf, cin);
+            let (idx, centres, feat, m, [f, g, p]) = set_abstraction(layer, lx, lf, cin);
+            if let (Some(tf), Some(tg), Some(tp)) =
+                (times.fps.get_mut(level), times.group.get_mut(level), times.mlp.get_mut(level))
+            {
+                (*tf, *tg, *tp) = (f, g, p);
+            }
             macs += m;
             cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);
             sa_idx.push(idx);
@@ -241,8 +272,10 @@ impl Network {
         }
         let sa4_xyz = xyz_levels.pop().unwrap_or_default();
         let keypoints = xyz_levels.pop().unwrap_or_default();
+        let t = Instant::now();
         let features = feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
+        times.fp = ms_since(t);
         macs += (keypoints.len() * self.fp.iter().map(|l| l.inp * l.out).sum::<usize>()) as u64;
-        Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features, macs })
+        Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features, macs, times })
     }
 }

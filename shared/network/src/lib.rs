@@ -4,6 +4,7 @@
 //! with the official code's exact semantics (`fastreg-official-code.md` §1-3, cited as "spec §n").
 
 pub mod attention;
+mod dense;
 pub mod encoder;
 pub mod error;
 pub mod fastmath;

@@ -15,6 +15,19 @@ pub struct Linear {
     pub out: usize,
     pub w: Vec<f32>,
     pub b: Vec<f32>,
+    /// `Wᵀ` (`[in × out]` row-major), packed once for the fused dense kernel (`dense`).
+    pub wt: Vec<f32>,
+}
+
+impl Linear {
+    pub fn new(inp: usize, out: usize, w: Vec<f32>, b: Vec<f32>) -> Self {
+        let wt = if w.len() == inp * out {
+            (0..inp * out).map(|i| w[(i % out) * inp + i / out]).collect()
+        } else {
+            Vec::new()
+        };
+        Self { inp, out, w, b, wt }
+    }
 }
 
 /// Eval-mode BatchNorm as `y = x·scale + shift`.
@@ -97,16 +110,16 @@ fn conv_bn(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear>
     let k = w.get(&format!("{prefix}.conv.weight"), &[cout, cin, 1, 1])?;
     let (scale, shift) = bn_affine(w, &format!("{prefix}.bn.bn"), cout)?;
     let wf = (0..cout * cin).map(|i| (f64::from(k[i]) * scale[i / cin]) as f32).collect();
-    Ok(Linear { inp: cin, out: cout, w: wf, b: shift.into_iter().map(|x| x as f32).collect() })
+    Ok(Linear::new(cin, cout, wf, shift.into_iter().map(|x| x as f32).collect()))
 }
 
 fn linear(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> {
-    Ok(Linear {
-        inp: cin,
-        out: cout,
-        w: w.get(&format!("{prefix}.weight"), &[cout, cin])?.to_vec(),
-        b: w.get(&format!("{prefix}.bias"), &[cout])?.to_vec(),
-    })
+    Ok(Linear::new(
+        cin,
+        cout,
+        w.get(&format!("{prefix}.weight"), &[cout, cin])?.to_vec(),
+        w.get(&format!("{prefix}.bias"), &[cout])?.to_vec(),
+    ))
 }
 
 fn cgconv(w: &Weights, prefix: &str) -> Result<CgConv> {
