@@ -12,7 +12,7 @@ use crate::model::Linear;
 pub(crate) fn dense_relu(l: &Linear, src: &[f32], rows: usize, dst: &mut [f32]) {
     debug_assert!(src.len() >= rows * l.inp && dst.len() >= rows * l.out);
     #[cfg(target_arch = "x86_64")]
-    if l.out % 16 == 0 && l.wt.len() == l.inp * l.out && std::arch::is_x86_feature_detected!("avx512f") {
+    if l.out.is_multiple_of(16) && l.wt.len() == l.inp * l.out && std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F; the slices hold `rows` rows of `inp` / `out` values (asserted
         // in debug builds, sized by every caller from the same `rows`).
         unsafe { avx512::dense_relu(l, src, rows, dst) };

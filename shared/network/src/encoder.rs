@@ -65,13 +65,18 @@ fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// One SA layer on `xyz` (n points) with `feat` (`n × cin`). Returns (FPS indices, centres, output).
-fn set_abstraction(
-    layer: &SetAbstraction,
-    xyz: &[[f32; 3]],
-    feat: &[f32],
-    cin: usize,
-) -> (Vec<u32>, Vec<[f32; 3]>, Vec<f32>, u64, [f64; 3]) {
+/// What one SA layer produces.
+struct SaOutput {
+    idx: Vec<u32>,
+    centres: Vec<[f32; 3]>,
+    feat: Vec<f32>,
+    macs: u64,
+    /// FPS, ball query and MLP wall time (ms).
+    times: [f64; 3],
+}
+
+/// One SA layer on `xyz` (n points) with `feat` (`n × cin`).
+fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: usize) -> SaOutput {
     let t = Instant::now();
     let idx = farthest_point_sampling(xyz, layer.npoint);
     let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
@@ -108,7 +113,7 @@ fn set_abstraction(
     let rows: usize = groups.chunks(ns).map(|g| 1 + g[1..].iter().take_while(|&&x| x != g[0]).count()).sum();
     let per_row = 3 * c1 + layer.mlp[1..].iter().map(|l| l.inp * l.out).sum::<usize>();
     let macs = (xyz.len() * cin * c1 + rows * per_row) as u64;
-    (idx, centres, out, macs, [t_fps, t_group, ms_since(t)])
+    SaOutput { idx, centres, feat: out, macs, times: [t_fps, t_group, ms_since(t)] }
 }
 
 /// What every chunk of an SA layer reads.
@@ -258,7 +263,7 @@ impl Network {
                 (Some(x), Some(f)) => (x.as_slice(), f.as_slice()),
                 _ => (xyz, intensity),
             };
-            let (idx, centres, feat, m, [f, g, p]) = set_abstraction(layer, lx, lf, cin);
+            let SaOutput { idx, centres, feat, macs: m, times: [f, g, p] } = set_abstraction(layer, lx, lf, cin);
             if let (Some(tf), Some(tg), Some(tp)) =
                 (times.fps.get_mut(level), times.group.get_mut(level), times.mlp.get_mut(level))
             {
