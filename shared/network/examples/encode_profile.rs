@@ -23,10 +23,34 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     runs.remove(0);
     runs.sort_by(|a, b| a.total().total_cmp(&b.total()));
     let t = runs[runs.len() / 2];
-    println!("{} voxels; median run {:.2} ms", xyz.len(), t.total());
+    println!("{} voxels; median run {:.2} ms, fastest {:.2} ms", xyz.len(), t.total(), runs[0].total());
     for l in 0..4 {
         println!("sa{}: fps {:6.2}  group {:6.2}  mlp {:6.2}", l + 1, t.fps[l], t.group[l], t.mlp[l]);
     }
     println!("fp : {:6.2}", t.fp);
+    // the per-pair half on two encodings of the same scan's halves is not meaningful; use the cloud
+    // against itself rotated: the stages' cost does not depend on the overlap
+    let e = fr.encode(&v)?;
+    let mut pair = Vec::new();
+    for _ in 0..=n {
+        let t0 = std::time::Instant::now();
+        let _ = fr.net.self_attention(&e.keypoints, &e.features);
+        let sa = t0.elapsed().as_secs_f64() * 1e3;
+        let r = fr.register_encoded(&e, &e)?;
+        pair.push((sa, r.times.attention, r.times.matching, r.times.ransac));
+    }
+    pair.remove(0);
+    let med = |f: fn(&(f64, f64, f64, f64)) -> f64| {
+        let mut v: Vec<f64> = pair.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "self attention {:.2}  cross attention {:.2}  matching {:.2}  ransac {:.2}",
+        med(|p| p.0),
+        med(|p| p.1),
+        med(|p| p.2),
+        med(|p| p.3)
+    );
     Ok(())
 }

@@ -23,6 +23,11 @@ use crate::{Error, Result};
 /// Centres per parallel task in an SA layer.
 const CHUNK: usize = 32;
 
+thread_local! {
+    /// A worker's two ping-pong activation buffers and group offsets for `sa_chunk`.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<usize>)> = std::cell::RefCell::default();
+}
+
 /// Every intermediate of one cloud's encoding (the golden tensors of `../shared/golden`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct EncoderOutput {
@@ -104,10 +109,17 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
     let cmax = layer.mlp.iter().map(|l| l.out).max().unwrap_or(c1);
     let mut out = vec![0f32; centres.len() * cout];
     let ctx = SaCtx { layer, xyz, centres: &centres, groups: &groups, pf: &pf, wx: &wx, ns, c1, cout };
-    out.par_chunks_mut(CHUNK * cout).enumerate().for_each_init(
-        || (vec![0f32; CHUNK * ns * cmax], vec![0f32; CHUNK * ns * cmax], Vec::with_capacity(CHUNK + 1)),
-        |(a, b, seg): &mut (Vec<f32>, Vec<f32>, Vec<usize>), (chunk, o)| sa_chunk(&ctx, chunk * CHUNK, o, a, b, seg),
-    );
+    let need = CHUNK * ns * cmax;
+    out.par_chunks_mut(CHUNK * cout).enumerate().for_each(|(chunk, o)| {
+        // per-thread buffers that outlive the call: no allocation or zeroing per task
+        SCRATCH.with_borrow_mut(|(a, b, seg)| {
+            if a.len() < need {
+                a.resize(need, 0.0);
+                b.resize(need, 0.0);
+            }
+            sa_chunk(&ctx, chunk * CHUNK, o, a, b, seg)
+        })
+    });
     // multiply-adds performed: the per-point feature product, then per distinct group row the
     // relative-xyz columns and the remaining layers
     let rows: usize = groups.chunks(ns).map(|g| 1 + g[1..].iter().take_while(|&&x| x != g[0]).count()).sum();

@@ -253,7 +253,11 @@ mod tests {
 /// its `r`-box overlaps, and each cell lists its points in ascending index order.
 #[derive(Debug)]
 pub struct BallGrid {
-    pts: Vec<[f32; 3]>,
+    /// The points' coordinates in cell order (structure of arrays, so a cell run is one contiguous,
+    /// vectorisable scan); `order[k]` is the original index of the k-th.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
     origin: [f32; 3],
     inv: f32,
     dims: [usize; 3],
@@ -302,7 +306,8 @@ impl BallGrid {
             order[fill[k as usize] as usize] = i as u32;
             fill[k as usize] += 1;
         }
-        Some(Self { pts: points.to_vec(), origin: lo, inv, dims, starts, order })
+        let axis = |a: usize| order.iter().map(|&i| points[i as usize][a]).collect();
+        Some(Self { xs: axis(0), ys: axis(1), zs: axis(2), origin: lo, inv, dims, starts, order })
     }
 
     /// The first `out.len()` indices in array order with `d² < r²`, padded with the first hit.
@@ -319,11 +324,16 @@ impl BallGrid {
             for y in ry.0..=ry.1 {
                 let base = (x * self.dims[1] + y) * self.dims[2];
                 let (s, e) = (self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
-                for &i in &self.order[s..e] {
-                    if dist2(c, self.pts[i as usize]) < r2 {
-                        hits.push(i);
-                    }
+                // branch-free compaction; d² in `dist2`'s operation order
+                let len = hits.len();
+                hits.resize(len + (e - s), 0);
+                let mut n = len;
+                for (k, ((x, y), z)) in self.xs[s..e].iter().zip(&self.ys[s..e]).zip(&self.zs[s..e]).enumerate() {
+                    let (dx, dy, dz) = (c[0] - x, c[1] - y, c[2] - z);
+                    hits[n] = self.order[s + k];
+                    n += usize::from((dx * dx + dy * dy) + dz * dz < r2);
                 }
+                hits.truncate(n);
             }
         }
         let ns = out.len();
