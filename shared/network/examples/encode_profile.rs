@@ -25,7 +25,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t = runs[runs.len() / 2];
     println!("{} voxels; median run {:.2} ms, fastest {:.2} ms", xyz.len(), t.total(), runs[0].total());
     for l in 0..4 {
-        println!("sa{}: fps {:6.2}  group {:6.2}  mlp {:6.2}", l + 1, t.fps[l], t.group[l], t.mlp[l]);
+        println!(
+            "sa{}: wall {:6.2} = fps {:6.2} + tail; thread time: group {:6.2}  mlp {:6.2}",
+            l + 1,
+            t.level[l],
+            t.fps[l],
+            t.group[l],
+            t.mlp[l]
+        );
     }
     println!("fp : {:6.2}", t.fp);
     // the per-pair half on two encodings of the same scan's halves is not meaningful; use the cloud

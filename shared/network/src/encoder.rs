@@ -10,8 +10,11 @@
 //! FP: three-NN inverse-distance interpolation of SA4 onto the SA3 keypoints, `[interp, f3]` →
 //! 2 × (conv + BN + ReLU), plus the residual `f3`.
 
-use fastreg_registration::fps::farthest_point_sampling;
-use fastreg_registration::search::{ball_query_points, dist2};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
+
+use fastreg_registration::fps::farthest_point_sampling_streaming;
+use fastreg_registration::search::{BallQuery, dist2};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -50,19 +53,22 @@ pub struct EncoderOutput {
 /// Wall time (ms) of each step of one encoding; SA levels are indexed 0..4.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct EncoderTimes {
-    /// Farthest point sampling per SA level.
+    /// Farthest point sampling per SA level (wall).
     pub fps: [f64; 4],
-    /// Ball query per SA level.
+    /// Ball query per SA level, thread time summed over workers (it overlaps sampling).
     pub group: [f64; 4],
-    /// The shared MLP and max pool per SA level.
+    /// The shared MLP and max pool per SA level, thread time summed over workers.
     pub mlp: [f64; 4],
-    /// Three-NN interpolation and the FP MLP.
+    /// Each SA level from start to end (wall).
+    pub level: [f64; 4],
+    /// Three-NN interpolation and the FP MLP (wall).
     pub fp: f64,
 }
 
 impl EncoderTimes {
+    /// Wall time of the whole encoding.
     pub fn total(&self) -> f64 {
-        self.fps.iter().chain(&self.group).chain(&self.mlp).sum::<f64>() + self.fp
+        self.level.iter().sum::<f64>() + self.fp
     }
 }
 
@@ -76,67 +82,156 @@ struct SaOutput {
     centres: Vec<[f32; 3]>,
     feat: Vec<f32>,
     macs: u64,
-    /// FPS, ball query and MLP wall time (ms).
-    times: [f64; 3],
+    /// FPS wall time, ball query and MLP thread time summed over workers, layer wall time (ms).
+    times: [f64; 4],
 }
 
 /// One SA layer on `xyz` (n points) with `feat` (`n × cin`).
+///
+/// FPS is sequential, so the layer is a pipeline: one thread samples and publishes each centre as
+/// it is chosen, while the other builds the ball-query grid and the first layer's per-point
+/// products, then groups and runs the MLP on chunks of centres as soon as they exist; when sampling
+/// ends, both threads take the remaining chunks. Every chunk is computed the same way whoever takes
+/// it, so the output does not depend on the schedule.
 fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: usize) -> SaOutput {
-    let t = Instant::now();
-    let idx = farthest_point_sampling(xyz, layer.npoint);
-    let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
-    let t_fps = ms_since(t);
-    let t = Instant::now();
-    let ns = layer.nsample;
-    let groups = ball_query_points(xyz, &centres, layer.radius, ns);
-    let t_group = ms_since(t);
-    let t = Instant::now();
-
+    let wall = Instant::now();
+    let (m, ns, radius) = (layer.npoint, layer.nsample, layer.radius);
     let l0 = &layer.mlp[0];
     let c1 = l0.out;
     debug_assert_eq!(l0.inp, 3 + cin);
-    // Split W0 = [W_xyz (c1×3) | W_f (c1×cin)] and precompute P = feat · W_fᵀ per point.
-    let wx: [Vec<f32>; 3] = std::array::from_fn(|a| (0..c1).map(|o| l0.w[o * l0.inp + a]).collect());
-    let wf: Vec<f32> = (0..c1).flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied()).collect();
-    let mut pf = vec![0f32; xyz.len() * c1];
-    pf.par_chunks_mut(256 * c1).enumerate().for_each(|(ci, out)| {
-        let rows = out.len() / c1;
-        let base = ci * 256;
-        matmul_wt(&feat[base * cin..(base + rows) * cin], rows, cin, &wf, c1, out);
-    });
-
     let cout = layer.mlp.last().map(|l| l.out).unwrap_or(c1);
     let cmax = layer.mlp.iter().map(|l| l.out).max().unwrap_or(c1);
-    let mut out = vec![0f32; centres.len() * cout];
-    let ctx = SaCtx { layer, xyz, centres: &centres, groups: &groups, pf: &pf, wx: &wx, ns, c1, cout };
-    let need = CHUNK * ns * cmax;
-    out.par_chunks_mut(CHUNK * cout).enumerate().for_each(|(chunk, o)| {
-        // per-thread buffers that outlive the call: no allocation or zeroing per task
-        SCRATCH.with_borrow_mut(|(a, b, seg)| {
-            if a.len() < need {
-                a.resize(need, 0.0);
-                b.resize(need, 0.0);
+    let chunk = CHUNK;
+    let nchunks = m.div_ceil(chunk);
+
+    let picks: Vec<AtomicU32> = (0..m).map(|_| AtomicU32::new(0)).collect();
+    let picked = AtomicUsize::new(0);
+    let next = AtomicUsize::new(0);
+    let results: Vec<OnceLock<(Vec<f32>, usize)>> = (0..nchunks).map(|_| OnceLock::new()).collect();
+    let setup: OnceLock<Setup> = OnceLock::new();
+    let (group_ns, mlp_ns) = (AtomicU64::new(0), AtomicU64::new(0));
+
+    let work = || {
+        let st = setup.get_or_init(|| Setup::new(layer, xyz, feat, cin));
+        let ctx = SaCtx { layer, xyz, pf: &st.pf, wx: &st.wx, ns, c1, cout };
+        let (mut groups, mut hits, mut centres) = (vec![0u32; chunk * ns], Vec::new(), Vec::with_capacity(chunk));
+        loop {
+            let c = next.fetch_add(1, Ordering::Relaxed);
+            if c >= nchunks {
+                break;
             }
-            sa_chunk(&ctx, chunk * CHUNK, o, a, b, seg)
-        })
-    });
+            let (first, end) = (c * chunk, ((c + 1) * chunk).min(m));
+            wait_for(&picked, end);
+            let t = Instant::now();
+            centres.clear();
+            centres.extend(picks[first..end].iter().map(|p| xyz[p.load(Ordering::Relaxed) as usize]));
+            for (row, ctr) in groups.chunks_mut(ns).zip(&centres) {
+                st.query.row(*ctr, radius, row, &mut hits);
+            }
+            let t_mlp = Instant::now();
+            group_ns.fetch_add((t_mlp - t).as_nanos() as u64, Ordering::Relaxed);
+            let mut o = vec![0f32; (end - first) * cout];
+            // per-thread buffers that outlive the call: no allocation or zeroing per chunk
+            let rows = SCRATCH.with_borrow_mut(|(a, b, seg)| {
+                if a.len() < chunk * ns * cmax {
+                    a.resize(chunk * ns * cmax, 0.0);
+                    b.resize(chunk * ns * cmax, 0.0);
+                }
+                sa_chunk(&ctx, &centres, &groups[..(end - first) * ns], &mut o, a, b, seg)
+            });
+            mlp_ns.fetch_add(t_mlp.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            // each chunk index is claimed once, so the cell is empty
+            let _ = results[c].set((o, rows));
+        }
+    };
+    let ((idx, t_fps), ()) = rayon::join(
+        || {
+            let t = Instant::now();
+            let guard = Published(&picked);
+            let mut k = 0;
+            let idx = farthest_point_sampling_streaming(xyz, m, &mut |i| {
+                if let Some(p) = picks.get(k) {
+                    p.store(i, Ordering::Relaxed);
+                }
+                k += 1;
+                picked.store(k, Ordering::Release);
+            });
+            drop(guard);
+            let t_fps = ms_since(t);
+            work();
+            (idx, t_fps)
+        },
+        work,
+    );
+    let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
+    let mut out = Vec::with_capacity(m * cout);
+    let mut rows = 0;
+    for r in results {
+        if let Some((o, n)) = r.into_inner() {
+            out.extend_from_slice(&o);
+            rows += n;
+        }
+    }
     // multiply-adds performed: the per-point feature product, then per distinct group row the
     // relative-xyz columns and the remaining layers
-    let rows: usize = groups.chunks(ns).map(|g| 1 + g[1..].iter().take_while(|&&x| x != g[0]).count()).sum();
     let per_row = 3 * c1 + layer.mlp[1..].iter().map(|l| l.inp * l.out).sum::<usize>();
     let macs = (xyz.len() * cin * c1 + rows * per_row) as u64;
-    SaOutput { idx, centres, feat: out, macs, times: [t_fps, t_group, ms_since(t)] }
+    let cpu = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64 * 1e-6;
+    SaOutput { idx, centres, feat: out, macs, times: [t_fps, cpu(&group_ns), cpu(&mlp_ns), ms_since(wall)] }
+}
+
+/// Marks every centre as published when dropped, so that a panic in sampling cannot leave the other
+/// thread waiting (the panic then propagates from `join`).
+struct Published<'a>(&'a AtomicUsize);
+
+impl Drop for Published<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(usize::MAX, Ordering::Release);
+        }
+    }
+}
+
+/// Spins, then yields, until `counter` reaches `n`.
+fn wait_for(counter: &AtomicUsize, n: usize) {
+    let mut spins = 0u32;
+    while counter.load(Ordering::Acquire) < n {
+        if spins < 2000 {
+            std::hint::spin_loop();
+            spins += 1;
+        } else {
+            std::thread::yield_now();
+        }
+    }
+}
+
+/// What an SA layer's chunks share and need only the input cloud for.
+struct Setup {
+    query: BallQuery,
+    /// Per input point, the first layer's feature part `W_f · f` (`n × c1`).
+    pf: Vec<f32>,
+    /// The first layer's relative-xyz columns, one vector per axis.
+    wx: [Vec<f32>; 3],
+}
+
+impl Setup {
+    fn new(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: usize) -> Self {
+        let l0 = &layer.mlp[0];
+        let c1 = l0.out;
+        // Split W0 = [W_xyz (c1×3) | W_f (c1×cin)] and precompute P = feat · W_fᵀ per point.
+        let wx: [Vec<f32>; 3] = std::array::from_fn(|a| (0..c1).map(|o| l0.w[o * l0.inp + a]).collect());
+        let wf: Vec<f32> = (0..c1).flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied()).collect();
+        let mut pf = vec![0f32; xyz.len() * c1];
+        matmul_wt(feat, xyz.len(), cin, &wf, c1, &mut pf);
+        Self { query: BallQuery::new(xyz, layer.radius), pf, wx }
+    }
 }
 
 /// What every chunk of an SA layer reads.
 struct SaCtx<'a> {
     layer: &'a SetAbstraction,
     xyz: &'a [[f32; 3]],
-    centres: &'a [[f32; 3]],
-    groups: &'a [u32],
-    /// Per input point, the first layer's feature part `W_f · f` (`n × c1`).
     pf: &'a [f32],
-    /// The first layer's relative-xyz columns, one vector per axis.
     wx: &'a [Vec<f32>; 3],
     ns: usize,
     c1: usize,
@@ -144,10 +239,10 @@ struct SaCtx<'a> {
 }
 
 fastreg_registration::simd_dispatch! {
-    /// The centres `first..first + o.len()/cout` of an SA layer: gather the distinct group rows through
+    /// One chunk of an SA layer's centres (with their ball-query rows): gather the distinct group rows through
     /// the first layer, run the remaining layers as GEMMs, max-pool into `o`. Compiled for the widest
     /// vector unit (the gather, bias/ReLU and max loops are elementwise).
-    fn sa_chunk(ctx: &SaCtx, first: usize, o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) {
+    fn sa_chunk(ctx: &SaCtx, centres: &[[f32; 3]], groups: &[u32], o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) -> usize {
         let (ns, c1, cout) = (ctx.ns, ctx.c1, ctx.cout);
         let l0 = &ctx.layer.mlp[0];
         let count = o.len() / cout;
@@ -155,10 +250,10 @@ fastreg_registration::simd_dispatch! {
         seg.push(0);
         let mut rows = 0;
         let (w0, w1, w2, b0) = (&ctx.wx[0][..c1], &ctx.wx[1][..c1], &ctx.wx[2][..c1], &l0.b[..c1]);
-        for c in first..first + count {
-            let g = &ctx.groups[c * ns..(c + 1) * ns];
+        for c in 0..count {
+            let g = &groups[c * ns..(c + 1) * ns];
             let uniq = 1 + g[1..].iter().take_while(|&&x| x != g[0]).count();
-            let ctr = ctx.centres[c];
+            let ctr = centres[c];
             for &n in &g[..uniq] {
                 let p = ctx.xyz[n as usize];
                 let d = [p[0] - ctr[0], p[1] - ctr[1], p[2] - ctr[2]];
@@ -187,6 +282,7 @@ fastreg_registration::simd_dispatch! {
                 }
             }
         }
+        rows
     }
 }
 
@@ -275,11 +371,11 @@ impl Network {
                 (Some(x), Some(f)) => (x.as_slice(), f.as_slice()),
                 _ => (xyz, intensity),
             };
-            let SaOutput { idx, centres, feat, macs: m, times: [f, g, p] } = set_abstraction(layer, lx, lf, cin);
-            if let (Some(tf), Some(tg), Some(tp)) =
-                (times.fps.get_mut(level), times.group.get_mut(level), times.mlp.get_mut(level))
-            {
-                (*tf, *tg, *tp) = (f, g, p);
+            let SaOutput { idx, centres, feat, macs: m, times: t } = set_abstraction(layer, lx, lf, cin);
+            for (dst, v) in [&mut times.fps, &mut times.group, &mut times.mlp, &mut times.level].into_iter().zip(t) {
+                if let Some(d) = dst.get_mut(level) {
+                    *d = v;
+                }
             }
             macs += m;
             cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);

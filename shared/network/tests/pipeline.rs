@@ -121,3 +121,29 @@ fn truncated_official_checkpoint_is_an_error() {
     let e = Weights::load(&p).expect_err("truncated pth");
     assert!(e.to_string().contains("trunc.pth"), "{e}");
 }
+
+#[test]
+fn encoding_does_not_depend_on_the_thread_schedule() {
+    // The SA layers pipeline sampling against grouping + MLP; with one worker the consumer only runs
+    // after sampling, with two it races it. Both (and repeated runs) must give identical bits.
+    let net = Network::from_weights(&init_official(2)).expect("fresh weights build");
+    let mut r = fastreg_registration::rng::SplitMix::new(5);
+    let xyz: Vec<[f32; 3]> = (0..9000)
+        .map(|_| [r.unit() as f32 * 60.0 - 30.0, r.unit() as f32 * 60.0 - 30.0, r.unit() as f32 * 3.0])
+        .collect();
+    let inten: Vec<f32> = (0..xyz.len()).map(|_| r.unit() as f32).collect();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        pool.install(|| net.encode(&xyz, &inten).expect("encodes"))
+    };
+    let one = run(1);
+    for threads in [2, 3] {
+        for _ in 0..3 {
+            let e = run(threads);
+            assert_eq!(e.sa_idx, one.sa_idx, "{threads} threads");
+            assert_eq!(e.sa_feat, one.sa_feat, "{threads} threads");
+            assert_eq!(e.features, one.features, "{threads} threads");
+            assert_eq!(e.macs, one.macs);
+        }
+    }
+}

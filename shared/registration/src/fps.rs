@@ -93,21 +93,29 @@ fn split(idx: &mut [u32], pts: &[[f32; 3]], leaves: &mut Vec<(usize, usize)>, of
     split(r, pts, leaves, offset + half);
 }
 
+/// Exact FPS (see the module docs). Returns `m` indices into `points` (none if `points` is empty).
+pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+    farthest_point_sampling_streaming(points, m, &mut |_| {})
+}
+
 crate::simd_dispatch! {
-    /// Exact FPS (see the module docs). Returns `m` indices into `points` (none if `points` is empty).
-    pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
-        fps_bucketed(points, m)
+    /// [`farthest_point_sampling`], handing each index to `on_pick` as soon as it is chosen (so a
+    /// consumer can work on the first centres while later ones are still being sampled).
+    pub fn farthest_point_sampling_streaming(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
+        fps_bucketed(points, m, on_pick)
     }
 }
 
 #[inline(always)]
-fn fps_bucketed(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+fn fps_bucketed(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
     let n = points.len();
     if n == 0 || m == 0 {
         return Vec::new();
     }
     if n <= 2 * LEAF {
-        return farthest_point_sampling_brute(points, m);
+        let out = farthest_point_sampling_brute(points, m);
+        out.iter().for_each(|&i| on_pick(i));
+        return out;
     }
     let mut order: Vec<u32> = (0..n as u32).collect();
     let mut ranges = Vec::with_capacity(n / LEAF + 1);
@@ -154,6 +162,7 @@ fn fps_bucketed(points: &[[f32; 3]], m: usize) -> Vec<u32> {
     let mut out = Vec::with_capacity(m);
     let mut cur = 0usize;
     out.push(0u32);
+    on_pick(0);
     for _ in 1..m {
         let c = points[cur];
         for g in groups.iter_mut() {
@@ -202,6 +211,7 @@ fn fps_bucketed(points: &[[f32; 3]], m: usize) -> Vec<u32> {
         }
         cur = besti as usize;
         out.push(besti);
+        on_pick(besti);
     }
     out
 }
@@ -225,7 +235,11 @@ mod tests {
     fn matches_brute_force() {
         for (n, m, q, seed) in [(5000, 1200, 0.01, 1), (3000, 3000, 0.5, 2), (700, 900, 1.0, 3), (40, 10, 0.1, 4)] {
             let pts = cloud(n, seed, q);
-            assert_eq!(farthest_point_sampling(&pts, m), farthest_point_sampling_brute(&pts, m), "n={n} m={m}");
+            let want = farthest_point_sampling_brute(&pts, m);
+            assert_eq!(farthest_point_sampling(&pts, m), want, "n={n} m={m}");
+            let mut streamed = Vec::new();
+            farthest_point_sampling_streaming(&pts, m, &mut |i| streamed.push(i));
+            assert_eq!(streamed, want, "n={n} m={m}, streamed");
         }
     }
 

@@ -171,18 +171,47 @@ pub fn ball_query(index: &impl NearestSearch, centres: &[[f32; 3]], r: f32, nsam
     if nsample == 0 {
         return out;
     }
-    out.par_chunks_mut(nsample).zip(centres.par_iter()).for_each(|(row, c)| {
-        let hits = index.radius(*c, r);
-        let n = hits.len().min(nsample);
-        for (slot, h) in row.iter_mut().zip(hits.iter().take(n)) {
-            *slot = h.0 as u32;
-        }
-        let first = hits.first().map(|h| h.0 as u32).unwrap_or(0);
-        for slot in &mut row[n..] {
-            *slot = first;
-        }
-    });
+    out.par_chunks_mut(nsample).zip(centres.par_iter()).for_each(|(row, c)| tree_row(index, *c, r, row));
     out
+}
+
+/// One centre's row of [`ball_query`].
+fn tree_row(index: &impl NearestSearch, c: [f32; 3], r: f32, row: &mut [u32]) {
+    let hits = index.radius(c, r);
+    let n = hits.len().min(row.len());
+    for (slot, h) in row.iter_mut().zip(hits.iter().take(n)) {
+        *slot = h.0 as u32;
+    }
+    let first = hits.first().map(|h| h.0 as u32).unwrap_or(0);
+    for slot in &mut row[n..] {
+        *slot = first;
+    }
+}
+
+/// A ball query built once over a cloud and asked centre by centre (for callers that learn their
+/// centres over time): the grid when the cloud allows one, else the k-d tree. Same rows as
+/// [`ball_query`].
+#[allow(missing_debug_implementations)] // the k-d tree has none
+pub enum BallQuery {
+    Grid(BallGrid),
+    Tree(KdIndex),
+}
+
+impl BallQuery {
+    pub fn new(points: &[[f32; 3]], r: f32) -> Self {
+        match BallGrid::new(points, r) {
+            Some(g) => Self::Grid(g),
+            None => Self::Tree(KdIndex::new(points)),
+        }
+    }
+
+    /// Fills `out` (one row of `out.len()` = nsample indices) for centre `c`; `hits` is scratch.
+    pub fn row(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>) {
+        match self {
+            Self::Grid(g) => g.query(c, r, out, hits),
+            Self::Tree(t) => tree_row(t, c, r, out),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -384,6 +413,12 @@ mod grid_tests {
             let a = ball_query_points(&pts, &centres, rad, ns);
             let b = ball_query(&KdIndex::new(&pts), &centres, rad, ns);
             assert_eq!(a, b, "r = {rad}");
+            let (q, mut hits) = (BallQuery::new(&pts, rad), Vec::new());
+            let mut c = vec![0u32; centres.len() * ns];
+            for (row, ctr) in c.chunks_mut(ns).zip(&centres) {
+                q.row(*ctr, rad, row, &mut hits);
+            }
+            assert_eq!(c, b, "r = {rad}, centre by centre");
         }
     }
 }
