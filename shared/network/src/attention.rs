@@ -8,8 +8,9 @@
 use fastreg_registration::search::dist2;
 use rayon::prelude::*;
 
-use crate::gemm::{matmul_abt, matmul_wt};
-use crate::model::{AttentionMode, CgConv, Network};
+use crate::dense::par_dense;
+use crate::gemm::matmul_abt;
+use crate::model::{AttentionMode, CgConv, Linear, Network};
 use crate::weights::FEATURE_DIM;
 
 /// Neighbours per node in both graphs.
@@ -100,32 +101,17 @@ pub fn incoming(table: &[Vec<u32>], n_targets: usize) -> Edges {
 }
 
 impl CgConv {
-    /// Splits `lin` (`D × 2D`, input `[x_i ‖ x_j]`) into its target and source halves.
-    fn halves(w: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let top = (0..D).flat_map(|o| w[o * 2 * D..o * 2 * D + D].iter().copied()).collect();
-        let bot = (0..D).flat_map(|o| w[o * 2 * D + D..(o + 1) * 2 * D].iter().copied()).collect();
-        (top, bot)
-    }
-
     /// `out_i = BN(max_{j→i} σ(lin_f z)·softplus(lin_s z)) + x_i`, `z = [x_i ‖ x_j]`; nodes with no
     /// incoming edge aggregate 0.
     pub fn forward(&self, x_tgt: &[f32], x_src: &[f32], edges: &Edges) -> Vec<f32> {
         let (nt, ns) = (x_tgt.len() / D, x_src.len() / D);
-        let (ft, fb) = Self::halves(&self.lin_f.w);
-        let (st, sb) = Self::halves(&self.lin_s.w);
-        let prod = |x: &[f32], n: usize, w: &[f32]| {
+        let prod = |x: &[f32], n: usize, l: &Linear| {
             let mut o = vec![0f32; n * D];
-            matmul_wt(x, n, D, w, D, &mut o);
+            par_dense(l, x, n, &mut o, false);
             o
         };
-        let (mut af, bf, mut as_, bs) =
-            (prod(x_tgt, nt, &ft), prod(x_src, ns, &fb), prod(x_tgt, nt, &st), prod(x_src, ns, &sb));
-        for r in 0..nt {
-            for c in 0..D {
-                af[r * D + c] += self.lin_f.b[c];
-                as_[r * D + c] += self.lin_s.b[c];
-            }
-        }
+        let [ft, fb, st, sb] = &self.split;
+        let (af, bf, as_, bs) = (prod(x_tgt, nt, ft), prod(x_src, ns, fb), prod(x_tgt, nt, st), prod(x_src, ns, sb));
         let mut out = vec![0f32; nt * D];
         out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
             let mut aggr = [0f32; D];

@@ -29,7 +29,23 @@ pub(crate) fn matmul_wt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, c
     }
 }
 
-/// `c[m×n] = a[m×k] · b[n×k]ᵀ` for two row-major feature matrices (similarities, dot products).
+/// `c[m×n] = a[m×k] · b[n×k]ᵀ` for two row-major feature matrices (similarities, dot products),
+/// split by rows over the rayon pool.
 pub(crate) fn matmul_abt(a: &[f32], m: usize, b: &[f32], n: usize, k: usize, c: &mut [f32]) {
-    matmul_wt(a, m, k, b, n, c)
+    par_matmul_wt(a, m, k, b, n, c)
+}
+
+/// Rows per task of [`par_matmul_wt`].
+const PAR_ROWS: usize = 64;
+
+/// [`matmul_wt`] with the rows split over the rayon pool (identical results: each output row is
+/// computed the same way whichever task takes it).
+pub(crate) fn par_matmul_wt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, c: &mut [f32]) {
+    use rayon::prelude::*;
+    if rows <= PAR_ROWS || n == 0 || k == 0 {
+        return matmul_wt(a, rows, k, w, n, c);
+    }
+    c[..rows * n].par_chunks_mut(PAR_ROWS * n).zip(a[..rows * k].par_chunks(PAR_ROWS * k)).for_each(|(cc, aa)| {
+        matmul_wt(aa, aa.len() / k, k, w, n, cc);
+    });
 }

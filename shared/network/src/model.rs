@@ -53,6 +53,30 @@ pub struct CgConv {
     pub lin_f: Linear,
     pub lin_s: Linear,
     pub bn: Affine,
+    /// `[x_i ‖ x_j] Wᵀ = x_i W_topᵀ + x_j W_botᵀ` (spec §2): the per-node maps `[f_top + b_f, f_bot,
+    /// s_top + b_s, s_bot]`, built at load.
+    pub split: [Linear; 4],
+}
+
+impl CgConv {
+    pub fn new(lin_f: Linear, lin_s: Linear, bn: Affine) -> Self {
+        let half = |l: &Linear, top: bool, bias: bool| {
+            let (d, h) = (l.out, l.inp / 2);
+            let w = (0..d).flat_map(|o| {
+                let s = o * l.inp + if top { 0 } else { h };
+                l.w.get(s..s + h).unwrap_or(&[]).iter().copied()
+            });
+            let b = if bias { l.b.clone() } else { vec![0.0; d] };
+            Linear::new(h, d, w.collect(), b)
+        };
+        let split = [
+            half(&lin_f, true, true),
+            half(&lin_f, false, false),
+            half(&lin_s, true, true),
+            half(&lin_s, false, false),
+        ];
+        Self { lin_f, lin_s, bn, split }
+    }
 }
 
 /// Which attention layers run (issue 5 variants).
@@ -125,14 +149,14 @@ fn linear(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> 
 fn cgconv(w: &Weights, prefix: &str) -> Result<CgConv> {
     let d = FEATURE_DIM;
     let (scale, shift) = bn_affine(w, &format!("{prefix}.bn"), d)?;
-    Ok(CgConv {
-        lin_f: linear(w, &format!("{prefix}.lin_f"), 2 * d, d)?,
-        lin_s: linear(w, &format!("{prefix}.lin_s"), 2 * d, d)?,
-        bn: Affine {
+    Ok(CgConv::new(
+        linear(w, &format!("{prefix}.lin_f"), 2 * d, d)?,
+        linear(w, &format!("{prefix}.lin_s"), 2 * d, d)?,
+        Affine {
             scale: scale.into_iter().map(|x| x as f32).collect(),
             shift: shift.into_iter().map(|x| x as f32).collect(),
         },
-    })
+    ))
 }
 
 impl Network {

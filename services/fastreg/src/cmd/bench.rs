@@ -30,7 +30,10 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         let t1 = Instant::now();
         let r = fr.register_encoded(&es, &et)?;
         let cached = t1.elapsed().as_secs_f64() * 1e3;
-        let total = t0.elapsed().as_secs_f64() * 1e3;
+        // the whole pair as `register` runs it: both clouds prepared and encoded concurrently
+        let t2 = Instant::now();
+        fr.register(&src, &tgt, false)?;
+        let total = t2.elapsed().as_secs_f64() * 1e3;
         macs = (es.encoder_macs + et.encoder_macs) / 2;
         if it == 0 {
             continue; // warm-up
