@@ -33,6 +33,46 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
+/// [`gate_max`] through the AVX-512 gate where the CPU has it.
+fn gate_max_any(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f")
+        && edges.iter().all(|&j| (j as usize + 1) * D <= bf.len().min(bs.len()))
+    {
+        // SAFETY: AVX-512F is present; every edge's rows lie inside `bf` and `bs` (checked), and `ai`,
+        // `si` hold a row each (callers slice them so).
+        unsafe { gate_max_avx512(&ai[..D], &si[..D], bf, bs, edges, aggr) };
+        return;
+    }
+    gate_max(ai, si, bf, bs, edges, aggr)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gate_max_avx512(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+    use std::arch::x86_64::*;
+    const V: usize = D / 16;
+    // SAFETY (all loads): `ai`, `si` and `aggr` hold D values, and each edge's rows D values.
+    unsafe {
+        let a: [__m512; V] = std::array::from_fn(|c| _mm512_loadu_ps(ai.as_ptr().add(16 * c)));
+        let s: [__m512; V] = std::array::from_fn(|c| _mm512_loadu_ps(si.as_ptr().add(16 * c)));
+        let mut m: [__m512; V] = std::array::from_fn(|c| _mm512_loadu_ps(aggr.as_ptr().add(16 * c)));
+        for &j in edges {
+            let (b, t) = (bf.as_ptr().add(j as usize * D), bs.as_ptr().add(j as usize * D));
+            for c in 0..V {
+                let g = crate::fastmath::avx512::gate16(
+                    _mm512_add_ps(a[c], _mm512_loadu_ps(b.add(16 * c))),
+                    _mm512_add_ps(s[c], _mm512_loadu_ps(t.add(16 * c))),
+                );
+                m[c] = _mm512_max_ps(m[c], g);
+            }
+        }
+        for (c, v) in m.iter().enumerate() {
+            _mm512_storeu_ps(aggr.as_mut_ptr().add(16 * c), *v);
+        }
+    }
+}
+
 /// Incoming edges per target node (source indices).
 pub type Edges = Vec<Vec<u32>>;
 
@@ -117,7 +157,7 @@ impl CgConv {
             let mut aggr = [0f32; D];
             if !edges[i].is_empty() {
                 aggr = [f32::NEG_INFINITY; D];
-                gate_max(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
+                gate_max_any(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
             }
             for c in 0..D {
                 o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];
@@ -168,5 +208,44 @@ impl Network {
             src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect()
         };
         CrossOutput { src: src_out, tgt: tgt_out, knn }
+    }
+}
+
+#[cfg(test)]
+mod gate_timing {
+    use super::*;
+    use fastreg_registration::rng::SplitMix;
+
+    #[test]
+    #[ignore = "timing probe: cargo test --release -p fastreg-network gate_timing -- --ignored --nocapture"]
+    fn gate_paths() {
+        let mut r = SplitMix::new(1);
+        let n = 512;
+        for scale in [3.0f32, 300.0] {
+            let mut v = || -> Vec<f32> { (0..n * D).map(|_| scale * r.normal() as f32).collect() };
+            let (ai, si, bf, bs) = (v(), v(), v(), v());
+            let edges: Vec<Vec<u32>> =
+                (0..n).map(|i| (0..K as u32).map(|k| (k * 13 + i as u32 * 7) % n as u32).collect()).collect();
+            for name in ["auto", "avx512", "auto", "avx512"] {
+                let t = std::time::Instant::now();
+                let mut acc = 0f32;
+                for _ in 0..20 {
+                    for i in 0..n {
+                        let mut aggr = [f32::NEG_INFINITY; D];
+                        let row = i * D..(i + 1) * D;
+                        if name == "auto" {
+                            gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
+                        } else {
+                            gate_max_any(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
+                        }
+                        acc += aggr[0];
+                    }
+                }
+                eprintln!(
+                    "scale {scale} {name}: {:.2} ms per layer on one thread ({acc})",
+                    t.elapsed().as_secs_f64() * 1e3 / 20.0
+                );
+            }
+        }
     }
 }
