@@ -52,6 +52,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
+    let (mut g, mut c) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let t0 = std::time::Instant::now();
+        let _ = fastreg_network::attention::spatial_knn_graph(&e.keypoints);
+        let t1 = std::time::Instant::now();
+        let _ = fastreg_network::attention::cosine_knn(&e.features, &e.features);
+        g.push((t1 - t0).as_secs_f64() * 1e3);
+        c.push(t1.elapsed().as_secs_f64() * 1e3);
+    }
+    g.sort_by(f64::total_cmp);
+    c.sort_by(f64::total_cmp);
+    println!("spatial knn graph {:.2}  cosine knn {:.2}", g[g.len() / 2], c[c.len() / 2]);
     println!(
         "self attention {:.2}  cross attention {:.2}  matching {:.2}  ransac {:.2}",
         med(|p| p.0),

@@ -33,8 +33,10 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-/// [`gate_max`] through the AVX-512 gate where the CPU has it.
+/// [`gate_max`] through the AVX-512 gate where the CPU has it, subnormals flushed to zero.
 fn gate_max_any(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+    #[cfg(target_arch = "x86_64")]
+    let _ftz = FlushSubnormals::new();
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f")
         && edges.iter().all(|&j| (j as usize + 1) * D <= bf.len().min(bs.len()))
@@ -73,6 +75,37 @@ unsafe fn gate_max_avx512(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges:
     }
 }
 
+/// Sets MXCSR's flush-to-zero and denormals-are-zero bits on this thread until dropped. Messages
+/// below f32's smallest normal (1.2·10⁻³⁸) then become 0 instead of taking a microcode assist per
+/// vector; a max over messages next to BN's shift cannot see the difference.
+#[cfg(target_arch = "x86_64")]
+struct FlushSubnormals(u32);
+
+#[cfg(target_arch = "x86_64")]
+impl FlushSubnormals {
+    const FTZ_DAZ: u32 = 0x8040;
+
+    fn new() -> Self {
+        let mut old = 0u32;
+        // SAFETY: stmxcsr / ldmxcsr read and write this thread's SSE control register only; the
+        // value written differs from the current one in the FTZ and DAZ bits.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut old, options(nostack));
+            let new = old | Self::FTZ_DAZ;
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &new, options(nostack, readonly));
+        }
+        Self(old)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Drop for FlushSubnormals {
+    fn drop(&mut self) {
+        // SAFETY: restores the control register saved in `new`.
+        unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &self.0, options(nostack, readonly)) };
+    }
+}
+
 /// Incoming edges per target node (source indices).
 pub type Edges = Vec<Vec<u32>>;
 
@@ -82,20 +115,46 @@ pub fn spatial_knn_graph(xyz: &[[f32; 3]]) -> Edges {
     spatial_knn_graph_k(xyz, K)
 }
 
+/// The `k` smallest `(key, index)` pairs of `keys`, ascending by key then index (what a stable sort
+/// by key and a cut at `k` give), without sorting them all: the k-th smallest key is selected on a
+/// copy, then the keys below it and the lowest-index ties at it are kept and sorted. `tmp` is scratch.
+fn k_smallest(keys: &[f32], k: usize, tmp: &mut Vec<f32>, out: &mut Vec<(f32, u32)>) {
+    out.clear();
+    let k = k.min(keys.len());
+    if k == 0 {
+        return;
+    }
+    tmp.clear();
+    tmp.extend_from_slice(keys);
+    let (_, &mut kth, _) = tmp.select_nth_unstable_by(k - 1, f32::total_cmp);
+    let below = keys.iter().filter(|v| v.total_cmp(&kth).is_lt()).count();
+    let mut ties = k - below;
+    for (i, &v) in keys.iter().enumerate() {
+        match v.total_cmp(&kth) {
+            std::cmp::Ordering::Less => out.push((v, i as u32)),
+            std::cmp::Ordering::Equal if ties > 0 => {
+                ties -= 1;
+                out.push((v, i as u32));
+            }
+            _ => {}
+        }
+    }
+    out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+}
+
 /// [`spatial_knn_graph`] with `k` neighbours.
 pub fn spatial_knn_graph_k(xyz: &[[f32; 3]], k: usize) -> Edges {
     xyz.par_iter()
         .enumerate()
-        .map(|(i, q)| {
-            let mut d: Vec<(f32, u32)> = xyz.iter().enumerate().map(|(j, p)| (dist2(*q, *p), j as u32)).collect();
-            let take = (k + 1).min(d.len());
-            if take < d.len() {
-                d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            }
-            let mut near = d[..take].to_vec();
-            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            near.into_iter().map(|(_, j)| j).filter(|&j| j as usize != i).collect()
-        })
+        .map_init(
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(keys, tmp, near), (i, q)| {
+                keys.clear();
+                keys.extend(xyz.iter().map(|p| dist2(*q, *p)));
+                k_smallest(keys, k + 1, tmp, near);
+                near.iter().map(|&(_, j)| j).filter(|&j| j as usize != i).collect()
+            },
+        )
         .collect()
 }
 
@@ -113,19 +172,17 @@ pub fn cosine_knn_k(src: &[f32], tgt: &[f32], dim: usize, k: usize) -> Vec<Vec<u
     matmul_abt(src, ns, tgt, nt, dim, &mut dots);
     let norm = |f: &[f32]| -> Vec<f32> { f.chunks(dim).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt()).collect() };
     let (n0, n1) = (norm(src), norm(tgt));
-    dots.par_chunks(nt)
+    dots.par_chunks(nt.max(1))
         .enumerate()
-        .map(|(j, row)| {
-            let mut d: Vec<(f32, u32)> =
-                row.iter().enumerate().map(|(i, dot)| (1.0 - dot / (n0[j] * n1[i]), i as u32)).collect();
-            let take = k.min(d.len());
-            if take < d.len() {
-                d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            }
-            let mut near = d[..take].to_vec();
-            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            near.into_iter().map(|(_, i)| i).collect()
-        })
+        .map_init(
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(keys, tmp, near), (j, row)| {
+                keys.clear();
+                keys.extend(row.iter().zip(&n1).map(|(dot, m1)| 1.0 - dot / (n0[j] * m1)));
+                k_smallest(keys, k, tmp, near);
+                near.iter().map(|&(_, i)| i).collect()
+            },
+        )
         .collect()
 }
 
@@ -212,6 +269,27 @@ impl Network {
 }
 
 #[cfg(test)]
+mod tests {
+    use super::*;
+    use fastreg_registration::rng::SplitMix;
+
+    #[test]
+    fn k_smallest_is_a_stable_sort_cut_at_k() {
+        let mut r = SplitMix::new(2);
+        let (mut tmp, mut out) = (Vec::new(), Vec::new());
+        for (n, k, levels) in [(512, 32, 0), (512, 33, 7), (40, 40, 3), (10, 32, 2), (1, 1, 0), (100, 0, 0)] {
+            let keys: Vec<f32> =
+                (0..n).map(|_| if levels > 0 { r.below(levels) as f32 } else { r.normal() as f32 }).collect();
+            let mut want: Vec<(f32, u32)> = keys.iter().enumerate().map(|(i, &v)| (v, i as u32)).collect();
+            want.sort_by(|a, b| a.0.total_cmp(&b.0));
+            want.truncate(k);
+            k_smallest(&keys, k, &mut tmp, &mut out);
+            assert_eq!(out, want, "n {n} k {k} levels {levels}");
+        }
+    }
+}
+
+#[cfg(test)]
 mod gate_timing {
     use super::*;
     use fastreg_registration::rng::SplitMix;
@@ -221,7 +299,7 @@ mod gate_timing {
     fn gate_paths() {
         let mut r = SplitMix::new(1);
         let n = 512;
-        for scale in [3.0f32, 300.0] {
+        for scale in [3.0f32, 300.0, 3000.0] {
             let mut v = || -> Vec<f32> { (0..n * D).map(|_| scale * r.normal() as f32).collect() };
             let (ai, si, bf, bs) = (v(), v(), v(), v());
             let edges: Vec<Vec<u32>> =
