@@ -113,7 +113,7 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
 
     let work = || {
         let st = setup.get_or_init(|| Setup::new(layer, xyz, feat, cin));
-        let ctx = SaCtx { layer, xyz, pf: &st.pf, wx: &st.wx, ns, c1, cout };
+        let ctx = SaCtx { layer, xyz, feat, pf: &st.pf, wx: &st.wx, wf1: &st.wf1, ns, c1, cout };
         let (mut groups, mut hits, mut centres) = (vec![0u32; chunk * ns], Vec::new(), Vec::with_capacity(chunk));
         loop {
             let c = next.fetch_add(1, Ordering::Relaxed);
@@ -208,10 +208,14 @@ fn wait_for(counter: &AtomicUsize, n: usize) {
 /// What an SA layer's chunks share and need only the input cloud for.
 struct Setup {
     query: BallQuery,
-    /// Per input point, the first layer's feature part `W_f · f` (`n × c1`).
+    /// Per input point, the first layer's feature part `W_f · f` (`n × c1`); empty for a 1-channel
+    /// input (SA1's intensity), whose product `w_f · f` is formed per row instead: one scalar read
+    /// in place of a gathered row.
     pf: Vec<f32>,
-    /// The first layer's relative-xyz columns, one vector per axis.
+    /// The first layer's relative-xyz columns, one vector per axis, and its feature column when the
+    /// input has one channel.
     wx: [Vec<f32>; 3],
+    wf1: Vec<f32>,
 }
 
 impl Setup {
@@ -221,9 +225,13 @@ impl Setup {
         // Split W0 = [W_xyz (c1×3) | W_f (c1×cin)] and precompute P = feat · W_fᵀ per point.
         let wx: [Vec<f32>; 3] = std::array::from_fn(|a| (0..c1).map(|o| l0.w[o * l0.inp + a]).collect());
         let wf: Vec<f32> = (0..c1).flat_map(|o| l0.w[o * l0.inp + 3..(o + 1) * l0.inp].iter().copied()).collect();
+        let query = BallQuery::new(xyz, layer.radius);
+        if cin == 1 {
+            return Self { query, pf: Vec::new(), wx, wf1: wf };
+        }
         let mut pf = vec![0f32; xyz.len() * c1];
         matmul_wt(feat, xyz.len(), cin, &wf, c1, &mut pf);
-        Self { query: BallQuery::new(xyz, layer.radius), pf, wx }
+        Self { query, pf, wx, wf1: Vec::new() }
     }
 }
 
@@ -231,8 +239,10 @@ impl Setup {
 struct SaCtx<'a> {
     layer: &'a SetAbstraction,
     xyz: &'a [[f32; 3]],
+    feat: &'a [f32],
     pf: &'a [f32],
     wx: &'a [Vec<f32>; 3],
+    wf1: &'a [f32],
     ns: usize,
     c1: usize,
     cout: usize,
@@ -257,10 +267,18 @@ fastreg_registration::simd_dispatch! {
             for &n in &g[..uniq] {
                 let p = ctx.xyz[n as usize];
                 let d = [p[0] - ctr[0], p[1] - ctr[1], p[2] - ctr[2]];
-                let prow = &ctx.pf[n as usize * c1..(n as usize + 1) * c1];
                 let row = &mut a[rows * c1..(rows + 1) * c1];
-                for oc in 0..c1 {
-                    row[oc] = (prow[oc] + (w0[oc] * d[0] + w1[oc] * d[1] + w2[oc] * d[2]) + b0[oc]).max(0.0);
+                if ctx.pf.is_empty() {
+                    // one input channel: w_f·f is the same single product the precomputation makes
+                    let (f, wf) = (ctx.feat[n as usize], &ctx.wf1[..c1]);
+                    for oc in 0..c1 {
+                        row[oc] = (wf[oc] * f + (w0[oc] * d[0] + w1[oc] * d[1] + w2[oc] * d[2]) + b0[oc]).max(0.0);
+                    }
+                } else {
+                    let prow = &ctx.pf[n as usize * c1..(n as usize + 1) * c1];
+                    for oc in 0..c1 {
+                        row[oc] = (prow[oc] + (w0[oc] * d[0] + w1[oc] * d[1] + w2[oc] * d[2]) + b0[oc]).max(0.0);
+                    }
                 }
                 rows += 1;
             }
@@ -278,7 +296,8 @@ fastreg_registration::simd_dispatch! {
             orow.copy_from_slice(&src[seg[k] * cout..(seg[k] + 1) * cout]);
             for r in seg[k] + 1..seg[k + 1] {
                 for (m, v) in orow.iter_mut().zip(&src[r * cout..(r + 1) * cout]) {
-                    *m = m.max(*v);
+                    // inputs are finite, so a compare-and-select max (one instruction) suffices
+                    *m = if *v > *m { *v } else { *m };
                 }
             }
         }
