@@ -75,34 +75,23 @@ unsafe fn gate_max_avx512(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges:
     }
 }
 
-/// Sets MXCSR's flush-to-zero and denormals-are-zero bits on this thread until dropped. Messages
-/// below f32's smallest normal (1.2·10⁻³⁸) then become 0 instead of taking a microcode assist per
-/// vector; a max over messages next to BN's shift cannot see the difference.
+/// Flush-to-zero and denormals-are-zero on this thread until dropped. Messages below f32's smallest
+/// normal (1.2·10⁻³⁸) then become 0 instead of taking a microcode assist per vector; a max over
+/// messages next to BN's shift cannot see the difference.
 #[cfg(target_arch = "x86_64")]
 struct FlushSubnormals(u32);
 
 #[cfg(target_arch = "x86_64")]
 impl FlushSubnormals {
-    const FTZ_DAZ: u32 = 0x8040;
-
     fn new() -> Self {
-        let mut old = 0u32;
-        // SAFETY: stmxcsr / ldmxcsr read and write this thread's SSE control register only; the
-        // value written differs from the current one in the FTZ and DAZ bits.
-        unsafe {
-            std::arch::asm!("stmxcsr [{}]", in(reg) &mut old, options(nostack));
-            let new = old | Self::FTZ_DAZ;
-            std::arch::asm!("ldmxcsr [{}]", in(reg) &new, options(nostack, readonly));
-        }
-        Self(old)
+        Self(crate::fastmath::flush_subnormals())
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 impl Drop for FlushSubnormals {
     fn drop(&mut self) {
-        // SAFETY: restores the control register saved in `new`.
-        unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &self.0, options(nostack, readonly)) };
+        crate::fastmath::restore_mxcsr(self.0);
     }
 }
 

@@ -71,6 +71,54 @@ pub fn gate(a: f32, s: f32) -> f32 {
 const EXP_FLOOR: f32 = -17.0;
 const EXP_CEIL: f32 = 87.0;
 
+/// Sets MXCSR's flush-to-zero and denormals-are-zero bits on the calling thread (x86-64; elsewhere a
+/// no-op) and returns the previous register for [`restore_mxcsr`]. Subnormal f32/f64 results then
+/// become 0 instead of costing a microcode assist each (used around the attention gate, and by the
+/// trainer for its whole run).
+pub fn flush_subnormals() -> u32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        const FTZ_DAZ: u32 = 0x8040;
+        let mut old = 0u32;
+        // SAFETY: stmxcsr / ldmxcsr read and write this thread's SSE control register only; the
+        // value written differs from the current one in the FTZ and DAZ bits.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut old, options(nostack));
+            let new = old | FTZ_DAZ;
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &new, options(nostack, readonly));
+        }
+        old
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    0
+}
+
+/// Restores the register [`flush_subnormals`] returned.
+pub fn restore_mxcsr(saved: u32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: writes back a value read from this thread's control register.
+    unsafe {
+        std::arch::asm!("ldmxcsr [{}]", in(reg) &saved, options(nostack, readonly))
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = saved;
+}
+
+#[cfg(test)]
+mod mxcsr_tests {
+    #[test]
+    fn flush_and_restore() {
+        let tiny = std::hint::black_box(1e-30f32);
+        let old = super::flush_subnormals();
+        let flushed = std::hint::black_box(tiny) * std::hint::black_box(1e-10f32);
+        super::restore_mxcsr(old);
+        let kept = std::hint::black_box(tiny) * std::hint::black_box(1e-10f32);
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(flushed, 0.0);
+        assert!(kept > 0.0, "the register was not restored");
+    }
+}
+
 /// The gate on 16 lanes with AVX-512: the same range reductions and polynomials as [`exp`], [`ln`]
 /// and [`gate`], with fused multiply-adds, `2ⁿ` by `vscalefps`, and the quotient by a reciprocal
 /// estimate refined by one Newton step and one residual correction (≤ 1 ulp from the division).
