@@ -73,8 +73,8 @@ const EXP_CEIL: f32 = 87.0;
 
 /// Sets MXCSR's flush-to-zero and denormals-are-zero bits on the calling thread (x86-64; elsewhere a
 /// no-op) and returns the previous register for [`restore_mxcsr`]. Subnormal f32/f64 results then
-/// become 0 instead of costing a microcode assist each (used around the attention gate, and by the
-/// trainer for its whole run).
+/// become 0 instead of costing a microcode assist each (used around the attention gate; the trainer
+/// measured no gain from it, 1.27 vs 1.22 pairs/s, so it does not).
 pub fn flush_subnormals() -> u32 {
     #[cfg(target_arch = "x86_64")]
     {

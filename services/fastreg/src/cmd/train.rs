@@ -242,10 +242,6 @@ fn keep_freed_memory() {
 
 pub fn run(a: &TrainArgs) -> Result<()> {
     keep_freed_memory();
-    // subnormals (saturated gates, tiny gradients) flushed to zero on every worker: they would cost
-    // a microcode assist each and change nothing at f32 precision
-    fastreg_network::fastmath::flush_subnormals();
-    rayon::broadcast(|_| fastreg_network::fastmath::flush_subnormals());
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let ckpt = a.out.join("checkpoint.safetensors");
     let (cfg, mut model, mut adam, mut st) = if a.resume {
