@@ -263,6 +263,31 @@ mod tests {
     use fastreg_registration::rng::SplitMix;
 
     #[test]
+    fn vector_gate_path_equals_the_portable_path() {
+        // the AVX-512 path (where the CPU has it) against the portable one, in every regime
+        let mut r = SplitMix::new(8);
+        let n = 64;
+        for scale in [1.0f32, 30.0, 3000.0] {
+            let mut v = || -> Vec<f32> { (0..n * D).map(|_| scale * r.normal() as f32).collect() };
+            let (ai, si, bf, bs) = (v(), v(), v(), v());
+            for i in 0..n {
+                let edges: Vec<u32> = (0..(i % 33) as u32).map(|k| (k * 5 + i as u32) % n as u32).collect();
+                let (mut fast, mut portable) = ([f32::NEG_INFINITY; D], [f32::NEG_INFINITY; D]);
+                let row = i * D..(i + 1) * D;
+                gate_max_any(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, &mut fast);
+                gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges, &mut portable);
+                for c in 0..D {
+                    let (x, y) = (fast[c], portable[c]);
+                    assert!(
+                        x == y || (x - y).abs() <= 1e-30 + 2e-6 * y.abs(),
+                        "scale {scale}, node {i}, channel {c}: {x} vs {y}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn k_smallest_is_a_stable_sort_cut_at_k() {
         let mut r = SplitMix::new(2);
         let (mut tmp, mut out) = (Vec::new(), Vec::new());
