@@ -58,7 +58,8 @@ pub fn ln(x: f32) -> f32 {
 ///
 /// The exponents are clamped to [−17, 87], which changes nothing: below −17, `1 + eˣ` rounds to 1
 /// either way (e⁻¹⁷ < 2⁻²⁴), and above 87 the quotient is already under 2·10⁻³⁸·softplus. It keeps
-/// every intermediate a normal f32: subnormals cost a microcode assist per vector on x86.
+/// the exponentials normal; the quotient itself can still be subnormal (small softplus over a large
+/// denominator), which is why the attention runs the gate with flush-to-zero set.
 #[inline(always)]
 pub fn gate(a: f32, s: f32) -> f32 {
     let y = exp((-s.abs()).max(EXP_FLOOR));
