@@ -12,11 +12,11 @@
 
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
+use std::time::Instant;
 
 use fastreg_registration::fps::farthest_point_sampling_streaming;
 use fastreg_registration::search::{BallQuery, dist2};
 use rayon::prelude::*;
-use std::time::Instant;
 
 use crate::dense::dense_relu;
 use crate::gemm::matmul_wt;
@@ -101,8 +101,7 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
     debug_assert_eq!(l0.inp, 3 + cin);
     let cout = layer.mlp.last().map(|l| l.out).unwrap_or(c1);
     let cmax = layer.mlp.iter().map(|l| l.out).max().unwrap_or(c1);
-    let chunk = CHUNK;
-    let nchunks = m.div_ceil(chunk);
+    let nchunks = m.div_ceil(CHUNK);
 
     let picks: Vec<AtomicU32> = (0..m).map(|_| AtomicU32::new(0)).collect();
     let picked = AtomicUsize::new(0);
@@ -114,13 +113,13 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
     let work = || {
         let st = setup.get_or_init(|| Setup::new(layer, xyz, feat, cin));
         let ctx = SaCtx { layer, xyz, feat, pf: &st.pf, wx: &st.wx, wf1: &st.wf1, ns, c1, cout };
-        let (mut groups, mut hits, mut centres) = (vec![0u32; chunk * ns], Vec::new(), Vec::with_capacity(chunk));
+        let (mut groups, mut hits, mut centres) = (vec![0u32; CHUNK * ns], Vec::new(), Vec::with_capacity(CHUNK));
         loop {
             let c = next.fetch_add(1, Ordering::Relaxed);
             if c >= nchunks {
                 break;
             }
-            let (first, end) = (c * chunk, ((c + 1) * chunk).min(m));
+            let (first, end) = (c * CHUNK, ((c + 1) * CHUNK).min(m));
             wait_for(&picked, end);
             let t = Instant::now();
             centres.clear();
@@ -133,9 +132,9 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
             let mut o = vec![0f32; (end - first) * cout];
             // per-thread buffers that outlive the call: no allocation or zeroing per chunk
             let rows = SCRATCH.with_borrow_mut(|(a, b, seg)| {
-                if a.len() < chunk * ns * cmax {
-                    a.resize(chunk * ns * cmax, 0.0);
-                    b.resize(chunk * ns * cmax, 0.0);
+                if a.len() < CHUNK * ns * cmax {
+                    a.resize(CHUNK * ns * cmax, 0.0);
+                    b.resize(CHUNK * ns * cmax, 0.0);
                 }
                 sa_chunk(&ctx, &centres, &groups[..(end - first) * ns], &mut o, a, b, seg)
             });
