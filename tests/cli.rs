@@ -131,6 +131,33 @@ fn convert_register_and_features_with_official_weights() {
     for stage in ["voxel", "encode", "attention", "match", "ransac", "icp"] {
         assert!(v["ms"][stage].as_f64().expect("stage ms") > 0.0, "{stage}: {v}");
     }
+    // bench: per-stage times, and the encoder's per-level split that adds up to its wall time
+    let out = run(
+        "fastreg",
+        &[
+            "bench",
+            real.join("000005.bin").to_str().expect("utf8"),
+            real.join("000000.bin").to_str().expect("utf8"),
+            "--weights",
+            st.to_str().expect("utf8"),
+            "--iterations",
+            "1",
+            "--json",
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("bench json");
+    for stage in ["encode", "cross_attention", "pair_cached", "pair_total"] {
+        assert!(v["stages"][stage]["p50_ms"].as_f64().expect("stage") > 0.0, "{stage}: {v}");
+    }
+    let lv = &v["encoder_levels"];
+    let walls: f64 = ["sa1", "sa2", "sa3", "sa4", "fp"].iter().map(|k| lv[k]["wall_ms"].as_f64().expect("wall")).sum();
+    let encode = v["stages"]["encode"]["p50_ms"].as_f64().expect("encode");
+    // one iteration, two clouds: the levels' medians sum to within the two clouds' spread
+    assert!(walls > 0.3 * encode && walls < 3.0 * encode, "levels {walls} ms, encode {encode} ms: {v}");
+    assert!(
+        lv["sa1"]["fps_ms"].as_f64().expect("fps") > 0.0 && lv["sa1"]["mlp_thread_ms"].as_f64().expect("mlp") > 0.0
+    );
     // features: keypoints and features of one cloud
     let f = d.join("f.safetensors");
     let out = run(

@@ -153,6 +153,7 @@ pub fn run(a: &Args) -> Result<()> {
                 encode_ms: 0.0,
                 self_attention_ms: 0.0,
                 encoder_macs: 0,
+                encoder_times: Default::default(),
             };
             debug_assert_eq!(enc.features.len(), KEYPOINTS * FEATURE_DIM);
             p.latest = Some((h, enc));

@@ -8,6 +8,7 @@ use fastreg_registration::ransac::{RansacConfig, RegistrationResult, ransac};
 use fastreg_registration::voxel::{DEFAULT_VOXEL, voxel_downsample};
 use fastreg_registration::{KdIndex, PointCloud, Pose};
 
+use crate::encoder::EncoderTimes;
 use crate::matching::{argmax_matches, l2_normalise};
 use crate::{Network, Result};
 
@@ -24,6 +25,8 @@ pub struct EncodedCloud {
     pub self_attention_ms: f64,
     /// Multiply-adds of the encoder for this cloud.
     pub encoder_macs: u64,
+    /// The encoder's per-level split of `encode_ms`.
+    pub encoder_times: EncoderTimes,
 }
 
 /// Per-stage wall time of one pair (ms).
@@ -113,6 +116,7 @@ impl FastReg {
             encode_ms,
             self_attention_ms: ms(t),
             encoder_macs: enc.macs,
+            encoder_times: enc.times,
         })
     }
 
