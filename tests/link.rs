@@ -88,6 +88,14 @@ impl Drop for Leftovers {
     fn drop(&mut self) {
         for p in &self.0 {
             ipc::remove_leftovers(p);
+            // the prefixes are this test's own (pid-unique): also drop what the kill -9'd link left
+            if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+                for e in dir.flatten() {
+                    if e.file_name().to_string_lossy().starts_with(p.as_str()) {
+                        let _ = std::fs::remove_file(e.path());
+                    }
+                }
+            }
         }
     }
 }
