@@ -93,19 +93,17 @@ fn bad_arguments_are_clear_errors() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("12 or 16 numbers"));
 }
 
+/// A path as a command-line argument.
+fn arg(p: &std::path::Path) -> &str {
+    p.to_str().expect("utf8 path")
+}
+
 #[test]
 fn convert_register_and_features_with_official_weights() {
     let Some(dir) = reference() else { return };
     let d = temp_dir("cli-register");
     let st = d.join("kitti.safetensors");
-    let out = run(
-        "fastreg",
-        &[
-            "convert",
-            dir.join("checkpoints/fastreg-kitti-checkpoint.pth").to_str().expect("utf8"),
-            st.to_str().expect("utf8"),
-        ],
-    );
+    let out = run("fastreg", &["convert", arg(&dir.join("checkpoints/fastreg-kitti-checkpoint.pth")), arg(&st)]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("417248 trainable"));
     let real = dir.join("data/real/kitti-ppp");
@@ -114,12 +112,12 @@ fn convert_register_and_features_with_official_weights() {
         "fastreg",
         &[
             "register",
-            real.join("000005.bin").to_str().expect("utf8"),
-            real.join("000000.bin").to_str().expect("utf8"),
+            arg(&real.join("000005.bin")),
+            arg(&real.join("000000.bin")),
             "--weights",
-            st.to_str().expect("utf8"),
+            arg(&st),
             "--gt",
-            gt.to_str().expect("utf8"),
+            arg(&gt),
             "--icp",
             "--json",
         ],
@@ -136,10 +134,10 @@ fn convert_register_and_features_with_official_weights() {
         "fastreg",
         &[
             "bench",
-            real.join("000005.bin").to_str().expect("utf8"),
-            real.join("000000.bin").to_str().expect("utf8"),
+            arg(&real.join("000005.bin")),
+            arg(&real.join("000000.bin")),
             "--weights",
-            st.to_str().expect("utf8"),
+            arg(&st),
             "--iterations",
             "1",
             "--json",
@@ -160,17 +158,7 @@ fn convert_register_and_features_with_official_weights() {
     );
     // features: keypoints and features of one cloud
     let f = d.join("f.safetensors");
-    let out = run(
-        "fastreg",
-        &[
-            "features",
-            real.join("000000.bin").to_str().expect("utf8"),
-            "--weights",
-            st.to_str().expect("utf8"),
-            "--out",
-            f.to_str().expect("utf8"),
-        ],
-    );
+    let out = run("fastreg", &["features", arg(&real.join("000000.bin")), "--weights", arg(&st), "--out", arg(&f)]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let bytes = std::fs::read(&f).expect("features file");
     let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
@@ -182,13 +170,7 @@ fn convert_register_and_features_with_official_weights() {
     std::fs::write(&junk, b"\x02\x00\x00\x00\x00\x00\x00\x00{}").expect("write");
     let out = run(
         "fastreg",
-        &[
-            "register",
-            real.join("000005.bin").to_str().expect("utf8"),
-            real.join("000000.bin").to_str().expect("utf8"),
-            "--weights",
-            junk.to_str().expect("utf8"),
-        ],
+        &["register", arg(&real.join("000005.bin")), arg(&real.join("000000.bin")), "--weights", arg(&junk)],
     );
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing"), "{}", String::from_utf8_lossy(&out.stderr));

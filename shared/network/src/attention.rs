@@ -257,6 +257,12 @@ impl Network {
     }
 }
 
+/// Random pre-activations `(a, s, b, d)` for `n` nodes at `scale` (the gate tests and the probe).
+#[cfg(test)]
+fn gate_inputs(r: &mut fastreg_registration::rng::SplitMix, n: usize, scale: f32) -> [Vec<f32>; 4] {
+    std::array::from_fn(|_| (0..n * D).map(|_| scale * r.normal() as f32).collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -268,8 +274,7 @@ mod tests {
         let mut r = SplitMix::new(8);
         let n = 64;
         for scale in [1.0f32, 30.0, 3000.0] {
-            let mut v = || -> Vec<f32> { (0..n * D).map(|_| scale * r.normal() as f32).collect() };
-            let (ai, si, bf, bs) = (v(), v(), v(), v());
+            let [ai, si, bf, bs] = gate_inputs(&mut r, n, scale);
             for i in 0..n {
                 let edges: Vec<u32> = (0..(i % 33) as u32).map(|k| (k * 5 + i as u32) % n as u32).collect();
                 let (mut fast, mut portable) = ([f32::NEG_INFINITY; D], [f32::NEG_INFINITY; D]);
@@ -314,18 +319,17 @@ mod gate_timing {
         let mut r = SplitMix::new(1);
         let n = 512;
         for scale in [3.0f32, 300.0, 3000.0] {
-            let mut v = || -> Vec<f32> { (0..n * D).map(|_| scale * r.normal() as f32).collect() };
-            let (ai, si, bf, bs) = (v(), v(), v(), v());
+            let [ai, si, bf, bs] = gate_inputs(&mut r, n, scale);
             let edges: Vec<Vec<u32>> =
                 (0..n).map(|i| (0..K as u32).map(|k| (k * 13 + i as u32 * 7) % n as u32).collect()).collect();
-            for name in ["auto", "avx512", "auto", "avx512"] {
+            for name in ["portable", "avx512", "portable", "avx512"] {
                 let t = std::time::Instant::now();
                 let mut acc = 0f32;
                 for _ in 0..20 {
                     for i in 0..n {
                         let mut aggr = [f32::NEG_INFINITY; D];
                         let row = i * D..(i + 1) * D;
-                        if name == "auto" {
+                        if name == "portable" {
                             gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
                         } else {
                             gate_max_any(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
