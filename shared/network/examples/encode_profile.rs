@@ -1,5 +1,5 @@
 //! Per-step encoder timings on one KITTI scan: `cargo run --release -p fastreg-network --example
-//! encode_profile -- WEIGHTS SCAN.bin [ITERATIONS]`.
+//! encode_profile -- WEIGHTS SCAN.bin [ITERATIONS [TARGET.bin]]`.
 
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::{FastReg, Network};
@@ -8,7 +8,7 @@ use fastreg_registration::io;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let (Some(w), Some(scan)) = (args.get(1), args.get(2)) else {
-        return Err("usage: encode_profile WEIGHTS SCAN [ITERATIONS]".into());
+        return Err("usage: encode_profile WEIGHTS SCAN [ITERATIONS [TARGET]]".into());
     };
     let n: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(20);
     let fr = FastReg::new(Network::load(w)?, FastRegConfig::default());
@@ -35,15 +35,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     println!("fp : {:6.2}", t.fp);
-    // the per-pair half on two encodings of the same scan's halves is not meaningful; use the cloud
-    // against itself rotated: the stages' cost does not depend on the overlap
+    // the pair stages: the cloud against itself, or against a second scan when one is given
     let e = fr.encode(&v)?;
+    // with a second scan, the pair stages run on the real pair (RANSAC's count depends on it)
+    let e2 = match args.get(4) {
+        Some(p) => fr.encode(&fr.prepare(&io::read(std::path::Path::new(p))?.0)?)?,
+        None => e.clone(),
+    };
     let mut pair = Vec::new();
     for _ in 0..=n {
         let t0 = std::time::Instant::now();
         let _ = fr.net.self_attention(&e.keypoints, &e.features);
         let sa = t0.elapsed().as_secs_f64() * 1e3;
-        let r = fr.register_encoded(&e, &e)?;
+        let r = fr.register_encoded(&e, &e2)?;
         pair.push((sa, r.times.attention, r.times.matching, r.times.ransac));
     }
     pair.remove(0);
@@ -52,18 +56,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (mut g, mut c) = (Vec::new(), Vec::new());
-    for _ in 0..n {
-        let t0 = std::time::Instant::now();
-        let _ = fastreg_network::attention::spatial_knn_graph(&e.keypoints);
-        let t1 = std::time::Instant::now();
-        let _ = fastreg_network::attention::cosine_knn(&e.features, &e.features);
-        g.push((t1 - t0).as_secs_f64() * 1e3);
-        c.push(t1.elapsed().as_secs_f64() * 1e3);
-    }
-    g.sort_by(f64::total_cmp);
-    c.sort_by(f64::total_cmp);
-    println!("spatial knn graph {:.2}  cosine knn {:.2}", g[g.len() / 2], c[c.len() / 2]);
+    // the parts, inside the pool as the pipeline runs them
+    let parts = fastreg_registration::pool::in_pool(|| {
+        let mut t = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
+        for _ in 0..n {
+            let t0 = std::time::Instant::now();
+            let _ = fastreg_network::attention::spatial_knn_graph(&e.keypoints);
+            let t1 = std::time::Instant::now();
+            let knn = fastreg_network::attention::cosine_knn(&e.features, &e2.features);
+            let t2 = std::time::Instant::now();
+            let _ = fr.net.cross_attention_with(&e.features, &e2.features, knn);
+            let t3 = std::time::Instant::now();
+            let _ = fastreg_network::matching::argmax_matches(&e.features, &e2.features);
+            for (v, (a, b)) in t.iter_mut().zip([(t0, t1), (t1, t2), (t2, t3), (t3, std::time::Instant::now())]) {
+                v.push((b - a).as_secs_f64() * 1e3);
+            }
+        }
+        t.map(|mut v| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        })
+    });
+    println!(
+        "in the pool: spatial knn graph {:.2}  cosine knn {:.2}  conv2 {:.2}  argmax {:.2}",
+        parts[0], parts[1], parts[2], parts[3]
+    );
     println!(
         "self attention {:.2}  cross attention {:.2}  matching {:.2}  ransac {:.2}",
         med(|p| p.0),

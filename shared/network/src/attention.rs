@@ -33,47 +33,83 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-/// [`gate_max`] through the AVX-512 gate where the CPU has it, subnormals flushed to zero.
-fn gate_max_any(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
-    #[cfg(target_arch = "x86_64")]
-    let _ftz = FlushSubnormals::new();
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f")
-        && edges.iter().all(|&j| (j as usize + 1) * D <= bf.len().min(bs.len()))
-    {
-        // SAFETY: AVX-512F is present; every edge's rows lie inside `bf` and `bs` (checked), and `ai`,
-        // `si` hold a row each (callers slice them so).
-        unsafe { gate_max_avx512(&ai[..D], &si[..D], bf, bs, edges, aggr) };
-        return;
-    }
-    gate_max(ai, si, bf, bs, edges, aggr)
+/// Per-node factors of the gate's exponentials, `ROW = 6·D` values per node (see
+/// [`fastmath::avx512`](crate::fastmath::avx512)): `[s, 2^f, 2^−f, n, m_σ, n_σ]` with `s·log₂e = n + f`
+/// (so `e^{±(s_i + s_j)} = 2^{±(n_i + n_j)}·(2^{±f_i} 2^{±f_j})`) and `e^{−a} = 2^{n_σ}·m_σ` for the
+/// sigmoid's pre-activation a.
+#[cfg(target_arch = "x86_64")]
+const ROW: usize = 6 * D;
+
+/// The factors of `n` nodes from their sigmoid (`sig`) and softplus (`sp`) pre-activations, in a
+/// scratch buffer (hand it back with `scratch::give`).
+#[cfg(target_arch = "x86_64")]
+fn gate_factors(sig: &[f32], sp: &[f32], n: usize) -> Vec<f32> {
+    let mut out = crate::scratch::take(n * ROW);
+    out.par_chunks_mut(ROW).enumerate().for_each(|(i, row)| {
+        // SAFETY: callers take this path only with AVX-512F; node i's rows of `sig` and `sp` exist.
+        unsafe { factor_row(&sig[i * D..(i + 1) * D], &sp[i * D..(i + 1) * D], row) }
+    });
+    out
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn gate_max_avx512(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+unsafe fn factor_row(sig: &[f32], sp: &[f32], row: &mut [f32]) {
+    use crate::fastmath::avx512::{exp2_half16, reduce16};
     use std::arch::x86_64::*;
-    const V: usize = D / 16;
-    // SAFETY (all loads): `ai`, `si` and `aggr` hold D values, and each edge's rows D values.
+    // SAFETY: `sig` and `sp` hold D values, `row` 6·D.
     unsafe {
-        let a: [__m512; V] = std::array::from_fn(|c| _mm512_loadu_ps(ai.as_ptr().add(16 * c)));
-        let s: [__m512; V] = std::array::from_fn(|c| _mm512_loadu_ps(si.as_ptr().add(16 * c)));
-        let mut m: [__m512; V] = std::array::from_fn(|c| _mm512_loadu_ps(aggr.as_ptr().add(16 * c)));
-        for &j in edges {
-            let (b, t) = (bf.as_ptr().add(j as usize * D), bs.as_ptr().add(j as usize * D));
-            for c in 0..V {
-                let g = crate::fastmath::avx512::gate16(
-                    _mm512_add_ps(a[c], _mm512_loadu_ps(b.add(16 * c))),
-                    _mm512_add_ps(s[c], _mm512_loadu_ps(t.add(16 * c))),
-                );
-                m[c] = _mm512_max_ps(m[c], g);
+        for c in (0..D).step_by(16) {
+            let (a, s) = (_mm512_loadu_ps(sig.as_ptr().add(c)), _mm512_loadu_ps(sp.as_ptr().add(c)));
+            let (n, f) = reduce16(s);
+            let (na, fa) = reduce16(_mm512_sub_ps(_mm512_setzero_ps(), a));
+            let neg_f = _mm512_sub_ps(_mm512_setzero_ps(), f);
+            for (k, v) in [s, exp2_half16(f), exp2_half16(neg_f), n, exp2_half16(fa), na].into_iter().enumerate() {
+                _mm512_storeu_ps(row.as_mut_ptr().add(k * D + c), v);
             }
-        }
-        for (c, v) in m.iter().enumerate() {
-            _mm512_storeu_ps(aggr.as_mut_ptr().add(16 * c), *v);
         }
     }
 }
+
+/// [`gate_max`] from the factors: per edge and 16 channels, `y = e^{−|s|}` as the smaller of the two
+/// factored `e^{±s}`, `softplus(s) = max(s, 0) + ln(1 + y)`, `e^{−a}` factored (its exponent capped at
+/// 126 so `1 + e^{−a}` stays finite; the quotient then flushes to 0 as the exact one underflows), and
+/// the quotient by a refined reciprocal (≤ 1 ulp from the division). Subnormals are flushed.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gate_max_factored(ti: &[f32], src: &[f32], edges: &[u32], ln1p: &Ln1p, aggr: &mut [f32; D]) {
+    use std::arch::x86_64::*;
+    let _ftz = FlushSubnormals::new();
+    let (one, zero, cap) = (_mm512_set1_ps(1.0), _mm512_setzero_ps(), _mm512_set1_ps(126.0));
+    // SAFETY: `ti` holds one ROW, every edge's ROW lies inside `src` (checked by the caller), and
+    // `aggr` D values.
+    unsafe {
+        for c in (0..D).step_by(16) {
+            let t = |k: usize| _mm512_loadu_ps(ti.as_ptr().add(k * D + c));
+            let (s_i, mp_i, mn_i, n_i, ms_i, ns_i) = (t(0), t(1), t(2), t(3), t(4), t(5));
+            let mut m = _mm512_loadu_ps(aggr.as_ptr().add(c));
+            for &j in edges {
+                let r = src.as_ptr().add(j as usize * ROW + c);
+                let l = |k: usize| _mm512_loadu_ps(r.add(k * D));
+                let s = _mm512_add_ps(s_i, l(0));
+                let n = _mm512_add_ps(n_i, l(3));
+                let yp = _mm512_scalef_ps(_mm512_mul_ps(mp_i, l(1)), n);
+                let yn = _mm512_scalef_ps(_mm512_mul_ps(mn_i, l(2)), _mm512_sub_ps(zero, n));
+                let sp = _mm512_add_ps(_mm512_max_ps(s, zero), ln1p.ln1p(_mm512_min_ps(yp, yn)));
+                let ns = _mm512_min_ps(_mm512_add_ps(ns_i, l(5)), cap);
+                let den = _mm512_add_ps(one, _mm512_scalef_ps(_mm512_mul_ps(ms_i, l(4)), ns));
+                let rc = _mm512_rcp14_ps(den);
+                let rc = _mm512_mul_ps(rc, _mm512_fnmadd_ps(den, rc, _mm512_set1_ps(2.0)));
+                let q = _mm512_mul_ps(sp, rc);
+                m = _mm512_max_ps(m, _mm512_fmadd_ps(_mm512_fnmadd_ps(den, q, sp), rc, q));
+            }
+            _mm512_storeu_ps(aggr.as_mut_ptr().add(c), m);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+use crate::fastmath::avx512::Ln1p;
 
 /// Flush-to-zero and denormals-are-zero on this thread until dropped. Messages below f32's smallest
 /// normal (1.2·10⁻³⁸) then become 0 instead of taking a microcode assist per vector; a max over
@@ -105,30 +141,52 @@ pub fn spatial_knn_graph(xyz: &[[f32; 3]]) -> Edges {
 }
 
 /// The `k` smallest `(key, index)` pairs of `keys`, ascending by key then index (what a stable sort
-/// by key and a cut at `k` give), without sorting them all: the k-th smallest key is selected on a
-/// copy, then the keys below it and the lowest-index ties at it are kept and sorted. `tmp` is scratch.
-fn k_smallest(keys: &[f32], k: usize, tmp: &mut Vec<f32>, out: &mut Vec<(f32, u32)>) {
+/// by key and a cut at `k` give). Keys compare by `f32::total_cmp`, through their monotone u32
+/// images packed above the index in one u64, so one integer order carries the tie rule. A threshold
+/// T from a strided sample (its rank chosen so about 2k keys lie at or below it) filters the keys
+/// branch-free; if at least k pass, the k smallest are all among them (every other key exceeds T), and
+/// only those are selected and sorted. Otherwise all keys are. `cand` is scratch.
+fn k_smallest(keys: &[f32], k: usize, cand: &mut Vec<u64>, out: &mut Vec<(f32, u32)>) {
     out.clear();
-    let k = k.min(keys.len());
+    let n = keys.len();
+    let k = k.min(n);
     if k == 0 {
         return;
     }
-    tmp.clear();
-    tmp.extend_from_slice(keys);
-    let (_, &mut kth, _) = tmp.select_nth_unstable_by(k - 1, f32::total_cmp);
-    let below = keys.iter().filter(|v| v.total_cmp(&kth).is_lt()).count();
-    let mut ties = k - below;
-    for (i, &v) in keys.iter().enumerate() {
-        match v.total_cmp(&kth) {
-            std::cmp::Ordering::Less => out.push((v, i as u32)),
-            std::cmp::Ordering::Equal if ties > 0 => {
-                ties -= 1;
-                out.push((v, i as u32));
-            }
-            _ => {}
+    // total_cmp order as unsigned order: flip every bit of negatives, the sign bit of positives
+    let mono = |v: f32| {
+        let b = v.to_bits();
+        b ^ ((((b as i32) >> 31) as u32) | 0x8000_0000)
+    };
+    let pack = |i: usize| (u64::from(mono(keys[i])) << 32) | i as u64;
+    cand.clear();
+    const STRIDE: usize = 8;
+    if n >= 4 * k && n >= 16 * STRIDE {
+        let mut sample: Vec<u32> = keys.iter().step_by(STRIDE).map(|&v| mono(v)).collect();
+        let rank = (2 * k * sample.len()).div_ceil(n).min(sample.len()) - 1;
+        let (_, &mut t, _) = sample.select_nth_unstable(rank);
+        cand.resize(n + 1, 0);
+        let mut c = 0;
+        for (i, &v) in keys.iter().enumerate() {
+            let m = mono(v);
+            cand[c] = (u64::from(m) << 32) | i as u64;
+            c += usize::from(m <= t);
         }
+        cand.truncate(c);
     }
-    out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    if cand.len() < k {
+        cand.clear();
+        cand.extend((0..n).map(pack));
+    }
+    if cand.len() > k {
+        cand.select_nth_unstable(k - 1);
+        cand.truncate(k);
+    }
+    cand.sort_unstable();
+    out.extend(cand.iter().map(|&e| {
+        let i = (e & 0xffff_ffff) as u32;
+        (keys[i as usize], i)
+    }));
 }
 
 /// [`spatial_knn_graph`] with `k` neighbours.
@@ -137,10 +195,10 @@ pub fn spatial_knn_graph_k(xyz: &[[f32; 3]], k: usize) -> Edges {
         .enumerate()
         .map_init(
             || (Vec::new(), Vec::new(), Vec::new()),
-            |(keys, tmp, near), (i, q)| {
+            |(keys, best, near), (i, q)| {
                 keys.clear();
                 keys.extend(xyz.iter().map(|p| dist2(*q, *p)));
-                k_smallest(keys, k + 1, tmp, near);
+                k_smallest(keys, k + 1, best, near);
                 near.iter().map(|&(_, j)| j).filter(|&j| j as usize != i).collect()
             },
         )
@@ -157,22 +215,25 @@ pub fn cosine_knn(src: &[f32], tgt: &[f32]) -> Vec<Vec<u32>> {
 /// [`cosine_knn`] for width-`d` features and `k` neighbours.
 pub fn cosine_knn_k(src: &[f32], tgt: &[f32], dim: usize, k: usize) -> Vec<Vec<u32>> {
     let (ns, nt) = (src.len() / dim, tgt.len() / dim);
-    let mut dots = vec![0f32; ns * nt];
+    let mut dots = crate::scratch::take(ns * nt);
     matmul_abt(src, ns, tgt, nt, dim, &mut dots);
     let norm = |f: &[f32]| -> Vec<f32> { f.chunks(dim).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt()).collect() };
     let (n0, n1) = (norm(src), norm(tgt));
-    dots.par_chunks(nt.max(1))
+    let table = dots
+        .par_chunks(nt.max(1))
         .enumerate()
         .map_init(
             || (Vec::new(), Vec::new(), Vec::new()),
-            |(keys, tmp, near), (j, row)| {
+            |(keys, best, near), (j, row)| {
                 keys.clear();
                 keys.extend(row.iter().zip(&n1).map(|(dot, m1)| 1.0 - dot / (n0[j] * m1)));
-                k_smallest(keys, k, tmp, near);
+                k_smallest(keys, k, best, near);
                 near.iter().map(|&(_, i)| i).collect()
             },
         )
-        .collect()
+        .collect();
+    crate::scratch::give(dots);
+    table
 }
 
 /// Inverts a source → targets table into incoming edges per target.
@@ -192,23 +253,48 @@ impl CgConv {
     pub fn forward(&self, x_tgt: &[f32], x_src: &[f32], edges: &Edges) -> Vec<f32> {
         let (nt, ns) = (x_tgt.len() / D, x_src.len() / D);
         let prod = |x: &[f32], n: usize, l: &Linear| {
-            let mut o = vec![0f32; n * D];
+            let mut o = crate::scratch::take(n * D);
             par_dense(l, x, n, &mut o, false);
             o
         };
         let [ft, fb, st, sb] = &self.split;
         let (af, bf, as_, bs) = (prod(x_tgt, nt, ft), prod(x_src, ns, fb), prod(x_tgt, nt, st), prod(x_src, ns, sb));
         let mut out = vec![0f32; nt * D];
+        let finish = |i: usize, o: &mut [f32], aggr: &[f32; D]| {
+            for c in 0..D {
+                o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];
+            }
+        };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") && edges.iter().flatten().all(|&j| (j as usize) < ns) {
+            let (ft, fs) = (gate_factors(&af, &as_, nt), gate_factors(&bf, &bs, ns));
+            // SAFETY: AVX-512F is present.
+            let ln1p = unsafe { Ln1p::new() };
+            out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
+                let mut aggr = [0f32; D];
+                if !edges[i].is_empty() {
+                    aggr = [f32::NEG_INFINITY; D];
+                    // SAFETY: AVX-512F is present; every source index is below `ns` (checked above).
+                    unsafe { gate_max_factored(&ft[i * ROW..(i + 1) * ROW], &fs, &edges[i], &ln1p, &mut aggr) };
+                }
+                finish(i, o, &aggr);
+            });
+            for v in [ft, fs, af, bf, as_, bs] {
+                crate::scratch::give(v);
+            }
+            return out;
+        }
         out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
             let mut aggr = [0f32; D];
             if !edges[i].is_empty() {
                 aggr = [f32::NEG_INFINITY; D];
-                gate_max_any(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
+                gate_max(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
             }
-            for c in 0..D {
-                o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];
-            }
+            finish(i, o, &aggr);
         });
+        for v in [af, bf, as_, bs] {
+            crate::scratch::give(v);
+        }
         out
     }
 }
@@ -225,35 +311,41 @@ pub struct CrossOutput {
 impl Network {
     /// Self attention (conv1) over one cloud's keypoints and encoder features.
     pub fn self_attention(&self, keypoints: &[[f32; 3]], features: &[f32]) -> Vec<f32> {
-        if self.attention == AttentionMode::None {
-            return features.to_vec();
-        }
-        let edges = spatial_knn_graph(keypoints);
-        self.conv1.forward(features, features, &edges)
+        fastreg_registration::pool::in_pool(|| {
+            if self.attention == AttentionMode::None {
+                return features.to_vec();
+            }
+            let edges = spatial_knn_graph(keypoints);
+            self.conv1.forward(features, features, &edges)
+        })
     }
 
     /// Cross attention (conv2): messages flow from source nodes to target nodes only (spec §2); a source
     /// node receives none, so its output is `x + BN2(0)`.
     pub fn cross_attention(&self, src: &[f32], tgt: &[f32]) -> CrossOutput {
-        if self.attention == AttentionMode::None {
-            return CrossOutput { src: src.to_vec(), tgt: tgt.to_vec(), knn: Vec::new() };
-        }
-        let knn = cosine_knn(src, tgt);
-        self.cross_attention_with(src, tgt, knn)
+        fastreg_registration::pool::in_pool(|| {
+            if self.attention == AttentionMode::None {
+                return CrossOutput { src: src.to_vec(), tgt: tgt.to_vec(), knn: Vec::new() };
+            }
+            let knn = cosine_knn(src, tgt);
+            self.cross_attention_with(src, tgt, knn)
+        })
     }
 
     /// Cross attention with given edges (for stage tests against golden edges).
     pub fn cross_attention_with(&self, src: &[f32], tgt: &[f32], knn: Vec<Vec<u32>>) -> CrossOutput {
-        let edges = incoming(&knn, tgt.len() / D);
-        let tgt_out = self.conv2.forward(tgt, src, &edges);
-        let src_out = if self.attention == AttentionMode::Symmetric {
-            // both clouds receive messages: source node j from the target nodes that have j among
-            // their k cosine-nearest source nodes
-            self.conv2.forward(src, tgt, &incoming(&cosine_knn(tgt, src), src.len() / D))
-        } else {
-            src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect()
-        };
-        CrossOutput { src: src_out, tgt: tgt_out, knn }
+        fastreg_registration::pool::in_pool(|| {
+            let edges = incoming(&knn, tgt.len() / D);
+            let tgt_out = self.conv2.forward(tgt, src, &edges);
+            let src_out = if self.attention == AttentionMode::Symmetric {
+                // both clouds receive messages: source node j from the target nodes that have j among
+                // their k cosine-nearest source nodes
+                self.conv2.forward(src, tgt, &incoming(&cosine_knn(tgt, src), src.len() / D))
+            } else {
+                src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect()
+            };
+            CrossOutput { src: src_out, tgt: tgt_out, knn }
+        })
     }
 }
 
@@ -268,25 +360,67 @@ mod tests {
     use super::*;
     use fastreg_registration::rng::SplitMix;
 
+    /// `max_j σ(a_i + b_j)·softplus(s_i + t_j)` in f64 (torch's softplus threshold 20), with the sums
+    /// taken exactly or rounded to f32 first (what the portable path does).
+    fn gate_max_f64(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], round: bool) -> Vec<f64> {
+        let sum = |x: f32, y: f32| if round { f64::from(x + y) } else { f64::from(x) + f64::from(y) };
+        (0..D)
+            .map(|c| {
+                let mut m = f64::NEG_INFINITY;
+                for &j in edges {
+                    let j = j as usize * D + c;
+                    let (a, s) = (sum(ai[c], bf[j]), sum(si[c], bs[j]));
+                    let sp = if s > 20.0 { s } else { s.exp().ln_1p() };
+                    m = m.max(sp / (1.0 + (-a).exp()));
+                }
+                m
+            })
+            .collect()
+    }
+
     #[test]
-    fn vector_gate_path_equals_the_portable_path() {
-        // the AVX-512 path (where the CPU has it) against the portable one, in every regime
+    fn both_gate_paths_match_f64() {
+        // every regime, the pre-activations at ±5000 included: the factored AVX-512 path (where the
+        // CPU has it) against exact sums, the portable one against f32-rounded sums
         let mut r = SplitMix::new(8);
         let n = 64;
+        let avx512 = cfg!(target_arch = "x86_64") && std::arch::is_x86_feature_detected!("avx512f");
+        let close = |x: f32, y: f64| f64::from(x) == y || (f64::from(x) - y).abs() <= 1e-30 + 2e-6 * y.abs();
         for scale in [1.0f32, 30.0, 3000.0] {
             let [ai, si, bf, bs] = gate_inputs(&mut r, n, scale);
+            #[cfg(target_arch = "x86_64")]
+            let factors = avx512.then(|| {
+                // SAFETY: AVX-512F is present.
+                (gate_factors(&ai, &si, n), gate_factors(&bf, &bs, n), unsafe { Ln1p::new() })
+            });
             for i in 0..n {
                 let edges: Vec<u32> = (0..(i % 33) as u32).map(|k| (k * 5 + i as u32) % n as u32).collect();
-                let (mut fast, mut portable) = ([f32::NEG_INFINITY; D], [f32::NEG_INFINITY; D]);
                 let row = i * D..(i + 1) * D;
-                gate_max_any(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, &mut fast);
-                gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges, &mut portable);
+                let mut portable = [f32::NEG_INFINITY; D];
+                gate_max(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, &mut portable);
+                let want = gate_max_f64(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, true);
                 for c in 0..D {
-                    let (x, y) = (fast[c], portable[c]);
+                    // the portable gate's log1p(y) is ln(1 + y): 2⁻²⁴ absolute
+                    let (x, y) = (portable[c], want[c]);
                     assert!(
-                        x == y || (x - y).abs() <= 1e-30 + 2e-6 * y.abs(),
-                        "scale {scale}, node {i}, channel {c}: {x} vs {y}"
+                        close(x, y) || (f64::from(x) - y).abs() <= 6e-8,
+                        "portable: scale {scale}, node {i}, channel {c}: {x} vs {y}"
                     );
+                }
+                #[cfg(target_arch = "x86_64")]
+                if let Some((ft, fs, ln1p)) = &factors {
+                    let mut fast = [f32::NEG_INFINITY; D];
+                    // SAFETY: AVX-512F is present; the edges index rows of `fs`.
+                    unsafe { gate_max_factored(&ft[i * ROW..(i + 1) * ROW], fs, &edges, ln1p, &mut fast) };
+                    let want = gate_max_f64(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, false);
+                    for c in 0..D {
+                        assert!(
+                            close(fast[c], want[c]),
+                            "factored: scale {scale}, node {i}, channel {c}: {} vs {}",
+                            fast[c],
+                            want[c]
+                        );
+                    }
                 }
             }
         }
@@ -295,14 +429,14 @@ mod tests {
     #[test]
     fn k_smallest_is_a_stable_sort_cut_at_k() {
         let mut r = SplitMix::new(2);
-        let (mut tmp, mut out) = (Vec::new(), Vec::new());
+        let (mut best, mut out) = (Vec::new(), Vec::new());
         for (n, k, levels) in [(512, 32, 0), (512, 33, 7), (40, 40, 3), (10, 32, 2), (1, 1, 0), (100, 0, 0)] {
             let keys: Vec<f32> =
                 (0..n).map(|_| if levels > 0 { r.below(levels) as f32 } else { r.normal() as f32 }).collect();
             let mut want: Vec<(f32, u32)> = keys.iter().enumerate().map(|(i, &v)| (v, i as u32)).collect();
             want.sort_by(|a, b| a.0.total_cmp(&b.0));
             want.truncate(k);
-            k_smallest(&keys, k, &mut tmp, &mut out);
+            k_smallest(&keys, k, &mut best, &mut out);
             assert_eq!(out, want, "n {n} k {k} levels {levels}");
         }
     }
@@ -322,7 +456,11 @@ mod gate_timing {
             let [ai, si, bf, bs] = gate_inputs(&mut r, n, scale);
             let edges: Vec<Vec<u32>> =
                 (0..n).map(|i| (0..K as u32).map(|k| (k * 13 + i as u32 * 7) % n as u32).collect()).collect();
-            for name in ["portable", "avx512", "portable", "avx512"] {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the probe runs where AVX-512F is present (checked by `Ln1p::new`'s caller below).
+            let factored = std::arch::is_x86_feature_detected!("avx512f")
+                .then(|| (gate_factors(&ai, &si, n), gate_factors(&bf, &bs, n), unsafe { Ln1p::new() }));
+            for name in ["portable", "factored", "portable", "factored"] {
                 let t = std::time::Instant::now();
                 let mut acc = 0f32;
                 for _ in 0..20 {
@@ -332,7 +470,13 @@ mod gate_timing {
                         if name == "portable" {
                             gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
                         } else {
-                            gate_max_any(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
+                            #[cfg(target_arch = "x86_64")]
+                            if let Some((ft, fs, ln1p)) = &factored {
+                                // SAFETY: AVX-512F is present; the edges index rows of `fs`.
+                                unsafe {
+                                    gate_max_factored(&ft[i * ROW..(i + 1) * ROW], fs, &edges[i], ln1p, &mut aggr)
+                                };
+                            }
                         }
                         acc += aggr[0];
                     }
@@ -341,7 +485,62 @@ mod gate_timing {
                     "scale {scale} {name}: {:.2} ms per layer on one thread ({acc})",
                     t.elapsed().as_secs_f64() * 1e3 / 20.0
                 );
+                #[cfg(target_arch = "x86_64")]
+                if let (Some((ft, fs, ln1p)), "factored") = (&factored, name) {
+                    let t = std::time::Instant::now();
+                    for _ in 0..20 {
+                        fastreg_registration::pool::in_pool(|| {
+                            let mut out = vec![0f32; n * D];
+                            out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
+                                let mut aggr = [f32::NEG_INFINITY; D];
+                                // SAFETY: AVX-512F is present; the edges index rows of `fs`.
+                                unsafe {
+                                    gate_max_factored(&ft[i * ROW..(i + 1) * ROW], fs, &edges[i], ln1p, &mut aggr)
+                                };
+                                o.copy_from_slice(&aggr);
+                            });
+                        });
+                    }
+                    eprintln!(
+                        "scale {scale} factored, the pool: {:.2} ms per layer",
+                        t.elapsed().as_secs_f64() * 1e3 / 20.0
+                    );
+                }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod knn_timing {
+    use super::*;
+    use fastreg_registration::rng::SplitMix;
+
+    #[test]
+    #[ignore = "timing probe: cargo test --release -p fastreg-network knn_timing -- --ignored --nocapture"]
+    fn knn_parts() {
+        let mut r = SplitMix::new(1);
+        let n = 512;
+        let f: Vec<f32> = (0..n * D).map(|_| r.normal() as f32).collect();
+        let g: Vec<f32> = (0..n * D).map(|_| r.normal() as f32).collect();
+        let time = |name: &str, f: &mut dyn FnMut()| {
+            let t = std::time::Instant::now();
+            for _ in 0..50 {
+                f();
+            }
+            eprintln!("{name}: {:.3} ms", t.elapsed().as_secs_f64() * 1e3 / 50.0);
+        };
+        let mut dots = vec![0f32; n * n];
+        time("matmul_abt", &mut || fastreg_registration::pool::in_pool(|| matmul_abt(&f, n, &g, n, D, &mut dots)));
+        time("matmul_wt (1 thread)", &mut || crate::gemm::matmul_wt(&f, n, D, &g, n, &mut dots));
+        let (mut best, mut out) = (Vec::new(), Vec::new());
+        time("k_smallest x512 (1 thread)", &mut || {
+            for row in dots.chunks(n) {
+                k_smallest(row, K, &mut best, &mut out);
+            }
+        });
+        time("cosine_knn", &mut || {
+            std::hint::black_box(fastreg_registration::pool::in_pool(|| cosine_knn(&f, &g)));
+        });
     }
 }

@@ -365,48 +365,51 @@ impl Network {
     /// once every point is taken, exactly as the CUDA kernel does, and the duplicated centres carry
     /// duplicated features. Remove zero padding before calling (see `pipeline`).
     pub fn encode(&self, xyz: &[[f32; 3]], intensity: &[f32]) -> Result<EncoderOutput> {
-        if xyz.is_empty() {
-            return Err(Error::Input("cannot encode an empty cloud".into()));
-        }
-        if xyz.len() != intensity.len() {
-            return Err(Error::Input(format!("{} positions but {} intensities", xyz.len(), intensity.len())));
-        }
-        if let Some(i) = xyz.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-            return Err(Error::Input(format!("point {i} has a non-finite coordinate")));
-        }
-        if let Some(i) = intensity.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!("point {i} has a non-finite intensity")));
-        }
-        let mut sa_idx = Vec::with_capacity(4);
-        let mut sa_feat: Vec<Vec<f32>> = Vec::with_capacity(4);
-        let mut xyz_levels: Vec<Vec<[f32; 3]>> = Vec::with_capacity(4);
-        let mut cin = 1;
-        let mut macs = 0u64;
-        let mut times = EncoderTimes::default();
-        for (level, layer) in self.sa.iter().enumerate() {
-            // each level reads the previous level's centres and features (the input for SA1)
-            let (lx, lf) = match (xyz_levels.last(), sa_feat.last()) {
-                (Some(x), Some(f)) => (x.as_slice(), f.as_slice()),
-                _ => (xyz, intensity),
-            };
-            let SaOutput { idx, centres, feat, macs: m, times: t } = set_abstraction(layer, lx, lf, cin);
-            for (dst, v) in [&mut times.fps, &mut times.group, &mut times.mlp, &mut times.level].into_iter().zip(t) {
-                if let Some(d) = dst.get_mut(level) {
-                    *d = v;
-                }
+        fastreg_registration::pool::in_pool(|| {
+            if xyz.is_empty() {
+                return Err(Error::Input("cannot encode an empty cloud".into()));
             }
-            macs += m;
-            cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);
-            sa_idx.push(idx);
-            xyz_levels.push(centres);
-            sa_feat.push(feat);
-        }
-        let sa4_xyz = xyz_levels.pop().unwrap_or_default();
-        let keypoints = xyz_levels.pop().unwrap_or_default();
-        let t = Instant::now();
-        let features = feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
-        times.fp = ms_since(t);
-        macs += (keypoints.len() * self.fp.iter().map(|l| l.inp * l.out).sum::<usize>()) as u64;
-        Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features, macs, times })
+            if xyz.len() != intensity.len() {
+                return Err(Error::Input(format!("{} positions but {} intensities", xyz.len(), intensity.len())));
+            }
+            if let Some(i) = xyz.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+                return Err(Error::Input(format!("point {i} has a non-finite coordinate")));
+            }
+            if let Some(i) = intensity.iter().position(|v| !v.is_finite()) {
+                return Err(Error::Input(format!("point {i} has a non-finite intensity")));
+            }
+            let mut sa_idx = Vec::with_capacity(4);
+            let mut sa_feat: Vec<Vec<f32>> = Vec::with_capacity(4);
+            let mut xyz_levels: Vec<Vec<[f32; 3]>> = Vec::with_capacity(4);
+            let mut cin = 1;
+            let mut macs = 0u64;
+            let mut times = EncoderTimes::default();
+            for (level, layer) in self.sa.iter().enumerate() {
+                // each level reads the previous level's centres and features (the input for SA1)
+                let (lx, lf) = match (xyz_levels.last(), sa_feat.last()) {
+                    (Some(x), Some(f)) => (x.as_slice(), f.as_slice()),
+                    _ => (xyz, intensity),
+                };
+                let SaOutput { idx, centres, feat, macs: m, times: t } = set_abstraction(layer, lx, lf, cin);
+                for (dst, v) in [&mut times.fps, &mut times.group, &mut times.mlp, &mut times.level].into_iter().zip(t)
+                {
+                    if let Some(d) = dst.get_mut(level) {
+                        *d = v;
+                    }
+                }
+                macs += m;
+                cin = layer.mlp.last().map(|l| l.out).unwrap_or(cin);
+                sa_idx.push(idx);
+                xyz_levels.push(centres);
+                sa_feat.push(feat);
+            }
+            let sa4_xyz = xyz_levels.pop().unwrap_or_default();
+            let keypoints = xyz_levels.pop().unwrap_or_default();
+            let t = Instant::now();
+            let features = feature_propagation(&self.fp, &keypoints, &sa4_xyz, &sa_feat[2], &sa_feat[3]);
+            times.fp = ms_since(t);
+            macs += (keypoints.len() * self.fp.iter().map(|l| l.inp * l.out).sum::<usize>()) as u64;
+            Ok(EncoderOutput { sa_idx, sa_feat, keypoints, sa4_xyz, features, macs, times })
+        })
     }
 }

@@ -120,78 +120,87 @@ mod mxcsr_tests {
     }
 }
 
-/// The gate on 16 lanes with AVX-512: the same range reductions and polynomials as [`exp`], [`ln`]
-/// and [`gate`], with fused multiply-adds, `2ⁿ` by `vscalefps`, and the quotient by a reciprocal
-/// estimate refined by one Newton step and one residual correction (≤ 1 ulp from the division).
+/// AVX-512 pieces of the factored gate (`attention`): `e^{x_i + x_j} = 2^{n_i + n_j} · m_i m_j` with
+/// `x·log₂e = n + f` and `m = 2^f` precomputed per node, so an edge costs a product and a `vscalefps`
+/// instead of an exponential, for any range of the pre-activations (they reach ±5000); and
+/// `ln(1 + y)` by a 32-entry table and a short series, with the rounding of `1 + y` restored.
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{LN2_HI, LN2_LO, LOG2E};
+    use super::LOG2E;
 
-    /// `eˣ` for x in the gate's range [−17, 87] (clamped).
+    /// `log₂e − LOG2E`.
+    const LOG2E_LO: f32 = 1.925_963e-8;
+
+    /// `x·log₂e = n + f` with n integral and |f| ≤ ½ + 2⁻²³; the product's rounding error is recovered
+    /// by an FMA, so f is exact to its own rounding for |x| up to 2²⁰.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    fn exp16(x: __m512) -> __m512 {
-        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(super::EXP_FLOOR)), _mm512_set1_ps(super::EXP_CEIL));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
-            x,
-            _mm512_set1_ps(LOG2E),
-        ));
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+    pub(crate) fn reduce16(x: __m512) -> (__m512, __m512) {
+        let hi = _mm512_mul_ps(x, _mm512_set1_ps(LOG2E));
+        let lo = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2E_LO), _mm512_fmsub_ps(x, _mm512_set1_ps(LOG2E), hi));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(hi);
+        // hi − n is exact (Sterbenz, or n = 0)
+        (n, _mm512_add_ps(_mm512_sub_ps(hi, n), lo))
+    }
+
+    /// `2^f` for |f| ≤ ½ + ε: [`super::exp`]'s polynomial on `r = f·ln 2`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    pub(crate) fn exp2_half16(f: __m512) -> __m512 {
+        let r = _mm512_mul_ps(f, _mm512_set1_ps(std::f32::consts::LN_2));
         let mut p = _mm512_set1_ps(1.987_569_1e-4);
         for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
             p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
         }
-        // e^r = p·r² + r + 1
-        let e = _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.0));
-        _mm512_scalef_ps(e, n)
+        _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.0))
     }
 
-    /// `ln u` for u in [1, 2].
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    fn ln_1_2(u: __m512) -> __m512 {
-        let big = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(u, _mm512_set1_ps(std::f32::consts::SQRT_2));
-        let m = _mm512_mask_mul_ps(u, big, u, _mm512_set1_ps(0.5));
-        let e = _mm512_maskz_mov_ps(big, _mm512_set1_ps(1.0));
-        let f = _mm512_sub_ps(m, _mm512_set1_ps(1.0));
-        let z = _mm512_mul_ps(f, f);
-        let mut p = _mm512_set1_ps(7.037_683_6e-2);
-        for c in [
-            -1.151_461e-1,
-            1.167_699_9e-1,
-            -1.242_014_1e-1,
-            1.424_932_3e-1,
-            -1.666_805_8e-1,
-            2.000_071_4e-1,
-            -2.499_999_4e-1,
-            3.333_333e-1,
-        ] {
-            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
+    /// `ln(1 + y)` for y ∈ [0, 1]. With `u = 1 + y` (rounded; its error `e = y − (u − 1)` is exact)
+    /// in bin k = the top 5 mantissa bits, `ln(1 + y) = −ln c_k + log1p(r)`, `r = u·c_k − 1 + e·c_k`,
+    /// |r| ≤ 1/64 (bin 0: c = 1 and r ∈ [0, 1/32], so small y keep their relative accuracy), and
+    /// `log1p(r)` by its series to r⁵ (error ≤ r⁶/6, 2·10⁻¹⁰ absolute).
+    #[derive(Clone, Copy)]
+    pub(crate) struct Ln1p {
+        inv: [__m512; 2],
+        ln_c: [__m512; 2],
+    }
+
+    impl Ln1p {
+        #[target_feature(enable = "avx512f")]
+        pub(crate) fn new() -> Self {
+            let mut inv = [0f32; 32];
+            let mut ln_c = [0f32; 32];
+            for k in 1..32 {
+                inv[k] = (1.0 / (1.0 + (k as f64 + 0.5) / 32.0)) as f32;
+                // c_k is 1/inv exactly, so u·inv − 1 is exactly u/c − 1 up to the FMA's rounding
+                ln_c[k] = (-f64::from(inv[k]).ln()) as f32;
+            }
+            inv[0] = 1.0;
+            // SAFETY: each array holds 32 values, two vectors' worth.
+            unsafe {
+                let ld = |a: &[f32; 32], h: usize| _mm512_loadu_ps(a.as_ptr().add(16 * h));
+                Self { inv: [ld(&inv, 0), ld(&inv, 1)], ln_c: [ld(&ln_c, 0), ld(&ln_c, 1)] }
+            }
         }
-        // y = f·z·p − z/2; ln = f + y + e·ln2
-        let y = _mm512_fmsub_ps(_mm512_mul_ps(f, z), p, _mm512_mul_ps(_mm512_set1_ps(0.5), z));
-        let l = _mm512_add_ps(f, y);
-        _mm512_fmadd_ps(e, _mm512_set1_ps(LN2_HI), _mm512_fmadd_ps(e, _mm512_set1_ps(LN2_LO), l))
-    }
 
-    /// `softplus(s) / (1 + e⁻ᵃ)` (see [`super::gate`]).
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    pub(crate) fn gate16(a: __m512, s: __m512) -> __m512 {
-        let one = _mm512_set1_ps(1.0);
-        let abs = _mm512_abs_ps(s);
-        let y = exp16(_mm512_sub_ps(_mm512_setzero_ps(), abs));
-        let sp = _mm512_add_ps(_mm512_max_ps(s, _mm512_setzero_ps()), ln_1_2(_mm512_add_ps(one, y)));
-        let linear = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(s, _mm512_set1_ps(20.0));
-        let sp = _mm512_mask_mov_ps(sp, linear, s);
-        let den = _mm512_add_ps(one, exp16(_mm512_sub_ps(_mm512_setzero_ps(), a)));
-        let r = _mm512_rcp14_ps(den);
-        let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(den, r, _mm512_set1_ps(2.0)));
-        let q = _mm512_mul_ps(sp, r);
-        _mm512_fmadd_ps(_mm512_fnmadd_ps(den, q, sp), r, q)
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        pub(crate) fn ln1p(&self, y: __m512) -> __m512 {
+            let one = _mm512_set1_ps(1.0);
+            // 1 + y rounds to 2 only for y > 1 − 2⁻²⁴; keep u in [1, 2) and let e carry the rest
+            let u = _mm512_min_ps(_mm512_add_ps(one, y), _mm512_set1_ps(2.0 - f32::EPSILON));
+            let e = _mm512_sub_ps(y, _mm512_sub_ps(u, one));
+            let idx = _mm512_srli_epi32::<18>(_mm512_castps_si512(u));
+            let inv = _mm512_permutex2var_ps(self.inv[0], idx, self.inv[1]);
+            let ln_c = _mm512_permutex2var_ps(self.ln_c[0], idx, self.ln_c[1]);
+            let r = _mm512_fmadd_ps(e, inv, _mm512_fmsub_ps(u, inv, one));
+            let p = _mm512_fmadd_ps(r, _mm512_set1_ps(0.2), _mm512_set1_ps(-0.25));
+            let p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 3.0));
+            let p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(-0.5));
+            _mm512_add_ps(ln_c, _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r))
+        }
     }
 }
 
@@ -226,40 +235,53 @@ mod tests {
 
     #[test]
     #[cfg(target_arch = "x86_64")]
-    fn vector_gate_matches_the_scalar_gate() {
+    fn vector_pieces_match_f64() {
+        use std::arch::x86_64::*;
         if !std::arch::is_x86_feature_detected!("avx512f") {
             eprintln!("no AVX-512 here: the vector gate is not used");
             return;
         }
-        let mut worst = 0f64;
-        let (mut a, mut s) = (Vec::new(), Vec::new());
-        let mut x = -120.0f32;
-        while x < 120.0 {
-            let mut y = -120.0f32;
-            while y < 120.0 {
-                a.push(x);
-                s.push(y);
-                y += 0.173;
-            }
-            x += 0.731;
+        let (mut worst_e, mut worst_l) = (0f64, 0f64);
+        // 2^n·2^f against exp in f64, over the whole pre-activation range
+        let mut xs: Vec<f32> = Vec::new();
+        let mut x = -6000.0f32;
+        while x < 6000.0 {
+            xs.push(x);
+            x += 0.0937;
         }
-        for (ac, sc) in a.chunks_exact(16).zip(s.chunks_exact(16)) {
-            let mut out = [0f32; 16];
-            // SAFETY: AVX-512F is present (checked above); the chunks hold 16 values.
-            unsafe {
-                use std::arch::x86_64::*;
-                let g = avx512::gate16(_mm512_loadu_ps(ac.as_ptr()), _mm512_loadu_ps(sc.as_ptr()));
-                _mm512_storeu_ps(out.as_mut_ptr(), g);
+        // ln(1 + y) over [0, 1], dense near 0 and near 1
+        let mut ys: Vec<f32> = (0..200_000).map(|i| i as f32 / 200_000.0).collect();
+        ys.extend((0..2000).map(|i| 1e-30f32 * 1.05f32.powi(i)).filter(|y| *y <= 1.0));
+        ys.extend((0..64).map(|i| 1.0 - i as f32 * f32::EPSILON / 2.0));
+        // SAFETY: AVX-512F is present (checked above); every chunk holds 16 values.
+        unsafe {
+            let t = avx512::Ln1p::new();
+            for c in xs.chunks_exact(16) {
+                let (n, f) = avx512::reduce16(_mm512_loadu_ps(c.as_ptr()));
+                let (mut nn, mut m) = ([0f32; 16], [0f32; 16]);
+                _mm512_storeu_ps(nn.as_mut_ptr(), n);
+                _mm512_storeu_ps(m.as_mut_ptr(), avx512::exp2_half16(f));
+                for k in 0..16 {
+                    // compare ln of both sides: n ln 2 + ln m against x
+                    let got = f64::from(nn[k]) * std::f64::consts::LN_2 + f64::from(m[k]).ln();
+                    worst_e = worst_e.max((got - f64::from(c[k])).abs());
+                }
             }
-            for k in 0..16 {
-                let want = gate(ac[k], sc[k]);
-                let err = (out[k] - want).abs() as f64 / (want.abs() as f64).max(1e-30);
-                if want.abs() > 1e-30 {
-                    worst = worst.max(err);
+            for c in ys.chunks_exact(16) {
+                let mut out = [0f32; 16];
+                _mm512_storeu_ps(out.as_mut_ptr(), t.ln1p(_mm512_loadu_ps(c.as_ptr())));
+                for k in 0..16 {
+                    let want = f64::from(c[k]).ln_1p();
+                    if want > 0.0 {
+                        worst_l = worst_l.max((f64::from(out[k]) - want).abs() / want);
+                    } else {
+                        assert_eq!(out[k], 0.0);
+                    }
                 }
             }
         }
-        assert!(worst < 1e-6, "worst relative difference {worst:e}");
+        // ln of a relative error: 3·10⁻⁷ is about 2.5 ulp
+        assert!(worst_e < 3e-7 && worst_l < 3e-7, "exp factors {worst_e:e}, ln1p {worst_l:e}");
     }
 
     #[test]

@@ -30,22 +30,28 @@ pub(crate) fn matmul_wt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, c
 }
 
 /// `c[m×n] = a[m×k] · b[n×k]ᵀ` for two row-major feature matrices (similarities, dot products),
-/// split by rows over the rayon pool.
+/// split by rows over the rayon pool. With AVX-512, `b` is transposed once into a scratch buffer and
+/// run as a bias-free layer through the fused dense kernel (0.5 MB at 512 × 128, against a packing
+/// pass per task in `matrixmultiply`).
 pub(crate) fn matmul_abt(a: &[f32], m: usize, b: &[f32], n: usize, k: usize, c: &mut [f32]) {
-    par_matmul_wt(a, m, k, b, n, c)
-}
-
-/// Rows per task of [`par_matmul_wt`].
-const PAR_ROWS: usize = 64;
-
-/// [`matmul_wt`] with the rows split over the rayon pool (identical results: each output row is
-/// computed the same way whichever task takes it).
-pub(crate) fn par_matmul_wt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, c: &mut [f32]) {
     use rayon::prelude::*;
-    if rows <= PAR_ROWS || n == 0 || k == 0 {
-        return matmul_wt(a, rows, k, w, n, c);
+    if m == 0 || n == 0 {
+        return;
     }
-    c[..rows * n].par_chunks_mut(PAR_ROWS * n).zip(a[..rows * k].par_chunks(PAR_ROWS * k)).for_each(|(cc, aa)| {
-        matmul_wt(aa, aa.len() / k, k, w, n, cc);
+    #[cfg(target_arch = "x86_64")]
+    if n.is_multiple_of(16) && k > 0 && std::arch::is_x86_feature_detected!("avx512f") {
+        let mut wt = crate::scratch::take(n * k);
+        crate::model::transpose(&b[..n * k], k, &mut wt);
+        let mut bias = crate::scratch::take(n);
+        bias.fill(0.0);
+        let l = crate::model::Linear { inp: k, out: n, w: Vec::new(), b: bias, wt };
+        crate::dense::par_dense(&l, a, m, c, false);
+        crate::scratch::give(l.wt);
+        crate::scratch::give(l.b);
+        return;
+    }
+    const ROWS: usize = 64;
+    c[..m * n].par_chunks_mut(ROWS * n).zip(a[..m * k].par_chunks(ROWS * k)).for_each(|(cc, aa)| {
+        matmul_wt(aa, aa.len() / k.max(1), k, b, n, cc);
     });
 }

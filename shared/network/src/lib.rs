@@ -13,6 +13,7 @@ pub mod matching;
 pub mod model;
 pub mod pipeline;
 pub mod pth;
+mod scratch;
 pub mod train;
 pub mod weights;
 

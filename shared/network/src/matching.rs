@@ -23,9 +23,10 @@ pub fn l2_normalise(f: &[f32]) -> Vec<f32> {
 /// `argmax_j src_i · tgt_j` per source row, ties to the lower j; also returns the best similarity.
 pub fn argmax_matches(src: &[f32], tgt: &[f32]) -> (Vec<u32>, Vec<f32>) {
     let (ns, nt) = (src.len() / FEATURE_DIM, tgt.len() / FEATURE_DIM);
-    let mut s = vec![0f32; ns * nt];
+    let mut s = crate::scratch::take(ns * nt);
     matmul_abt(src, ns, tgt, nt, FEATURE_DIM, &mut s);
-    s.par_chunks(nt.max(1))
+    let best = s
+        .par_chunks(nt.max(1))
         .map(|row| {
             let mut best = (0u32, f32::NEG_INFINITY);
             for (j, &v) in row.iter().enumerate() {
@@ -35,7 +36,9 @@ pub fn argmax_matches(src: &[f32], tgt: &[f32]) -> (Vec<u32>, Vec<f32>) {
             }
             best
         })
-        .unzip()
+        .unzip();
+    crate::scratch::give(s);
+    best
 }
 
 /// Row-wise `softmax(S / T)` of the similarity matrix, `n_src × n_tgt`.

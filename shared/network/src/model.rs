@@ -21,12 +21,28 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(inp: usize, out: usize, w: Vec<f32>, b: Vec<f32>) -> Self {
-        let wt = if w.len() == inp * out {
-            (0..inp * out).map(|i| w[(i % out) * inp + i / out]).collect()
-        } else {
-            Vec::new()
-        };
+        let mut wt = Vec::new();
+        if w.len() == inp * out {
+            wt = vec![0f32; inp * out];
+            transpose(&w, inp, &mut wt);
+        }
         Self { inp, out, w, b, wt }
+    }
+}
+
+/// `dst[inp × out] = srcᵀ` for `src` `[out × inp]` row-major, in 16 × 16 blocks so both sides stay
+/// in cache lines.
+pub(crate) fn transpose(src: &[f32], inp: usize, dst: &mut [f32]) {
+    let out = src.len() / inp.max(1);
+    const B: usize = 16;
+    for o0 in (0..out).step_by(B) {
+        for i0 in (0..inp).step_by(B) {
+            for o in o0..(o0 + B).min(out) {
+                for i in i0..(i0 + B).min(inp) {
+                    dst[i * out + o] = src[o * inp + i];
+                }
+            }
+        }
     }
 }
 

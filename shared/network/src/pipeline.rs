@@ -103,42 +103,46 @@ impl FastReg {
 
     /// Encoder + self attention of one voxelised cloud.
     pub fn encode(&self, voxelised: &PointCloud) -> Result<EncodedCloud> {
-        let t = Instant::now();
-        let xyz = voxelised.xyz();
-        let inten: Vec<f32> = voxelised.points.iter().map(|p| p.intensity).collect();
-        let enc = self.net.encode(&xyz, &inten)?;
-        let encode_ms = ms(t);
-        let t = Instant::now();
-        let features = self.net.self_attention(&enc.keypoints, &enc.features);
-        Ok(EncodedCloud {
-            keypoints: enc.keypoints,
-            features,
-            encode_ms,
-            self_attention_ms: ms(t),
-            encoder_macs: enc.macs,
-            encoder_times: enc.times,
+        fastreg_registration::pool::in_pool(|| {
+            let t = Instant::now();
+            let xyz = voxelised.xyz();
+            let inten: Vec<f32> = voxelised.points.iter().map(|p| p.intensity).collect();
+            let enc = self.net.encode(&xyz, &inten)?;
+            let encode_ms = ms(t);
+            let t = Instant::now();
+            let features = self.net.self_attention(&enc.keypoints, &enc.features);
+            Ok(EncodedCloud {
+                keypoints: enc.keypoints,
+                features,
+                encode_ms,
+                self_attention_ms: ms(t),
+                encoder_macs: enc.macs,
+                encoder_times: enc.times,
+            })
         })
     }
 
     /// The pair half: cross attention, matching and RANSAC on two encoded clouds.
     pub fn register_encoded(&self, src: &EncodedCloud, tgt: &EncodedCloud) -> Result<PairResult> {
-        let t = Instant::now();
-        let cross = self.net.cross_attention(&src.features, &tgt.features);
-        let attention = ms(t);
-        let t = Instant::now();
-        let (matches, _) = argmax_matches(&l2_normalise(&cross.src), &l2_normalise(&cross.tgt));
-        let matched: Vec<[f32; 3]> = matches.iter().map(|&j| tgt.keypoints[j as usize]).collect();
-        let matching = ms(t);
-        let t = Instant::now();
-        let r = ransac(&src.keypoints, &matched, &self.cfg.ransac)?;
-        let ransac_ms = ms(t);
-        Ok(PairResult {
-            target_from_source: r.target_from_source,
-            ransac: r,
-            icp: None,
-            matches,
-            times: StageTimes { attention, matching, ransac: ransac_ms, ..Default::default() },
-            wall_ms: attention + matching + ransac_ms,
+        fastreg_registration::pool::in_pool(|| {
+            let t = Instant::now();
+            let cross = self.net.cross_attention(&src.features, &tgt.features);
+            let attention = ms(t);
+            let t = Instant::now();
+            let (matches, _) = argmax_matches(&l2_normalise(&cross.src), &l2_normalise(&cross.tgt));
+            let matched: Vec<[f32; 3]> = matches.iter().map(|&j| tgt.keypoints[j as usize]).collect();
+            let matching = ms(t);
+            let t = Instant::now();
+            let r = ransac(&src.keypoints, &matched, &self.cfg.ransac)?;
+            let ransac_ms = ms(t);
+            Ok(PairResult {
+                target_from_source: r.target_from_source,
+                ransac: r,
+                icp: None,
+                matches,
+                times: StageTimes { attention, matching, ransac: ransac_ms, ..Default::default() },
+                wall_ms: attention + matching + ransac_ms,
+            })
         })
     }
 
@@ -155,30 +159,32 @@ impl FastReg {
         tgt: &PointCloud,
         with_icp: bool,
     ) -> Result<(PairResult, PointCloud, PointCloud)> {
-        let wall = Instant::now();
-        // The two clouds are independent until cross attention: prepare and encode them side by side.
-        let one = |c: &PointCloud| -> Result<(PointCloud, f64, EncodedCloud)> {
-            let t = Instant::now();
-            let v = self.prepare(c)?;
-            let voxel = ms(t);
-            let e = self.encode(&v)?;
-            Ok((v, voxel, e))
-        };
-        let (a, b) = rayon::join(|| one(src), || one(tgt));
-        let ((vs, vox_s, es), (vt, vox_t, et)) = (a?, b?);
-        let voxel = vox_s + vox_t;
-        let mut r = self.register_encoded(&es, &et)?;
-        r.times.voxel = voxel;
-        r.times.encode = es.encode_ms + et.encode_ms;
-        r.times.attention += es.self_attention_ms + et.self_attention_ms;
-        if with_icp {
-            let t = Instant::now();
-            let res = icp(&vs.xyz(), &KdIndex::new(&vt.xyz()), &r.target_from_source, &self.cfg.icp)?;
-            r.times.icp = ms(t);
-            r.target_from_source = res.target_from_source;
-            r.icp = Some(res);
-        }
-        r.wall_ms = ms(wall);
-        Ok((r, vs, vt))
+        fastreg_registration::pool::in_pool(|| {
+            let wall = Instant::now();
+            // The two clouds are independent until cross attention: prepare and encode them side by side.
+            let one = |c: &PointCloud| -> Result<(PointCloud, f64, EncodedCloud)> {
+                let t = Instant::now();
+                let v = self.prepare(c)?;
+                let voxel = ms(t);
+                let e = self.encode(&v)?;
+                Ok((v, voxel, e))
+            };
+            let (a, b) = rayon::join(|| one(src), || one(tgt));
+            let ((vs, vox_s, es), (vt, vox_t, et)) = (a?, b?);
+            let voxel = vox_s + vox_t;
+            let mut r = self.register_encoded(&es, &et)?;
+            r.times.voxel = voxel;
+            r.times.encode = es.encode_ms + et.encode_ms;
+            r.times.attention += es.self_attention_ms + et.self_attention_ms;
+            if with_icp {
+                let t = Instant::now();
+                let res = icp(&vs.xyz(), &KdIndex::new(&vt.xyz()), &r.target_from_source, &self.cfg.icp)?;
+                r.times.icp = ms(t);
+                r.target_from_source = res.target_from_source;
+                r.icp = Some(res);
+            }
+            r.wall_ms = ms(wall);
+            Ok((r, vs, vt))
+        })
     }
 }

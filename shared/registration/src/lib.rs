@@ -9,6 +9,7 @@ pub mod fps;
 pub mod icp;
 pub mod io;
 pub mod metrics;
+pub mod pool;
 pub mod procrustes;
 pub mod ransac;
 pub mod rng;

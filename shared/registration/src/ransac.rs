@@ -128,6 +128,10 @@ impl Soa {
 
 /// Runs RANSAC on the pairs `(source[i], target[i])`.
 pub fn ransac(source: &[[f32; 3]], target: &[[f32; 3]], cfg: &RansacConfig) -> Result<RegistrationResult> {
+    crate::pool::in_pool(|| ransac_in_pool(source, target, cfg))
+}
+
+fn ransac_in_pool(source: &[[f32; 3]], target: &[[f32; 3]], cfg: &RansacConfig) -> Result<RegistrationResult> {
     if source.len() != target.len() {
         return Err(Error::Invalid(format!(
             "ransac: {} source points but {} target points",
