@@ -29,12 +29,22 @@ pub fn in_pool<R: Send>(op: impl FnOnce() -> R + Send) -> R {
         for _ in 1..threads {
             s.spawn(|_| {
                 let mut idle_since = Instant::now();
+                let mut idle_polls = 0u32;
                 while !done.load(Ordering::Acquire) {
                     if rayon::yield_now() == Some(rayon::Yield::Executed) {
+                        idle_polls = 0;
+                        continue;
+                    }
+                    if idle_polls == 0 {
                         idle_since = Instant::now();
-                    } else if idle_since.elapsed() > IDLE_LIMIT {
+                    }
+                    idle_polls += 1;
+                    // the clock only every 64 polls: it is a vDSO call
+                    if idle_polls.is_multiple_of(64) && idle_since.elapsed() > IDLE_LIMIT {
                         break;
-                    } else {
+                    }
+                    // a few pauses between polls leave the core's issue slots to the other thread
+                    for _ in 0..16 {
                         std::hint::spin_loop();
                     }
                 }
