@@ -10,8 +10,8 @@
 //! FP: three-NN inverse-distance interpolation of SA4 onto the SA3 keypoints, `[interp, f3]` →
 //! 2 × (conv + BN + ReLU), plus the residual `f3`.
 
-use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use fastreg_registration::fps::farthest_point_sampling_streaming;
@@ -106,7 +106,10 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
     let picks: Vec<AtomicU32> = (0..m).map(|_| AtomicU32::new(0)).collect();
     let picked = AtomicUsize::new(0);
     let next = AtomicUsize::new(0);
-    let results: Vec<OnceLock<(Vec<f32>, usize)>> = (0..nchunks).map(|_| OnceLock::new()).collect();
+    // the output, handed out chunk by chunk: each chunk index is claimed once (`next`)
+    let mut out = vec![0f32; m * cout];
+    let slots: Vec<Mutex<Option<&mut [f32]>>> = out.chunks_mut(CHUNK * cout).map(|c| Mutex::new(Some(c))).collect();
+    let rows_done = AtomicUsize::new(0);
     let setup: OnceLock<Setup> = OnceLock::new();
     let (group_ns, mlp_ns) = (AtomicU64::new(0), AtomicU64::new(0));
 
@@ -129,18 +132,19 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
             }
             let t_mlp = Instant::now();
             group_ns.fetch_add((t_mlp - t).as_nanos() as u64, Ordering::Relaxed);
-            let mut o = vec![0f32; (end - first) * cout];
+            let Some(o) = slots[c].lock().ok().and_then(|mut s| s.take()) else {
+                continue;
+            };
             // per-thread buffers that outlive the call: no allocation or zeroing per chunk
             let rows = SCRATCH.with_borrow_mut(|(a, b, seg)| {
                 if a.len() < CHUNK * ns * cmax {
                     a.resize(CHUNK * ns * cmax, 0.0);
                     b.resize(CHUNK * ns * cmax, 0.0);
                 }
-                sa_chunk(&ctx, &centres, &groups[..(end - first) * ns], &mut o, a, b, seg)
+                sa_chunk(&ctx, &centres, &groups[..(end - first) * ns], o, a, b, seg)
             });
             mlp_ns.fetch_add(t_mlp.elapsed().as_nanos() as u64, Ordering::Relaxed);
-            // each chunk index is claimed once, so the cell is empty
-            let _ = results[c].set((o, rows));
+            rows_done.fetch_add(rows, Ordering::Relaxed);
         }
     };
     let ((idx, t_fps), ()) = rayon::join(
@@ -162,15 +166,9 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
         },
         work,
     );
+    drop(slots);
     let centres: Vec<[f32; 3]> = idx.iter().map(|&i| xyz[i as usize]).collect();
-    let mut out = Vec::with_capacity(m * cout);
-    let mut rows = 0;
-    for r in results {
-        if let Some((o, n)) = r.into_inner() {
-            out.extend_from_slice(&o);
-            rows += n;
-        }
-    }
+    let rows = rows_done.into_inner();
     // multiply-adds performed: the per-point feature product, then per distinct group row the
     // relative-xyz columns and the remaining layers
     let per_row = 3 * c1 + layer.mlp[1..].iter().map(|l| l.inp * l.out).sum::<usize>();
@@ -191,14 +189,15 @@ impl Drop for Published<'_> {
     }
 }
 
-/// Spins, then yields, until `counter` reaches `n`.
+/// Spins, then runs other pool work (the other cloud's layers, when two clouds are encoded side by
+/// side) or yields, until `counter` reaches `n`.
 fn wait_for(counter: &AtomicUsize, n: usize) {
     let mut spins = 0u32;
     while counter.load(Ordering::Acquire) < n {
         if spins < 2000 {
             std::hint::spin_loop();
             spins += 1;
-        } else {
+        } else if rayon::yield_now() != Some(rayon::Yield::Executed) {
             std::thread::yield_now();
         }
     }
