@@ -95,6 +95,10 @@ impl FastReg {
     /// Removes `(0,0,0,0)` padding rows and voxelises. The official loader keeps the padding, which
     /// becomes one voxel at the origin (spec §10.5); dropping it is the documented deviation.
     pub fn prepare(&self, cloud: &PointCloud) -> Result<PointCloud> {
+        // copy only when something must go (a raw scan is megabytes)
+        if cloud.points.iter().all(|p| p.is_finite() && *p != fastreg_registration::Point::default()) {
+            return Ok(voxel_downsample(cloud, self.cfg.voxel)?);
+        }
         let mut c = cloud.clone();
         c.strip_zero_padding();
         c.retain_finite();
