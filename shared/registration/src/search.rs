@@ -349,10 +349,18 @@ impl BallGrid {
             (lo, hi)
         };
         let (rx, ry, rz) = (range(0), range(1), range(2));
+        #[cfg(target_arch = "x86_64")]
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
         for x in rx.0..=rx.1 {
             for y in ry.0..=ry.1 {
                 let base = (x * self.dims[1] + y) * self.dims[2];
                 let (s, e) = (self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
+                #[cfg(target_arch = "x86_64")]
+                if avx512 {
+                    // SAFETY: AVX-512F is present; s..e lies inside the grid's arrays (cell starts).
+                    unsafe { self.scan_avx512(c, r2, s, e, hits) };
+                    continue;
+                }
                 // branch-free compaction; d² in `dist2`'s operation order
                 let len = hits.len();
                 hits.resize(len + (e - s), 0);
@@ -375,6 +383,40 @@ impl BallGrid {
         out[..hits.len()].copy_from_slice(hits);
         for slot in &mut out[hits.len()..] {
             *slot = first;
+        }
+    }
+}
+
+impl BallGrid {
+    /// The scan of one run `s..e` of cell-ordered points, 16 at a time: the same d² (`dist2`'s order,
+    /// no FMA) and strict `< r²`, hits appended by a masked compress-store.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn scan_avx512(&self, c: [f32; 3], r2: f32, s: usize, e: usize, hits: &mut Vec<u32>) {
+        use std::arch::x86_64::*;
+        hits.reserve(e - s + 16);
+        let mut n = hits.len();
+        let (cx, cy, cz, rr) = (_mm512_set1_ps(c[0]), _mm512_set1_ps(c[1]), _mm512_set1_ps(c[2]), _mm512_set1_ps(r2));
+        let mut k = s;
+        // SAFETY: loads are masked to k..e, inside the arrays; the compress-store writes popcount ≤ 16
+        // values at n, inside the reserved capacity, and every one of them is initialised before
+        // set_len.
+        unsafe {
+            while k < e {
+                let valid: __mmask16 = if e - k >= 16 { 0xffff } else { (1u16 << (e - k)) - 1 };
+                let x = _mm512_maskz_loadu_ps(valid, self.xs.as_ptr().add(k));
+                let y = _mm512_maskz_loadu_ps(valid, self.ys.as_ptr().add(k));
+                let z = _mm512_maskz_loadu_ps(valid, self.zs.as_ptr().add(k));
+                let (dx, dy, dz) = (_mm512_sub_ps(cx, x), _mm512_sub_ps(cy, y), _mm512_sub_ps(cz, z));
+                let d2 =
+                    _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
+                let m = _mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(valid, d2, rr);
+                let idx = _mm512_maskz_loadu_epi32(valid, self.order.as_ptr().add(k).cast());
+                _mm512_mask_compressstoreu_epi32(hits.as_mut_ptr().add(n).cast(), m, idx);
+                n += m.count_ones() as usize;
+                k += 16;
+            }
+            hits.set_len(n);
         }
     }
 }
