@@ -52,19 +52,28 @@ fn gate_factors(sig: &[f32], sp: &[f32], n: usize) -> Vec<f32> {
     out
 }
 
+/// One node's factors for 16 channels from its sigmoid (`a`) and softplus (`s`) pre-activations, in
+/// [`ROW`] order.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn factor16(a: std::arch::x86_64::__m512, s: std::arch::x86_64::__m512) -> [std::arch::x86_64::__m512; 6] {
+    use crate::fastmath::avx512::{exp2_half16, reduce16};
+    use std::arch::x86_64::*;
+    let (n, f) = reduce16(s);
+    let (na, fa) = reduce16(_mm512_sub_ps(_mm512_setzero_ps(), a));
+    [s, exp2_half16(f), exp2_half16(_mm512_sub_ps(_mm512_setzero_ps(), f)), n, exp2_half16(fa), na]
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn factor_row(sig: &[f32], sp: &[f32], row: &mut [f32]) {
-    use crate::fastmath::avx512::{exp2_half16, reduce16};
     use std::arch::x86_64::*;
     // SAFETY: `sig` and `sp` hold D values, `row` 6·D.
     unsafe {
         for c in (0..D).step_by(16) {
-            let (a, s) = (_mm512_loadu_ps(sig.as_ptr().add(c)), _mm512_loadu_ps(sp.as_ptr().add(c)));
-            let (n, f) = reduce16(s);
-            let (na, fa) = reduce16(_mm512_sub_ps(_mm512_setzero_ps(), a));
-            let neg_f = _mm512_sub_ps(_mm512_setzero_ps(), f);
-            for (k, v) in [s, exp2_half16(f), exp2_half16(neg_f), n, exp2_half16(fa), na].into_iter().enumerate() {
+            let v = factor16(_mm512_loadu_ps(sig.as_ptr().add(c)), _mm512_loadu_ps(sp.as_ptr().add(c)));
+            for (k, v) in v.into_iter().enumerate() {
                 _mm512_storeu_ps(row.as_mut_ptr().add(k * D + c), v);
             }
         }
@@ -77,16 +86,17 @@ unsafe fn factor_row(sig: &[f32], sp: &[f32], row: &mut [f32]) {
 /// the quotient by a refined reciprocal (≤ 1 ulp from the division). Subnormals are flushed.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn gate_max_factored(ti: &[f32], src: &[f32], edges: &[u32], ln1p: &Ln1p, aggr: &mut [f32; D]) {
+unsafe fn gate_max_factored(ai: &[f32], si: &[f32], src: &[f32], edges: &[u32], ln1p: &Ln1p, aggr: &mut [f32; D]) {
     use std::arch::x86_64::*;
     let _ftz = FlushSubnormals::new();
     let (one, zero, cap) = (_mm512_set1_ps(1.0), _mm512_setzero_ps(), _mm512_set1_ps(126.0));
-    // SAFETY: `ti` holds one ROW, every edge's ROW lies inside `src` (checked by the caller), and
-    // `aggr` D values.
+    // SAFETY: `ai` and `si` hold D values, every edge's ROW lies inside `src` (checked by the
+    // caller), and `aggr` D values.
     unsafe {
         for c in (0..D).step_by(16) {
-            let t = |k: usize| _mm512_loadu_ps(ti.as_ptr().add(k * D + c));
-            let (s_i, mp_i, mn_i, n_i, ms_i, ns_i) = (t(0), t(1), t(2), t(3), t(4), t(5));
+            // the target node's own factors, in registers (only this row uses them)
+            let [s_i, mp_i, mn_i, n_i, ms_i, ns_i] =
+                factor16(_mm512_loadu_ps(ai.as_ptr().add(c)), _mm512_loadu_ps(si.as_ptr().add(c)));
             let mut m = _mm512_loadu_ps(aggr.as_ptr().add(c));
             for &j in edges {
                 let r = src.as_ptr().add(j as usize * ROW + c);
@@ -267,7 +277,7 @@ impl CgConv {
         };
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx512f") && edges.iter().flatten().all(|&j| (j as usize) < ns) {
-            let (ft, fs) = (gate_factors(&af, &as_, nt), gate_factors(&bf, &bs, ns));
+            let fs = gate_factors(&bf, &bs, ns);
             // SAFETY: AVX-512F is present.
             let ln1p = unsafe { Ln1p::new() };
             out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
@@ -275,11 +285,12 @@ impl CgConv {
                 if !edges[i].is_empty() {
                     aggr = [f32::NEG_INFINITY; D];
                     // SAFETY: AVX-512F is present; every source index is below `ns` (checked above).
-                    unsafe { gate_max_factored(&ft[i * ROW..(i + 1) * ROW], &fs, &edges[i], &ln1p, &mut aggr) };
+                    let row = i * D..(i + 1) * D;
+                    unsafe { gate_max_factored(&af[row.clone()], &as_[row], &fs, &edges[i], &ln1p, &mut aggr) };
                 }
                 finish(i, o, &aggr);
             });
-            for v in [ft, fs, af, bf, as_, bs] {
+            for v in [fs, af, bf, as_, bs] {
                 crate::scratch::give(v);
             }
             return out;
@@ -391,7 +402,7 @@ mod tests {
             #[cfg(target_arch = "x86_64")]
             let factors = avx512.then(|| {
                 // SAFETY: AVX-512F is present.
-                (gate_factors(&ai, &si, n), gate_factors(&bf, &bs, n), unsafe { Ln1p::new() })
+                (gate_factors(&bf, &bs, n), unsafe { Ln1p::new() })
             });
             for i in 0..n {
                 let edges: Vec<u32> = (0..(i % 33) as u32).map(|k| (k * 5 + i as u32) % n as u32).collect();
@@ -408,10 +419,10 @@ mod tests {
                     );
                 }
                 #[cfg(target_arch = "x86_64")]
-                if let Some((ft, fs, ln1p)) = &factors {
+                if let Some((fs, ln1p)) = &factors {
                     let mut fast = [f32::NEG_INFINITY; D];
                     // SAFETY: AVX-512F is present; the edges index rows of `fs`.
-                    unsafe { gate_max_factored(&ft[i * ROW..(i + 1) * ROW], fs, &edges, ln1p, &mut fast) };
+                    unsafe { gate_max_factored(&ai[row.clone()], &si[row.clone()], fs, &edges, ln1p, &mut fast) };
                     let want = gate_max_f64(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, false);
                     for c in 0..D {
                         assert!(
@@ -459,7 +470,15 @@ mod gate_timing {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the probe runs where AVX-512F is present (checked by `Ln1p::new`'s caller below).
             let factored = std::arch::is_x86_feature_detected!("avx512f")
-                .then(|| (gate_factors(&ai, &si, n), gate_factors(&bf, &bs, n), unsafe { Ln1p::new() }));
+                .then(|| (gate_factors(&bf, &bs, n), unsafe { Ln1p::new() }));
+            #[cfg(target_arch = "x86_64")]
+            if factored.is_some() {
+                let t = std::time::Instant::now();
+                for _ in 0..20 {
+                    crate::scratch::give(gate_factors(&ai, &si, n));
+                }
+                eprintln!("scale {scale} factors of {n} nodes: {:.3} ms", t.elapsed().as_secs_f64() * 1e3 / 20.0);
+            }
             for name in ["portable", "factored", "portable", "factored"] {
                 let t = std::time::Instant::now();
                 let mut acc = 0f32;
@@ -471,10 +490,17 @@ mod gate_timing {
                             gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
                         } else {
                             #[cfg(target_arch = "x86_64")]
-                            if let Some((ft, fs, ln1p)) = &factored {
+                            if let Some((fs, ln1p)) = &factored {
                                 // SAFETY: AVX-512F is present; the edges index rows of `fs`.
                                 unsafe {
-                                    gate_max_factored(&ft[i * ROW..(i + 1) * ROW], fs, &edges[i], ln1p, &mut aggr)
+                                    gate_max_factored(
+                                        &ai[i * D..(i + 1) * D],
+                                        &si[i * D..(i + 1) * D],
+                                        fs,
+                                        &edges[i],
+                                        ln1p,
+                                        &mut aggr,
+                                    )
                                 };
                             }
                         }
@@ -486,7 +512,7 @@ mod gate_timing {
                     t.elapsed().as_secs_f64() * 1e3 / 20.0
                 );
                 #[cfg(target_arch = "x86_64")]
-                if let (Some((ft, fs, ln1p)), "factored") = (&factored, name) {
+                if let (Some((fs, ln1p)), "factored") = (&factored, name) {
                     let t = std::time::Instant::now();
                     for _ in 0..20 {
                         fastreg_registration::pool::in_pool(|| {
@@ -495,7 +521,14 @@ mod gate_timing {
                                 let mut aggr = [f32::NEG_INFINITY; D];
                                 // SAFETY: AVX-512F is present; the edges index rows of `fs`.
                                 unsafe {
-                                    gate_max_factored(&ft[i * ROW..(i + 1) * ROW], fs, &edges[i], ln1p, &mut aggr)
+                                    gate_max_factored(
+                                        &ai[i * D..(i + 1) * D],
+                                        &si[i * D..(i + 1) * D],
+                                        fs,
+                                        &edges[i],
+                                        ln1p,
+                                        &mut aggr,
+                                    )
                                 };
                                 o.copy_from_slice(&aggr);
                             });

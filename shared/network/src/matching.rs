@@ -10,14 +10,16 @@ use crate::weights::FEATURE_DIM;
 /// The softmax temperature of the similarity (spec §3).
 pub const TEMPERATURE: f32 = 0.01;
 
-/// `f / (‖f‖₂ + 1e-6)` per row.
+/// `f / (‖f‖₂ + 1e-6)` per row (the sum of squares in channel order; rows in parallel).
 pub fn l2_normalise(f: &[f32]) -> Vec<f32> {
-    f.chunks(FEATURE_DIM)
-        .flat_map(|r| {
-            let n = r.iter().map(|v| v * v).sum::<f32>().sqrt() + 1e-6;
-            r.iter().map(move |v| v / n)
-        })
-        .collect()
+    let mut out = vec![0f32; f.len()];
+    out.par_chunks_mut(FEATURE_DIM).zip(f.par_chunks(FEATURE_DIM)).for_each(|(o, r)| {
+        let n = r.iter().map(|v| v * v).sum::<f32>().sqrt() + 1e-6;
+        for (o, v) in o.iter_mut().zip(r) {
+            *o = v / n;
+        }
+    });
+    out
 }
 
 /// `argmax_j src_i · tgt_j` per source row, ties to the lower j; also returns the best similarity.
