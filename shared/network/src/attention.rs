@@ -3,7 +3,9 @@
 //!
 //! `[x_i ‖ x_j] W = x_i W_top + x_j W_bot`, so each linear map is two per-node products (512 × 128 ×
 //! 128) instead of one per edge (16 384 × 256 × 128); the per-edge work is the gate
-//! `σ(a_i + b_j) · softplus(c_i + d_j)` and the max.
+//! `σ(a_i + b_j) · softplus(c_i + d_j)` and the max. With AVX-512 the gate's exponentials are
+//! factored per node (`e^{x_i + x_j} = 2^{n_i + n_j}·m_i m_j`, see `gate_factors`), so an edge costs
+//! products and `vscalefps` instead of exponentials; elsewhere the portable `gate_max` runs.
 
 use fastreg_registration::search::dist2;
 use rayon::prelude::*;
@@ -299,6 +301,8 @@ impl CgConv {
             let mut aggr = [0f32; D];
             if !edges[i].is_empty() {
                 aggr = [f32::NEG_INFINITY; D];
+                #[cfg(target_arch = "x86_64")]
+                let _ftz = FlushSubnormals::new();
                 gate_max(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
             }
             finish(i, o, &aggr);
@@ -468,16 +472,26 @@ mod gate_timing {
             let edges: Vec<Vec<u32>> =
                 (0..n).map(|i| (0..K as u32).map(|k| (k * 13 + i as u32 * 7) % n as u32).collect()).collect();
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: the probe runs where AVX-512F is present (checked by `Ln1p::new`'s caller below).
+            // SAFETY: `Ln1p::new` runs only where AVX-512F is present (the `then` condition).
             let factored = std::arch::is_x86_feature_detected!("avx512f")
                 .then(|| (gate_factors(&bf, &bs, n), unsafe { Ln1p::new() }));
-            #[cfg(target_arch = "x86_64")]
-            if factored.is_some() {
+            // one target row through the factored path (a no-op without AVX-512)
+            let fast_row = |i: usize, aggr: &mut [f32; D]| {
+                #[cfg(target_arch = "x86_64")]
+                if let Some((fs, ln1p)) = &factored {
+                    let row = i * D..(i + 1) * D;
+                    // SAFETY: AVX-512F is present; the edges index rows of `fs`.
+                    unsafe { gate_max_factored(&ai[row.clone()], &si[row], fs, &edges[i], ln1p, aggr) };
+                }
+                let _ = (i, &aggr);
+            };
+            let per_layer = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3 / 20.0;
+            if cfg!(target_arch = "x86_64") && std::arch::is_x86_feature_detected!("avx512f") {
                 let t = std::time::Instant::now();
                 for _ in 0..20 {
                     crate::scratch::give(gate_factors(&ai, &si, n));
                 }
-                eprintln!("scale {scale} factors of {n} nodes: {:.3} ms", t.elapsed().as_secs_f64() * 1e3 / 20.0);
+                eprintln!("scale {scale} factors of {n} nodes: {:.3} ms", per_layer(t));
             }
             for name in ["portable", "factored", "portable", "factored"] {
                 let t = std::time::Instant::now();
@@ -489,55 +503,25 @@ mod gate_timing {
                         if name == "portable" {
                             gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
                         } else {
-                            #[cfg(target_arch = "x86_64")]
-                            if let Some((fs, ln1p)) = &factored {
-                                // SAFETY: AVX-512F is present; the edges index rows of `fs`.
-                                unsafe {
-                                    gate_max_factored(
-                                        &ai[i * D..(i + 1) * D],
-                                        &si[i * D..(i + 1) * D],
-                                        fs,
-                                        &edges[i],
-                                        ln1p,
-                                        &mut aggr,
-                                    )
-                                };
-                            }
+                            fast_row(i, &mut aggr);
                         }
                         acc += aggr[0];
                     }
                 }
-                eprintln!(
-                    "scale {scale} {name}: {:.2} ms per layer on one thread ({acc})",
-                    t.elapsed().as_secs_f64() * 1e3 / 20.0
-                );
-                #[cfg(target_arch = "x86_64")]
-                if let (Some((fs, ln1p)), "factored") = (&factored, name) {
+                eprintln!("scale {scale} {name}: {:.2} ms per layer on one thread ({acc})", per_layer(t));
+                if name == "factored" {
                     let t = std::time::Instant::now();
                     for _ in 0..20 {
                         fastreg_registration::pool::in_pool(|| {
                             let mut out = vec![0f32; n * D];
                             out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
                                 let mut aggr = [f32::NEG_INFINITY; D];
-                                // SAFETY: AVX-512F is present; the edges index rows of `fs`.
-                                unsafe {
-                                    gate_max_factored(
-                                        &ai[i * D..(i + 1) * D],
-                                        &si[i * D..(i + 1) * D],
-                                        fs,
-                                        &edges[i],
-                                        ln1p,
-                                        &mut aggr,
-                                    )
-                                };
+                                fast_row(i, &mut aggr);
                                 o.copy_from_slice(&aggr);
                             });
                         });
                     }
-                    eprintln!(
-                        "scale {scale} factored, the pool: {:.2} ms per layer",
-                        t.elapsed().as_secs_f64() * 1e3 / 20.0
-                    );
+                    eprintln!("scale {scale} factored, the pool: {:.2} ms per layer", per_layer(t));
                 }
             }
         }

@@ -1,6 +1,7 @@
-//! Branch-free f32 `exp` and `ln` that the compiler vectorises (the CGConv gate evaluates three
-//! transcendentals per edge and channel: 2M per cloud). Cephes-style range reduction and minimax
-//! polynomials; relative error ≤ 2 ulp over the range used, checked against libm in the tests.
+//! Branch-free f32 `exp` and `ln` that the compiler vectorises (the portable CGConv gate evaluates
+//! three transcendentals per edge and channel: 2M per cloud), and the AVX-512 pieces of the factored
+//! gate. Cephes-style range reduction and minimax polynomials; relative error ≤ 2 ulp over the range
+//! used, checked against libm and f64 in the tests.
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 const LN2_HI: f32 = 0.693_359_4;

@@ -12,7 +12,7 @@ const IDLE_LIMIT: Duration = Duration::from_millis(2);
 ///
 /// Two costs of short parallel loops on this VM (RESULTS, issue 3): a loop started from a thread
 /// outside the pool injects its job and sleeps until a worker has run it, a wake-up each way; and
-/// a worker that has been idle for more than ~100 µs sleeps, and waking it takes 0.3-1 ms (measured:
+/// a worker idle for a few dozen polling rounds sleeps, and waking it takes 0.3-1 ms (measured:
 /// of a `join` of two 0.9 ms halves, the second half often ran after the first, on the same thread).
 /// RANSAC's rounds and the network's layers are many loops of well under a millisecond.
 ///
