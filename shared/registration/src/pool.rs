@@ -17,7 +17,7 @@ const IDLE_LIMIT: Duration = Duration::from_millis(2);
 /// RANSAC's rounds and the network's layers are many loops of well under a millisecond.
 ///
 /// A polling worker runs whatever the pool has (`rayon::yield_now`) and stops when `op` returns, or
-/// after [`IDLE_LIMIT`] without work, so that concurrent callers, each holding a worker in a poll,
+/// after 2 ms (`IDLE_LIMIT`) without work, so that concurrent callers, each holding a worker in a poll,
 /// cannot wait on each other for longer than that.
 pub fn in_pool<R: Send>(op: impl FnOnce() -> R + Send) -> R {
     let threads = rayon::current_num_threads();
