@@ -341,6 +341,12 @@ impl BallGrid {
 
     /// The first `out.len()` indices in array order with `d² < r²`, padded with the first hit.
     fn query(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>) {
+        self.query_with(c, r, out, hits, true)
+    }
+
+    /// [`query`](Self::query) with the cell scan chosen: AVX-512 where `vector` and the CPU has it,
+    /// else portable.
+    fn query_with(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>, vector: bool) {
         let r2 = r * r;
         hits.clear();
         let range = |a: usize| -> (usize, usize) {
@@ -350,17 +356,18 @@ impl BallGrid {
         };
         let (rx, ry, rz) = (range(0), range(1), range(2));
         #[cfg(target_arch = "x86_64")]
-        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        let vector = vector && std::arch::is_x86_feature_detected!("avx512f");
         for x in rx.0..=rx.1 {
             for y in ry.0..=ry.1 {
                 let base = (x * self.dims[1] + y) * self.dims[2];
                 let (s, e) = (self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
                 #[cfg(target_arch = "x86_64")]
-                if avx512 {
+                if vector {
                     // SAFETY: AVX-512F is present; s..e lies inside the grid's arrays (cell starts).
                     unsafe { self.scan_avx512(c, r2, s, e, hits) };
                     continue;
                 }
+                let _ = vector;
                 // branch-free compaction; d² in `dist2`'s operation order
                 let len = hits.len();
                 hits.resize(len + (e - s), 0);
@@ -461,6 +468,13 @@ mod grid_tests {
                 q.row(*ctr, rad, row, &mut hits);
             }
             assert_eq!(c, b, "r = {rad}, centre by centre");
+            // the portable cell scan, which the AVX-512 one replaces where the CPU has it
+            if let Some(grid) = BallGrid::new(&pts, rad) {
+                for (row, ctr) in c.chunks_mut(ns).zip(&centres) {
+                    grid.query_with(*ctr, rad, row, &mut hits, false);
+                }
+                assert_eq!(c, b, "r = {rad}, portable scan");
+            }
         }
     }
 }
