@@ -169,10 +169,12 @@ fn fps_bucketed(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> 
             if g.lower_bound(c) >= g.max {
                 continue;
             }
+            let mut changed = false;
             for l in &mut leaves[g.start..g.end] {
                 if l.lower_bound(c) >= l.max {
                     continue;
                 }
+                changed = true;
                 // pass 1 (vectorised): the golden d² and the running minimum, and the leaf's maximum
                 let (s, e) = (l.start, l.end);
                 let mut best = -1.0f32;
@@ -191,6 +193,10 @@ fn fps_bucketed(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> 
                 }
                 l.max = best;
                 l.arg = besti;
+            }
+            // the group's maximum moves only with one of its leaves
+            if !changed {
+                continue;
             }
             let (mut best, mut besti) = (-1.0f32, 0u32);
             for l in &leaves[g.start..g.end] {
