@@ -19,6 +19,9 @@ const IDLE_LIMIT: Duration = Duration::from_millis(2);
 /// A polling worker runs whatever the pool has (`rayon::yield_now`) and stops when `op` returns, or
 /// after 2 ms (`IDLE_LIMIT`) without work, so that concurrent callers, each holding a worker in a poll,
 /// cannot wait on each other for longer than that.
+///
+/// The polling takes a core from threads outside the pool: the trainer, whose batch loader runs on
+/// its own thread, measured slower with its step inside `in_pool` (RESULTS), and does not use it.
 pub fn in_pool<R: Send>(op: impl FnOnce() -> R + Send) -> R {
     let threads = rayon::current_num_threads();
     if rayon::current_thread_index().is_some() || threads < 2 {
