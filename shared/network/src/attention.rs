@@ -165,11 +165,6 @@ fn k_smallest(keys: &[f32], k: usize, cand: &mut Vec<u64>, out: &mut Vec<(f32, u
     if k == 0 {
         return;
     }
-    // total_cmp order as unsigned order: flip every bit of negatives, the sign bit of positives
-    let mono = |v: f32| {
-        let b = v.to_bits();
-        b ^ ((((b as i32) >> 31) as u32) | 0x8000_0000)
-    };
     let pack = |i: usize| (u64::from(mono(keys[i])) << 32) | i as u64;
     cand.clear();
     const STRIDE: usize = 8;
@@ -177,14 +172,14 @@ fn k_smallest(keys: &[f32], k: usize, cand: &mut Vec<u64>, out: &mut Vec<(f32, u
         let mut sample: Vec<u32> = keys.iter().step_by(STRIDE).map(|&v| mono(v)).collect();
         let rank = (2 * k * sample.len()).div_ceil(n).min(sample.len()) - 1;
         let (_, &mut t, _) = sample.select_nth_unstable(rank);
-        cand.resize(n + 1, 0);
-        let mut c = 0;
-        for (i, &v) in keys.iter().enumerate() {
-            let m = mono(v);
-            cand[c] = (u64::from(m) << 32) | i as u64;
-            c += usize::from(m <= t);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present.
+            unsafe { filter_avx512(keys, t, cand) };
         }
-        cand.truncate(c);
+        if cand.is_empty() {
+            filter_portable(keys, t, cand);
+        }
     }
     if cand.len() < k {
         cand.clear();
@@ -199,6 +194,71 @@ fn k_smallest(keys: &[f32], k: usize, cand: &mut Vec<u64>, out: &mut Vec<(f32, u
         let i = (e & 0xffff_ffff) as u32;
         (keys[i as usize], i)
     }));
+}
+
+/// `f32::total_cmp` order as unsigned order: every bit of a negative flipped, the sign bit of a
+/// positive.
+#[inline]
+fn mono(v: f32) -> u32 {
+    let b = v.to_bits();
+    b ^ ((((b as i32) >> 31) as u32) | 0x8000_0000)
+}
+
+/// The packed `(image, index)` of every key whose monotone image is at most `t`, in index order,
+/// branch-free.
+fn filter_portable(keys: &[f32], t: u32, cand: &mut Vec<u64>) {
+    cand.clear();
+    cand.resize(keys.len() + 1, 0);
+    let mut c = 0;
+    for (i, &v) in keys.iter().enumerate() {
+        let m = mono(v);
+        cand[c] = (u64::from(m) << 32) | i as u64;
+        c += usize::from(m <= t);
+    }
+    cand.truncate(c);
+}
+
+/// [`filter_portable`] 16 keys at a time: the monotone images compared with `t` in
+/// registers, the indices of the keys at or below it compress-stored (into a per-thread buffer), then
+/// packed with their images. The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+unsafe fn filter_avx512(keys: &[f32], t: u32, cand: &mut Vec<u64>) {
+    thread_local! {
+        static IDX: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    IDX.with_borrow_mut(|idx| {
+        // SAFETY: the caller's AVX-512F check carries over.
+        unsafe { filter_into(keys, t, idx, cand) }
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn filter_into(keys: &[f32], t: u32, idx: &mut Vec<u32>, cand: &mut Vec<u64>) {
+    use std::arch::x86_64::*;
+    let n = keys.len();
+    idx.resize(n + 16, 0);
+    let mut c = 0usize;
+    let (sign, tv) = (_mm512_set1_epi32(i32::MIN), _mm512_set1_epi32(t as i32));
+    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let mut k = 0;
+    // SAFETY: loads are masked to 0..n; each compress-store writes at most 16 values at c ≤ k, inside
+    // `idx` (n + 16 long).
+    unsafe {
+        while k < n {
+            let valid: __mmask16 = if n - k >= 16 { 0xffff } else { (1u16 << (n - k)) - 1 };
+            let b = _mm512_castps_si512(_mm512_maskz_loadu_ps(valid, keys.as_ptr().add(k)));
+            // flip every bit of negatives, the sign bit of positives (as `mono`)
+            let m = _mm512_xor_si512(b, _mm512_or_si512(_mm512_srai_epi32::<31>(b), sign));
+            let le = _mm512_mask_cmple_epu32_mask(valid, m, tv);
+            let i = _mm512_add_epi32(lanes, _mm512_set1_epi32(k as i32));
+            _mm512_mask_compressstoreu_epi32(idx.as_mut_ptr().add(c).cast(), le, i);
+            c += le.count_ones() as usize;
+            k += 16;
+        }
+    }
+    cand.clear();
+    cand.extend(idx[..c].iter().map(|&i| (u64::from(mono(keys[i as usize])) << 32) | u64::from(i)));
 }
 
 /// [`spatial_knn_graph`] with `k` neighbours.
@@ -453,6 +513,16 @@ mod tests {
             want.truncate(k);
             k_smallest(&keys, k, &mut best, &mut out);
             assert_eq!(out, want, "n {n} k {k} levels {levels}");
+            // the vector filter against the portable one, at a threshold from the keys
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f") && n > 0 {
+                let t = mono(keys[n / 2]);
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                filter_portable(&keys, t, &mut a);
+                // SAFETY: AVX-512F is present.
+                unsafe { filter_avx512(&keys, t, &mut b) };
+                assert_eq!(a, b, "n {n}: vector filter");
+            }
         }
     }
 }
