@@ -528,12 +528,12 @@ mod tests {
 }
 
 #[cfg(test)]
-mod gate_timing {
+mod timing {
     use super::*;
     use fastreg_registration::rng::SplitMix;
 
     #[test]
-    #[ignore = "timing probe: cargo test --release -p fastreg-network gate_timing -- --ignored --nocapture"]
+    #[ignore = "timing probe: cargo test --release -p fastreg-network timing::gate_paths -- --ignored --nocapture"]
     fn gate_paths() {
         let mut r = SplitMix::new(1);
         let n = 512;
@@ -596,15 +596,9 @@ mod gate_timing {
             }
         }
     }
-}
-
-#[cfg(test)]
-mod knn_timing {
-    use super::*;
-    use fastreg_registration::rng::SplitMix;
 
     #[test]
-    #[ignore = "timing probe: cargo test --release -p fastreg-network knn_timing -- --ignored --nocapture"]
+    #[ignore = "timing probe: cargo test --release -p fastreg-network timing::knn_parts -- --ignored --nocapture"]
     fn knn_parts() {
         let mut r = SplitMix::new(1);
         let n = 512;
