@@ -553,6 +553,7 @@ mod timing {
                     // SAFETY: AVX-512F is present; the edges index rows of `fs`.
                     unsafe { gate_max_factored(&ai[row.clone()], &si[row], fs, &edges[i], ln1p, aggr) };
                 }
+                #[cfg(not(target_arch = "x86_64"))]
                 let _ = (i, &aggr);
             };
             let per_layer = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3 / 20.0;

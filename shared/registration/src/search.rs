@@ -357,6 +357,8 @@ impl BallGrid {
         let (rx, ry, rz) = (range(0), range(1), range(2));
         #[cfg(target_arch = "x86_64")]
         let vector = vector && std::arch::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = vector;
         for x in rx.0..=rx.1 {
             for y in ry.0..=ry.1 {
                 let base = (x * self.dims[1] + y) * self.dims[2];
@@ -367,7 +369,6 @@ impl BallGrid {
                     unsafe { self.scan_avx512(c, r2, s, e, hits) };
                     continue;
                 }
-                let _ = vector;
                 // branch-free compaction; d² in `dist2`'s operation order
                 let len = hits.len();
                 hits.resize(len + (e - s), 0);
