@@ -349,9 +349,11 @@ impl BallGrid {
     fn query_with(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>, vector: bool) {
         let r2 = r * r;
         hits.clear();
+        // `v.max(0) as usize` is `floor(v).max(0)` (the cast truncates, and both are 0 below zero);
+        // `floor` itself is a libm call on the baseline x86-64 target.
         let range = |a: usize| -> (usize, usize) {
-            let lo = ((c[a] - r - self.origin[a]) * self.inv).floor().max(0.0) as usize;
-            let hi = (((c[a] + r - self.origin[a]) * self.inv).floor().max(0.0) as usize).min(self.dims[a] - 1);
+            let lo = ((c[a] - r - self.origin[a]) * self.inv).max(0.0) as usize;
+            let hi = (((c[a] + r - self.origin[a]) * self.inv).max(0.0) as usize).min(self.dims[a] - 1);
             (lo, hi)
         };
         let (rx, ry, rz) = (range(0), range(1), range(2));

@@ -33,43 +33,51 @@ impl Hasher for KeyHasher {
 }
 
 /// Downsamples to one point per occupied voxel of edge `voxel` metres. Non-finite points must have been
-/// dropped (the readers do); an empty cloud gives an empty cloud. `voxel` is in metres, f64 as Open3D
+/// dropped (the readers do; one left is an error naming its index); an empty cloud gives an empty cloud. `voxel` is in metres, f64 as Open3D
 /// takes it.
 pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
     if !(voxel.is_finite() && voxel > 0.0) {
         return Err(Error::Invalid(format!("voxel size must be a positive number, got {voxel}")));
     }
-    let Some(b) = cloud.bounds() else {
+    if cloud.is_empty() {
         return Ok(PointCloud::default());
-    };
-    if b.min.iter().chain(&b.max).any(|v| !v.is_finite()) {
-        return Err(Error::Invalid("voxel_downsample: cloud has non-finite points".into()));
     }
+    let Some((lo, hi)) = finite_bounds(&cloud.points) else {
+        let i = cloud.points.iter().position(|p| !p.is_finite()).unwrap_or(0);
+        return Err(Error::Invalid(format!("voxel_downsample: point {i} is not finite")));
+    };
     // f64 as Open3D takes it: 0.3 must not pass through f32 (0.30000001), or boundary points move.
     let s = voxel;
-    let vmin: [f64; 3] = std::array::from_fn(|a| f64::from(b.min[a]) - s * 0.5);
-    let extent = (0..3).map(|a| ((f64::from(b.max[a]) - vmin[a]) / s).floor()).fold(0.0f64, f64::max);
+    let vmin: [f64; 3] = std::array::from_fn(|a| f64::from(lo[a]) - s * 0.5);
+    let extent = (0..3).map(|a| ((f64::from(hi[a]) - vmin[a]) / s).floor()).fold(0.0f64, f64::max);
     if extent >= f64::from(1u32 << AXIS_BITS) {
         return Err(Error::Invalid(format!(
             "voxel_downsample: cloud spans {extent} voxels of {voxel} m on one axis (limit {})",
             1u32 << AXIS_BITS
         )));
     }
-    // key → slot; sums in f64, in input order (Open3D's AddPoint order).
+    let mut keys = vec![0u64; cloud.len()];
+    voxel_keys(&cloud.points, vmin, s, &mut keys);
+    // key → slot; sums in f64, in input order (Open3D's AddPoint order). A scan visits a voxel in runs
+    // of consecutive points, so the last slot is tried before the table.
     let mut slots: HashMap<u64, u32, BuildHasherDefault<KeyHasher>> =
         HashMap::with_capacity_and_hasher(cloud.len() / 4 + 16, Default::default());
-    let mut keys: Vec<u64> = Vec::new();
+    let mut hashes: Vec<u64> = Vec::new();
     let mut sums: Vec<[f64; 5]> = Vec::new();
-    for p in &cloud.points {
-        let ix = ((f64::from(p.x) - vmin[0]) / s).floor() as u64;
-        let iy = ((f64::from(p.y) - vmin[1]) / s).floor() as u64;
-        let iz = ((f64::from(p.z) - vmin[2]) / s).floor() as u64;
-        let key = (ix << (2 * AXIS_BITS)) | (iy << AXIS_BITS) | iz;
-        let slot = *slots.entry(splitmix64(key)).or_insert_with(|| {
-            keys.push(key);
-            sums.push([0.0; 5]);
-            (sums.len() - 1) as u32
-        }) as usize;
+    let mut last = (u64::MAX, 0usize);
+    for (p, &key) in cloud.points.iter().zip(&keys) {
+        let slot = if key == last.0 {
+            last.1
+        } else {
+            let h = splitmix64(key);
+            let slot = *slots.entry(h).or_insert_with(|| {
+                hashes.push(h);
+                sums.push([0.0; 5]);
+                (sums.len() - 1) as u32
+            }) as usize;
+            last = (key, slot);
+            slot
+        };
         let a = &mut sums[slot];
         a[0] += f64::from(p.x);
         a[1] += f64::from(p.y);
@@ -77,16 +85,124 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
         a[3] += f64::from(p.intensity);
         a[4] += 1.0;
     }
-    let mut order: Vec<(u64, u32)> = keys.iter().enumerate().map(|(i, &k)| (splitmix64(k), i as u32)).collect();
-    order.sort_unstable();
-    let points = order
-        .iter()
-        .map(|&(_, i)| {
+    let points = sorted_by_hash(&hashes)
+        .into_iter()
+        .map(|i| {
             let a = &sums[i as usize];
             Point::new((a[0] / a[4]) as f32, (a[1] / a[4]) as f32, (a[2] / a[4]) as f32, (a[3] / a[4]) as f32)
         })
         .collect();
     Ok(PointCloud::new(points))
+}
+
+crate::simd_dispatch! {
+    /// Per-axis minimum and maximum of the coordinates; `None` if any coordinate or intensity is not
+    /// finite. Branch-free, so it vectorises (`f32::min`'s NaN rule does not).
+    fn finite_bounds(points: &[Point]) -> Option<([f32; 3], [f32; 3])> {
+        // lanes x y z i x y z i …: 16 points per step in independent accumulators, so the loop is
+        // neither NaN-rule nor latency bound
+        const W: usize = 64;
+        let flat: &[f32] = bytemuck::cast_slice(points);
+        let (mut lo, mut hi, mut bad) = ([f32::INFINITY; W], [f32::NEG_INFINITY; W], [0u32; W]);
+        let mut step = |chunk: &[f32]| {
+            for (l, &v) in chunk.iter().enumerate() {
+                lo[l] = if v < lo[l] { v } else { lo[l] };
+                hi[l] = if v > hi[l] { v } else { hi[l] };
+                // exponent all ones: NaN or infinite
+                bad[l] |= u32::from(v.to_bits() & 0x7f80_0000 == 0x7f80_0000);
+            }
+        };
+        let chunks = flat.chunks_exact(W);
+        let rest = chunks.remainder();
+        chunks.for_each(&mut step);
+        step(rest);
+        let (mut l3, mut h3) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for l in 0..W {
+            if l % 4 < 3 {
+                l3[l % 4] = l3[l % 4].min(lo[l]);
+                h3[l % 4] = h3[l % 4].max(hi[l]);
+            }
+        }
+        (bad.iter().all(|&b| b == 0) && !points.is_empty()).then_some((l3, h3))
+    }
+}
+
+/// `key = ix << 42 | iy << 21 | iz` with `i = floor((p − vmin) / s)` in f64. `p − vmin ≥ s/2 > 0`, so
+/// the truncating cast is the floor (`floor` itself is a libm call on the baseline x86-64 target).
+fn voxel_keys(points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { voxel_keys_avx512(points, vmin, s, keys) };
+    }
+    voxel_keys_portable(points, vmin, s, keys);
+}
+
+#[inline]
+fn voxel_key(q: [u64; 3]) -> u64 {
+    (q[0] << (2 * AXIS_BITS)) | (q[1] << AXIS_BITS) | q[2]
+}
+
+fn voxel_keys_portable(points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
+    for (k, p) in keys.iter_mut().zip(points) {
+        let q = [p.x, p.y, p.z];
+        *k = voxel_key(std::array::from_fn(|a| ((f64::from(q[a]) - vmin[a]) / s) as u64));
+    }
+}
+
+/// Two points (lanes x y z i x y z i) per step: the same f64 subtraction, division and truncation as
+/// the portable loop, eight lanes at a time; the intensity lanes are dropped.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq")]
+fn voxel_keys_avx512(points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
+    use std::arch::x86_64::*;
+    let n = points.len().min(keys.len());
+    let flat: &[f32] = bytemuck::cast_slice(&points[..n]);
+    let vm = _mm512_setr_pd(vmin[0], vmin[1], vmin[2], 0.0, vmin[0], vmin[1], vmin[2], 0.0);
+    let sv = _mm512_set1_pd(s);
+    let mut q = [0u64; 8];
+    for (k, c) in keys[..n].chunks_exact_mut(2).zip(flat.chunks_exact(8)) {
+        // SAFETY: `c` holds 8 f32 and `q` 8 u64; both accesses are unaligned.
+        unsafe {
+            let p = _mm512_cvtps_pd(_mm256_loadu_ps(c.as_ptr()));
+            let d = _mm512_div_pd(_mm512_sub_pd(p, vm), sv);
+            _mm512_storeu_si512(q.as_mut_ptr().cast(), _mm512_cvttpd_epu64(d));
+        }
+        k[0] = voxel_key([q[0], q[1], q[2]]);
+        k[1] = voxel_key([q[4], q[5], q[6]]);
+    }
+    if n % 2 == 1 {
+        voxel_keys_portable(&points[n - 1..n], vmin, s, &mut keys[n - 1..n]);
+    }
+}
+
+/// Indices of `hashes` (distinct) in ascending order: a counting sort on the top bits (the hashes are
+/// uniform, so buckets hold about one entry), then each bucket sorted on its own.
+fn sorted_by_hash(hashes: &[u64]) -> Vec<u32> {
+    let n = hashes.len();
+    let bits = (usize::BITS - n.leading_zeros()).clamp(1, 24);
+    let shift = 64 - bits;
+    let mut start = vec![0u32; (1usize << bits) + 1];
+    for &h in hashes {
+        start[(h >> shift) as usize + 1] += 1;
+    }
+    for b in 1..start.len() {
+        start[b] += start[b - 1];
+    }
+    let mut next = start.clone();
+    let mut out = vec![(0u64, 0u32); n];
+    for (i, &h) in hashes.iter().enumerate() {
+        let b = (h >> shift) as usize;
+        out[next[b] as usize] = (h, i as u32);
+        next[b] += 1;
+    }
+    for w in start.windows(2) {
+        let bucket = &mut out[w[0] as usize..w[1] as usize];
+        if bucket.len() > 1 {
+            bucket.sort_unstable();
+        }
+    }
+    out.into_iter().map(|(_, i)| i).collect()
 }
 
 #[cfg(test)]
@@ -108,6 +224,81 @@ mod tests {
         assert_eq!(pts[1], Point::new(1.0, 0.0, 0.0, 0.5));
     }
 
+    /// The definition written out plainly (floor, a map, a full sort) against the fast path, bit for bit,
+    /// on scan-like runs, shuffled points and points on voxel boundaries.
+    #[test]
+    fn equals_the_plain_definition() {
+        fn plain(c: &PointCloud, s: f64) -> Vec<Point> {
+            let b = c.bounds().expect("bounds");
+            let vmin: [f64; 3] = std::array::from_fn(|a| f64::from(b.min[a]) - s * 0.5);
+            let mut m: std::collections::BTreeMap<u64, (u64, [f64; 5])> = Default::default();
+            for p in &c.points {
+                let i: [u64; 3] =
+                    std::array::from_fn(|a| ((f64::from([p.x, p.y, p.z][a]) - vmin[a]) / s).floor() as u64);
+                let key = (i[0] << 42) | (i[1] << 21) | i[2];
+                let e = m.entry(splitmix64(key)).or_insert((key, [0.0; 5]));
+                for (acc, v) in e.1.iter_mut().zip([p.x, p.y, p.z, p.intensity, 1.0]) {
+                    *acc += f64::from(v);
+                }
+            }
+            m.values()
+                .map(|(_, a)| {
+                    Point::new((a[0] / a[4]) as f32, (a[1] / a[4]) as f32, (a[2] / a[4]) as f32, (a[3] / a[4]) as f32)
+                })
+                .collect()
+        }
+        let mut rng = crate::rng::SplitMix::new(7);
+        let mut pts: Vec<Point> = (0..20_000)
+            .map(|i| {
+                let t = i as f32 * 0.002;
+                Point::new(20.0 * t.cos(), 20.0 * t.sin(), rng.unit() as f32 * 2.0 - 1.0, rng.unit() as f32)
+            })
+            .collect();
+        pts.extend((0..300).map(|i| Point::new((i % 10) as f32 * 0.3, (i / 10) as f32 * 0.15, 0.0, 0.0)));
+        for cloud in [pts.clone(), {
+            let mut p = pts.clone();
+            for i in (1..p.len()).rev() {
+                p.swap(i, rng.below(i + 1));
+            }
+            p
+        }] {
+            let c = PointCloud::new(cloud);
+            let got = voxel_downsample(&c, 0.3).expect("voxelise");
+            assert_eq!(got.points, plain(&c, 0.3));
+        }
+    }
+
+    #[test]
+    fn vector_keys_equal_portable_keys() {
+        let mut rng = crate::rng::SplitMix::new(3);
+        for n in [0usize, 1, 2, 7, 1001] {
+            let pts: Vec<Point> = (0..n)
+                .map(|_| {
+                    let v = [0, 1, 2].map(|_| (rng.unit() * 90.0 - 45.0) as f32);
+                    // some points exactly on voxel boundaries
+                    let v = if rng.below(4) == 0 { v.map(|x| (x / 0.3).round() * 0.3) } else { v };
+                    Point::new(v[0], v[1], v[2], rng.unit() as f32)
+                })
+                .collect();
+            let vmin = [-45.15, -45.15, -45.15];
+            let (mut a, mut b) = (vec![0u64; n], vec![1u64; n]);
+            voxel_keys(&pts, vmin, 0.3, &mut a);
+            voxel_keys_portable(&pts, vmin, 0.3, &mut b);
+            assert_eq!(a, b, "n = {n}");
+        }
+    }
+
+    #[test]
+    fn hash_order_with_crowded_buckets() {
+        // top bits shared by many entries: buckets far from the usual one entry each
+        let hashes: Vec<u64> = (0..5000u64).map(|i| (i % 7) << 61 | splitmix64(i) >> 3).collect();
+        let got: Vec<u64> = sorted_by_hash(&hashes).into_iter().map(|i| hashes[i as usize]).collect();
+        let mut want = hashes.clone();
+        want.sort_unstable();
+        assert_eq!(got, want);
+        assert!(sorted_by_hash(&[]).is_empty());
+    }
+
     #[test]
     fn empty_and_bad_sizes() {
         assert!(voxel_downsample(&PointCloud::default(), 0.3).expect("empty").is_empty());
@@ -116,6 +307,15 @@ mod tests {
         assert!(voxel_downsample(&c, f64::NAN).is_err());
         let far = PointCloud::new(vec![Point::default(), Point::new(1e6, 0.0, 0.0, 0.0)]);
         assert!(voxel_downsample(&far, 0.1).is_err());
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for axis in 0..4 {
+                let mut v = [1.0f32; 4];
+                v[axis] = bad;
+                let c = PointCloud::new(vec![Point::default(), Point::default(), Point::new(v[0], v[1], v[2], v[3])]);
+                let e = voxel_downsample(&c, 0.3).expect_err("non-finite").to_string();
+                assert!(e.contains("point 2 is not finite"), "{e}");
+            }
+        }
     }
 
     #[test]
