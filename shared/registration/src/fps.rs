@@ -59,7 +59,9 @@ impl Node {
     fn lower_bound(&self, c: [f32; 3]) -> f32 {
         let mut s = 0.0f32;
         for a in 0..3 {
-            let d = (self.lo[a] - c[a]).max(c[a] - self.hi[a]).max(0.0);
+            let (below, above) = (self.lo[a] - c[a], c[a] - self.hi[a]);
+            let d = if below > above { below } else { above };
+            let d = if d > 0.0 { d } else { 0.0 };
             s += d * d;
         }
         s * (1.0 - 1e-5)
@@ -180,9 +182,12 @@ fn fps_bucketed(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> 
                 let mut best = -1.0f32;
                 for ((t, x), (y, z)) in temp[s..e].iter_mut().zip(&xs[s..e]).zip(ys[s..e].iter().zip(&zs[s..e])) {
                     let (dx, dy, dz) = (x - c[0], y - c[1], z - c[2]);
-                    let v = ((dx * dx + dy * dy) + dz * dz).min(*t);
+                    // compare-and-select, not `f32::min`/`max`, whose NaN rule costs two more vector
+                    // operations each (the coordinates are finite, so the values are the same)
+                    let d = (dx * dx + dy * dy) + dz * dz;
+                    let v = if d < *t { d } else { *t };
                     *t = v;
-                    best = best.max(v);
+                    best = if v > best { v } else { best };
                 }
                 // pass 2: the lowest original index holding the maximum
                 let mut besti = u32::MAX;
