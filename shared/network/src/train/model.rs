@@ -503,12 +503,9 @@ fn plinear_backward<T: Real>(
         let dc = &dy[r0 * out..r1 * out];
         let xc: std::borrow::Cow<[T]> = match x {
             Input::Rows(v) => std::borrow::Cow::Borrowed(&v[r0 * inp..r1 * inp]),
-            Input::BnRelu(bn, g, be) => std::borrow::Cow::Owned(
-                bn.xhat[r0 * inp..r1 * inp]
-                    .chunks_exact(inp)
-                    .flat_map(|h| (0..inp).map(move |k| (g[k] * h[k] + be[k]).max(T::zero())))
-                    .collect(),
-            ),
+            Input::BnRelu(bn, g, be) => {
+                std::borrow::Cow::Owned(bn_relu_rows(&bn.xhat[r0 * inp..r1 * inp], &g[..inp], &be[..inp]))
+            }
         };
         let n = r1 - r0;
         let mut dw = vec![T::zero(); out * inp];
@@ -530,6 +527,20 @@ fn plinear_backward<T: Real>(
         }
     }
     (dx, dw)
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `relu(γ x̂ + β)` row by row (the recomputed input of a linear layer's backward).
+    fn bn_relu_rows<T: Real>(xhat: &[T], g: &[T], be: &[T]) -> Vec<T> {
+        let c = g.len();
+        let mut out = vec![T::zero(); xhat.len()];
+        for (o, h) in out.chunks_exact_mut(c).zip(xhat.chunks_exact(c)) {
+            for (((o, h), g), b) in o.iter_mut().zip(h).zip(g).zip(&be[..c]) {
+                *o = (*g * *h + *b).max(T::zero());
+            }
+        }
+        out
+    }
 }
 
 fn record<T: Real>(stats: &mut Vec<BatchStats>, prefix: String, bn: &BnCache<T>) {

@@ -191,24 +191,10 @@ pub fn batchnorm_train_act<T: Real>(
     eps: T,
     relu: bool,
 ) -> (Vec<T>, BnCache<T>) {
-    let m = |r: usize| mult.map_or(T::one(), |m| m[r]);
     let parts: Vec<(Vec<f64>, Vec<f64>, f64)> = x
         .par_chunks(ROW_CHUNK * c)
         .enumerate()
-        .map(|(b, block)| {
-            let (mut s1, mut s2, mut n) = (vec![0f64; c], vec![0f64; c], 0f64);
-            let (a1, a2) = (&mut s1[..c], &mut s2[..c]);
-            for (i, row) in block.chunks_exact(c).enumerate() {
-                let w = m(b * ROW_CHUNK + i).f64();
-                n += w;
-                for ((p, q), v) in a1.iter_mut().zip(a2.iter_mut()).zip(row) {
-                    let v = v.f64();
-                    *p += w * v;
-                    *q += w * v * v;
-                }
-            }
-            (s1, s2, n)
-        })
+        .map(|(b, block)| bn_stats_block(block, c, b * ROW_CHUNK, mult))
         .collect();
     let (mut s1, mut s2, mut count) = (vec![0f64; c], vec![0f64; c], 0f64);
     for (a, b, n) in parts {
@@ -225,18 +211,11 @@ pub fn batchnorm_train_act<T: Real>(
     let inv_std: Vec<T> = var64.iter().map(|v| T::cast(1.0 / (v + eps.to_f64().unwrap_or(1e-5)).sqrt())).collect();
     let mut xhat = vec![T::zero(); x.len()];
     let mut y = vec![T::zero(); x.len()];
-    xhat.par_chunks_mut(ROW_CHUNK * c).zip(y.par_chunks_mut(ROW_CHUNK * c)).zip(x.par_chunks(ROW_CHUNK * c)).for_each(
-        |((h, y), x)| {
-            let floor = if relu { T::zero() } else { T::neg_infinity() };
-            let (mean, inv_std, gamma, beta) = (&mean[..c], &inv_std[..c], &gamma[..c], &beta[..c]);
-            for ((h, y), x) in h.chunks_exact_mut(c).zip(y.chunks_exact_mut(c)).zip(x.chunks_exact(c)) {
-                for (((hk, yk), xk), k) in h.iter_mut().zip(y.iter_mut()).zip(x).zip(0..c) {
-                    *hk = (*xk - mean[k]) * inv_std[k];
-                    *yk = (gamma[k] * *hk + beta[k]).max(floor);
-                }
-            }
-        },
-    );
+    let affine = BnAffine { mean: &mean, inv_std: &inv_std, gamma, beta, relu };
+    xhat.par_chunks_mut(ROW_CHUNK * c)
+        .zip(y.par_chunks_mut(ROW_CHUNK * c))
+        .zip(x.par_chunks(ROW_CHUNK * c))
+        .for_each(|((h, y), x)| bn_apply_block(x, c, &affine, h, y));
     (y, BnCache { xhat, inv_std, mean, var, count: T::cast(count) })
 }
 
@@ -262,7 +241,6 @@ pub fn batchnorm_train_act_backward<T: Real>(
     relu_beta: Option<&[T]>,
     cache: &BnCache<T>,
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
-    let m = |r: usize| mult.map_or(T::one(), |m| m[r]);
     // the ReLU passes where γ x̂ + β > 0; without one, a threshold of +∞ passes everything
     let thr: Vec<T> = relu_beta.map_or_else(|| vec![T::infinity(); c], |b| b[..c].to_vec());
     let (thr, gamma) = (&thr[..c], &gamma[..c]);
@@ -270,18 +248,8 @@ pub fn batchnorm_train_act_backward<T: Real>(
         .par_chunks(ROW_CHUNK * c)
         .enumerate()
         .map(|(b, block)| {
-            let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
-            let (sg_, sb_) = (&mut sg[..c], &mut sb[..c]);
-            for (i, g) in block.chunks_exact(c).enumerate() {
-                let r = b * ROW_CHUNK + i;
-                let h = &cache.xhat[r * c..(r + 1) * c];
-                for ((((a, s), g), h), k) in sg_.iter_mut().zip(sb_.iter_mut()).zip(g).zip(h).zip(0..c) {
-                    let g = if gamma[k] * *h + thr[k] > T::zero() { *g } else { T::zero() };
-                    *a += g * *h;
-                    *s += g;
-                }
-            }
-            (sg, sb)
+            let r0 = b * ROW_CHUNK;
+            bn_grad_sums_block(block, &cache.xhat[r0 * c..r0 * c + block.len()], c, gamma, thr)
         })
         .collect();
     let (mut dgamma, mut dbeta) = (vec![T::zero(); c], vec![T::zero(); c]);
@@ -295,18 +263,98 @@ pub fn batchnorm_train_act_backward<T: Real>(
     let n = cache.count;
     let mut dx = vec![T::zero(); dy.len()];
     let a: Vec<T> = (0..c).map(|k| gamma[k] * cache.inv_std[k] / n).collect();
-    let (a, dg, db) = (&a[..c], &dgamma[..c], &dbeta[..c]);
+    let sums = BnGradSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, gamma, thr, n };
     dx.par_chunks_mut(ROW_CHUNK * c).enumerate().for_each(|(b, out)| {
-        for (i, o) in out.chunks_exact_mut(c).enumerate() {
-            let r = b * ROW_CHUNK + i;
-            let (g, h, w) = (&dy[r * c..(r + 1) * c], &cache.xhat[r * c..(r + 1) * c], m(r));
+        let (r0, r1) = (b * ROW_CHUNK * c, b * ROW_CHUNK * c + out.len());
+        let w = mult.map(|m| &m[b * ROW_CHUNK..b * ROW_CHUNK + out.len() / c]);
+        bn_dx_block(&dy[r0..r1], &cache.xhat[r0..r1], w, c, &sums, out);
+    });
+    (dx, dgamma, dbeta)
+}
+
+/// The per-channel affine map of a BatchNorm forward, optionally followed by ReLU.
+struct BnAffine<'a, T> {
+    mean: &'a [T],
+    inv_std: &'a [T],
+    gamma: &'a [T],
+    beta: &'a [T],
+    relu: bool,
+}
+
+/// The reduced sums a BatchNorm backward needs per channel.
+struct BnGradSums<'a, T> {
+    /// `γ·inv_std/N`
+    a: &'a [T],
+    dgamma: &'a [T],
+    dbeta: &'a [T],
+    gamma: &'a [T],
+    thr: &'a [T],
+    n: T,
+}
+
+// The BatchNorm passes are the training step's memory-bound bulk: compiled for the CPU's vector unit
+// (the loops vectorise across channels, each channel's sums keep their row order, so every path
+// gives the same bits).
+fastreg_registration::simd_dispatch! {
+    /// Weighted sums `Σ m x`, `Σ m x²` (f64) and `Σ m` over one block of rows starting at row `r0`.
+    fn bn_stats_block<T: Real>(block: &[T], c: usize, r0: usize, mult: Option<&[T]>) -> (Vec<f64>, Vec<f64>, f64) {
+        let (mut s1, mut s2, mut n) = (vec![0f64; c], vec![0f64; c], 0f64);
+        let (a1, a2) = (&mut s1[..c], &mut s2[..c]);
+        for (i, row) in block.chunks_exact(c).enumerate() {
+            let w = mult.map_or(T::one(), |m| m[r0 + i]).f64();
+            n += w;
+            for ((p, q), v) in a1.iter_mut().zip(a2.iter_mut()).zip(row) {
+                let v = v.f64();
+                *p += w * v;
+                *q += w * v * v;
+            }
+        }
+        (s1, s2, n)
+    }
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `x̂ = (x − μ)·inv_std` and `y = γ x̂ + β` (then ReLU) over one block.
+    fn bn_apply_block<T: Real>(x: &[T], c: usize, f: &BnAffine<T>, h: &mut [T], y: &mut [T]) {
+        let floor = if f.relu { T::zero() } else { T::neg_infinity() };
+        let (mean, inv_std, gamma, beta) = (&f.mean[..c], &f.inv_std[..c], &f.gamma[..c], &f.beta[..c]);
+        for ((h, y), x) in h.chunks_exact_mut(c).zip(y.chunks_exact_mut(c)).zip(x.chunks_exact(c)) {
+            for (((hk, yk), xk), k) in h.iter_mut().zip(y.iter_mut()).zip(x).zip(0..c) {
+                *hk = (*xk - mean[k]) * inv_std[k];
+                *yk = (gamma[k] * *hk + beta[k]).max(floor);
+            }
+        }
+    }
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `Σ g x̂` and `Σ g` per channel over one block, `g` masked by the fused ReLU (`γ x̂ + thr > 0`).
+    fn bn_grad_sums_block<T: Real>(dy: &[T], xhat: &[T], c: usize, gamma: &[T], thr: &[T]) -> (Vec<T>, Vec<T>) {
+        let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
+        let (sg_, sb_, gamma, thr) = (&mut sg[..c], &mut sb[..c], &gamma[..c], &thr[..c]);
+        for (g, h) in dy.chunks_exact(c).zip(xhat.chunks_exact(c)) {
+            for ((((a, s), g), h), k) in sg_.iter_mut().zip(sb_.iter_mut()).zip(g).zip(h).zip(0..c) {
+                let g = if gamma[k] * *h + thr[k] > T::zero() { *g } else { T::zero() };
+                *a += g * *h;
+                *s += g;
+            }
+        }
+        (sg, sb)
+    }
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `dx = a·(N·g − m·Σg − m·x̂·Σg x̂)` over one block (`mult`: this block's multiplicities).
+    fn bn_dx_block<T: Real>(dy: &[T], xhat: &[T], mult: Option<&[T]>, c: usize, s: &BnGradSums<T>, out: &mut [T]) {
+        let (a, dg, db, gamma, thr, n) = (&s.a[..c], &s.dgamma[..c], &s.dbeta[..c], &s.gamma[..c], &s.thr[..c], s.n);
+        for (i, ((o, g), h)) in out.chunks_exact_mut(c).zip(dy.chunks_exact(c)).zip(xhat.chunks_exact(c)).enumerate() {
+            let w = mult.map_or(T::one(), |m| m[i]);
             for (((o, g), h), k) in o.iter_mut().zip(g).zip(h).zip(0..c) {
                 let gk = if gamma[k] * *h + thr[k] > T::zero() { *g } else { T::zero() };
                 *o = a[k] * (n * gk - w * db[k] - w * *h * dg[k]);
             }
         }
-    });
-    (dx, dgamma, dbeta)
+    }
 }
 
 /// ReLU in place; returns the mask of positive entries for the backward pass.
@@ -337,22 +385,29 @@ pub fn segment_max<T: Real>(x: &[T], c: usize, seg: &[usize]) -> (Vec<T>, Vec<u3
     let mut out = vec![T::zero(); s * c];
     let mut arg = vec![0u32; s * c];
     out.par_chunks_mut(c).zip(arg.par_chunks_mut(c)).enumerate().for_each(|(g, (o, a))| {
-        if seg[g + 1] == seg[g] {
-            a.iter_mut().for_each(|v| *v = seg[g] as u32);
+        segment_max_one(&x[seg[g] * c..seg[g + 1] * c], seg[g], o, a);
+    });
+    (out, arg)
+}
+
+fastreg_registration::simd_dispatch! {
+    /// One segment of [`segment_max`] (`rows` start at row `first`; none: zeros, the first row's index).
+    fn segment_max_one<T: Real>(rows: &[T], first: usize, o: &mut [T], a: &mut [u32]) {
+        let c = o.len();
+        a.iter_mut().for_each(|v| *v = first as u32);
+        if rows.is_empty() {
             return;
         }
-        o.copy_from_slice(&x[seg[g] * c..(seg[g] + 1) * c]);
-        a.iter_mut().for_each(|v| *v = seg[g] as u32);
-        for r in seg[g] + 1..seg[g + 1] {
-            for ((v, om), am) in x[r * c..(r + 1) * c].iter().zip(o.iter_mut()).zip(a.iter_mut()) {
+        o.copy_from_slice(&rows[..c]);
+        for (r, row) in rows.chunks_exact(c).enumerate().skip(1) {
+            for ((v, om), am) in row.iter().zip(o.iter_mut()).zip(a.iter_mut()) {
                 if *v > *om {
                     *om = *v;
-                    *am = r as u32;
+                    *am = (first + r) as u32;
                 }
             }
         }
-    });
-    (out, arg)
+    }
 }
 
 /// Gradient of [`segment_max`]: the winning row of each (segment, channel) receives it.
@@ -411,12 +466,19 @@ pub fn gate_max<T: Real>(af: &[T], as_: &[T], bf: &[T], bs: &[T], edges: &[Vec<u
     let mut out = vec![T::zero(); n * d];
     let mut arg = vec![u32::MAX; n * d];
     out.par_chunks_mut(d).zip(arg.par_chunks_mut(d)).enumerate().for_each(|(i, (o, a))| {
-        if edges[i].is_empty() {
-            return;
+        if !edges[i].is_empty() {
+            gate_max_node(&af[i * d..(i + 1) * d], &as_[i * d..(i + 1) * d], bf, bs, &edges[i], o, a);
         }
+    });
+    (out, arg)
+}
+
+fastreg_registration::simd_dispatch! {
+    /// One target node of [`gate_max`]: the max over its edges and the winning source per channel.
+    fn gate_max_node<T: Real>(ai: &[T], si: &[T], bf: &[T], bs: &[T], edges: &[u32], o: &mut [T], a: &mut [u32]) {
+        let d = o.len();
         o.iter_mut().for_each(|v| *v = T::neg_infinity());
-        let (ai, si) = (&af[i * d..(i + 1) * d], &as_[i * d..(i + 1) * d]);
-        for &j in &edges[i] {
+        for &j in edges {
             let j = j as usize;
             let (bj, tj) = (&bf[j * d..(j + 1) * d], &bs[j * d..(j + 1) * d]);
             for (((((om, am), a_), b_), s_), t_) in o.iter_mut().zip(a.iter_mut()).zip(ai).zip(bj).zip(si).zip(tj) {
@@ -427,8 +489,7 @@ pub fn gate_max<T: Real>(af: &[T], as_: &[T], bf: &[T], bs: &[T], edges: &[Vec<u
                 }
             }
         }
-    });
-    (out, arg)
+    }
 }
 
 /// Gradients of [`gate_max`]: `(d af, d as, d bf, d bs)`.
