@@ -5,6 +5,8 @@
 //! m identical rows, and the gradient it receives is the sum over its copies; the BatchNorm statistics
 //! and backward below weight rows accordingly, which is exact.
 
+use std::mem::MaybeUninit;
+
 use num_traits::Float;
 use rayon::prelude::*;
 
@@ -209,13 +211,22 @@ pub fn batchnorm_train_act<T: Real>(
     let mean: Vec<T> = mean64.iter().map(|v| T::cast(*v)).collect();
     let var: Vec<T> = var64.iter().map(|v| T::cast(*v)).collect();
     let inv_std: Vec<T> = var64.iter().map(|v| T::cast(1.0 / (v + eps.to_f64().unwrap_or(1e-5)).sqrt())).collect();
-    let mut xhat = vec![T::zero(); x.len()];
-    let mut y = vec![T::zero(); x.len()];
     let affine = BnAffine { mean: &mean, inv_std: &inv_std, gamma, beta, relu };
-    xhat.par_chunks_mut(ROW_CHUNK * c)
-        .zip(y.par_chunks_mut(ROW_CHUNK * c))
+    let n = x.len();
+    assert!(n.is_multiple_of(c), "batchnorm: {n} values are not rows of {c}");
+    // written without a zeroing pass first (recycled heap memory would be zeroed, then overwritten)
+    let (mut xhat, mut y) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    xhat.spare_capacity_mut()[..n]
+        .par_chunks_mut(ROW_CHUNK * c)
+        .zip(y.spare_capacity_mut()[..n].par_chunks_mut(ROW_CHUNK * c))
         .zip(x.par_chunks(ROW_CHUNK * c))
         .for_each(|((h, y), x)| bn_apply_block(x, c, &affine, h, y));
+    // SAFETY: the three chunkings are equal, and `bn_apply_block` writes every element of `h` and `y`
+    // (whole rows of `c`, `n` a multiple of `c`, lengths asserted there).
+    unsafe {
+        xhat.set_len(n);
+        y.set_len(n);
+    }
     (y, BnCache { xhat, inv_std, mean, var, count: T::cast(count) })
 }
 
@@ -261,14 +272,18 @@ pub fn batchnorm_train_act_backward<T: Real>(
     }
     // dx_u = γ·inv_std/N · (N·G_u − m_u·Σ G − m_u·x̂_u·Σ G x̂)
     let n = cache.count;
-    let mut dx = vec![T::zero(); dy.len()];
     let a: Vec<T> = (0..c).map(|k| gamma[k] * cache.inv_std[k] / n).collect();
     let sums = BnGradSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, gamma, thr, n };
-    dx.par_chunks_mut(ROW_CHUNK * c).enumerate().for_each(|(b, out)| {
+    let len = dy.len();
+    assert!(len.is_multiple_of(c) && cache.xhat.len() == len, "batchnorm backward: {len} gradients for rows of {c}");
+    let mut dx = Vec::with_capacity(len);
+    dx.spare_capacity_mut()[..len].par_chunks_mut(ROW_CHUNK * c).enumerate().for_each(|(b, out)| {
         let (r0, r1) = (b * ROW_CHUNK * c, b * ROW_CHUNK * c + out.len());
         let w = mult.map(|m| &m[b * ROW_CHUNK..b * ROW_CHUNK + out.len() / c]);
         bn_dx_block(&dy[r0..r1], &cache.xhat[r0..r1], w, c, &sums, out);
     });
+    // SAFETY: `bn_dx_block` writes every element of each chunk (whole rows, lengths asserted there).
+    unsafe { dx.set_len(len) };
     (dx, dgamma, dbeta)
 }
 
@@ -315,13 +330,16 @@ fastreg_registration::simd_dispatch! {
 
 fastreg_registration::simd_dispatch! {
     /// `x̂ = (x − μ)·inv_std` and `y = γ x̂ + β` (then ReLU) over one block.
-    fn bn_apply_block<T: Real>(x: &[T], c: usize, f: &BnAffine<T>, h: &mut [T], y: &mut [T]) {
+    fn bn_apply_block<T: Real>(x: &[T], c: usize, f: &BnAffine<T>, h: &mut [MaybeUninit<T>], y: &mut [MaybeUninit<T>]) {
+        // every element of `h` and `y` is written (the callers rely on it)
+        assert!(h.len() == x.len() && y.len() == x.len() && x.len().is_multiple_of(c), "bn_apply_block: ragged block");
         let floor = if f.relu { T::zero() } else { T::neg_infinity() };
         let (mean, inv_std, gamma, beta) = (&f.mean[..c], &f.inv_std[..c], &f.gamma[..c], &f.beta[..c]);
         for ((h, y), x) in h.chunks_exact_mut(c).zip(y.chunks_exact_mut(c)).zip(x.chunks_exact(c)) {
             for (((hk, yk), xk), k) in h.iter_mut().zip(y.iter_mut()).zip(x).zip(0..c) {
-                *hk = (*xk - mean[k]) * inv_std[k];
-                *yk = (gamma[k] * *hk + beta[k]).max(floor);
+                let v = (*xk - mean[k]) * inv_std[k];
+                hk.write(v);
+                yk.write((gamma[k] * v + beta[k]).max(floor));
             }
         }
     }
@@ -345,13 +363,15 @@ fastreg_registration::simd_dispatch! {
 
 fastreg_registration::simd_dispatch! {
     /// `dx = a·(N·g − m·Σg − m·x̂·Σg x̂)` over one block (`mult`: this block's multiplicities).
-    fn bn_dx_block<T: Real>(dy: &[T], xhat: &[T], mult: Option<&[T]>, c: usize, s: &BnGradSums<T>, out: &mut [T]) {
+    fn bn_dx_block<T: Real>(dy: &[T], xhat: &[T], mult: Option<&[T]>, c: usize, s: &BnGradSums<T>, out: &mut [MaybeUninit<T>]) {
+        // every element of `out` is written (the caller relies on it)
+        assert!(dy.len() == out.len() && xhat.len() == out.len() && out.len().is_multiple_of(c), "bn_dx_block: ragged block");
         let (a, dg, db, gamma, thr, n) = (&s.a[..c], &s.dgamma[..c], &s.dbeta[..c], &s.gamma[..c], &s.thr[..c], s.n);
         for (i, ((o, g), h)) in out.chunks_exact_mut(c).zip(dy.chunks_exact(c)).zip(xhat.chunks_exact(c)).enumerate() {
             let w = mult.map_or(T::one(), |m| m[i]);
             for (((o, g), h), k) in o.iter_mut().zip(g).zip(h).zip(0..c) {
                 let gk = if gamma[k] * *h + thr[k] > T::zero() { *g } else { T::zero() };
-                *o = a[k] * (n * gk - w * db[k] - w * *h * dg[k]);
+                o.write(a[k] * (n * gk - w * db[k] - w * *h * dg[k]));
             }
         }
     }
