@@ -7,11 +7,13 @@
 //! stats updated twice); the cross conv runs over all nodes, cloud-0 nodes aggregating 0 (spec §2).
 
 use std::collections::{BTreeMap, HashMap};
+use std::mem::MaybeUninit;
 
 use fastreg_registration::Pose;
 use fastreg_registration::fps::farthest_point_sampling;
 use fastreg_registration::rng::SplitMix;
 use fastreg_registration::search::ball_query_points;
+
 use rayon::prelude::*;
 
 use super::ops::{
@@ -471,10 +473,17 @@ struct CgCache<T> {
 
 /// Row-parallel `y = x Wᵀ` (no bias).
 fn plinear<T: Real>(x: &[T], rows: usize, w: &[T], inp: usize, out: usize) -> Vec<T> {
-    let mut y = vec![T::zero(); rows * out];
-    y.par_chunks_mut(ROW_CHUNK * out).zip(x.par_chunks(ROW_CHUNK * inp)).for_each(|(yc, xc)| {
-        T::gemm(xc.len() / inp, inp, out, xc, w, 1, inp as isize, yc, false);
-    });
+    assert_eq!(x.len(), rows * inp, "plinear: input is not {rows}×{inp}");
+    // written without a zeroing pass (recycled heap memory would be zeroed, then overwritten)
+    let mut y = Vec::with_capacity(rows * out);
+    y.spare_capacity_mut()[..rows * out].par_chunks_mut(ROW_CHUNK * out).zip(x.par_chunks(ROW_CHUNK * inp)).for_each(
+        |(yc, xc)| {
+            T::gemm_uninit(xc.len() / inp, inp, out, xc, w, 1, inp as isize, yc);
+        },
+    );
+    // SAFETY: the chunkings of `x` (rows×inp, asserted) and `y` pair up block for block, and
+    // `gemm_uninit` writes every element of its block.
+    unsafe { y.set_len(rows * out) };
     y
 }
 
@@ -497,8 +506,8 @@ fn plinear_backward<T: Real>(
     need_dx: bool,
 ) -> (Vec<T>, Vec<T>) {
     let rows = dy.len() / out;
-    let mut dx = if need_dx { vec![T::zero(); rows * inp] } else { Vec::new() };
-    let block = |b: usize, dxc: Option<&mut [T]>| -> Vec<T> {
+    let mut dx = Vec::new();
+    let block = |b: usize, dxc: Option<&mut [MaybeUninit<T>]>| -> Vec<T> {
         let (r0, r1) = (b * ROW_CHUNK, ((b + 1) * ROW_CHUNK).min(rows));
         let dc = &dy[r0 * out..r1 * out];
         let xc: std::borrow::Cow<[T]> = match x {
@@ -511,12 +520,21 @@ fn plinear_backward<T: Real>(
         let mut dw = vec![T::zero(); out * inp];
         T::gemm_strided(out, n, inp, dc, 1, out as isize, &xc, inp as isize, 1, &mut dw, false);
         if let Some(dxc) = dxc {
-            T::gemm(n, out, inp, dc, w, inp as isize, 1, dxc, false);
+            T::gemm_uninit(n, out, inp, dc, w, inp as isize, 1, dxc);
         }
         dw
     };
     let parts: Vec<Vec<T>> = if need_dx {
-        dx.par_chunks_mut(ROW_CHUNK * inp).enumerate().map(|(b, dxc)| block(b, Some(dxc))).collect()
+        dx.reserve_exact(rows * inp);
+        let parts = dx.spare_capacity_mut()[..rows * inp]
+            .par_chunks_mut(ROW_CHUNK * inp)
+            .enumerate()
+            .map(|(b, dxc)| block(b, Some(dxc)))
+            .collect();
+        // SAFETY: block b writes all of its chunk, rows b·ROW_CHUNK.. of `dx` (`gemm_uninit` writes
+        // every element of the n×inp block it is given).
+        unsafe { dx.set_len(rows * inp) };
+        parts
     } else {
         (0..rows.div_ceil(ROW_CHUNK)).into_par_iter().map(|b| block(b, None)).collect()
     };

@@ -44,6 +44,19 @@ pub trait Real: Float + std::iter::Sum + std::ops::AddAssign + std::fmt::Debug +
         c: &mut [Self],
         accumulate: bool,
     );
+    /// `c[m×n] = a[m×k] · b` into memory that need not be initialised; every element of `c` (exactly
+    /// m×n long) is written.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_uninit(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[Self],
+        b: &[Self],
+        rsb: isize,
+        csb: isize,
+        c: &mut [MaybeUninit<Self>],
+    );
     fn cast(v: f64) -> Self;
     /// `self as f64`.
     fn f64(self) -> f64;
@@ -103,6 +116,27 @@ macro_rules! real_impl {
                         c.as_mut_ptr(),
                         n as isize,
                         1,
+                    );
+                }
+            }
+            fn gemm_uninit(m: usize, k: usize, n: usize, a: &[Self], b: &[Self], rsb: isize, csb: isize, c: &mut [MaybeUninit<Self>]) {
+                assert!(a.len() >= m * k && c.len() == m * n, "gemm_uninit: {m}×{k} · {k}×{n} into {}", c.len());
+                if k == 0 {
+                    c.iter_mut().for_each(|v| { v.write(0.0); });
+                    return;
+                }
+                if m == 0 || n == 0 {
+                    return;
+                }
+                let last = (k as isize - 1) * rsb + (n as isize - 1) * csb;
+                assert!(rsb >= 0 && csb >= 0 && (last as usize) < b.len(), "gemm_uninit: b strides leave b");
+                // SAFETY: `a` holds m×k row-major and `b` is read inside its length (asserted); with
+                // β = 0 matrixmultiply writes every element of `c` (m×n, asserted) without reading it
+                // ("if β is zero, then C does not need to be initialized").
+                unsafe {
+                    matrixmultiply::$f(
+                        m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), rsb, csb, 0.0,
+                        c.as_mut_ptr().cast::<$t>(), n as isize, 1,
                     );
                 }
             }
@@ -627,6 +661,27 @@ mod tests {
 
     fn dot(a: &[f64], b: &[f64]) -> f64 {
         a.iter().zip(b).map(|(x, y)| x * y).sum()
+    }
+
+    #[test]
+    fn gemm_uninit_equals_gemm() {
+        let mut r = SplitMix::new(5);
+        for (m, k, n) in [(7, 5, 3), (1, 1, 1), (4, 0, 3), (0, 3, 2)] {
+            let a: Vec<f32> = (0..m * k).map(|_| r.unit() as f32 - 0.5).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| r.unit() as f32 - 0.5).collect();
+            // b read transposed (n×k stored), as the linear layers do
+            let mut want = vec![f32::NAN; m * n];
+            f32::gemm(m, k, n, &a, &b, 1, k as isize, &mut want, false);
+            let mut got = vec![MaybeUninit::new(f32::NAN); m * n];
+            f32::gemm_uninit(m, k, n, &a, &b, 1, k as isize, &mut got);
+            // SAFETY: every element was initialised (to NaN) before the call.
+            let got: Vec<f32> = got.iter().map(|v| unsafe { v.assume_init() }).collect();
+            if k == 0 {
+                assert!(got.iter().all(|&v| v == 0.0));
+            } else {
+                assert_eq!(got, want, "{m}×{k}×{n}");
+            }
+        }
     }
 
     #[test]
