@@ -33,8 +33,8 @@ impl Hasher for KeyHasher {
 }
 
 /// Downsamples to one point per occupied voxel of edge `voxel` metres. Non-finite points must have been
-/// dropped (the readers do; one left is an error naming its index); an empty cloud gives an empty cloud. `voxel` is in metres, f64 as Open3D
-/// takes it.
+/// dropped (the readers do; one left is an error naming its index); an empty cloud gives an empty
+/// cloud. `voxel` is in metres, f64 as Open3D takes it.
 pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
     if !(voxel.is_finite() && voxel > 0.0) {
         return Err(Error::Invalid(format!("voxel size must be a positive number, got {voxel}")));
@@ -96,8 +96,8 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
 }
 
 crate::simd_dispatch! {
-    /// Per-axis minimum and maximum of the coordinates; `None` if any coordinate or intensity is not
-    /// finite. Branch-free, so it vectorises (`f32::min`'s NaN rule does not).
+    /// Per-axis minimum and maximum of the coordinates (of a non-empty cloud); `None` if any
+    /// coordinate or intensity is not finite. Branch-free, so it vectorises (`f32::min`'s NaN rule does not).
     fn finite_bounds(points: &[Point]) -> Option<([f32; 3], [f32; 3])> {
         // lanes x y z i x y z i …: 16 points per step in independent accumulators, so the loop is
         // neither NaN-rule nor latency bound
@@ -123,7 +123,7 @@ crate::simd_dispatch! {
                 h3[l % 4] = h3[l % 4].max(hi[l]);
             }
         }
-        (bad.iter().all(|&b| b == 0) && !points.is_empty()).then_some((l3, h3))
+        bad.iter().all(|&b| b == 0).then_some((l3, h3))
     }
 }
 

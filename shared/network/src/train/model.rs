@@ -13,7 +13,6 @@ use fastreg_registration::Pose;
 use fastreg_registration::fps::farthest_point_sampling;
 use fastreg_registration::rng::SplitMix;
 use fastreg_registration::search::ball_query_points;
-
 use rayon::prelude::*;
 
 use super::ops::{
