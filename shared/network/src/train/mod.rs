@@ -8,5 +8,6 @@ pub mod ops;
 pub mod adam;
 pub mod config;
 pub mod model;
+pub mod stack;
 #[cfg(test)]
 mod tests;

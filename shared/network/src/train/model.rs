@@ -18,8 +18,9 @@ use rayon::prelude::*;
 use super::ops::{
     BnCache, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
     batchnorm_train_backward, gate_max, gate_max_backward, l2_normalise, l2_normalise_backward, linear,
-    linear_backward, match_loss, segment_max, segment_max_backward,
+    linear_backward, match_loss,
 };
+use super::stack;
 use crate::attention::{Edges, cosine_knn_k, spatial_knn_graph_k};
 use crate::encoder::three_nn;
 pub use crate::model::AttentionMode;
@@ -450,9 +451,7 @@ struct SaCache<T> {
     src: Vec<u32>,
     mult: Vec<T>,
     seg: Vec<usize>,
-    bn: Vec<BnCache<T>>,
-    arg: Vec<u32>,
-    rows: usize,
+    fwd: stack::Forward<T>,
 }
 
 struct FpCache<T> {
@@ -560,9 +559,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fn record<T: Real>(stats: &mut Vec<BatchStats>, prefix: String, bn: &BnCache<T>) {
+fn record<T: Real>(stats: &mut Vec<BatchStats>, prefix: String, mean: &[T], var: &[T], count: T) {
     let f = |v: &[T]| v.iter().map(|x| x.to_f64().unwrap_or(f64::NAN)).collect();
-    stats.push(BatchStats { prefix, mean: f(&bn.mean), var: f(&bn.var), count: bn.count.to_f64().unwrap_or(0.0) });
+    stats.push(BatchStats { prefix, mean: f(mean), var: f(var), count: count.to_f64().unwrap_or(0.0) });
 }
 
 /// `[W_top | W_bot]` (`d × 2d`) split into two contiguous `d × d` halves.
@@ -593,7 +592,7 @@ impl<T: Real> TrainModel<T> {
         stats: &mut Vec<BatchStats>,
     ) -> (Vec<T>, SaCache<T>) {
         let spec = &self.arch.sa[l];
-        let (ns, width) = (spec.nsample, 3 + cin);
+        let ns = spec.nsample;
         let (mut x0, mut src, mut mult, mut seg) = (Vec::new(), Vec::new(), Vec::new(), vec![0usize]);
         let mut offset = 0;
         for (c, g) in geo.iter().enumerate() {
@@ -613,24 +612,31 @@ impl<T: Real> TrainModel<T> {
             }
             offset += pts.len();
         }
-        let rows = src.len();
-        let mut bn = Vec::new();
-        let mut x: Vec<T> = Vec::new();
-        let mut w_in = width;
         let eps = T::cast(LossConfig::default().bn_eps);
-        for k in 0..spec.channels.len() - 1 {
+        let mut fwd = stack::forward(&x0, &mult, &self.sa_layers(l), &seg, eps);
+        for (k, st) in fwd.layers.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
-            let cout = spec.channels[k + 1];
-            let h = plinear(if k == 0 { &x0 } else { &x }, rows, self.p(&format!("{prefix}.conv.weight")), w_in, cout);
-            let (g, b) = (self.p(&format!("{prefix}.bn.bn.weight")), self.p(&format!("{prefix}.bn.bn.bias")));
-            let (y, cache) = batchnorm_train_act(&h, cout, Some(&mult), g, b, eps, true);
-            record(stats, format!("{prefix}.bn.bn"), &cache);
-            bn.push(cache);
-            x = y;
-            w_in = cout;
+            record(stats, format!("{prefix}.bn.bn"), &st.mean, &st.var, st.count);
         }
-        let (out, arg) = segment_max(&x, w_in, &seg);
-        (out, SaCache { x0, src, mult, seg, bn, arg, rows })
+        let out = std::mem::take(&mut fwd.out);
+        (out, SaCache { x0, src, mult, seg, fwd })
+    }
+
+    /// SA level `l`'s layers as a fused stack.
+    fn sa_layers(&self, l: usize) -> Vec<stack::Layer<'_, T>> {
+        let ch = &self.arch.sa[l].channels;
+        (0..ch.len() - 1)
+            .map(|k| {
+                let prefix = Arch::sa_prefix(l, k);
+                stack::Layer {
+                    w: self.p(&format!("{prefix}.conv.weight")),
+                    gamma: self.p(&format!("{prefix}.bn.bn.weight")),
+                    beta: self.p(&format!("{prefix}.bn.bn.bias")),
+                    inp: ch[k],
+                    out: ch[k + 1],
+                }
+            })
+            .collect()
     }
 
     /// Backward of [`sa_forward`](Self::sa_forward); returns d(previous level's features) when
@@ -645,38 +651,15 @@ impl<T: Real> TrainModel<T> {
         need_input: bool,
         grads: &mut [T],
     ) -> Option<Vec<T>> {
-        let spec = &self.arch.sa[l];
-        let nl = spec.channels.len() - 1;
-        let rows = cache.rows;
-        let mut dy = segment_max_backward(dout, spec.channels[nl], &cache.arg, &cache.seg, rows);
-        for k in (0..nl).rev() {
+        let (grads_l, dx0) =
+            stack::backward(&cache.x0, &cache.mult, &self.sa_layers(l), &cache.seg, &cache.fwd, dout, need_input);
+        for (k, g) in grads_l.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
-            let (cin_k, cout) = (spec.channels[k], spec.channels[k + 1]);
-            let (g, b) = (self.p(&format!("{prefix}.bn.bn.weight")), self.p(&format!("{prefix}.bn.bn.bias")));
-            let (dh, dg, db) = batchnorm_train_act_backward(&dy, cout, Some(&cache.mult), g, Some(b), &cache.bn[k]);
-            self.add_grad(grads, &format!("{prefix}.bn.bn.weight"), &dg);
-            self.add_grad(grads, &format!("{prefix}.bn.bn.bias"), &db);
-            if k == 0 && !need_input {
-                // dW only: the input needs no gradient
-                let w = self.p(&format!("{prefix}.conv.weight"));
-                let (_, dw) = plinear_backward(Input::Rows(&cache.x0), &dh, w, cin_k, cout, false);
-                self.add_grad(grads, &format!("{prefix}.conv.weight"), &dw);
-                return None;
-            }
-            let input = if k == 0 {
-                Input::Rows(&cache.x0)
-            } else {
-                let pp = Arch::sa_prefix(l, k - 1);
-                Input::BnRelu(
-                    &cache.bn[k - 1],
-                    self.p(&format!("{pp}.bn.bn.weight")),
-                    self.p(&format!("{pp}.bn.bn.bias")),
-                )
-            };
-            let (dx, dw) = plinear_backward(input, &dh, self.p(&format!("{prefix}.conv.weight")), cin_k, cout, true);
-            self.add_grad(grads, &format!("{prefix}.conv.weight"), &dw);
-            dy = dx;
+            self.add_grad(grads, &format!("{prefix}.bn.bn.weight"), &g.dgamma);
+            self.add_grad(grads, &format!("{prefix}.bn.bn.bias"), &g.dbeta);
+            self.add_grad(grads, &format!("{prefix}.conv.weight"), &g.dw);
         }
+        let dy = dx0?;
         // dy: d x0; scatter the feature columns to the source rows (a unique row's gradient already sums
         // its copies)
         let width = 3 + cin;
@@ -735,8 +718,8 @@ impl<T: Real> TrainModel<T> {
         for (o, f) in out.iter_mut().zip(f3) {
             *o = o.max(T::zero()) + *f;
         }
-        record(stats, format!("{p0}.bn.bn"), &bn0);
-        record(stats, format!("{p1}.bn.bn"), &bn1);
+        record(stats, format!("{p0}.bn.bn"), &bn0.mean, &bn0.var, bn0.count);
+        record(stats, format!("{p1}.bn.bn"), &bn1.mean, &bn1.var, bn1.count);
         (out, FpCache { x, bn: [bn0, bn1] })
     }
 
@@ -805,7 +788,7 @@ impl<T: Real> TrainModel<T> {
         for (o, v) in y.iter_mut().zip(x) {
             *o += *v;
         }
-        record(stats, format!("{pre}.bn"), &bn);
+        record(stats, format!("{pre}.bn"), &bn.mean, &bn.var, bn.count);
         (y, CgCache { x: x.to_vec(), af, as_, bf, bs, arg, bn })
     }
 

@@ -232,19 +232,7 @@ pub fn batchnorm_train_act<T: Real>(
         .enumerate()
         .map(|(b, block)| bn_stats_block(block, c, b * ROW_CHUNK, mult))
         .collect();
-    let (mut s1, mut s2, mut count) = (vec![0f64; c], vec![0f64; c], 0f64);
-    for (a, b, n) in parts {
-        count += n;
-        for k in 0..c {
-            s1[k] += a[k];
-            s2[k] += b[k];
-        }
-    }
-    let mean64: Vec<f64> = s1.iter().map(|v| v / count).collect();
-    let var64: Vec<f64> = s2.iter().zip(&mean64).map(|(q, mu)| (q / count - mu * mu).max(0.0)).collect();
-    let mean: Vec<T> = mean64.iter().map(|v| T::cast(*v)).collect();
-    let var: Vec<T> = var64.iter().map(|v| T::cast(*v)).collect();
-    let inv_std: Vec<T> = var64.iter().map(|v| T::cast(1.0 / (v + eps.to_f64().unwrap_or(1e-5)).sqrt())).collect();
+    let (mean, var, inv_std, count) = bn_finish(parts, c, eps);
     let affine = BnAffine { mean: &mean, inv_std: &inv_std, gamma, beta, relu };
     let n = x.len();
     assert!(n.is_multiple_of(c), "batchnorm: {n} values are not rows of {c}");
@@ -261,7 +249,30 @@ pub fn batchnorm_train_act<T: Real>(
         xhat.set_len(n);
         y.set_len(n);
     }
-    (y, BnCache { xhat, inv_std, mean, var, count: T::cast(count) })
+    (y, BnCache { xhat, inv_std, mean, var, count })
+}
+
+/// The batch statistics from per-chunk sums ([`bn_stats_block`], reduced in chunk order):
+/// `(μ, biased σ², 1/√(σ² + ε), Σ m)`.
+pub(crate) fn bn_finish<T: Real>(
+    parts: Vec<(Vec<f64>, Vec<f64>, f64)>,
+    c: usize,
+    eps: T,
+) -> (Vec<T>, Vec<T>, Vec<T>, T) {
+    let (mut s1, mut s2, mut count) = (vec![0f64; c], vec![0f64; c], 0f64);
+    for (a, b, n) in parts {
+        count += n;
+        for k in 0..c {
+            s1[k] += a[k];
+            s2[k] += b[k];
+        }
+    }
+    let mean64: Vec<f64> = s1.iter().map(|v| v / count).collect();
+    let var64: Vec<f64> = s2.iter().zip(&mean64).map(|(q, mu)| (q / count - mu * mu).max(0.0)).collect();
+    let mean: Vec<T> = mean64.iter().map(|v| T::cast(*v)).collect();
+    let var: Vec<T> = var64.iter().map(|v| T::cast(*v)).collect();
+    let inv_std: Vec<T> = var64.iter().map(|v| T::cast(1.0 / (v + eps.to_f64().unwrap_or(1e-5)).sqrt())).collect();
+    (mean, var, inv_std, T::cast(count))
 }
 
 /// Gradients of [`batchnorm_train`]: `(dx, dγ, dβ)`; `dy` of a unique row is the sum over its copies,
@@ -346,7 +357,7 @@ struct BnGradSums<'a, T> {
 // gives the same bits).
 fastreg_registration::simd_dispatch! {
     /// Weighted sums `Σ m x`, `Σ m x²` (f64) and `Σ m` over one block of rows starting at row `r0`.
-    fn bn_stats_block<T: Real>(block: &[T], c: usize, r0: usize, mult: Option<&[T]>) -> (Vec<f64>, Vec<f64>, f64) {
+    pub(crate) fn bn_stats_block<T: Real>(block: &[T], c: usize, r0: usize, mult: Option<&[T]>) -> (Vec<f64>, Vec<f64>, f64) {
         let (mut s1, mut s2, mut n) = (vec![0f64; c], vec![0f64; c], 0f64);
         let (a1, a2) = (&mut s1[..c], &mut s2[..c]);
         for (i, row) in block.chunks_exact(c).enumerate() {

@@ -1,0 +1,472 @@
+//! An SA level's shared MLP in training: (conv + training-mode BN + ReLU)* over many grouped rows,
+//! then the max over each group, fused chunk by chunk so that the big intermediates go to memory as
+//! seldom as possible (these passes, not the products, were the step's bulk; RESULTS, issue 5).
+//!
+//! Only each layer's pre-BN output `h` is stored; `x̂ = (h − μ)·inv_std` and `relu(γ x̂ + β)` are
+//! formed again wherever a chunk needs them. Forward, per chunk: the layer's input from the previous
+//! `h`, the product, and the chunk's BN sums while its output is in cache; the group max reads the
+//! last `h` through the same map. Backward: the last layer's upstream gradient is nonzero only at the
+//! max's winners, so its BN sums come from the winners alone and each chunk scatters its own; each chunk
+//! then forms `dh`, the input again, its part of dW, dx, and the next layer's BN sums while dx is in
+//! cache. The expressions, chunks and summation orders are those of the unfused ops in
+//! [`ops`](super::ops) (`plinear`, `batchnorm_train_act`, `segment_max` and their backward passes), so
+//! the results are the same bits; `tests::fused_stack_equals_the_plain_ops` checks it.
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use super::ops::{self, ROW_CHUNK, Real};
+
+/// One conv + BN + ReLU layer: `W` `[out × inp]`, BN's γ and β `[out]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Layer<'a, T> {
+    pub w: &'a [T],
+    pub gamma: &'a [T],
+    pub beta: &'a [T],
+    pub inp: usize,
+    pub out: usize,
+}
+
+/// One layer's forward state: the pre-BN output and the batch statistics.
+#[derive(Clone, Debug)]
+pub struct LayerState<T> {
+    pub h: Vec<T>,
+    pub mean: Vec<T>,
+    /// Biased batch variance.
+    pub var: Vec<T>,
+    pub inv_std: Vec<T>,
+    /// Effective row count Σ m.
+    pub count: T,
+}
+
+/// The forward result: per-layer states, the group maxima `[groups × out]` and their winning rows.
+#[derive(Clone, Debug)]
+pub struct Forward<T> {
+    pub layers: Vec<LayerState<T>>,
+    pub out: Vec<T>,
+    pub arg: Vec<u32>,
+}
+
+/// One layer's parameter gradients.
+#[derive(Clone, Debug)]
+pub struct LayerGrads<T> {
+    pub dw: Vec<T>,
+    pub dgamma: Vec<T>,
+    pub dbeta: Vec<T>,
+}
+
+/// The map `relu(γ (h − μ)·inv_std + β)` of one layer.
+#[derive(Clone, Copy)]
+struct Norm<'a, T> {
+    mean: &'a [T],
+    inv_std: &'a [T],
+    gamma: &'a [T],
+    beta: &'a [T],
+}
+
+impl<'a, T: Real> Norm<'a, T> {
+    fn new(l: &Layer<'a, T>, s: &'a LayerState<T>) -> Self {
+        Self { mean: &s.mean, inv_std: &s.inv_std, gamma: l.gamma, beta: l.beta }
+    }
+}
+
+fn rows_of(chunk: usize, width: usize) -> usize {
+    chunk / width.max(1)
+}
+
+/// # Safety
+/// Every element of `v` must have been written.
+unsafe fn assume_init<T>(v: &mut [MaybeUninit<T>]) -> &mut [T] {
+    // SAFETY: the caller guarantees initialisation; `MaybeUninit<T>` has `T`'s layout.
+    unsafe { &mut *(std::ptr::from_mut::<[MaybeUninit<T>]>(v) as *mut [T]) }
+}
+
+/// A fresh vector of `n` elements written by `fill` chunk by chunk (`fill` must write every element of
+/// the chunk it is given); no zeroing pass first.
+fn filled<T: Send, R: Send>(
+    n: usize,
+    chunk: usize,
+    fill: impl Fn(usize, &mut [MaybeUninit<T>]) -> R + Sync + Send,
+) -> (Vec<T>, Vec<R>) {
+    let mut v = Vec::with_capacity(n);
+    let parts = v.spare_capacity_mut()[..n].par_chunks_mut(chunk.max(1)).enumerate().map(|(b, c)| fill(b, c)).collect();
+    // SAFETY: `fill` writes every element of each chunk (its contract), and the chunks cover 0..n.
+    unsafe { v.set_len(n) };
+    (v, parts)
+}
+
+/// Forward over `rows` grouped rows `x0` (`[rows × layers[0].inp]`, multiplicities `mult`), groups
+/// `seg[g]..seg[g + 1]`.
+pub fn forward<T: Real>(x0: &[T], mult: &[T], layers: &[Layer<T>], seg: &[usize], eps: T) -> Forward<T> {
+    let rows = mult.len();
+    assert!(!layers.is_empty() && x0.len() == rows * layers[0].inp, "stack: input is not {rows} rows");
+    let mut states: Vec<LayerState<T>> = Vec::with_capacity(layers.len());
+    for (k, l) in layers.iter().enumerate() {
+        let prev = k.checked_sub(1).map(|p| (&states[p].h[..], Norm::new(&layers[p], &states[p])));
+        let (h, parts) = filled(rows * l.out, ROW_CHUNK * l.out, |b, hc| {
+            let (r0, n) = (b * ROW_CHUNK, rows_of(hc.len(), l.out));
+            let input = input_rows(x0, l.inp, prev, r0, n);
+            T::gemm_uninit(n, l.inp, l.out, &input, l.w, 1, l.inp as isize, hc);
+            // SAFETY: `gemm_uninit` wrote every element of `hc`.
+            let hc = unsafe { assume_init(hc) };
+            ops::bn_stats_block(hc, l.out, r0, Some(mult))
+        });
+        let (mean, var, inv_std, count) = ops::bn_finish(parts, l.out, eps);
+        states.push(LayerState { h, mean, var, inv_std, count });
+    }
+    let (last, s) = (layers[layers.len() - 1], &states[layers.len() - 1]);
+    let (out, arg) = group_max(&s.h, last.out, seg, Norm::new(&last, s));
+    Forward { layers: states, out, arg }
+}
+
+/// A layer's input rows `r0..r0 + n`: the stored input (first layer) or the previous layer's map.
+fn input_rows<'a, T: Real>(
+    x0: &'a [T],
+    inp: usize,
+    prev: Option<(&[T], Norm<T>)>,
+    r0: usize,
+    n: usize,
+) -> std::borrow::Cow<'a, [T]> {
+    match prev {
+        None => std::borrow::Cow::Borrowed(&x0[r0 * inp..(r0 + n) * inp]),
+        Some((h, nm)) => {
+            let src = &h[r0 * inp..(r0 + n) * inp];
+            let (v, ()) = filled_serial(src.len(), |o| bn_relu_h(src, &nm, o));
+            std::borrow::Cow::Owned(v)
+        }
+    }
+}
+
+/// [`filled`] in one piece on the calling thread.
+fn filled_serial<T, R>(n: usize, fill: impl FnOnce(&mut [MaybeUninit<T>]) -> R) -> (Vec<T>, R) {
+    let mut v = Vec::with_capacity(n);
+    let r = fill(&mut v.spare_capacity_mut()[..n]);
+    // SAFETY: `fill` writes all `n` elements (the contract of every caller's fill).
+    unsafe { v.set_len(n) };
+    (v, r)
+}
+
+/// Group maxima of the last layer's map, the first winning row on ties (as PyTorch's max).
+fn group_max<T: Real>(h: &[T], c: usize, seg: &[usize], nm: Norm<T>) -> (Vec<T>, Vec<u32>) {
+    let s = seg.len().saturating_sub(1);
+    let mut out = vec![T::zero(); s * c];
+    let mut arg = vec![0u32; s * c];
+    out.par_chunks_mut(c).zip(arg.par_chunks_mut(c)).enumerate().for_each(|(g, (o, a))| {
+        group_max_one(&h[seg[g] * c..seg[g + 1] * c], seg[g], &nm, o, a);
+    });
+    (out, arg)
+}
+
+/// Backward: `dout` is d(group maxima). Returns each layer's gradients and, when `need_dx0`, d`x0`.
+#[allow(clippy::too_many_arguments)]
+pub fn backward<T: Real>(
+    x0: &[T],
+    mult: &[T],
+    layers: &[Layer<T>],
+    seg: &[usize],
+    fwd: &Forward<T>,
+    dout: &[T],
+    need_dx0: bool,
+) -> (Vec<LayerGrads<T>>, Option<Vec<T>>) {
+    let rows = mult.len();
+    let top = layers.len() - 1;
+    let c_top = layers[top].out;
+    assert!(dout.len() == fwd.arg.len() && dout.len() == seg.len().saturating_sub(1) * c_top, "stack: bad d(max)");
+    let nchunks = rows.div_ceil(ROW_CHUNK);
+    // the last layer's masked sums Σ g x̂, Σ g from the winners, chunk by chunk in row order
+    let top_norm = Norm::new(&layers[top], &fwd.layers[top]);
+    let mut sums: Vec<(Vec<T>, Vec<T>)> = (0..nchunks)
+        .into_par_iter()
+        .map(|b| winner_sums(&fwd.layers[top].h, c_top, seg, &fwd.arg, dout, top_norm, b))
+        .collect();
+    let mut grads: Vec<LayerGrads<T>> = Vec::with_capacity(layers.len());
+    let mut dy: Vec<T> = Vec::new();
+    for k in (0..=top).rev() {
+        let (l, st) = (&layers[k], &fwd.layers[k]);
+        let (dgamma, dbeta) = reduce_pairs(std::mem::take(&mut sums), l.out);
+        let n = st.count;
+        let a: Vec<T> = (0..l.out).map(|j| l.gamma[j] * st.inv_std[j] / n).collect();
+        let nm = Norm::new(l, st);
+        let dx_sums = DxSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, n };
+        let prev = k.checked_sub(1).map(|p| Norm::new(&layers[p], &fwd.layers[p]));
+        let need_dx = k > 0 || need_dx0;
+        let dy_in = std::mem::take(&mut dy);
+        // one chunk: (its part of dW, the previous layer's BN sums over its dx)
+        let chunk = |b: usize, dxc: Option<&mut [MaybeUninit<T>]>| -> ChunkGrads<T> {
+            let r0 = b * ROW_CHUNK;
+            let nr = ROW_CHUNK.min(rows - r0);
+            let hk = &st.h[r0 * l.out..(r0 + nr) * l.out];
+            let scattered;
+            let g: &[T] = if k == top {
+                scattered = winner_rows(c_top, seg, &fwd.arg, dout, r0, nr);
+                &scattered
+            } else {
+                &dy_in[r0 * l.out..(r0 + nr) * l.out]
+            };
+            let (dh, ()) = filled_serial(nr * l.out, |o| bn_dx_h(g, hk, &mult[r0..r0 + nr], &nm, &dx_sums, o));
+            let input = input_rows(x0, l.inp, prev.map(|p| (&fwd.layers[k - 1].h[..], p)), r0, nr);
+            let mut dw = vec![T::zero(); l.out * l.inp];
+            T::gemm_strided(l.out, nr, l.inp, &dh, 1, l.out as isize, &input, l.inp as isize, 1, &mut dw, false);
+            let next = dxc.and_then(|dxc| {
+                T::gemm_uninit(nr, l.out, l.inp, &dh, l.w, l.inp as isize, 1, dxc);
+                // SAFETY: `gemm_uninit` wrote every element of `dxc`.
+                let dxc = unsafe { assume_init(dxc) };
+                prev.map(|p| {
+                    let hp = &fwd.layers[k - 1].h[r0 * l.inp..(r0 + nr) * l.inp];
+                    bn_grad_sums_h(dxc, hp, &p)
+                })
+            });
+            (dw, next)
+        };
+        let parts: Vec<ChunkGrads<T>> = if need_dx {
+            let (dx, parts) = filled(rows * l.inp, ROW_CHUNK * l.inp, |b, dxc| chunk(b, Some(dxc)));
+            dy = dx;
+            parts
+        } else {
+            (0..nchunks).into_par_iter().map(|b| chunk(b, None)).collect()
+        };
+        let mut dw = vec![T::zero(); l.out * l.inp];
+        for (p, next) in parts {
+            for (s, v) in dw.iter_mut().zip(p) {
+                *s += v;
+            }
+            sums.extend(next);
+        }
+        grads.push(LayerGrads { dw, dgamma, dbeta });
+    }
+    grads.reverse();
+    (grads, need_dx0.then_some(dy))
+}
+
+/// A chunk's part of dW and the previous layer's masked BN sums over its dx.
+type ChunkGrads<T> = (Vec<T>, Option<(Vec<T>, Vec<T>)>);
+
+/// Sums of per-chunk `(a, b)` vectors in chunk order.
+fn reduce_pairs<T: Real>(parts: Vec<(Vec<T>, Vec<T>)>, c: usize) -> (Vec<T>, Vec<T>) {
+    let (mut a, mut b) = (vec![T::zero(); c], vec![T::zero(); c]);
+    for (x, y) in parts {
+        for k in 0..c {
+            a[k] += x[k];
+            b[k] += y[k];
+        }
+    }
+    (a, b)
+}
+
+/// The groups that may hold rows `r0..r1`, and for each (group, channel) its winning row.
+fn winners<'a>(
+    seg: &'a [usize],
+    arg: &'a [u32],
+    c: usize,
+    r0: usize,
+    r1: usize,
+) -> impl Iterator<Item = (usize, usize, usize)> + 'a {
+    let first = seg.partition_point(|&s| s <= r0).saturating_sub(1);
+    (first..seg.len().saturating_sub(1))
+        .take_while(move |&g| seg[g] < r1)
+        .filter(move |&g| seg[g + 1] > seg[g])
+        .flat_map(move |g| (0..c).map(move |j| (g, j, arg[g * c + j] as usize)))
+        .filter(move |&(_, _, r)| (r0..r1).contains(&r))
+}
+
+/// Chunk `b`'s masked sums `Σ g x̂`, `Σ g` of the last layer, where `g` is nonzero only at the winners.
+fn winner_sums<T: Real>(
+    h: &[T],
+    c: usize,
+    seg: &[usize],
+    arg: &[u32],
+    dout: &[T],
+    nm: Norm<T>,
+    b: usize,
+) -> (Vec<T>, Vec<T>) {
+    let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
+    let r0 = b * ROW_CHUNK;
+    let r1 = (r0 + ROW_CHUNK).min(h.len() / c.max(1));
+    for (g, j, r) in winners(seg, arg, c, r0, r1) {
+        let xh = (h[r * c + j] - nm.mean[j]) * nm.inv_std[j];
+        if nm.gamma[j] * xh + nm.beta[j] > T::zero() {
+            let d = dout[g * c + j];
+            sg[j] += d * xh;
+            sb[j] += d;
+        }
+    }
+    (sg, sb)
+}
+
+/// The last layer's upstream gradient for rows `r0..r0 + n` (zero but at the winners).
+fn winner_rows<T: Real>(c: usize, seg: &[usize], arg: &[u32], dout: &[T], r0: usize, n: usize) -> Vec<T> {
+    let mut g = vec![T::zero(); n * c];
+    for (grp, j, r) in winners(seg, arg, c, r0, r0 + n) {
+        g[(r - r0) * c + j] = dout[grp * c + j];
+    }
+    g
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `relu(γ (h − μ)·inv_std + β)` row by row into `o` (every element written).
+    fn bn_relu_h<T: Real>(h: &[T], nm: &Norm<T>, o: &mut [MaybeUninit<T>]) {
+        let c = nm.gamma.len();
+        assert!(o.len() == h.len() && h.len().is_multiple_of(c), "bn_relu_h: ragged rows");
+        let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
+        for (o, h) in o.chunks_exact_mut(c).zip(h.chunks_exact(c)) {
+            for ((o, h), k) in o.iter_mut().zip(h).zip(0..c) {
+                let v = (*h - mean[k]) * inv_std[k];
+                o.write((gamma[k] * v + beta[k]).max(T::zero()));
+            }
+        }
+    }
+}
+
+fastreg_registration::simd_dispatch! {
+    /// One group of [`group_max`]: the max over its rows of the layer's map, and the winning rows
+    /// (none: zeros, the first row's index).
+    fn group_max_one<T: Real>(h: &[T], first: usize, nm: &Norm<T>, o: &mut [T], a: &mut [u32]) {
+        let c = o.len();
+        a.iter_mut().for_each(|v| *v = first as u32);
+        if h.is_empty() {
+            return;
+        }
+        let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
+        let y = |x: T, k: usize| (gamma[k] * ((x - mean[k]) * inv_std[k]) + beta[k]).max(T::zero());
+        for ((om, x), k) in o.iter_mut().zip(&h[..c]).zip(0..c) {
+            *om = y(*x, k);
+        }
+        for (r, row) in h.chunks_exact(c).enumerate().skip(1) {
+            for (((x, om), am), k) in row.iter().zip(o.iter_mut()).zip(a.iter_mut()).zip(0..c) {
+                let v = y(*x, k);
+                if v > *om {
+                    *om = v;
+                    *am = (first + r) as u32;
+                }
+            }
+        }
+    }
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `Σ g x̂` and `Σ g` per channel over one chunk, `g` masked by the ReLU (`γ x̂ + β > 0`), `x̂` from `h`.
+    fn bn_grad_sums_h<T: Real>(dy: &[T], h: &[T], nm: &Norm<T>) -> (Vec<T>, Vec<T>) {
+        let c = nm.gamma.len();
+        let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
+        let (sg_, sb_) = (&mut sg[..c], &mut sb[..c]);
+        let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
+        for (g, h) in dy.chunks_exact(c).zip(h.chunks_exact(c)) {
+            for ((((a, s), g), h), k) in sg_.iter_mut().zip(sb_.iter_mut()).zip(g).zip(h).zip(0..c) {
+                let xh = (*h - mean[k]) * inv_std[k];
+                let g = if gamma[k] * xh + beta[k] > T::zero() { *g } else { T::zero() };
+                *a += g * xh;
+                *s += g;
+            }
+        }
+        (sg, sb)
+    }
+}
+
+/// What [`bn_dx_h`] needs beyond the layer's map: `a = γ·inv_std/N`, the masked sums, `N`.
+struct DxSums<'a, T> {
+    a: &'a [T],
+    dgamma: &'a [T],
+    dbeta: &'a [T],
+    n: T,
+}
+
+fastreg_registration::simd_dispatch! {
+    /// BN backward for one chunk from `h`: `dx = a·(N·g − m·Σg − m·x̂·Σg x̂)`, `g` masked by the ReLU
+    /// (`γ x̂ + β > 0`); every element of `o` written.
+    fn bn_dx_h<T: Real>(g: &[T], h: &[T], mult: &[T], nm: &Norm<T>, s: &DxSums<T>, o: &mut [MaybeUninit<T>]) {
+        let c = s.a.len();
+        assert!(g.len() == o.len() && h.len() == o.len() && o.len() == mult.len() * c, "bn_dx_h: ragged chunk");
+        let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
+        let (a, dg, db, n) = (&s.a[..c], &s.dgamma[..c], &s.dbeta[..c], s.n);
+        for (((o, g), h), &w) in o.chunks_exact_mut(c).zip(g.chunks_exact(c)).zip(h.chunks_exact(c)).zip(mult) {
+            for (((o, g), h), k) in o.iter_mut().zip(g).zip(h).zip(0..c) {
+                let xh = (*h - mean[k]) * inv_std[k];
+                let gk = if gamma[k] * xh + beta[k] > T::zero() { *g } else { T::zero() };
+                o.write(a[k] * (n * gk - w * db[k] - w * xh * dg[k]));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::ops::{
+        batchnorm_train_act, batchnorm_train_act_backward, linear, linear_backward, segment_max, segment_max_backward,
+    };
+    use fastreg_registration::rng::SplitMix;
+
+    fn close(name: &str, got: &[f64], want: &[f64]) {
+        assert_eq!(got.len(), want.len(), "{name}: length");
+        let scale = want.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= 1e-10 * scale, "{name}[{i}]: {g} vs {w}");
+        }
+    }
+
+    /// The fused stack gives what the unfused ops give, over several chunks, with groups straddling
+    /// chunk boundaries, multiplicities, an empty group, and with and without d`x0`.
+    #[test]
+    fn fused_stack_equals_the_plain_ops() {
+        let mut r = SplitMix::new(11);
+        let mut u = |n: usize| -> Vec<f64> { (0..n).map(|_| r.unit() * 2.0 - 1.0).collect() };
+        let ch = [5usize, 7, 6, 9];
+        let w: Vec<Vec<f64>> = (0..3).map(|k| u(ch[k + 1] * ch[k])).collect();
+        let gamma: Vec<Vec<f64>> = (0..3).map(|k| u(ch[k + 1]).iter().map(|v| 0.2 + v.abs()).collect()).collect();
+        let beta: Vec<Vec<f64>> = (0..3).map(|k| u(ch[k + 1])).collect();
+        let layers: Vec<Layer<f64>> =
+            (0..3).map(|k| Layer { w: &w[k], gamma: &gamma[k], beta: &beta[k], inp: ch[k], out: ch[k + 1] }).collect();
+        // groups of 1..=13 rows, one empty, about 2.5 chunks in all
+        let mut seg = vec![0usize];
+        let mut g = 0;
+        while *seg.last().unwrap_or(&0) < 2 * ROW_CHUNK + ROW_CHUNK / 2 {
+            let len = if g == 40 { 0 } else { 1 + (g * 7) % 13 };
+            seg.push(seg[seg.len() - 1] + len);
+            g += 1;
+        }
+        let rows = seg[seg.len() - 1];
+        let groups = seg.len() - 1;
+        let x0 = u(rows * ch[0]);
+        let mult: Vec<f64> = (0..rows).map(|i| if i % 5 == 0 { 3.0 } else { 1.0 }).collect();
+        let dout = u(groups * ch[3]);
+        let eps = 1e-5;
+
+        let fwd = forward(&x0, &mult, &layers, &seg, eps);
+        // the plain chain
+        let (mut x, mut caches, mut ys) = (x0.clone(), Vec::new(), vec![x0.clone()]);
+        for (k, l) in layers.iter().enumerate() {
+            let h = linear(&x, rows, l.w, None, l.inp, l.out);
+            close(&format!("h{k}"), &fwd.layers[k].h, &h);
+            let (y, cache) = batchnorm_train_act(&h, l.out, Some(&mult), l.gamma, l.beta, eps, true);
+            close(&format!("mean{k}"), &fwd.layers[k].mean, &cache.mean);
+            close(&format!("var{k}"), &fwd.layers[k].var, &cache.var);
+            assert_eq!(fwd.layers[k].count, cache.count);
+            caches.push(cache);
+            ys.push(y.clone());
+            x = y;
+        }
+        let (out, arg) = segment_max(&x, ch[3], &seg);
+        close("max", &fwd.out, &out);
+        assert_eq!(fwd.arg, arg, "winning rows");
+
+        for need_dx0 in [false, true] {
+            let (grads, dx0) = backward(&x0, &mult, &layers, &seg, &fwd, &dout, need_dx0);
+            let mut dy = segment_max_backward(&dout, ch[3], &arg, &seg, rows);
+            for k in (0..3).rev() {
+                let l = &layers[k];
+                let (dh, dg, db) =
+                    batchnorm_train_act_backward(&dy, l.out, Some(&mult), l.gamma, Some(l.beta), &caches[k]);
+                close(&format!("dgamma{k}"), &grads[k].dgamma, &dg);
+                close(&format!("dbeta{k}"), &grads[k].dbeta, &db);
+                let (dx, dw, _) = linear_backward(&ys[k], &dh, rows, l.w, l.inp, l.out);
+                close(&format!("dw{k}"), &grads[k].dw, &dw);
+                dy = dx;
+            }
+            match dx0 {
+                Some(d) => close("dx0", &d, &dy),
+                None => assert!(!need_dx0, "dx0 asked for but not returned"),
+            }
+        }
+    }
+}
