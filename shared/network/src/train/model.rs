@@ -452,6 +452,10 @@ struct SaCache<T> {
     mult: Vec<T>,
     seg: Vec<usize>,
     fwd: stack::Forward<T>,
+    /// The input features (levels that gather `W_f f`; empty for SA1).
+    feat: Vec<T>,
+    /// `(first row, first point)` of each cloud, and the totals last.
+    clouds: Vec<(usize, usize)>,
 }
 
 struct FpCache<T> {
@@ -581,7 +585,8 @@ fn to_t<T: Real>(v: &[f32]) -> Vec<T> {
 
 impl<T: Real> TrainModel<T> {
     /// SA layer `l` over every cloud: gather `[x_nbr − centre, f_nbr]` for each group's distinct rows
-    /// (multiplicity = copies), (conv + BN + ReLU)*, max over the group.
+    /// (multiplicity = copies), (conv + BN + ReLU)*, max over the group. Beyond SA1 the first layer's
+    /// feature part `W_f f` is computed once per point and gathered (`stack::Gathered`).
     fn sa_forward(
         &self,
         l: usize,
@@ -593,7 +598,10 @@ impl<T: Real> TrainModel<T> {
     ) -> (Vec<T>, SaCache<T>) {
         let spec = &self.arch.sa[l];
         let ns = spec.nsample;
+        // SA1's single input channel rides in the rows; deeper levels gather `W_f f`
+        let gather = cin > 1;
         let (mut x0, mut src, mut mult, mut seg) = (Vec::new(), Vec::new(), Vec::new(), vec![0usize]);
+        let mut clouds = vec![(0usize, 0usize)];
         let mut offset = 0;
         for (c, g) in geo.iter().enumerate() {
             let pts = prev_xyz[c];
@@ -604,43 +612,66 @@ impl<T: Real> TrainModel<T> {
                     let p = pts[n as usize];
                     x0.extend((0..3).map(|a| T::cast(f64::from(p[a] - ctr[a]))));
                     let row = offset + n as usize;
-                    x0.extend_from_slice(&feat[row * cin..(row + 1) * cin]);
+                    if !gather {
+                        x0.extend_from_slice(&feat[row * cin..(row + 1) * cin]);
+                    }
                     src.push(row as u32);
                     mult.push(T::cast(if u == 0 { (ns - uniq + 1) as f64 } else { 1.0 }));
                 }
                 seg.push(src.len());
             }
             offset += pts.len();
+            clouds.push((src.len(), offset));
         }
         let eps = T::cast(LossConfig::default().bn_eps);
-        let mut fwd = stack::forward(&x0, &mult, &self.sa_layers(l), &seg, eps);
+        let (wx, wf) = self.first_layer_split(l, cin);
+        let c1 = spec.channels[1];
+        let pf = if gather { plinear(feat, offset, &wf, cin, c1) } else { Vec::new() };
+        let layers = self.sa_stack(l, gather.then_some(&wx[..]));
+        let gathered = gather.then_some(stack::Gathered { src: &src, pf: &pf });
+        let mut fwd = stack::forward(&x0, gathered, &mult, &layers, &seg, eps);
         for (k, st) in fwd.layers.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
             record(stats, format!("{prefix}.bn.bn"), &st.mean, &st.var, st.count);
         }
         let out = std::mem::take(&mut fwd.out);
-        (out, SaCache { x0, src, mult, seg, fwd })
+        let feat = if gather { feat.to_vec() } else { Vec::new() };
+        (out, SaCache { x0, src, mult, seg, fwd, feat, clouds })
     }
 
-    /// SA level `l`'s layers as a fused stack.
-    fn sa_layers(&self, l: usize) -> Vec<stack::Layer<'_, T>> {
+    /// SA level `l`'s layers as a fused stack; with `wx`, the first layer is its relative-xyz part.
+    fn sa_stack<'a>(&'a self, l: usize, wx: Option<&'a [T]>) -> Vec<stack::Layer<'a, T>> {
         let ch = &self.arch.sa[l].channels;
         (0..ch.len() - 1)
             .map(|k| {
                 let prefix = Arch::sa_prefix(l, k);
+                let (w, inp) = match (k, wx) {
+                    (0, Some(wx)) => (wx, 3),
+                    _ => (self.p(&format!("{prefix}.conv.weight")), ch[k]),
+                };
                 stack::Layer {
-                    w: self.p(&format!("{prefix}.conv.weight")),
+                    w,
                     gamma: self.p(&format!("{prefix}.bn.bn.weight")),
                     beta: self.p(&format!("{prefix}.bn.bn.bias")),
-                    inp: ch[k],
+                    inp,
                     out: ch[k + 1],
                 }
             })
             .collect()
     }
 
+    /// The first layer's `W = [W_x | W_f]` (`c1 × (3 + cin)`) as `W_x` (`c1 × 3`) and `W_f` (`c1 × cin`).
+    fn first_layer_split(&self, l: usize, cin: usize) -> (Vec<T>, Vec<T>) {
+        let w = self.p(&format!("{}.conv.weight", Arch::sa_prefix(l, 0)));
+        let width = 3 + cin;
+        let wx = w.chunks_exact(width).flat_map(|r| r[..3].iter().copied()).collect();
+        let wf = w.chunks_exact(width).flat_map(|r| r[3..].iter().copied()).collect();
+        (wx, wf)
+    }
+
     /// Backward of [`sa_forward`](Self::sa_forward); returns d(previous level's features) when
     /// `need_input` (the input intensities need none).
+    #[allow(clippy::too_many_arguments)]
     fn sa_backward(
         &self,
         l: usize,
@@ -651,26 +682,67 @@ impl<T: Real> TrainModel<T> {
         need_input: bool,
         grads: &mut [T],
     ) -> Option<Vec<T>> {
-        let (grads_l, dx0) =
-            stack::backward(&cache.x0, &cache.mult, &self.sa_layers(l), &cache.seg, &cache.fwd, dout, need_input);
+        let gather = cin > 1;
+        let (wx, wf) = self.first_layer_split(l, cin);
+        let layers = self.sa_stack(l, gather.then_some(&wx[..]));
+        let (grads_l, d0) = stack::backward(
+            &cache.x0,
+            gather,
+            &cache.mult,
+            &layers,
+            &cache.seg,
+            &cache.fwd,
+            dout,
+            need_input || gather,
+        );
         for (k, g) in grads_l.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
             self.add_grad(grads, &format!("{prefix}.bn.bn.weight"), &g.dgamma);
             self.add_grad(grads, &format!("{prefix}.bn.bn.bias"), &g.dbeta);
-            self.add_grad(grads, &format!("{prefix}.conv.weight"), &g.dw);
-        }
-        let dy = dx0?;
-        // dy: d x0; scatter the feature columns to the source rows (a unique row's gradient already sums
-        // its copies)
-        let width = 3 + cin;
-        let mut df = vec![T::zero(); n_prev * cin];
-        for (r, &s) in cache.src.iter().enumerate() {
-            let s = s as usize;
-            for c in 0..cin {
-                df[s * cin + c] += dy[r * width + 3 + c];
+            if k > 0 || !gather {
+                self.add_grad(grads, &format!("{prefix}.conv.weight"), &g.dw);
             }
         }
-        Some(df)
+        let d0 = d0?;
+        let prefix0 = format!("{}.conv.weight", Arch::sa_prefix(l, 0));
+        if !gather {
+            // d x0: scatter the feature columns to the source rows (a unique row's gradient already sums
+            // its copies)
+            let width = 3 + cin;
+            let mut df = vec![T::zero(); n_prev * cin];
+            for (r, &s) in cache.src.iter().enumerate() {
+                let s = s as usize;
+                for c in 0..cin {
+                    df[s * cin + c] += d0[r * width + 3 + c];
+                }
+            }
+            return need_input.then_some(df);
+        }
+        // d0 is the first layer's d h: d(W_f f) per point is the sum over the rows gathered from it
+        // (each cloud's rows read only its own points, so the clouds scatter in parallel)
+        let c1 = self.arch.sa[l].channels[1];
+        let mut dpf = vec![T::zero(); n_prev * c1];
+        let mut parts = Vec::with_capacity(cache.clouds.len());
+        let mut rest = &mut dpf[..];
+        for w in cache.clouds.windows(2) {
+            let (mine, tail) = rest.split_at_mut((w[1].1 - w[0].1) * c1);
+            parts.push((w[0], w[1].0, mine));
+            rest = tail;
+        }
+        parts.into_par_iter().for_each(|((r0, p0), r1, d)| {
+            for r in r0..r1 {
+                let s = cache.src[r] as usize - p0;
+                for (a, b) in d[s * c1..(s + 1) * c1].iter_mut().zip(&d0[r * c1..(r + 1) * c1]) {
+                    *a += *b;
+                }
+            }
+        });
+        let (df, dwf) = plinear_backward(Input::Rows(&cache.feat), &dpf, &wf, cin, c1, need_input);
+        let dwx = &grads_l[0].dw;
+        let dw0: Vec<T> =
+            (0..c1).flat_map(|o| dwx[o * 3..o * 3 + 3].iter().chain(&dwf[o * cin..(o + 1) * cin]).copied()).collect();
+        self.add_grad(grads, &prefix0, &dw0);
+        need_input.then_some(df)
     }
 
     /// FP over every cloud: three-NN interpolation of SA4 onto the keypoints, `[interp, f3]` →

@@ -96,9 +96,25 @@ fn filled<T: Send, R: Send>(
     (v, parts)
 }
 
+/// The first layer's product split per point (encoder docs: `W·[x − c, f] = W_x (x − c) + W_f f`):
+/// `x0` then holds only the relative xyz (`layers[0]` is `W_x`, 3 inputs), and row `r` adds the
+/// precomputed `pf[src[r]] = W_f f_{src[r]}`.
+#[derive(Clone, Copy, Debug)]
+pub struct Gathered<'a, T> {
+    pub src: &'a [u32],
+    pub pf: &'a [T],
+}
+
 /// Forward over `rows` grouped rows `x0` (`[rows × layers[0].inp]`, multiplicities `mult`), groups
 /// `seg[g]..seg[g + 1]`.
-pub fn forward<T: Real>(x0: &[T], mult: &[T], layers: &[Layer<T>], seg: &[usize], eps: T) -> Forward<T> {
+pub fn forward<T: Real>(
+    x0: &[T],
+    gathered: Option<Gathered<T>>,
+    mult: &[T],
+    layers: &[Layer<T>],
+    seg: &[usize],
+    eps: T,
+) -> Forward<T> {
     let rows = mult.len();
     assert!(!layers.is_empty() && x0.len() == rows * layers[0].inp, "stack: input is not {rows} rows");
     let mut states: Vec<LayerState<T>> = Vec::with_capacity(layers.len());
@@ -110,6 +126,9 @@ pub fn forward<T: Real>(x0: &[T], mult: &[T], layers: &[Layer<T>], seg: &[usize]
             T::gemm_uninit(n, l.inp, l.out, &input, l.w, 1, l.inp as isize, hc);
             // SAFETY: `gemm_uninit` wrote every element of `hc`.
             let hc = unsafe { assume_init(hc) };
+            if let (0, Some(gt)) = (k, gathered) {
+                add_rows(hc, gt.pf, &gt.src[r0..r0 + n]);
+            }
             ops::bn_stats_block(hc, l.out, r0, Some(mult))
         });
         let (mean, var, inv_std, count) = ops::bn_finish(parts, l.out, eps);
@@ -158,10 +177,13 @@ fn group_max<T: Real>(h: &[T], c: usize, seg: &[usize], nm: Norm<T>) -> (Vec<T>,
     (out, arg)
 }
 
-/// Backward: `dout` is d(group maxima). Returns each layer's gradients and, when `need_dx0`, d`x0`.
+/// Backward: `dout` is d(group maxima). Returns each layer's gradients and, when `need_dx0`, d`x0`;
+/// with `gathered` (the forward's mode) that is the first layer's d`h` (`[rows × layers[0].out]`),
+/// which the caller scatters to the points for `W_f` and d`f`.
 #[allow(clippy::too_many_arguments)]
 pub fn backward<T: Real>(
     x0: &[T],
+    gathered: bool,
     mult: &[T],
     layers: &[Layer<T>],
     seg: &[usize],
@@ -191,6 +213,8 @@ pub fn backward<T: Real>(
         let dx_sums = DxSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, n };
         let prev = k.checked_sub(1).map(|p| Norm::new(&layers[p], &fwd.layers[p]));
         let need_dx = k > 0 || need_dx0;
+        let direct = k == 0 && gathered;
+        let dx_w = if direct { l.out } else { l.inp };
         let dy_in = std::mem::take(&mut dy);
         // one chunk: (its part of dW, the previous layer's BN sums over its dx)
         let chunk = |b: usize, dxc: Option<&mut [MaybeUninit<T>]>| -> ChunkGrads<T> {
@@ -204,10 +228,23 @@ pub fn backward<T: Real>(
             } else {
                 &dy_in[r0 * l.out..(r0 + nr) * l.out]
             };
-            let (dh, ()) = filled_serial(nr * l.out, |o| bn_dx_h(g, hk, &mult[r0..r0 + nr], &nm, &dx_sums, o));
             let input = input_rows(x0, l.inp, prev.map(|p| (&fwd.layers[k - 1].h[..], p)), r0, nr);
-            let mut dw = vec![T::zero(); l.out * l.inp];
-            T::gemm_strided(l.out, nr, l.inp, &dh, 1, l.out as isize, &input, l.inp as isize, 1, &mut dw, false);
+            let dw_of = |dh: &[T]| {
+                let mut dw = vec![T::zero(); l.out * l.inp];
+                T::gemm_strided(l.out, nr, l.inp, dh, 1, l.out as isize, &input, l.inp as isize, 1, &mut dw, false);
+                dw
+            };
+            let dxc = match (direct, dxc) {
+                (true, Some(dxc)) => {
+                    // the first layer in gathered mode: its d`h` is the output
+                    bn_dx_h(g, hk, &mult[r0..r0 + nr], &nm, &dx_sums, dxc);
+                    // SAFETY: `bn_dx_h` wrote every element of `dxc`.
+                    return (dw_of(unsafe { assume_init(dxc) }), None);
+                }
+                (_, d) => d,
+            };
+            let (dh, ()) = filled_serial(nr * l.out, |o| bn_dx_h(g, hk, &mult[r0..r0 + nr], &nm, &dx_sums, o));
+            let dw = dw_of(&dh);
             let next = dxc.and_then(|dxc| {
                 T::gemm_uninit(nr, l.out, l.inp, &dh, l.w, l.inp as isize, 1, dxc);
                 // SAFETY: `gemm_uninit` wrote every element of `dxc`.
@@ -220,7 +257,7 @@ pub fn backward<T: Real>(
             (dw, next)
         };
         let parts: Vec<ChunkGrads<T>> = if need_dx {
-            let (dx, parts) = filled(rows * l.inp, ROW_CHUNK * l.inp, |b, dxc| chunk(b, Some(dxc)));
+            let (dx, parts) = filled(rows * dx_w, ROW_CHUNK * dx_w, |b, dxc| chunk(b, Some(dxc)));
             dy = dx;
             parts
         } else {
@@ -301,6 +338,19 @@ fn winner_rows<T: Real>(c: usize, seg: &[usize], arg: &[u32], dout: &[T], r0: us
         g[(r - r0) * c + j] = dout[grp * c + j];
     }
     g
+}
+
+fastreg_registration::simd_dispatch! {
+    /// `h[i] += pf[src[i]]` row by row (rows of `pf`'s width, `h.len() / src.len()`).
+    fn add_rows<T: Real>(h: &mut [T], pf: &[T], src: &[u32]) {
+        let c = h.len() / src.len().max(1);
+        for (row, &s) in h.chunks_exact_mut(c.max(1)).zip(src) {
+            let p = &pf[s as usize * c..(s as usize + 1) * c];
+            for (v, q) in row.iter_mut().zip(p) {
+                *v += *q;
+            }
+        }
+    }
 }
 
 fastreg_registration::simd_dispatch! {
@@ -432,7 +482,7 @@ mod tests {
         let dout = u(groups * ch[3]);
         let eps = 1e-5;
 
-        let fwd = forward(&x0, &mult, &layers, &seg, eps);
+        let fwd = forward(&x0, None, &mult, &layers, &seg, eps);
         // the plain chain
         let (mut x, mut caches, mut ys) = (x0.clone(), Vec::new(), vec![x0.clone()]);
         for (k, l) in layers.iter().enumerate() {
@@ -451,7 +501,7 @@ mod tests {
         assert_eq!(fwd.arg, arg, "winning rows");
 
         for need_dx0 in [false, true] {
-            let (grads, dx0) = backward(&x0, &mult, &layers, &seg, &fwd, &dout, need_dx0);
+            let (grads, dx0) = backward(&x0, false, &mult, &layers, &seg, &fwd, &dout, need_dx0);
             let mut dy = segment_max_backward(&dout, ch[3], &arg, &seg, rows);
             for k in (0..3).rev() {
                 let l = &layers[k];

@@ -71,8 +71,10 @@ fn check_whole_model(attention: AttentionMode) {
     let mut r = SplitMix::new(9);
     let h = 1e-6;
     let (mut worst, mut checked) = (0f64, 0);
-    // every slot's first entries and a random sample of the rest
+    // every slot's first and last entries (a first conv layer's last one is in its feature part, which
+    // deeper SA levels compute per point) and a random sample of the rest
     let mut idx: Vec<usize> = model.slots.iter().flat_map(|s| s.offset..s.offset + s.len.min(2)).collect();
+    idx.extend(model.slots.iter().filter(|s| s.len > 2).map(|s| s.offset + s.len - 1));
     idx.extend((0..150).map(|_| r.below(model.params.len())));
     for i in idx {
         let mut m = model.clone();
