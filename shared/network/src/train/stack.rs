@@ -46,6 +46,8 @@ pub struct Forward<T> {
     pub layers: Vec<LayerState<T>>,
     pub out: Vec<T>,
     pub arg: Vec<u32>,
+    /// The winners' x̂ (for the backward's BN sums without revisiting `h`).
+    pub win_xhat: Vec<T>,
 }
 
 /// One layer's parameter gradients.
@@ -135,8 +137,8 @@ pub fn forward<T: Real>(
         states.push(LayerState { h, mean, var, inv_std, count });
     }
     let (last, s) = (layers[layers.len() - 1], &states[layers.len() - 1]);
-    let (out, arg) = group_max(&s.h, last.out, seg, Norm::new(&last, s));
-    Forward { layers: states, out, arg }
+    let (out, arg, win_xhat) = group_max(&s.h, last.out, seg, Norm::new(&last, s));
+    Forward { layers: states, out, arg, win_xhat }
 }
 
 /// A layer's input rows `r0..r0 + n`: the stored input (first layer) or the previous layer's map.
@@ -166,15 +168,17 @@ fn filled_serial<T, R>(n: usize, fill: impl FnOnce(&mut [MaybeUninit<T>]) -> R) 
     (v, r)
 }
 
-/// Group maxima of the last layer's map, the first winning row on ties (as PyTorch's max).
-fn group_max<T: Real>(h: &[T], c: usize, seg: &[usize], nm: Norm<T>) -> (Vec<T>, Vec<u32>) {
+/// Group maxima of the last layer's map, the first winning row on ties (as PyTorch's max), and the
+/// winners' x̂.
+fn group_max<T: Real>(h: &[T], c: usize, seg: &[usize], nm: Norm<T>) -> (Vec<T>, Vec<u32>, Vec<T>) {
     let s = seg.len().saturating_sub(1);
-    let mut out = vec![T::zero(); s * c];
-    let mut arg = vec![0u32; s * c];
-    out.par_chunks_mut(c).zip(arg.par_chunks_mut(c)).enumerate().for_each(|(g, (o, a))| {
-        group_max_one(&h[seg[g] * c..seg[g + 1] * c], seg[g], &nm, o, a);
-    });
-    (out, arg)
+    let (mut out, mut arg, mut xw) = (vec![T::zero(); s * c], vec![0u32; s * c], vec![T::zero(); s * c]);
+    out.par_chunks_mut(c)
+        .zip(arg.par_chunks_mut(c))
+        .zip(xw.par_chunks_mut(c))
+        .enumerate()
+        .for_each(|(g, ((o, a), x))| group_max_one(&h[seg[g] * c..seg[g + 1] * c], seg[g], &nm, o, a, x));
+    (out, arg, xw)
 }
 
 /// Backward: `dout` is d(group maxima). Returns each layer's gradients and, when `need_dx0`, d`x0`;
@@ -198,10 +202,8 @@ pub fn backward<T: Real>(
     let nchunks = rows.div_ceil(ROW_CHUNK);
     // the last layer's masked sums Σ g x̂, Σ g from the winners, chunk by chunk in row order
     let top_norm = Norm::new(&layers[top], &fwd.layers[top]);
-    let mut sums: Vec<(Vec<T>, Vec<T>)> = (0..nchunks)
-        .into_par_iter()
-        .map(|b| winner_sums(&fwd.layers[top].h, c_top, seg, &fwd.arg, dout, top_norm, b))
-        .collect();
+    let mut sums: Vec<(Vec<T>, Vec<T>)> =
+        (0..nchunks).into_par_iter().map(|b| winner_sums(rows, fwd, seg, dout, top_norm, b)).collect();
     let mut grads: Vec<LayerGrads<T>> = Vec::with_capacity(layers.len());
     let mut dy: Vec<T> = Vec::new();
     for k in (0..=top).rev() {
@@ -291,52 +293,61 @@ fn reduce_pairs<T: Real>(parts: Vec<(Vec<T>, Vec<T>)>, c: usize) -> (Vec<T>, Vec
     (a, b)
 }
 
-/// The groups that may hold rows `r0..r1`, and for each (group, channel) its winning row.
-fn winners<'a>(
-    seg: &'a [usize],
-    arg: &'a [u32],
-    c: usize,
-    r0: usize,
-    r1: usize,
-) -> impl Iterator<Item = (usize, usize, usize)> + 'a {
-    let first = seg.partition_point(|&s| s <= r0).saturating_sub(1);
-    (first..seg.len().saturating_sub(1))
-        .take_while(move |&g| seg[g] < r1)
-        .filter(move |&g| seg[g + 1] > seg[g])
-        .flat_map(move |g| (0..c).map(move |j| (g, j, arg[g * c + j] as usize)))
-        .filter(move |&(_, _, r)| (r0..r1).contains(&r))
+/// Calls `f(group, channel, row)` for each winner in rows `r0..r1`, groups in order (so each
+/// channel sees its rows in order).
+fn for_winners(seg: &[usize], arg: &[u32], c: usize, r0: usize, r1: usize, mut f: impl FnMut(usize, usize, usize)) {
+    let groups = seg.len().saturating_sub(1);
+    let mut g = seg.partition_point(|&s| s <= r0).saturating_sub(1);
+    while g < groups && seg[g] < r1 {
+        let (a, b) = (seg[g], seg[g + 1]);
+        let win = &arg[g * c..(g + 1) * c];
+        if a >= r0 && b <= r1 {
+            // the whole group lies in the chunk (an empty one has no rows and no winner)
+            if b > a {
+                for (j, &r) in win.iter().enumerate() {
+                    f(g, j, r as usize);
+                }
+            }
+        } else {
+            for (j, &r) in win.iter().enumerate() {
+                if (r0..r1).contains(&(r as usize)) {
+                    f(g, j, r as usize);
+                }
+            }
+        }
+        g += 1;
+    }
 }
 
-/// Chunk `b`'s masked sums `Σ g x̂`, `Σ g` of the last layer, where `g` is nonzero only at the winners.
+/// Chunk `b`'s masked sums `Σ g x̂`, `Σ g` of the last layer, where `g` is nonzero only at the winners
+/// (`xw`: each winner's x̂, kept by the forward pass).
 fn winner_sums<T: Real>(
-    h: &[T],
-    c: usize,
+    rows: usize,
+    fwd: &Forward<T>,
     seg: &[usize],
-    arg: &[u32],
     dout: &[T],
     nm: Norm<T>,
     b: usize,
 ) -> (Vec<T>, Vec<T>) {
+    let c = nm.gamma.len();
     let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
     let r0 = b * ROW_CHUNK;
-    let r1 = (r0 + ROW_CHUNK).min(h.len() / c.max(1));
-    for (g, j, r) in winners(seg, arg, c, r0, r1) {
-        let xh = (h[r * c + j] - nm.mean[j]) * nm.inv_std[j];
+    let r1 = (r0 + ROW_CHUNK).min(rows);
+    for_winners(seg, &fwd.arg, c, r0, r1, |g, j, _| {
+        let xh = fwd.win_xhat[g * c + j];
         if nm.gamma[j] * xh + nm.beta[j] > T::zero() {
             let d = dout[g * c + j];
             sg[j] += d * xh;
             sb[j] += d;
         }
-    }
+    });
     (sg, sb)
 }
 
 /// The last layer's upstream gradient for rows `r0..r0 + n` (zero but at the winners).
 fn winner_rows<T: Real>(c: usize, seg: &[usize], arg: &[u32], dout: &[T], r0: usize, n: usize) -> Vec<T> {
     let mut g = vec![T::zero(); n * c];
-    for (grp, j, r) in winners(seg, arg, c, r0, r0 + n) {
-        g[(r - r0) * c + j] = dout[grp * c + j];
-    }
+    for_winners(seg, arg, c, r0, r0 + n, |grp, j, r| g[(r - r0) * c + j] = dout[grp * c + j]);
     g
 }
 
@@ -368,28 +379,71 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
+/// Channels per register block in the reductions below: the per-channel accumulators live in
+/// fixed-size arrays (registers) instead of memory, which a slice loop across rows would reload and
+/// store every row (and LLVM left scalar). Each channel still takes its rows in order.
+const LANES: usize = 16;
+
+/// The channel blocks `(c0, width)` of `c` channels.
+fn blocks(c: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..c).step_by(LANES).map(move |c0| (c0, LANES.min(c - c0)))
+}
+
+/// A block's per-channel map constants, padded to [`LANES`] (the padding is never read back).
+struct BlockNorm<T> {
+    mean: [T; LANES],
+    inv_std: [T; LANES],
+    gamma: [T; LANES],
+    beta: [T; LANES],
+}
+
+impl<T: Real> BlockNorm<T> {
+    fn new(nm: &Norm<T>, c0: usize, w: usize) -> Self {
+        let pad = |v: &[T]| std::array::from_fn(|k| if k < w { v[c0 + k] } else { T::zero() });
+        Self { mean: pad(nm.mean), inv_std: pad(nm.inv_std), gamma: pad(nm.gamma), beta: pad(nm.beta) }
+    }
+}
+
 fastreg_registration::simd_dispatch! {
-    /// One group of [`group_max`]: the max over its rows of the layer's map, and the winning rows
-    /// (none: zeros, the first row's index).
-    fn group_max_one<T: Real>(h: &[T], first: usize, nm: &Norm<T>, o: &mut [T], a: &mut [u32]) {
+    /// One group of [`group_max`]: the max over its rows of the layer's map, the winning rows and
+    /// their x̂ (none: zeros and the first row's index; ties: the first).
+    fn group_max_one<T: Real>(h: &[T], first: usize, nm: &Norm<T>, o: &mut [T], a: &mut [u32], xw: &mut [T]) {
         let c = o.len();
         a.iter_mut().for_each(|v| *v = first as u32);
         if h.is_empty() {
             return;
         }
-        let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
-        let y = |x: T, k: usize| (gamma[k] * ((x - mean[k]) * inv_std[k]) + beta[k]).max(T::zero());
-        for ((om, x), k) in o.iter_mut().zip(&h[..c]).zip(0..c) {
-            *om = y(*x, k);
-        }
-        for (r, row) in h.chunks_exact(c).enumerate().skip(1) {
-            for (((x, om), am), k) in row.iter().zip(o.iter_mut()).zip(a.iter_mut()).zip(0..c) {
-                let v = y(*x, k);
-                if v > *om {
-                    *om = v;
-                    *am = (first + r) as u32;
+        for (c0, w) in blocks(c) {
+            let b = BlockNorm::new(nm, c0, w);
+            let xh = |x: T, k: usize| (x - b.mean[k]) * b.inv_std[k];
+            let y = |xh: T, k: usize| (b.gamma[k] * xh + b.beta[k]).max(T::zero());
+            let mut bx: [T; LANES] = std::array::from_fn(|k| if k < w { xh(h[c0 + k], k) } else { T::zero() });
+            let mut best: [T; LANES] = std::array::from_fn(|k| y(bx[k], k));
+            let mut arg = [first as u32; LANES];
+            let mut visit = |r: usize, k: usize, x: T| {
+                let e = xh(x, k);
+                let v = y(e, k);
+                if v > best[k] {
+                    best[k] = v;
+                    bx[k] = e;
+                    arg[k] = (first + r) as u32;
+                }
+            };
+            for (r, row) in h.chunks_exact(c).enumerate().skip(1) {
+                let row = &row[c0..c0 + w];
+                if let Ok(row) = <&[T; LANES]>::try_from(row) {
+                    for k in 0..LANES {
+                        visit(r, k, row[k]);
+                    }
+                } else {
+                    for (k, x) in row.iter().enumerate() {
+                        visit(r, k, *x);
+                    }
                 }
             }
+            o[c0..c0 + w].copy_from_slice(&best[..w]);
+            a[c0..c0 + w].copy_from_slice(&arg[..w]);
+            xw[c0..c0 + w].copy_from_slice(&bx[..w]);
         }
     }
 }
@@ -399,15 +453,29 @@ fastreg_registration::simd_dispatch! {
     fn bn_grad_sums_h<T: Real>(dy: &[T], h: &[T], nm: &Norm<T>) -> (Vec<T>, Vec<T>) {
         let c = nm.gamma.len();
         let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
-        let (sg_, sb_) = (&mut sg[..c], &mut sb[..c]);
-        let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
-        for (g, h) in dy.chunks_exact(c).zip(h.chunks_exact(c)) {
-            for ((((a, s), g), h), k) in sg_.iter_mut().zip(sb_.iter_mut()).zip(g).zip(h).zip(0..c) {
-                let xh = (*h - mean[k]) * inv_std[k];
-                let g = if gamma[k] * xh + beta[k] > T::zero() { *g } else { T::zero() };
-                *a += g * xh;
-                *s += g;
+        for (c0, w) in blocks(c) {
+            let b = BlockNorm::new(nm, c0, w);
+            let (mut ag, mut ab) = ([T::zero(); LANES], [T::zero(); LANES]);
+            let mut add = |k: usize, g: T, x: T| {
+                let xh = (x - b.mean[k]) * b.inv_std[k];
+                let g = if b.gamma[k] * xh + b.beta[k] > T::zero() { g } else { T::zero() };
+                ag[k] += g * xh;
+                ab[k] += g;
+            };
+            for (g, x) in dy.chunks_exact(c).zip(h.chunks_exact(c)) {
+                let (g, x) = (&g[c0..c0 + w], &x[c0..c0 + w]);
+                if let (Ok(g), Ok(x)) = (<&[T; LANES]>::try_from(g), <&[T; LANES]>::try_from(x)) {
+                    for k in 0..LANES {
+                        add(k, g[k], x[k]);
+                    }
+                } else {
+                    for k in 0..w {
+                        add(k, g[k], x[k]);
+                    }
+                }
             }
+            sg[c0..c0 + w].copy_from_slice(&ag[..w]);
+            sb[c0..c0 + w].copy_from_slice(&ab[..w]);
         }
         (sg, sb)
     }
