@@ -304,6 +304,10 @@ pub struct TrainArgs {
     /// Only measure training throughput: N batches, then print pairs/s and exit.
     #[arg(long)]
     pub bench: Option<usize>,
+    /// Memory (MiB) for voxelised training clouds kept between epochs, so that later epochs skip the
+    /// HDF5 decoding (0: none; the clouds are the same either way).
+    #[arg(long, default_value_t = 4096)]
+    pub cache_mb: usize,
     /// No progress bar (log lines instead).
     #[arg(long)]
     pub quiet: bool,

@@ -34,20 +34,46 @@ impl Split {
     }
 }
 
-/// Reads one pair's two voxelised clouds.
+/// Reads one pair's two voxelised clouds, keeping voxelised clouds in memory up to a byte budget so
+/// that later epochs skip the HDF5 decoding (a cloud is the same bits either way: the yaw is applied
+/// after voxelisation).
 pub struct Reader<'a> {
     split: &'a Split,
     open: HashMap<usize, CoddFile>,
     voxel: f64,
+    /// (file, frame, vehicle) → voxelised cloud.
+    cache: HashMap<(usize, usize, usize), PointCloud>,
+    budget: usize,
+    used: usize,
 }
 
 impl<'a> Reader<'a> {
+    /// A reader without a cache.
     pub fn new(split: &'a Split, voxel: f64) -> Self {
-        Self { split, open: HashMap::new(), voxel }
+        Self::with_cache(split, voxel, 0)
+    }
+
+    /// A reader that keeps up to `budget` bytes of voxelised clouds.
+    pub fn with_cache(split: &'a Split, voxel: f64, budget: usize) -> Self {
+        Self { split, open: HashMap::new(), voxel, cache: HashMap::new(), budget, used: 0 }
+    }
+
+    /// Pairs in the split.
+    pub fn len(&self) -> usize {
+        self.split.pairs.len()
+    }
+
+    /// Bytes of clouds held.
+    pub fn cached_bytes(&self) -> usize {
+        self.used
     }
 
     pub fn clouds(&mut self, k: usize) -> Result<(PointCloud, PointCloud, Pose)> {
         let (fi, p) = &self.split.pairs[k];
+        let (ks, kt) = ((*fi, p.frame, p.source), (*fi, p.frame, p.target));
+        if let (Some(s), Some(t)) = (self.cache.get(&ks), self.cache.get(&kt)) {
+            return Ok((s.clone(), t.clone(), p.target_from_source));
+        }
         let path = &self.split.files[*fi];
         if !self.open.contains_key(fi) {
             if self.open.len() > 16 {
@@ -62,6 +88,50 @@ impl<'a> Reader<'a> {
         if s.is_empty() || t.is_empty() {
             bail!("{} frame {} pair {}→{}: empty cloud", path.display(), p.frame, p.source, p.target);
         }
+        for (key, c) in [(ks, &s), (kt, &t)] {
+            let bytes = c.points.len() * std::mem::size_of::<fastreg_registration::Point>();
+            if self.used + bytes <= self.budget && !self.cache.contains_key(&key) {
+                self.cache.insert(key, c.clone());
+                self.used += bytes;
+            }
+        }
         Ok((s, t, p.target_from_source))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fastreg_datasets::codd::write_snippet;
+    use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
+    use fastreg_datasets::sim::town::{Town, TownStyle};
+
+    /// Cached clouds are the clouds the file gives; once cached, a pair no longer needs the file, and
+    /// the budget is respected.
+    #[test]
+    fn cached_clouds_equal_the_file_and_respect_the_budget() {
+        let dir = std::env::temp_dir().join(format!("fastreg-reader-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let town = Town::generate(TownStyle::Suburb, 5, 150.0);
+        let cfg = SnippetConfig { frames: 1, vehicles: Some(4), pedestrians: Some(1), seed: 3, ..Default::default() };
+        write_snippet(&dir.join("m1v4p1s3.hdf5"), &simulate(&town, &cfg, &|_| {})).expect("snippet");
+        let split = Split::load(&dir).expect("split");
+        assert!(!split.pairs.is_empty(), "the snippet has pairs");
+        let (mut plain, mut cached) = (Reader::new(&split, 0.3), Reader::with_cache(&split, 0.3, usize::MAX));
+        let mut tiny = Reader::with_cache(&split, 0.3, 1000);
+        let mut first = Vec::new();
+        for k in 0..split.pairs.len() {
+            let (a, b) = (plain.clouds(k).expect("plain"), cached.clouds(k).expect("cached"));
+            assert_eq!((&a.0.points, &a.1.points), (&b.0.points, &b.1.points), "pair {k}");
+            tiny.clouds(k).expect("tiny");
+            first.push(a);
+        }
+        assert!(cached.cached_bytes() > 0 && tiny.cached_bytes() <= 1000);
+        std::fs::remove_dir_all(&dir).expect("remove");
+        for (k, a) in first.iter().enumerate() {
+            let again = cached.clouds(k).expect("served from memory");
+            assert_eq!((&a.0.points, &a.1.points, a.2), (&again.0.points, &again.1.points, again.2), "pair {k}");
+        }
+        assert!(Reader::new(&split, 0.3).clouds(0).is_err(), "without a cache the file is needed");
     }
 }

@@ -113,12 +113,11 @@ fn save_weights(path: &Path, model: &TrainModel<f32>, st: &State, cfg: &TrainCon
 
 /// Validation on eval-mode weights through the inference pipeline: the official loss, match accuracy
 /// and recall (TE < 0.6 m, RE < 5°) over an evenly spread subset.
-fn validate(model: &TrainModel<f32>, val: &Split, cfg: &TrainConfig) -> Result<(f64, f64, f64)> {
+fn validate(model: &TrainModel<f32>, reader: &mut Reader, cfg: &TrainConfig) -> Result<(f64, f64, f64)> {
     let net = Network::from_weights(&model.to_weights())?;
     let fr = FastReg::new(net, FastRegConfig { voxel: cfg.voxel, ..Default::default() });
-    let n = val.pairs.len();
+    let n = reader.len();
     let take = if cfg.val_pairs == 0 { n } else { cfg.val_pairs.min(n) };
-    let mut reader = Reader::new(val, cfg.voxel);
     let (mut loss, mut w, mut correct, mut pos, mut ok) = (0.0, 0.0, 0usize, 0usize, 0usize);
     for i in 0..take {
         let k = i * n / take;
@@ -277,6 +276,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     std::fs::write(a.out.join("config.toml"), toml::to_string(&cfg)?)?;
     let train = Split::load(&a.data.join("train"))?;
     let val = Split::load(&a.data.join("val"))?;
+    // the validation subset is the same every time: its clouds stay in memory (100 pairs: about 60 MB)
+    let mut val_reader = Reader::with_cache(&val, cfg.voxel, usize::MAX);
     let per_epoch = train.pairs.len() / cfg.batch;
     if per_epoch == 0 {
         bail!("{} training pairs: fewer than one batch of {}", train.pairs.len(), cfg.batch);
@@ -301,9 +302,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let loader_arch = arch.clone();
     let train_ref = &train;
     let bench = a.bench;
+    let (cache_bytes, quiet) = (a.cache_mb << 20, a.quiet);
     std::thread::scope(|scope| -> Result<()> {
         scope.spawn(move || {
-            let mut reader = Reader::new(train_ref, loader_cfg.voxel);
+            let mut reader = Reader::with_cache(train_ref, loader_cfg.voxel, cache_bytes);
             for epoch in start_epoch..epochs {
                 let order = epoch_order(train_ref.pairs.len(), loader_cfg.seed, epoch);
                 let first = if epoch == start_epoch { start_batch } else { 0 };
@@ -322,6 +324,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                     if tx.send((epoch, b, batch, bad)).is_err() {
                         return;
                     }
+                }
+                if quiet {
+                    eprintln!("loader: {} MiB of voxelised clouds kept for later epochs", reader.cached_bytes() >> 20);
                 }
             }
         });
@@ -402,7 +407,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             let periodic = a.val_every > 0 && st.total % a.val_every == 0;
             if bench.is_none() && (end_of_epoch || periodic) {
                 bar.suspend(|| eprintln!("validating on {} pairs...", cfg.val_pairs));
-                let (vl, va, vr) = validate(&model, &val, &cfg)?;
+                let (vl, va, vr) = validate(&model, &mut val_reader, &cfg)?;
                 let n = st.sums.3.max(1) as f64;
                 let row = LogRow {
                     epoch: epoch as f64 + (b + 1) as f64 / per_epoch as f64,
