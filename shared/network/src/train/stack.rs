@@ -16,7 +16,12 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::ops::{self, ROW_CHUNK, Real};
+use super::ops::{self, Real};
+
+/// Rows per chunk: a backward chunk's working set (the upstream gradient, `h`, `dh`, the input, dx
+/// and the previous `h`) stays within the 2 MB L2 at up to 64 channels. Partial sums are reduced in
+/// chunk order, so results do not depend on the thread count.
+pub const ROW_CHUNK: usize = 1024;
 
 /// One conv + BN + ReLU layer: `W` `[out × inp]`, BN's γ and β `[out]`.
 #[derive(Clone, Copy, Debug)]
