@@ -45,7 +45,7 @@ const ROW: usize = 6 * D;
 /// The factors of `n` nodes from their sigmoid (`sig`) and softplus (`sp`) pre-activations, in a
 /// scratch buffer (hand it back with `scratch::give`).
 #[cfg(target_arch = "x86_64")]
-fn gate_factors(sig: &[f32], sp: &[f32], n: usize) -> Vec<f32> {
+fn gate_factors(sig: &[f32], sp: &[f32], n: usize) -> crate::aligned::AlignedF32 {
     let mut out = crate::scratch::take(n * ROW);
     out.par_chunks_mut(ROW).enumerate().for_each(|(i, row)| {
         // SAFETY: callers take this path only with AVX-512F; node i's rows of `sig` and `sp` exist.

@@ -18,6 +18,7 @@ use fastreg_registration::fps::farthest_point_sampling_streaming;
 use fastreg_registration::search::{BallQuery, dist2};
 use rayon::prelude::*;
 
+use crate::aligned::AlignedF32;
 use crate::dense::dense_relu;
 use crate::gemm::matmul_wt;
 use crate::model::{Linear, Network, SetAbstraction};
@@ -28,7 +29,7 @@ const CHUNK: usize = 32;
 
 thread_local! {
     /// A worker's two ping-pong activation buffers and group offsets for `sa_chunk`.
-    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<usize>)> = std::cell::RefCell::default();
+    static SCRATCH: std::cell::RefCell<(AlignedF32, AlignedF32, Vec<usize>)> = std::cell::RefCell::default();
 }
 
 /// Every intermediate of one cloud's encoding (the golden tensors of `../shared/golden`).
@@ -138,8 +139,8 @@ fn set_abstraction(layer: &SetAbstraction, xyz: &[[f32; 3]], feat: &[f32], cin: 
             // per-thread buffers that outlive the call: no allocation or zeroing per chunk
             let rows = SCRATCH.with_borrow_mut(|(a, b, seg)| {
                 if a.len() < CHUNK * ns * cmax {
-                    a.resize(CHUNK * ns * cmax, 0.0);
-                    b.resize(CHUNK * ns * cmax, 0.0);
+                    a.resize(CHUNK * ns * cmax);
+                    b.resize(CHUNK * ns * cmax);
                 }
                 sa_chunk(&ctx, &centres, &groups[..(end - first) * ns], o, a, b, seg)
             });

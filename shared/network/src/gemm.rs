@@ -42,12 +42,9 @@ pub(crate) fn matmul_abt(a: &[f32], m: usize, b: &[f32], n: usize, k: usize, c: 
     if n.is_multiple_of(16) && k > 0 && std::arch::is_x86_feature_detected!("avx512f") {
         let mut wt = crate::scratch::take(n * k);
         crate::model::transpose(&b[..n * k], k, &mut wt);
-        let mut bias = crate::scratch::take(n);
-        bias.fill(0.0);
-        let l = crate::model::Linear { inp: k, out: n, w: Vec::new(), b: bias, wt };
+        let l = crate::model::Linear { inp: k, out: n, w: Vec::new(), b: vec![0.0; n], wt };
         crate::dense::par_dense(&l, a, m, c, false);
         crate::scratch::give(l.wt);
-        crate::scratch::give(l.b);
         return;
     }
     const ROWS: usize = 64;

@@ -3,6 +3,7 @@
 //! neighbours, one cross layer over cosine-nearest features), L2 normalisation and argmax matching,
 //! with the official code's exact semantics (`fastreg-official-code.md` §1-3, cited as "spec §n").
 
+pub mod aligned;
 pub mod attention;
 mod dense;
 pub mod encoder;

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
+use crate::aligned::AlignedF32;
 use crate::weights::{FEATURE_DIM, FP_CHANNELS, SA_LAYERS, Weights};
 
 pub const BN_EPS: f64 = 1e-5;
@@ -15,15 +16,16 @@ pub struct Linear {
     pub out: usize,
     pub w: Vec<f32>,
     pub b: Vec<f32>,
-    /// `Wᵀ` (`[in × out]` row-major), packed once for the fused dense kernel (`dense`).
-    pub wt: Vec<f32>,
+    /// `Wᵀ` (`[in × out]` row-major), packed once for the fused dense kernel (`dense`), on 64-byte
+    /// boundaries.
+    pub wt: AlignedF32,
 }
 
 impl Linear {
     pub fn new(inp: usize, out: usize, w: Vec<f32>, b: Vec<f32>) -> Self {
-        let mut wt = Vec::new();
+        let mut wt = AlignedF32::default();
         if w.len() == inp * out {
-            wt = vec![0f32; inp * out];
+            wt = AlignedF32::zeros(inp * out);
             transpose(&w, inp, &mut wt);
         }
         Self { inp, out, w, b, wt }
