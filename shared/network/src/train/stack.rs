@@ -8,9 +8,10 @@
 //! last `h` through the same map. Backward: the last layer's upstream gradient is nonzero only at the
 //! max's winners, so its BN sums come from the winners alone and each chunk scatters its own; each chunk
 //! then forms `dh`, the input again, its part of dW, dx, and the next layer's BN sums while dx is in
-//! cache. The expressions, chunks and summation orders are those of the unfused ops in
-//! [`ops`](super::ops) (`plinear`, `batchnorm_train_act`, `segment_max` and their backward passes), so
-//! the results are the same bits; `tests::fused_stack_equals_the_plain_ops` checks it.
+//! cache. The expressions and each channel's summation order are those of the unfused ops in
+//! [`ops`](super::ops) (`plinear`, `batchnorm_train_act`, `segment_max` and their backward passes);
+//! only the chunking of the partial sums differs, and the [`Gathered`] first layer regroups its
+//! product. `tests::fused_stack_equals_the_plain_ops` checks the stack against the plain ops.
 
 use std::mem::MaybeUninit;
 
@@ -591,5 +592,37 @@ mod tests {
                 None => assert!(!need_dx0, "dx0 asked for but not returned"),
             }
         }
+
+        // gathered mode: rows `[rel | f_src]` with the first layer's feature part computed per point
+        let (npts, (c0, c1)) = (50, (ch[0], ch[1]));
+        let fpts = u(npts * 2);
+        let rel = u(rows * 3);
+        let src: Vec<u32> = (0..rows).map(|r| ((r * 7) % npts) as u32).collect();
+        let full: Vec<f64> = (0..rows)
+            .flat_map(|r| {
+                let s = src[r] as usize;
+                rel[r * 3..r * 3 + 3].iter().chain(&fpts[s * 2..s * 2 + 2]).copied().collect::<Vec<_>>()
+            })
+            .collect();
+        let wx: Vec<f64> = w[0].chunks(c0).flat_map(|row| row[..3].to_vec()).collect();
+        let wf: Vec<f64> = w[0].chunks(c0).flat_map(|row| row[3..].to_vec()).collect();
+        let pf = linear(&fpts, npts, &wf, None, 2, c1);
+        let mut lg = layers.clone();
+        lg[0] = Layer { w: &wx, inp: 3, ..layers[0] };
+        let fg = forward(&rel, Some(Gathered { src: &src, pf: &pf }), &mult, &lg, &seg, eps);
+        let fp = forward(&full, None, &mult, &layers, &seg, eps);
+        close("gathered h0", &fg.layers[0].h, &fp.layers[0].h);
+        close("gathered max", &fg.out, &fp.out);
+        let (gg, dh0) = backward(&rel, true, &mult, &lg, &seg, &fg, &dout, true);
+        let (gp, dfull) = backward(&full, false, &mult, &layers, &seg, &fp, &dout, true);
+        let dwx_plain: Vec<f64> = gp[0].dw.chunks(c0).flat_map(|row| row[..3].to_vec()).collect();
+        close("gathered dW_x", &gg[0].dw, &dwx_plain);
+        for k in 1..3 {
+            close(&format!("gathered dw{k}"), &gg[k].dw, &gp[k].dw);
+        }
+        // the returned dh of the first layer times W is the plain d(rows)
+        let (dh0, dfull) = (dh0.unwrap_or_default(), dfull.unwrap_or_default());
+        let w0t: Vec<f64> = (0..c0 * c1).map(|i| w[0][(i % c1) * c0 + i / c1]).collect();
+        close("gathered d(rows)", &linear(&dh0, rows, &w0t, None, c1, c0), &dfull);
     }
 }
