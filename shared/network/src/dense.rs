@@ -36,6 +36,44 @@ pub(crate) fn dense(l: &Linear, src: &[f32], rows: usize, dst: &mut [f32], relu:
     }
 }
 
+/// `c[rows × n] = a[rows × k] · bt[k × n]` (row-major, no bias) into memory that need not be
+/// initialised, through the register-tiled kernel; `false` (nothing written) where it does not apply
+/// (no AVX-512, or `n` not a multiple of 16). The trainer's products with a layer's `Wᵀ` or `W`.
+pub(crate) fn product_uninit(
+    a: &[f32],
+    rows: usize,
+    k: usize,
+    bt: &[f32],
+    n: usize,
+    c: &mut [std::mem::MaybeUninit<f32>],
+) -> bool {
+    assert!(a.len() >= rows * k && bt.len() >= k * n && c.len() >= rows * n, "product: {rows}×{k} · {k}×{n}");
+    #[cfg(target_arch = "x86_64")]
+    if n.is_multiple_of(16) && n > 0 && std::arch::is_x86_feature_detected!("avx512f") {
+        if k == 0 {
+            c[..rows * n].iter_mut().for_each(|v| {
+                v.write(0.0);
+            });
+            return true;
+        }
+        // SAFETY: AVX-512F is present, n is a multiple of 16 and the lengths are asserted above; the
+        // kernel only writes `c` (never reads it), so uninitialised memory is fine.
+        unsafe {
+            avx512::product::<false, false>(
+                bt.as_ptr(),
+                bt.as_ptr(),
+                k,
+                n,
+                a.as_ptr(),
+                rows,
+                c.as_mut_ptr().cast::<f32>(),
+            )
+        };
+        return true;
+    }
+    false
+}
+
 /// Rows per task of [`par_dense`].
 const PAR_ROWS: usize = 64;
 
@@ -61,20 +99,40 @@ mod avx512 {
 
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn dense<const RELU: bool>(l: &Linear, src: &[f32], rows: usize, dst: &mut [f32]) {
-        let (k, n) = (l.inp, l.out);
-        let (a, c) = (src.as_ptr(), dst.as_mut_ptr());
+        // SAFETY: `wt` is inp × out and `b` out long (checked by the caller); `src` and `dst` hold
+        // `rows` rows (the caller's contract).
+        unsafe {
+            product::<true, RELU>(l.wt.as_ptr(), l.b.as_ptr(), l.inp, l.out, src.as_ptr(), rows, dst.as_mut_ptr())
+        }
+    }
+
+    /// `c[rows × n] = a[rows × k] · wt[k × n]` (+ b, then ReLU, as asked), all row-major.
+    ///
+    /// # Safety
+    /// AVX-512F; `wt` holds k·n values, `b` n (when BIAS), `a` rows·k and `c` rows·n; n is a multiple
+    /// of 16.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn product<const BIAS: bool, const RELU: bool>(
+        wt: *const f32,
+        b: *const f32,
+        k: usize,
+        n: usize,
+        a: *const f32,
+        rows: usize,
+        c: *mut f32,
+    ) {
         let mut c0 = 0;
         // column panels of 64 (4 vectors), the last one narrower
         while c0 < n {
             let j = ((n - c0) / 16).min(4);
             // SAFETY: c0 + 16·j ≤ n, so every weight, bias and output access stays in its row.
             unsafe {
-                let (w, b) = (l.wt.as_ptr().add(c0), l.b.as_ptr().add(c0));
+                let (w, b) = (wt.add(c0), if BIAS { b.add(c0) } else { b });
                 match j {
-                    4 => panel::<6, 4, RELU>(a, k, rows, w, n, b, c.add(c0), n),
-                    3 => panel::<8, 3, RELU>(a, k, rows, w, n, b, c.add(c0), n),
-                    2 => panel::<12, 2, RELU>(a, k, rows, w, n, b, c.add(c0), n),
-                    _ => panel::<24, 1, RELU>(a, k, rows, w, n, b, c.add(c0), n),
+                    4 => panel::<6, 4, BIAS, RELU>(a, k, rows, w, n, b, c.add(c0), n),
+                    3 => panel::<8, 3, BIAS, RELU>(a, k, rows, w, n, b, c.add(c0), n),
+                    2 => panel::<12, 2, BIAS, RELU>(a, k, rows, w, n, b, c.add(c0), n),
+                    _ => panel::<24, 1, BIAS, RELU>(a, k, rows, w, n, b, c.add(c0), n),
                 }
             }
             c0 += 16 * j;
@@ -84,7 +142,7 @@ mod avx512 {
     /// All rows of one column panel: full tiles of R rows, then single rows.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn panel<const R: usize, const J: usize, const RELU: bool>(
+    unsafe fn panel<const R: usize, const J: usize, const BIAS: bool, const RELU: bool>(
         a: *const f32,
         k: usize,
         rows: usize,
@@ -97,11 +155,11 @@ mod avx512 {
         let mut r0 = 0;
         // SAFETY (both loops): rows r0..r0 + R (or r0) exist in `a` and `c`.
         while r0 + R <= rows {
-            unsafe { tile::<R, J, RELU>(a.add(r0 * k), k, w, ldw, b, c.add(r0 * ldc), ldc) };
+            unsafe { tile::<R, J, BIAS, RELU>(a.add(r0 * k), k, w, ldw, b, c.add(r0 * ldc), ldc) };
             r0 += R;
         }
         while r0 < rows {
-            unsafe { tile::<1, J, RELU>(a.add(r0 * k), k, w, ldw, b, c.add(r0 * ldc), ldc) };
+            unsafe { tile::<1, J, BIAS, RELU>(a.add(r0 * k), k, w, ldw, b, c.add(r0 * ldc), ldc) };
             r0 += 1;
         }
     }
@@ -110,7 +168,7 @@ mod avx512 {
     /// registers.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn tile<const R: usize, const J: usize, const RELU: bool>(
+    unsafe fn tile<const R: usize, const J: usize, const BIAS: bool, const RELU: bool>(
         a: *const f32,
         k: usize,
         w: *const f32,
@@ -137,7 +195,7 @@ mod avx512 {
             for (j, x) in accr.iter().enumerate() {
                 // SAFETY: column 16·j of row r of the tile lies inside the output panel.
                 unsafe {
-                    let v = _mm512_add_ps(*x, _mm512_loadu_ps(b.add(16 * j)));
+                    let v = if BIAS { _mm512_add_ps(*x, _mm512_loadu_ps(b.add(16 * j))) } else { *x };
                     let v = if RELU { _mm512_max_ps(v, zero) } else { v };
                     _mm512_storeu_ps(c.add(r * ldc + 16 * j), v);
                 }

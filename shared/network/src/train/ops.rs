@@ -57,6 +57,12 @@ pub trait Real: Float + std::iter::Sum + std::ops::AddAssign + std::fmt::Debug +
         csb: isize,
         c: &mut [MaybeUninit<Self>],
     );
+    /// `c[m×n] = a[m×k] · bt` with `bt` `[k × n]` row-major (a layer's `Wᵀ` forward, its `W` for dx),
+    /// into memory that need not be initialised. f32 uses the inference's register-tiled kernel where
+    /// it applies (no packing of `a`, which is most of these products' memory traffic).
+    fn gemm_kn_uninit(m: usize, k: usize, n: usize, a: &[Self], bt: &[Self], c: &mut [MaybeUninit<Self>]) {
+        Self::gemm_uninit(m, k, n, a, bt, n as isize, 1, c)
+    }
     fn cast(v: f64) -> Self;
     /// `self as f64`.
     fn f64(self) -> f64;
@@ -73,6 +79,12 @@ macro_rules! real_impl {
             #[inline(always)]
             fn gate(zf: Self, zs: Self) -> Self {
                 crate::fastmath::gate(zf, zs)
+            }
+            fn gemm_kn_uninit(m: usize, k: usize, n: usize, a: &[Self], bt: &[Self], c: &mut [MaybeUninit<Self>]) {
+                assert!(c.len() == m * n, "gemm_kn_uninit: {m}×{n} into {}", c.len());
+                if !crate::dense::product_uninit(a, m, k, bt, n, c) {
+                    Self::gemm_uninit(m, k, n, a, bt, n as isize, 1, c)
+                }
             }
         });
     };
@@ -691,6 +703,25 @@ mod tests {
                 assert!(got.iter().all(|&v| v == 0.0));
             } else {
                 assert_eq!(got, want, "{m}×{k}×{n}");
+            }
+        }
+    }
+
+    #[test]
+    fn gemm_kn_uninit_equals_gemm() {
+        let mut r = SplitMix::new(6);
+        for (m, k, n) in [(7, 5, 16), (1, 3, 64), (13, 32, 48), (1030, 16, 32), (9, 64, 20), (4, 0, 16), (0, 3, 32)] {
+            let a: Vec<f32> = (0..m * k).map(|_| r.unit() as f32 - 0.5).collect();
+            let bt: Vec<f32> = (0..k * n).map(|_| r.unit() as f32 - 0.5).collect();
+            let mut want = vec![f32::NAN; m * n];
+            f32::gemm(m, k, n, &a, &bt, n as isize, 1, &mut want, false);
+            let mut got = vec![MaybeUninit::new(f32::NAN); m * n];
+            f32::gemm_kn_uninit(m, k, n, &a, &bt, &mut got);
+            // SAFETY: every element was initialised (to NaN) before the call.
+            let got: Vec<f32> = got.iter().map(|v| unsafe { v.assume_init() }).collect();
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                let w = if k == 0 { 0.0 } else { *w };
+                assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{m}×{k}×{n} [{i}]: {g} vs {w}");
             }
         }
     }

@@ -128,10 +128,12 @@ pub fn forward<T: Real>(
     let mut states: Vec<LayerState<T>> = Vec::with_capacity(layers.len());
     for (k, l) in layers.iter().enumerate() {
         let prev = k.checked_sub(1).map(|p| (&states[p].h[..], Norm::new(&layers[p], &states[p])));
+        // `Wᵀ` (`[inp × out]`), once per layer, for the row-major product kernel
+        let wt: Vec<T> = (0..l.inp * l.out).map(|q| l.w[(q % l.out) * l.inp + q / l.out]).collect();
         let (h, parts) = filled(rows * l.out, ROW_CHUNK * l.out, |b, hc| {
             let (r0, n) = (b * ROW_CHUNK, rows_of(hc.len(), l.out));
             let input = input_rows(x0, l.inp, prev, r0, n);
-            T::gemm_uninit(n, l.inp, l.out, &input, l.w, 1, l.inp as isize, hc);
+            T::gemm_kn_uninit(n, l.inp, l.out, &input, &wt, hc);
             // SAFETY: `gemm_uninit` wrote every element of `hc`.
             let hc = unsafe { assume_init(hc) };
             if let (0, Some(gt)) = (k, gathered) {
@@ -254,7 +256,7 @@ pub fn backward<T: Real>(
             let (dh, ()) = filled_serial(nr * l.out, |o| bn_dx_h(g, hk, &mult[r0..r0 + nr], &nm, &dx_sums, o));
             let dw = dw_of(&dh);
             let next = dxc.and_then(|dxc| {
-                T::gemm_uninit(nr, l.out, l.inp, &dh, l.w, l.inp as isize, 1, dxc);
+                T::gemm_kn_uninit(nr, l.out, l.inp, &dh, l.w, dxc);
                 // SAFETY: `gemm_uninit` wrote every element of `dxc`.
                 let dxc = unsafe { assume_init(dxc) };
                 prev.map(|p| {
