@@ -452,8 +452,6 @@ struct SaCache<T> {
     mult: Vec<T>,
     seg: Vec<usize>,
     fwd: stack::Forward<T>,
-    /// The input features (levels that gather `W_f f`; empty for SA1).
-    feat: Vec<T>,
     /// `(first row, first point)` of each cloud, and the totals last.
     clouds: Vec<(usize, usize)>,
 }
@@ -635,8 +633,7 @@ impl<T: Real> TrainModel<T> {
             record(stats, format!("{prefix}.bn.bn"), &st.mean, &st.var, st.count);
         }
         let out = std::mem::take(&mut fwd.out);
-        let feat = if gather { feat.to_vec() } else { Vec::new() };
-        (out, SaCache { x0, src, mult, seg, fwd, feat, clouds })
+        (out, SaCache { x0, src, mult, seg, fwd, clouds })
     }
 
     /// SA level `l`'s layers as a fused stack; with `wx`, the first layer is its relative-xyz part.
@@ -669,13 +666,14 @@ impl<T: Real> TrainModel<T> {
         (wx, wf)
     }
 
-    /// Backward of [`sa_forward`](Self::sa_forward); returns d(previous level's features) when
-    /// `need_input` (the input intensities need none).
+    /// Backward of [`sa_forward`](Self::sa_forward) (`feat`: the same input features); returns
+    /// d(previous level's features) when `need_input` (the input intensities need none).
     #[allow(clippy::too_many_arguments)]
     fn sa_backward(
         &self,
         l: usize,
         cache: &SaCache<T>,
+        feat: &[T],
         dout: &[T],
         cin: usize,
         n_prev: usize,
@@ -737,7 +735,7 @@ impl<T: Real> TrainModel<T> {
                 }
             }
         });
-        let (df, dwf) = plinear_backward(Input::Rows(&cache.feat), &dpf, &wf, cin, c1, need_input);
+        let (df, dwf) = plinear_backward(Input::Rows(feat), &dpf, &wf, cin, c1, need_input);
         let dwx = &grads_l[0].dw;
         let dw0: Vec<T> =
             (0..c1).flat_map(|o| dwx[o * 3..o * 3 + 3].iter().chain(&dwf[o * cin..(o + 1) * cin]).copied()).collect();
@@ -1014,7 +1012,8 @@ impl<T: Real> TrainModel<T> {
             let cin_l = if l == 0 { 1 } else { *self.arch.sa[l - 1].channels.last().unwrap_or(&1) };
             let n_prev: usize =
                 if l == 0 { inputs.iter().map(|x| x.len()).sum() } else { nc * self.arch.sa[l - 1].npoint };
-            let dprev = self.sa_backward(l, &caches[l], &dout, cin_l, n_prev, l > 0, &mut grads);
+            let feat = if l == 0 { &inten } else { &levels[l - 1] };
+            let dprev = self.sa_backward(l, &caches[l], feat, &dout, cin_l, n_prev, l > 0, &mut grads);
             if l > 0 {
                 let dprev = dprev.unwrap_or_default();
                 dlevel[l - 1] = Some(match dlevel[l - 1].take() {
