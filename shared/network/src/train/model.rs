@@ -683,16 +683,8 @@ impl<T: Real> TrainModel<T> {
         let gather = cin > 1;
         let (wx, wf) = self.first_layer_split(l, cin);
         let layers = self.sa_stack(l, gather.then_some(&wx[..]));
-        let (grads_l, d0) = stack::backward(
-            &cache.x0,
-            gather,
-            &cache.mult,
-            &layers,
-            &cache.seg,
-            &cache.fwd,
-            dout,
-            need_input || gather,
-        );
+        let (grads_l, d0) =
+            stack::backward(&cache.x0, &cache.mult, &layers, &cache.seg, &cache.fwd, dout, need_input || gather);
         for (k, g) in grads_l.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
             self.add_grad(grads, &format!("{prefix}.bn.bn.weight"), &g.dgamma);

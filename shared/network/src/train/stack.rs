@@ -54,6 +54,8 @@ pub struct Forward<T> {
     pub arg: Vec<u32>,
     /// The winners' x̂ (for the backward's BN sums without revisiting `h`).
     pub win_xhat: Vec<T>,
+    /// Whether the first layer ran in [`Gathered`] mode (the backward follows it).
+    pub gathered: bool,
 }
 
 /// One layer's parameter gradients.
@@ -146,7 +148,7 @@ pub fn forward<T: Real>(
     }
     let (last, s) = (layers[layers.len() - 1], &states[layers.len() - 1]);
     let (out, arg, win_xhat) = group_max(&s.h, last.out, seg, Norm::new(&last, s));
-    Forward { layers: states, out, arg, win_xhat }
+    Forward { layers: states, out, arg, win_xhat, gathered: gathered.is_some() }
 }
 
 /// A layer's input rows `r0..r0 + n`: the stored input (first layer) or the previous layer's map.
@@ -190,12 +192,11 @@ fn group_max<T: Real>(h: &[T], c: usize, seg: &[usize], nm: Norm<T>) -> (Vec<T>,
 }
 
 /// Backward: `dout` is d(group maxima). Returns each layer's gradients and, when `need_dx0`, d`x0`;
-/// with `gathered` (the forward's mode) that is the first layer's d`h` (`[rows × layers[0].out]`),
+/// after a [`Gathered`] forward that is the first layer's d`h` (`[rows × layers[0].out]`),
 /// which the caller scatters to the points for `W_f` and d`f`.
 #[allow(clippy::too_many_arguments)]
 pub fn backward<T: Real>(
     x0: &[T],
-    gathered: bool,
     mult: &[T],
     layers: &[Layer<T>],
     seg: &[usize],
@@ -223,7 +224,7 @@ pub fn backward<T: Real>(
         let dx_sums = DxSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, n };
         let prev = k.checked_sub(1).map(|p| Norm::new(&layers[p], &fwd.layers[p]));
         let need_dx = k > 0 || need_dx0;
-        let direct = k == 0 && gathered;
+        let direct = k == 0 && fwd.gathered;
         let dx_w = if direct { l.out } else { l.inp };
         let dy_in = std::mem::take(&mut dy);
         // one chunk: (its part of dW, the previous layer's BN sums over its dx)
@@ -577,7 +578,7 @@ mod tests {
         assert_eq!(fwd.arg, arg, "winning rows");
 
         for need_dx0 in [false, true] {
-            let (grads, dx0) = backward(&x0, false, &mult, &layers, &seg, &fwd, &dout, need_dx0);
+            let (grads, dx0) = backward(&x0, &mult, &layers, &seg, &fwd, &dout, need_dx0);
             let mut dy = segment_max_backward(&dout, ch[3], &arg, &seg, rows);
             for k in (0..3).rev() {
                 let l = &layers[k];
@@ -615,8 +616,8 @@ mod tests {
         let fp = forward(&full, None, &mult, &layers, &seg, eps);
         close("gathered h0", &fg.layers[0].h, &fp.layers[0].h);
         close("gathered max", &fg.out, &fp.out);
-        let (gg, dh0) = backward(&rel, true, &mult, &lg, &seg, &fg, &dout, true);
-        let (gp, dfull) = backward(&full, false, &mult, &layers, &seg, &fp, &dout, true);
+        let (gg, dh0) = backward(&rel, &mult, &lg, &seg, &fg, &dout, true);
+        let (gp, dfull) = backward(&full, &mult, &layers, &seg, &fp, &dout, true);
         let dwx_plain: Vec<f64> = gp[0].dw.chunks(c0).flat_map(|row| row[..3].to_vec()).collect();
         close("gathered dW_x", &gg[0].dw, &dwx_plain);
         for k in 1..3 {
