@@ -16,7 +16,7 @@ use fastreg_registration::search::ball_query_points;
 use rayon::prelude::*;
 
 use super::ops::{
-    BnCache, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
+    BnCache, BnStats, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
     batchnorm_train_backward, gate_max, gate_max_backward, l2_normalise, l2_normalise_backward, linear,
     linear_backward, match_loss,
 };
@@ -561,9 +561,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fn record<T: Real>(stats: &mut Vec<BatchStats>, prefix: String, mean: &[T], var: &[T], count: T) {
+fn record<T: Real>(stats: &mut Vec<BatchStats>, prefix: String, s: &BnStats<T>) {
     let f = |v: &[T]| v.iter().map(|x| x.to_f64().unwrap_or(f64::NAN)).collect();
-    stats.push(BatchStats { prefix, mean: f(mean), var: f(var), count: count.to_f64().unwrap_or(0.0) });
+    stats.push(BatchStats { prefix, mean: f(&s.mean), var: f(&s.var), count: s.count.to_f64().unwrap_or(0.0) });
 }
 
 /// `[W_top | W_bot]` (`d × 2d`) split into two contiguous `d × d` halves.
@@ -630,7 +630,7 @@ impl<T: Real> TrainModel<T> {
         let mut fwd = stack::forward(&x0, gathered, &mult, &layers, &seg, eps);
         for (k, st) in fwd.layers.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
-            record(stats, format!("{prefix}.bn.bn"), &st.mean, &st.var, st.count);
+            record(stats, format!("{prefix}.bn.bn"), &st.stats);
         }
         let out = std::mem::take(&mut fwd.out);
         (out, SaCache { x0, src, mult, seg, fwd, clouds })
@@ -780,8 +780,8 @@ impl<T: Real> TrainModel<T> {
         for (o, f) in out.iter_mut().zip(f3) {
             *o = o.max(T::zero()) + *f;
         }
-        record(stats, format!("{p0}.bn.bn"), &bn0.mean, &bn0.var, bn0.count);
-        record(stats, format!("{p1}.bn.bn"), &bn1.mean, &bn1.var, bn1.count);
+        record(stats, format!("{p0}.bn.bn"), &bn0.stats);
+        record(stats, format!("{p1}.bn.bn"), &bn1.stats);
         (out, FpCache { x, bn: [bn0, bn1] })
     }
 
@@ -850,7 +850,7 @@ impl<T: Real> TrainModel<T> {
         for (o, v) in y.iter_mut().zip(x) {
             *o += *v;
         }
-        record(stats, format!("{pre}.bn"), &bn.mean, &bn.var, bn.count);
+        record(stats, format!("{pre}.bn"), &bn.stats);
         (y, CgCache { x: x.to_vec(), af, as_, bf, bs, arg, bn })
     }
 

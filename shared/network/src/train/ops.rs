@@ -203,16 +203,23 @@ pub fn linear_backward<T: Real>(
     (dx, dw, db)
 }
 
+/// One BN layer's batch statistics over the virtual batch (rows with multiplicities).
+#[derive(Clone, Debug)]
+pub struct BnStats<T> {
+    pub mean: Vec<T>,
+    /// Biased batch variance (used to normalise).
+    pub var: Vec<T>,
+    /// `1/√(σ² + ε)`.
+    pub inv_std: Vec<T>,
+    /// Effective row count Σ m.
+    pub count: T,
+}
+
 /// What training-mode BatchNorm keeps for its backward pass and the running statistics.
 #[derive(Clone, Debug)]
 pub struct BnCache<T> {
     pub xhat: Vec<T>,
-    pub inv_std: Vec<T>,
-    pub mean: Vec<T>,
-    /// Biased batch variance (used to normalise).
-    pub var: Vec<T>,
-    /// Effective row count Σ m.
-    pub count: T,
+    pub stats: BnStats<T>,
 }
 
 /// Training-mode BatchNorm over rows with multiplicities `mult` (`None`: all 1): statistics over the
@@ -244,8 +251,8 @@ pub fn batchnorm_train_act<T: Real>(
         .enumerate()
         .map(|(b, block)| bn_stats_block(block, c, b * ROW_CHUNK, mult))
         .collect();
-    let (mean, var, inv_std, count) = bn_finish(parts, c, eps);
-    let affine = BnAffine { mean: &mean, inv_std: &inv_std, gamma, beta, relu };
+    let stats = bn_finish(parts, c, eps);
+    let affine = BnAffine { mean: &stats.mean, inv_std: &stats.inv_std, gamma, beta, relu };
     let n = x.len();
     assert!(n.is_multiple_of(c), "batchnorm: {n} values are not rows of {c}");
     // written without a zeroing pass first (recycled heap memory would be zeroed, then overwritten)
@@ -261,16 +268,11 @@ pub fn batchnorm_train_act<T: Real>(
         xhat.set_len(n);
         y.set_len(n);
     }
-    (y, BnCache { xhat, inv_std, mean, var, count })
+    (y, BnCache { xhat, stats })
 }
 
-/// The batch statistics from per-chunk sums ([`bn_stats_block`], reduced in chunk order):
-/// `(μ, biased σ², 1/√(σ² + ε), Σ m)`.
-pub(crate) fn bn_finish<T: Real>(
-    parts: Vec<(Vec<f64>, Vec<f64>, f64)>,
-    c: usize,
-    eps: T,
-) -> (Vec<T>, Vec<T>, Vec<T>, T) {
+/// The batch statistics from per-chunk sums ([`bn_stats_block`], reduced in chunk order).
+pub(crate) fn bn_finish<T: Real>(parts: Vec<(Vec<f64>, Vec<f64>, f64)>, c: usize, eps: T) -> BnStats<T> {
     let (mut s1, mut s2, mut count) = (vec![0f64; c], vec![0f64; c], 0f64);
     for (a, b, n) in parts {
         count += n;
@@ -284,7 +286,7 @@ pub(crate) fn bn_finish<T: Real>(
     let mean: Vec<T> = mean64.iter().map(|v| T::cast(*v)).collect();
     let var: Vec<T> = var64.iter().map(|v| T::cast(*v)).collect();
     let inv_std: Vec<T> = var64.iter().map(|v| T::cast(1.0 / (v + eps.to_f64().unwrap_or(1e-5)).sqrt())).collect();
-    (mean, var, inv_std, T::cast(count))
+    BnStats { mean, var, inv_std, count: T::cast(count) }
 }
 
 /// Gradients of [`batchnorm_train`]: `(dx, dγ, dβ)`; `dy` of a unique row is the sum over its copies,
@@ -328,8 +330,8 @@ pub fn batchnorm_train_act_backward<T: Real>(
         }
     }
     // dx_u = γ·inv_std/N · (N·G_u − m_u·Σ G − m_u·x̂_u·Σ G x̂)
-    let n = cache.count;
-    let a: Vec<T> = (0..c).map(|k| gamma[k] * cache.inv_std[k] / n).collect();
+    let n = cache.stats.count;
+    let a: Vec<T> = (0..c).map(|k| gamma[k] * cache.stats.inv_std[k] / n).collect();
     let sums = BnGradSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, gamma, thr, n };
     let len = dy.len();
     assert!(len.is_multiple_of(c) && cache.xhat.len() == len, "batchnorm backward: {len} gradients for rows of {c}");
@@ -765,7 +767,9 @@ mod tests {
         }
         let (ye, ce) = batchnorm_train(&xe, c, None, &g, &b, 1e-5);
         let (y, cm) = batchnorm_train(&x, c, Some(&mult), &g, &b, 1e-5);
-        assert!((ce.mean[1] - cm.mean[1]).abs() < 1e-12 && (ce.var[2] - cm.var[2]).abs() < 1e-12);
+        assert!(
+            (ce.stats.mean[1] - cm.stats.mean[1]).abs() < 1e-12 && (ce.stats.var[2] - cm.stats.var[2]).abs() < 1e-12
+        );
         assert!((ye[3 * c] - y[c]).abs() < 1e-12);
     }
 

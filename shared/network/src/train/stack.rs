@@ -17,7 +17,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::ops::{self, Real};
+use super::ops::{self, BnStats, Real};
 
 /// Rows per chunk: a backward chunk's working set (the upstream gradient, `h`, `dh`, the input, dx
 /// and the previous `h`) stays within the 2 MB L2 at up to 64 channels. Partial sums are reduced in
@@ -38,12 +38,7 @@ pub struct Layer<'a, T> {
 #[derive(Clone, Debug)]
 pub struct LayerState<T> {
     pub h: Vec<T>,
-    pub mean: Vec<T>,
-    /// Biased batch variance.
-    pub var: Vec<T>,
-    pub inv_std: Vec<T>,
-    /// Effective row count Σ m.
-    pub count: T,
+    pub stats: BnStats<T>,
 }
 
 /// The forward result: per-layer states, the group maxima `[groups × out]` and their winning rows.
@@ -77,7 +72,7 @@ struct Norm<'a, T> {
 
 impl<'a, T: Real> Norm<'a, T> {
     fn new(l: &Layer<'a, T>, s: &'a LayerState<T>) -> Self {
-        Self { mean: &s.mean, inv_std: &s.inv_std, gamma: l.gamma, beta: l.beta }
+        Self { mean: &s.stats.mean, inv_std: &s.stats.inv_std, gamma: l.gamma, beta: l.beta }
     }
 }
 
@@ -143,8 +138,8 @@ pub fn forward<T: Real>(
             }
             ops::bn_stats_block(hc, l.out, r0, Some(mult))
         });
-        let (mean, var, inv_std, count) = ops::bn_finish(parts, l.out, eps);
-        states.push(LayerState { h, mean, var, inv_std, count });
+        let stats = ops::bn_finish(parts, l.out, eps);
+        states.push(LayerState { h, stats });
     }
     let (last, s) = (layers[layers.len() - 1], &states[layers.len() - 1]);
     let (out, arg, win_xhat) = group_max(&s.h, last.out, seg, Norm::new(&last, s));
@@ -218,8 +213,8 @@ pub fn backward<T: Real>(
     for k in (0..=top).rev() {
         let (l, st) = (&layers[k], &fwd.layers[k]);
         let (dgamma, dbeta) = reduce_pairs(std::mem::take(&mut sums), l.out);
-        let n = st.count;
-        let a: Vec<T> = (0..l.out).map(|j| l.gamma[j] * st.inv_std[j] / n).collect();
+        let n = st.stats.count;
+        let a: Vec<T> = (0..l.out).map(|j| l.gamma[j] * st.stats.inv_std[j] / n).collect();
         let nm = Norm::new(l, st);
         let dx_sums = DxSums { a: &a, dgamma: &dgamma, dbeta: &dbeta, n };
         let prev = k.checked_sub(1).map(|p| Norm::new(&layers[p], &fwd.layers[p]));
@@ -566,9 +561,10 @@ mod tests {
             let h = linear(&x, rows, l.w, None, l.inp, l.out);
             close(&format!("h{k}"), &fwd.layers[k].h, &h);
             let (y, cache) = batchnorm_train_act(&h, l.out, Some(&mult), l.gamma, l.beta, eps, true);
-            close(&format!("mean{k}"), &fwd.layers[k].mean, &cache.mean);
-            close(&format!("var{k}"), &fwd.layers[k].var, &cache.var);
-            assert_eq!(fwd.layers[k].count, cache.count);
+            let (a, b) = (&fwd.layers[k].stats, &cache.stats);
+            close(&format!("mean{k}"), &a.mean, &b.mean);
+            close(&format!("var{k}"), &a.var, &b.var);
+            assert_eq!(a.count, b.count);
             caches.push(cache);
             ys.push(y.clone());
             x = y;
