@@ -719,6 +719,13 @@ mod tests {
             f32::gemm(m, k, n, &a, &bt, n as isize, 1, &mut want, false);
             let mut got = vec![MaybeUninit::new(f32::NAN); m * n];
             f32::gemm_kn_uninit(m, k, n, &a, &bt, &mut got);
+            // where AVX-512 is present the tiled kernel itself must take these shapes (else this
+            // would only compare the fallback with itself)
+            #[cfg(target_arch = "x86_64")]
+            if n.is_multiple_of(16) && std::arch::is_x86_feature_detected!("avx512f") {
+                let mut probe = vec![MaybeUninit::new(0f32); m * n];
+                assert!(crate::dense::product_uninit(&a, m, k, &bt, n, &mut probe), "{m}×{k}×{n}: kernel not used");
+            }
             // SAFETY: every element was initialised (to NaN) before the call.
             let got: Vec<f32> = got.iter().map(|v| unsafe { v.assume_init() }).collect();
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {

@@ -131,7 +131,7 @@ pub fn forward<T: Real>(
             let (r0, n) = (b * ROW_CHUNK, rows_of(hc.len(), l.out));
             let input = input_rows(x0, l.inp, prev, r0, n);
             T::gemm_kn_uninit(n, l.inp, l.out, &input, &wt, hc);
-            // SAFETY: `gemm_uninit` wrote every element of `hc`.
+            // SAFETY: `gemm_kn_uninit` wrote every element of `hc`.
             let hc = unsafe { assume_init(hc) };
             if let (0, Some(gt)) = (k, gathered) {
                 add_rows(hc, gt.pf, &gt.src[r0..r0 + n]);
@@ -253,7 +253,7 @@ pub fn backward<T: Real>(
             let dw = dw_of(&dh);
             let next = dxc.and_then(|dxc| {
                 T::gemm_kn_uninit(nr, l.out, l.inp, &dh, l.w, dxc);
-                // SAFETY: `gemm_uninit` wrote every element of `dxc`.
+                // SAFETY: `gemm_kn_uninit` wrote every element of `dxc`.
                 let dxc = unsafe { assume_init(dxc) };
                 prev.map(|p| {
                     let hp = &fwd.layers[k - 1].h[r0 * l.inp..(r0 + nr) * l.inp];
