@@ -148,12 +148,56 @@ pub fn line_png(path: &Path, panels: &[LinePanel], width: u32, height: u32) -> R
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
-            .position(SeriesLabelPosition::UpperRight)
+            .position(legend_corner(&pts, (x0, x1), (y0 - pad, y1 + pad)).position())
             .draw()
             .map_err(|e| anyhow!("{e}"))?;
     }
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
+}
+
+/// A corner of a chart, where its legend goes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Corner {
+    UpperRight,
+    UpperLeft,
+    LowerRight,
+    LowerLeft,
+}
+
+impl Corner {
+    fn position(self) -> SeriesLabelPosition {
+        match self {
+            Corner::UpperRight => SeriesLabelPosition::UpperRight,
+            Corner::UpperLeft => SeriesLabelPosition::UpperLeft,
+            Corner::LowerRight => SeriesLabelPosition::LowerRight,
+            Corner::LowerLeft => SeriesLabelPosition::LowerLeft,
+        }
+    }
+}
+
+/// The corner whose box (the outer 45 % of each axis) holds the fewest data points, so the legend
+/// hides as little data as possible; ties keep the first in the order upper right, upper left, lower
+/// right, lower left.
+fn legend_corner(pts: &[(f64, f64)], (x0, x1): (f64, f64), (y0, y1): (f64, f64)) -> Corner {
+    let (w, h) = ((x1 - x0).max(f64::MIN_POSITIVE), (y1 - y0).max(f64::MIN_POSITIVE));
+    let count = |right: bool, upper: bool| {
+        pts.iter()
+            .filter(|(x, y)| {
+                let (u, v) = ((x - x0) / w, (y - y0) / h);
+                (if right { u >= 0.55 } else { u <= 0.45 }) && (if upper { v >= 0.55 } else { v <= 0.45 })
+            })
+            .count()
+    };
+    [
+        (Corner::UpperRight, count(true, true)),
+        (Corner::UpperLeft, count(false, true)),
+        (Corner::LowerRight, count(true, false)),
+        (Corner::LowerLeft, count(false, false)),
+    ]
+    .into_iter()
+    .min_by_key(|c| c.1)
+    .map_or(Corner::UpperRight, |c| c.0)
 }
 
 /// A bird's-eye (x–y) view of named clouds.
@@ -216,4 +260,23 @@ pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u
     }
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn legend_avoids_the_data() {
+        // a rising curve fills the lower left and upper right: the legend goes upper left
+        let rising: Vec<(f64, f64)> = (0..100).map(|i| (f64::from(i), f64::from(i))).collect();
+        assert_eq!(legend_corner(&rising, (0.0, 99.0), (0.0, 99.0)), Corner::UpperLeft);
+        // a falling loss curve fills the upper left and lower right: the legend goes upper right
+        let falling: Vec<(f64, f64)> = rising.iter().map(|&(x, y)| (x, 99.0 - y)).collect();
+        assert_eq!(legend_corner(&falling, (0.0, 99.0), (0.0, 99.0)), Corner::UpperRight);
+        // points in every corner but the lower right
+        let three = [(1.0, 1.0), (9.0, 9.0), (1.0, 9.0)];
+        assert_eq!(legend_corner(&three, (0.0, 10.0), (0.0, 10.0)), Corner::LowerRight);
+        assert_eq!(legend_corner(&[], (0.0, 1.0), (0.0, 1.0)), Corner::UpperRight);
+    }
 }
