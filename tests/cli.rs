@@ -274,6 +274,40 @@ fn train_logs_and_resumes_exactly() {
     assert!(a.join("best.safetensors").is_file());
     // the trained weights load into the inference network
     fastreg_network::Network::load(a.join("best.safetensors")).expect("inference network from trained weights");
+
+    // `average` of a fresh initialisation and the run's weights (whose config, batch 2, the
+    // recalibration uses), BN statistics re-estimated on two batches
+    let fresh = d.join("fresh.safetensors");
+    fastreg_network::weights::init_official(9).save(&fresh).expect("fresh weights");
+    let avg = d.join("avg.safetensors");
+    let last = a.join("last.safetensors");
+    let args = ["average", arg(&fresh), arg(&last), "--out", arg(&avg), "--recalibrate-bn", ds, "--bn-batches", "2"];
+    let o = run("fastreg", &args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (tf, tm) = (tensors(&fresh), tensors(&avg));
+    let w = fastreg_network::Weights::load(&avg).expect("average");
+    assert_eq!(w.metadata.get("fastreg.bn_recalibrated").map(String::as_str), Some("2 batches of 2"));
+    let mut stats_moved = 0;
+    for (name, t) in &tm {
+        let (Some(m), Some(x), Some(y)) =
+            (t.as_f32(), ta.get(name).and_then(|t| t.as_f32()), tf.get(name).and_then(|t| t.as_f32()))
+        else {
+            continue;
+        };
+        let mean = x.iter().zip(y).map(|(x, y)| (x + y) / 2.0);
+        if name.contains("running_") {
+            // re-estimated, not the mean of the inputs' statistics
+            assert!(m.iter().all(|v| v.is_finite()), "{name}");
+            stats_moved += usize::from(m.iter().zip(mean).any(|(v, e)| (v - e).abs() > 1e-4));
+        } else {
+            assert!(m.iter().zip(mean).all(|(v, e)| (v - e).abs() <= 1e-6 * e.abs().max(1.0)), "{name}");
+        }
+    }
+    assert!(stats_moved > 10, "only {stats_moved} BN statistics were re-estimated");
+    fastreg_network::Network::load(&avg).expect("inference network from averaged weights");
+    let o = run("fastreg", &["average", arg(&last), arg(&d.join("a/log.csv")), "--out", arg(&avg)]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("log.csv"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 /// `fastreg eval` on a generated test split with the shipped weights: the summary table is recomputed

@@ -78,6 +78,23 @@ pub enum Command {
     },
     /// Train the network on a CODD-layout data set (`DATA/train`, `DATA/val`) with the official recipe.
     Train(TrainArgs),
+    /// Average weight files element-wise (stochastic weight averaging over a run's checkpoints); BN
+    /// running statistics are averaged too.
+    Average {
+        /// Weight files (.safetensors or .pth) with the same tensors.
+        #[arg(required = true, num_args = 1..)]
+        weights: Vec<PathBuf>,
+        /// Output .safetensors.
+        #[arg(long)]
+        out: PathBuf,
+        /// Re-estimate the BN running statistics of the average from training batches of this data
+        /// folder (`DATA/train`), as SWA does, instead of averaging them.
+        #[arg(long)]
+        recalibrate_bn: Option<PathBuf>,
+        /// Batches (of 6 pairs) for `--recalibrate-bn`.
+        #[arg(long, default_value_t = 100)]
+        bn_batches: usize,
+    },
     /// Distributions of relative distance, rotation and overlap of a CODD-layout folder's pairs.
     DatasetStats {
         dir: PathBuf,

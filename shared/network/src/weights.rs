@@ -219,6 +219,52 @@ impl Weights {
         Ok(())
     }
 
+    /// The element-wise mean of several weight sets (stochastic weight averaging, Izmailov et al. 2018):
+    /// float tensors, BatchNorm running statistics included, are averaged; integer tensors
+    /// (`num_batches_tracked`) take the largest. Every set must have the same tensor names and shapes;
+    /// the metadata is the last set's.
+    pub fn average(sets: &[Weights]) -> Result<Weights> {
+        let (first, rest) = sets.split_first().ok_or_else(|| Error::Input("average: no weights given".into()))?;
+        let mut sum = first.tensors.clone();
+        for (k, w) in rest.iter().enumerate() {
+            let which = format!("weight set {}", k + 2);
+            if w.tensors.len() != sum.len() {
+                return Err(Error::Input(format!(
+                    "average: {which} has {} tensors, the first has {}",
+                    w.tensors.len(),
+                    sum.len()
+                )));
+            }
+            for (name, acc) in &mut sum {
+                let t = w.tensors.get(name).ok_or_else(|| Error::tensor(name, format!("missing in {which}")))?;
+                if t.shape != acc.shape {
+                    return Err(Error::tensor(
+                        name,
+                        format!("has shape {:?} in {which}, {:?} in the first", t.shape, acc.shape),
+                    ));
+                }
+                match (&mut acc.data, &t.data) {
+                    (TensorData::F32(a), TensorData::F32(b)) => a.iter_mut().zip(b).for_each(|(x, y)| *x += y),
+                    (TensorData::I64(a), TensorData::I64(b)) => {
+                        a.iter_mut().zip(b).for_each(|(x, y)| *x = (*x).max(*y))
+                    }
+                    _ => return Err(Error::tensor(name, format!("has a different dtype in {which}"))),
+                }
+            }
+        }
+        let n = sets.len() as f32;
+        for (name, t) in &mut sum {
+            if let TensorData::F32(v) = &mut t.data {
+                v.iter_mut().for_each(|x| *x /= n);
+                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(Error::tensor(name, format!("element {i} of the average is not finite")));
+                }
+            }
+        }
+        let metadata = sets.last().map(|w| w.metadata.clone()).unwrap_or_default();
+        Ok(Weights { tensors: sum, metadata })
+    }
+
     /// Trainable parameters (conv and linear weights and biases, BN affine), spec §8: 417 248.
     pub fn trainable_parameters(&self) -> usize {
         self.tensors
@@ -243,4 +289,68 @@ pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
         return Ok(shipped);
     }
     Err(Error::Input("no weights: pass --weights FILE (.safetensors or .pth), or set FASTREG_WEIGHTS".into()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set(scale: f32, tracked: i64) -> Weights {
+        let mut w = init_official(3);
+        for t in w.tensors.values_mut() {
+            match &mut t.data {
+                TensorData::F32(v) => v.iter_mut().for_each(|x| *x = *x * scale + scale),
+                TensorData::I64(v) => v.iter_mut().for_each(|x| *x = tracked),
+            }
+        }
+        w.metadata.insert("fastreg.batches".into(), tracked.to_string());
+        w
+    }
+
+    #[test]
+    fn average_is_the_element_wise_mean() -> Result<()> {
+        let (a, b, c) = (set(1.0, 10), set(2.0, 30), set(6.0, 20));
+        let m = Weights::average(&[a.clone(), b.clone(), c.clone()])?;
+        m.validate()?;
+        assert_eq!(m.metadata.get("fastreg.batches").map(String::as_str), Some("20"));
+        for (name, t) in &m.tensors {
+            match &t.data {
+                TensorData::F32(v) => {
+                    let (x, y, z) = (a.tensors[name].as_f32(), b.tensors[name].as_f32(), c.tensors[name].as_f32());
+                    let (Some(x), Some(y), Some(z)) = (x, y, z) else { panic!("{name}: not float in an input") };
+                    for i in 0..v.len() {
+                        let want = (x[i] + y[i] + z[i]) / 3.0;
+                        assert!((v[i] - want).abs() <= 1e-6 * want.abs().max(1.0), "{name}[{i}]: {} vs {want}", v[i]);
+                    }
+                }
+                TensorData::I64(v) => assert!(v.iter().all(|&k| k == 30), "{name}: {v:?}"),
+            }
+        }
+        // one set averages to itself
+        assert_eq!(Weights::average(std::slice::from_ref(&a))?.tensors, a.tensors);
+        Ok(())
+    }
+
+    #[test]
+    fn average_names_what_does_not_match() {
+        assert!(Weights::average(&[]).is_err());
+        let a = set(1.0, 1);
+        let mut b = set(1.0, 1);
+        let name = "enc.sa1.mlps.0.layer0.conv.weight";
+        if let Some(t) = b.tensors.get_mut(name) {
+            t.shape = vec![1, t.numel()];
+        }
+        let e = Weights::average(&[a.clone(), b]).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains(name) && e.contains("weight set 2"), "{e}");
+        let mut c = set(1.0, 1);
+        c.tensors.remove(name);
+        let e = Weights::average(&[a.clone(), c]).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("tensors"), "{e}");
+        let mut d = set(1.0, 1);
+        if let Some(TensorData::F32(v)) = d.tensors.get_mut(name).map(|t| &mut t.data) {
+            v[0] = f32::NAN;
+        }
+        let e = Weights::average(&[a, d]).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains(name) && e.contains("not finite"), "{e}");
+    }
 }

@@ -5,6 +5,7 @@ use fastreg_registration::{Pose, transform};
 
 use crate::cli::{Cli, Command};
 
+mod average;
 mod bench;
 mod data;
 mod demo;
@@ -28,6 +29,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench::run(&a),
         Command::Simulate(a) => simulate::run(&a),
         Command::Train(a) => train::run(&a),
+        Command::Average { weights, out, recalibrate_bn, bn_batches } => {
+            average::run(&weights, &out, recalibrate_bn.as_deref(), bn_batches)
+        }
         Command::Eval(a) => eval::run(&a),
         Command::Demo(a) => demo::run(&a),
         Command::Stats(a) => live::run(&a),

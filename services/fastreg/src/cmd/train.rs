@@ -51,6 +51,51 @@ fn augmented(reader: &mut Reader, arch: &Arch, cfg: &TrainConfig, epoch: usize, 
     Ok(PreparedPair::new(arch, (&xs, &is), (&xt, &it), &gt, cfg.gt_radius)?)
 }
 
+/// Re-estimates BatchNorm running statistics of `w` from `batches` training batches of `DATA/train`,
+/// as the cumulative mean of the batch statistics (SWA's `update_bn`: the running statistics of
+/// averaged weights are not the average of the running statistics). Batches follow epoch 0's order
+/// with its augmentation; the weights are not changed. Returns the weights with the new statistics.
+pub fn recalibrate_bn(w: &Weights, data: &Path, batches: usize, cfg: &TrainConfig) -> Result<Weights> {
+    let attention = match w.metadata.get("fastreg.attention") {
+        None => AttentionMode::OneWay,
+        Some(m) => AttentionMode::parse(m).with_context(|| format!("unknown attention mode `{m}` in the weights"))?,
+    };
+    let arch = Arch::official(attention);
+    let mut model = TrainModel::<f32>::from_weights(arch.clone(), w)?;
+    let train = Split::load(&data.join("train"))?;
+    let order = epoch_order(train.pairs.len(), cfg.seed, 0);
+    if order.len() < cfg.batch || batches == 0 {
+        bail!("BN recalibration: {} training pairs, {batches} batches of {}: nothing to run", order.len(), cfg.batch);
+    }
+    let mut reader = Reader::with_cache(&train, cfg.voxel, 0);
+    let loss_cfg = LossConfig { temperature: cfg.temperature, lambda: cfg.lambda, ..Default::default() };
+    let mut done = 0usize;
+    for chunk in order.chunks_exact(cfg.batch).take(batches) {
+        let batch: Vec<PreparedPair> = chunk
+            .iter()
+            .filter_map(|&k| match augmented(&mut reader, &arch, cfg, 0, k) {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    eprintln!("warning: skipping training pair {k}: {e:#}");
+                    None
+                }
+            })
+            .collect();
+        // the forward pass in training mode gives the batch statistics; the gradients are unused
+        if let Some(out) = model.step(&batch, &loss_cfg) {
+            model.apply_stats(&out.stats, 1.0 / (done + 1) as f64);
+            done += 1;
+        }
+    }
+    if done == 0 {
+        bail!("BN recalibration: no batch had a ground-truth correspondence");
+    }
+    let mut out = model.to_weights();
+    out.metadata = w.metadata.clone();
+    out.metadata.insert("fastreg.bn_recalibrated".into(), format!("{done} batches of {}", cfg.batch));
+    Ok(out)
+}
+
 /// One validation row of the log.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 struct LogRow {
