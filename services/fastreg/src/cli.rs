@@ -79,7 +79,7 @@ pub enum Command {
     /// Train the network on a CODD-layout data set (`DATA/train`, `DATA/val`) with the official recipe.
     Train(TrainArgs),
     /// Average weight files element-wise (stochastic weight averaging over a run's checkpoints); BN
-    /// running statistics are averaged too.
+    /// running statistics are averaged too, or re-estimated with `--recalibrate-bn`.
     Average {
         /// Weight files (.safetensors or .pth) with the same tensors.
         #[arg(required = true, num_args = 1..)]

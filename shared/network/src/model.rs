@@ -121,6 +121,15 @@ impl AttentionMode {
     pub fn parse(s: &str) -> Option<Self> {
         [Self::OneWay, Self::Symmetric, Self::None].into_iter().find(|m| m.as_str() == s)
     }
+    /// The wiring that weights record in their `fastreg.attention` metadata (absent: one-way).
+    pub fn of_weights(w: &Weights) -> Result<Self> {
+        match w.metadata.get("fastreg.attention") {
+            None => Ok(Self::OneWay),
+            Some(s) => Self::parse(s).ok_or_else(|| {
+                crate::Error::tensor("<metadata fastreg.attention>", format!("unknown attention mode `{s}`"))
+            }),
+        }
+    }
 }
 
 /// The whole network, inference form.
@@ -191,12 +200,7 @@ impl Network {
         let fp = (0..2)
             .map(|k| conv_bn(w, &format!("enc.fp1.mlp.layer{k}"), FP_CHANNELS[k], FP_CHANNELS[k + 1]))
             .collect::<Result<Vec<_>>>()?;
-        let attention = match w.metadata.get("fastreg.attention") {
-            None => AttentionMode::OneWay,
-            Some(s) => AttentionMode::parse(s).ok_or_else(|| {
-                crate::Error::tensor("<metadata fastreg.attention>", format!("unknown attention mode `{s}`"))
-            })?,
-        };
+        let attention = AttentionMode::of_weights(w)?;
         Ok(Self { sa, fp, conv1: cgconv(w, "gnn.conv1")?, conv2: cgconv(w, "gnn.conv2")?, attention })
     }
 

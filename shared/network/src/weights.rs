@@ -332,6 +332,19 @@ mod tests {
     }
 
     #[test]
+    fn attention_mode_comes_from_the_metadata() -> Result<()> {
+        use crate::model::AttentionMode;
+        let mut w = set(1.0, 1);
+        assert_eq!(AttentionMode::of_weights(&w)?, AttentionMode::OneWay);
+        w.metadata.insert("fastreg.attention".into(), "symmetric".into());
+        assert_eq!(AttentionMode::of_weights(&w)?, AttentionMode::Symmetric);
+        w.metadata.insert("fastreg.attention".into(), "two-way".into());
+        let e = AttentionMode::of_weights(&w).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("fastreg.attention") && e.contains("two-way"), "{e}");
+        Ok(())
+    }
+
+    #[test]
     fn average_names_what_does_not_match() {
         assert!(Weights::average(&[]).is_err());
         let a = set(1.0, 1);

@@ -56,11 +56,7 @@ fn augmented(reader: &mut Reader, arch: &Arch, cfg: &TrainConfig, epoch: usize, 
 /// averaged weights are not the average of the running statistics). Batches follow epoch 0's order
 /// with its augmentation; the weights are not changed. Returns the weights with the new statistics.
 pub fn recalibrate_bn(w: &Weights, data: &Path, batches: usize, cfg: &TrainConfig) -> Result<Weights> {
-    let attention = match w.metadata.get("fastreg.attention") {
-        None => AttentionMode::OneWay,
-        Some(m) => AttentionMode::parse(m).with_context(|| format!("unknown attention mode `{m}` in the weights"))?,
-    };
-    let arch = Arch::official(attention);
+    let arch = Arch::official(AttentionMode::of_weights(w)?);
     let mut model = TrainModel::<f32>::from_weights(arch.clone(), w)?;
     let train = Split::load(&data.join("train"))?;
     let order = epoch_order(train.pairs.len(), cfg.seed, 0);
