@@ -77,8 +77,8 @@ pub fn recalibrate_bn(w: &Weights, data: &Path, batches: usize, cfg: &TrainConfi
                 }
             })
             .collect();
-        // the forward pass in training mode gives the batch statistics; the gradients are unused
-        if let Some(out) = model.step(&batch, &loss_cfg) {
+        // the forward pass in training mode gives the batch statistics
+        if let Some(out) = model.forward_stats(&batch, &loss_cfg) {
             model.apply_stats(&out.stats, 1.0 / (done + 1) as f64);
             done += 1;
         }

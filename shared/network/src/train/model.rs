@@ -182,7 +182,7 @@ pub struct TrainModel<T> {
 }
 
 /// A BN layer's batch statistics from one forward pass, to fold into the running statistics.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct BatchStats {
     pub prefix: String,
     pub mean: Vec<f64>,
@@ -880,6 +880,16 @@ impl<T: Real> TrainModel<T> {
     /// Forward and backward over a batch; `None` when no pair has a ground-truth correspondence (the
     /// official code would divide by zero, spec §3).
     pub fn step(&self, batch: &[PreparedPair], loss_cfg: &LossConfig) -> Option<StepOutput<T>> {
+        self.run(batch, loss_cfg, true)
+    }
+
+    /// The forward pass of [`Self::step`] alone, in training mode: loss, accuracy and the BN batch
+    /// statistics, `grads` left empty (BN re-estimation needs no gradient).
+    pub fn forward_stats(&self, batch: &[PreparedPair], loss_cfg: &LossConfig) -> Option<StepOutput<T>> {
+        self.run(batch, loss_cfg, false)
+    }
+
+    fn run(&self, batch: &[PreparedPair], loss_cfg: &LossConfig, backward: bool) -> Option<StepOutput<T>> {
         let npos_total: usize = batch.iter().map(PreparedPair::positives).sum();
         if npos_total == 0 || batch.is_empty() {
             return None;
@@ -982,6 +992,9 @@ impl<T: Real> TrainModel<T> {
         }
 
         lap(1);
+        if !backward {
+            return Some(StepOutput { loss, grads: Vec::new(), positives: npos_total, correct, stats, times });
+        }
 
         // backward
         let mut grads = vec![T::zero(); self.params.len()];

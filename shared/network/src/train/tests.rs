@@ -128,6 +128,18 @@ fn batch_without_correspondences_is_skipped() {
 }
 
 #[test]
+fn forward_stats_is_the_forward_half_of_step() {
+    let arch = Arch::tiny(AttentionMode::OneWay);
+    let model = TrainModel::<f32>::init(arch.clone(), 8).expect("init");
+    let batch = vec![pair(&arch, 9, 300), pair(&arch, 10, 300)];
+    let full = model.step(&batch, &LossConfig::default()).expect("step");
+    let fwd = model.forward_stats(&batch, &LossConfig::default()).expect("forward");
+    assert!(fwd.grads.is_empty() && !full.grads.is_empty());
+    assert_eq!((fwd.loss, fwd.positives, fwd.correct), (full.loss, full.positives, full.correct));
+    assert_eq!(fwd.stats, full.stats);
+}
+
+#[test]
 fn weights_round_trip_and_running_stats_follow_pytorch() {
     let arch = Arch::tiny(AttentionMode::OneWay);
     let mut model = TrainModel::<f32>::init(arch.clone(), 6).expect("init");
