@@ -182,8 +182,9 @@ impl Weights {
             .collect::<std::result::Result<Vec<_>, _>>()
             .map_err(|e| Error::tensor("<all>", e.to_string()))?;
         let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        safetensors::serialize(views, (!meta.is_empty()).then_some(meta))
-            .map_err(|e| Error::tensor("<all>", e.to_string()))
+        let out = safetensors::serialize(views, (!meta.is_empty()).then_some(meta))
+            .map_err(|e| Error::tensor("<all>", e.to_string()))?;
+        sorted_header(&out)
     }
 
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
@@ -291,6 +292,40 @@ pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
     Err(Error::Input("no weights: pass --weights FILE (.safetensors or .pth), or set FASTREG_WEIGHTS".into()))
 }
 
+/// Rewrites a safetensors file's JSON header with its keys sorted. `safetensors::serialize` takes the
+/// metadata as a `HashMap`, whose order changes from run to run; sorted, the same weights and metadata
+/// give the same bytes. The data offsets are relative to the end of the header, so the tensors stay.
+fn sorted_header(file: &[u8]) -> Result<Vec<u8>> {
+    let bad = |what: &str| Error::tensor("<header>", what.to_string());
+    let n =
+        file.get(..8).and_then(|b| <[u8; 8]>::try_from(b).ok()).map(u64::from_le_bytes).ok_or_else(|| bad("short"))?;
+    let end = usize::try_from(n)
+        .ok()
+        .and_then(|n| n.checked_add(8))
+        .filter(|&e| e <= file.len())
+        .ok_or_else(|| bad("length"))?;
+    let header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&file[8..end]).map_err(|e| bad(&e.to_string()))?;
+    let header: BTreeMap<String, serde_json::Value> = header
+        .into_iter()
+        .map(|(k, v)| match v {
+            serde_json::Value::Object(m) => {
+                let sorted: BTreeMap<String, serde_json::Value> = m.into_iter().collect();
+                (k, serde_json::Value::Object(sorted.into_iter().collect()))
+            }
+            v => (k, v),
+        })
+        .collect();
+    let mut json = serde_json::to_vec(&header).map_err(|e| bad(&e.to_string()))?;
+    // the format aligns the data to 8 bytes with trailing spaces in the header
+    json.resize(json.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + file.len() - end);
+    out.extend((json.len() as u64).to_le_bytes());
+    out.extend(json);
+    out.extend(&file[end..]);
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -328,6 +363,29 @@ mod tests {
         }
         // one set averages to itself
         assert_eq!(Weights::average(std::slice::from_ref(&a))?.tensors, a.tensors);
+        Ok(())
+    }
+
+    #[test]
+    fn the_same_weights_give_the_same_bytes() -> Result<()> {
+        let mut w = set(1.0, 5);
+        for k in 0..12 {
+            w.metadata.insert(format!("fastreg.key{k}"), format!("value {k}"));
+        }
+        let first = w.to_safetensors()?;
+        // each serialisation hashes the metadata with a fresh random state
+        for _ in 0..8 {
+            assert!(w.to_safetensors()? == first, "metadata order changed between two writes");
+        }
+        let n = u64::from_le_bytes(first[..8].try_into().map_err(|_| Error::tensor("<header>", "short"))?) as usize;
+        assert_eq!(n % 8, 0);
+        let header = String::from_utf8_lossy(&first[8..8 + n]);
+        // in the header, the keys appear in their sorted order (BTreeMap order)
+        let at: Vec<usize> = w.metadata.keys().filter_map(|k| header.find(&format!("\"{k}\""))).collect();
+        assert_eq!(at.len(), w.metadata.len());
+        assert!(at.windows(2).all(|p| p[0] < p[1]), "{header}");
+        let back = Weights::from_safetensors(&first)?;
+        assert_eq!((back.tensors, back.metadata), (w.tensors, w.metadata));
         Ok(())
     }
 
