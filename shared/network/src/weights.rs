@@ -309,6 +309,7 @@ fn sorted_header(file: &[u8]) -> Result<Vec<u8>> {
     let header: BTreeMap<String, serde_json::Value> = header
         .into_iter()
         .map(|(k, v)| match v {
+            // sorted explicitly: under serde_json's preserve_order feature a Map keeps parse order
             serde_json::Value::Object(m) => {
                 let sorted: BTreeMap<String, serde_json::Value> = m.into_iter().collect();
                 (k, serde_json::Value::Object(sorted.into_iter().collect()))
