@@ -304,19 +304,10 @@ fn sorted_header(file: &[u8]) -> Result<Vec<u8>> {
         .and_then(|n| n.checked_add(8))
         .filter(|&e| e <= file.len())
         .ok_or_else(|| bad("length"))?;
-    let header: BTreeMap<String, serde_json::Value> =
+    // every top-level value (the metadata, each tensor's dtype/shape/offsets) is an object, and
+    // BTreeMaps serialise sorted whatever serde_json's features
+    let header: BTreeMap<String, BTreeMap<String, serde_json::Value>> =
         serde_json::from_slice(&file[8..end]).map_err(|e| bad(&e.to_string()))?;
-    let header: BTreeMap<String, serde_json::Value> = header
-        .into_iter()
-        .map(|(k, v)| match v {
-            // sorted explicitly: under serde_json's preserve_order feature a Map keeps parse order
-            serde_json::Value::Object(m) => {
-                let sorted: BTreeMap<String, serde_json::Value> = m.into_iter().collect();
-                (k, serde_json::Value::Object(sorted.into_iter().collect()))
-            }
-            v => (k, v),
-        })
-        .collect();
     let mut json = serde_json::to_vec(&header).map_err(|e| bad(&e.to_string()))?;
     // the format aligns the data to 8 bytes with trailing spaces in the header
     json.resize(json.len().div_ceil(8) * 8, b' ');
