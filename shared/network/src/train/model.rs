@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use super::ops::{
     BnCache, BnStats, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
     batchnorm_train_backward, gate_max, gate_max_backward, l2_normalise, l2_normalise_backward, linear,
-    linear_backward, match_loss,
+    linear_backward, match_loss, match_loss_value,
 };
 use super::stack;
 use crate::attention::{Edges, cosine_knn_k, spatial_knn_graph_k};
@@ -968,17 +968,20 @@ impl<T: Real> TrainModel<T> {
 
         // loss (spec §3), batch-normalised: pair b's loss weighs npos_b / N_pos
         let norm = l2_normalise(&f, d);
-        let mut dnorm = vec![T::zero(); f.len()];
+        let mut dnorm = if backward { vec![T::zero(); f.len()] } else { Vec::new() };
         let (mut loss, mut correct) = (0f64, 0usize);
+        let (temp, lambda) = (T::cast(loss_cfg.temperature), T::cast(loss_cfg.lambda));
         for (b, pair) in batch.iter().enumerate() {
             let (s, t) = (2 * b, 2 * b + 1);
             let fs = &norm[s * n3 * d..(s + 1) * n3 * d];
             let ft = &norm[t * n3 * d..(t + 1) * n3 * d];
-            let Some((lb, d0, d1, npos)) =
-                match_loss(fs, ft, d, &pair.gt, T::cast(loss_cfg.temperature), T::cast(loss_cfg.lambda))
-            else {
+            if !backward {
+                let Some((lb, npos)) = match_loss_value(fs, ft, d, &pair.gt, temp, lambda) else { continue };
+                loss += npos as f64 / npos_total as f64 * lb.to_f64().unwrap_or(f64::NAN);
+                correct += count_correct(fs, ft, d, &pair.gt);
                 continue;
-            };
+            }
+            let Some((lb, d0, d1, npos)) = match_loss(fs, ft, d, &pair.gt, temp, lambda) else { continue };
             let w = npos as f64 / npos_total as f64;
             loss += w * lb.to_f64().unwrap_or(f64::NAN);
             let wt = T::cast(w);

@@ -618,6 +618,36 @@ pub fn match_loss<T: Real>(
     temperature: T,
     lambda: T,
 ) -> Option<(T, Vec<T>, Vec<T>, usize)> {
+    let (loss, grad, npos) = match_loss_impl(f0, f1, d, gt, temperature, lambda, true)?;
+    let (df0, df1) = grad?;
+    Some((loss, df0, df1, npos))
+}
+
+/// [`match_loss`] without the gradient (validation, BN re-estimation): the same loss, bit for bit,
+/// without the two backward products. Returns `(loss, positives)`.
+pub fn match_loss_value<T: Real>(
+    f0: &[T],
+    f1: &[T],
+    d: usize,
+    gt: &[Option<u32>],
+    temperature: T,
+    lambda: T,
+) -> Option<(T, usize)> {
+    let (loss, _, npos) = match_loss_impl(f0, f1, d, gt, temperature, lambda, false)?;
+    Some((loss, npos))
+}
+
+type LossGrad<T> = (T, Option<(Vec<T>, Vec<T>)>, usize);
+
+fn match_loss_impl<T: Real>(
+    f0: &[T],
+    f1: &[T],
+    d: usize,
+    gt: &[Option<u32>],
+    temperature: T,
+    lambda: T,
+    grad: bool,
+) -> Option<LossGrad<T>> {
     let (n0, n1) = (f0.len() / d, f1.len() / d);
     let npos = gt.iter().filter(|g| g.is_some()).count();
     if npos == 0 || n1 < 2 {
@@ -628,7 +658,7 @@ pub fn match_loss<T: Real>(
     let nneg = T::cast((npos * (n1 - 1)) as f64);
     let npos_t = T::cast(npos as f64);
     let mut loss = T::zero();
-    let mut ds = vec![T::zero(); n0 * n1];
+    let mut ds = if grad { vec![T::zero(); n0 * n1] } else { Vec::new() };
     for i in 0..n0 {
         let Some(j) = gt[i] else { continue };
         let row = &s[i * n1..(i + 1) * n1];
@@ -636,15 +666,21 @@ pub fn match_loss<T: Real>(
         let e: Vec<T> = row.iter().map(|v| ((*v - mx) / temperature).exp()).collect();
         let z: T = e.iter().copied().sum();
         let p: Vec<T> = e.iter().map(|v| *v / z).collect();
-        // dL/dP: −1/npos at the positive, λ/nneg elsewhere
-        let dp: Vec<T> = (0..n1).map(|k| if k == j as usize { -T::one() / npos_t } else { lambda / nneg }).collect();
         for k in 0..n1 {
             loss += if k == j as usize { -p[k] / npos_t } else { lambda * p[k] / nneg };
         }
+        if !grad {
+            continue;
+        }
+        // dL/dP: −1/npos at the positive, λ/nneg elsewhere
+        let dp: Vec<T> = (0..n1).map(|k| if k == j as usize { -T::one() / npos_t } else { lambda / nneg }).collect();
         let dot: T = p.iter().zip(&dp).map(|(a, b)| *a * *b).sum();
         for k in 0..n1 {
             ds[i * n1 + k] = p[k] * (dp[k] - dot) / temperature;
         }
+    }
+    if !grad {
+        return Some((loss, None, npos));
     }
     let mut df0 = vec![T::zero(); n0 * d];
     T::gemm(n0, n1, d, &ds, f1, d as isize, 1, &mut df0, false);
@@ -656,7 +692,7 @@ pub fn match_loss<T: Real>(
     }
     let mut df1 = vec![T::zero(); n1 * d];
     T::gemm(n1, n0, d, &dst, f0, d as isize, 1, &mut df1, false);
-    Some((loss, df0, df1, npos))
+    Some((loss, Some((df0, df1)), npos))
 }
 
 #[cfg(test)]
@@ -838,5 +874,7 @@ mod tests {
         let lpos = match_loss(&f0, &f1, d, &gt, t, 0.0).expect("pos").0;
         assert!((loss - (lpos + 10.0 * (1.0 + lpos) / (n1 as f64 - 1.0))).abs() < 1e-12);
         assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0).is_none(), "no correspondence: skipped, not NaN");
+        assert_eq!(match_loss_value(&f0, &f1, d, &gt, t, 10.0), Some((loss, npos)), "the loss alone, bit for bit");
+        assert!(match_loss_value(&f0, &f1, d, &[None; 6], t, 10.0).is_none());
     }
 }
