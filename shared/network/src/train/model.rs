@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use super::ops::{
     BnCache, BnStats, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
     batchnorm_train_backward, gate_max, gate_max_backward, l2_normalise, l2_normalise_backward, linear,
-    linear_backward, match_loss, match_loss_value,
+    linear_backward, match_loss_opt,
 };
 use super::stack;
 use crate::attention::{Edges, cosine_knn_k, spatial_knn_graph_k};
@@ -975,21 +975,19 @@ impl<T: Real> TrainModel<T> {
             let (s, t) = (2 * b, 2 * b + 1);
             let fs = &norm[s * n3 * d..(s + 1) * n3 * d];
             let ft = &norm[t * n3 * d..(t + 1) * n3 * d];
-            if !backward {
-                let Some((lb, npos)) = match_loss_value(fs, ft, d, &pair.gt, temp, lambda) else { continue };
-                loss += npos as f64 / npos_total as f64 * lb.to_f64().unwrap_or(f64::NAN);
-                correct += count_correct(fs, ft, d, &pair.gt);
+            let Some((lb, grad, npos)) = match_loss_opt(fs, ft, d, &pair.gt, temp, lambda, backward) else {
                 continue;
-            }
-            let Some((lb, d0, d1, npos)) = match_loss(fs, ft, d, &pair.gt, temp, lambda) else { continue };
+            };
             let w = npos as f64 / npos_total as f64;
             loss += w * lb.to_f64().unwrap_or(f64::NAN);
-            let wt = T::cast(w);
-            for (o, v) in dnorm[s * n3 * d..(s + 1) * n3 * d].iter_mut().zip(d0) {
-                *o = v * wt;
-            }
-            for (o, v) in dnorm[t * n3 * d..(t + 1) * n3 * d].iter_mut().zip(d1) {
-                *o = v * wt;
+            if let Some((d0, d1)) = grad {
+                let wt = T::cast(w);
+                for (o, v) in dnorm[s * n3 * d..(s + 1) * n3 * d].iter_mut().zip(d0) {
+                    *o = v * wt;
+                }
+                for (o, v) in dnorm[t * n3 * d..(t + 1) * n3 * d].iter_mut().zip(d1) {
+                    *o = v * wt;
+                }
             }
             correct += count_correct(fs, ft, d, &pair.gt);
         }

@@ -618,7 +618,7 @@ pub fn match_loss<T: Real>(
     temperature: T,
     lambda: T,
 ) -> Option<(T, Vec<T>, Vec<T>, usize)> {
-    let (loss, grad, npos) = match_loss_impl(f0, f1, d, gt, temperature, lambda, true)?;
+    let (loss, grad, npos) = match_loss_opt(f0, f1, d, gt, temperature, lambda, true)?;
     let (df0, df1) = grad?;
     Some((loss, df0, df1, npos))
 }
@@ -633,13 +633,15 @@ pub fn match_loss_value<T: Real>(
     temperature: T,
     lambda: T,
 ) -> Option<(T, usize)> {
-    let (loss, _, npos) = match_loss_impl(f0, f1, d, gt, temperature, lambda, false)?;
+    let (loss, _, npos) = match_loss_opt(f0, f1, d, gt, temperature, lambda, false)?;
     Some((loss, npos))
 }
 
-type LossGrad<T> = (T, Option<(Vec<T>, Vec<T>)>, usize);
+/// `(loss, Some((dF0, dF1)) when asked for, positives)`.
+pub type LossGrad<T> = (T, Option<(Vec<T>, Vec<T>)>, usize);
 
-fn match_loss_impl<T: Real>(
+/// [`match_loss`] with the gradient only when `grad` (the trainer's forward-only passes skip it).
+pub fn match_loss_opt<T: Real>(
     f0: &[T],
     f1: &[T],
     d: usize,
