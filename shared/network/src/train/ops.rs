@@ -623,24 +623,11 @@ pub fn match_loss<T: Real>(
     Some((loss, df0, df1, npos))
 }
 
-/// [`match_loss`] without the gradient (validation, BN re-estimation): the same loss, bit for bit,
-/// without the two backward products. Returns `(loss, positives)`.
-pub fn match_loss_value<T: Real>(
-    f0: &[T],
-    f1: &[T],
-    d: usize,
-    gt: &[Option<u32>],
-    temperature: T,
-    lambda: T,
-) -> Option<(T, usize)> {
-    let (loss, _, npos) = match_loss_opt(f0, f1, d, gt, temperature, lambda, false)?;
-    Some((loss, npos))
-}
-
 /// `(loss, Some((dF0, dF1)) when asked for, positives)`.
 pub type LossGrad<T> = (T, Option<(Vec<T>, Vec<T>)>, usize);
 
-/// [`match_loss`] with the gradient only when `grad` (the trainer's forward-only passes skip it).
+/// [`match_loss`] with the gradient only when `grad`: validation and BN re-estimation skip the two
+/// backward products and get the same loss, bit for bit.
 pub fn match_loss_opt<T: Real>(
     f0: &[T],
     f1: &[T],
@@ -876,7 +863,11 @@ mod tests {
         let lpos = match_loss(&f0, &f1, d, &gt, t, 0.0).expect("pos").0;
         assert!((loss - (lpos + 10.0 * (1.0 + lpos) / (n1 as f64 - 1.0))).abs() < 1e-12);
         assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0).is_none(), "no correspondence: skipped, not NaN");
-        assert_eq!(match_loss_value(&f0, &f1, d, &gt, t, 10.0), Some((loss, npos)), "the loss alone, bit for bit");
-        assert!(match_loss_value(&f0, &f1, d, &[None; 6], t, 10.0).is_none());
+        assert_eq!(
+            match_loss_opt(&f0, &f1, d, &gt, t, 10.0, false),
+            Some((loss, None, npos)),
+            "the loss alone, bit for bit"
+        );
+        assert!(match_loss_opt(&f0, &f1, d, &[None; 6], t, 10.0, false).is_none());
     }
 }
