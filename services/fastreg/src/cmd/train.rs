@@ -14,7 +14,7 @@ use anyhow::{Context, Result, bail};
 use fastreg_network::train::adam::Adam;
 use fastreg_network::train::config::TrainConfig;
 use fastreg_network::train::model::{Arch, AttentionMode, LossConfig, PreparedPair, TrainModel, ground_truth};
-use fastreg_network::train::ops::match_loss_opt;
+use fastreg_network::train::ops::match_loss;
 use fastreg_network::weights::{Tensor, Weights};
 use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
@@ -169,7 +169,7 @@ fn validate(model: &TrainModel<f32>, reader: &mut Reader, cfg: &TrainConfig) -> 
         let (f0, f1) =
             (fastreg_network::matching::l2_normalise(&cross.src), fastreg_network::matching::l2_normalise(&cross.tgt));
         let g = ground_truth(&es.keypoints, &et.keypoints, &gt, cfg.gt_radius);
-        if let Some((l, _, np)) = match_loss_opt(&f0, &f1, 128, &g, cfg.temperature as f32, cfg.lambda as f32, false) {
+        if let Some((l, _, np)) = match_loss(&f0, &f1, 128, &g, cfg.temperature as f32, cfg.lambda as f32, false) {
             loss += f64::from(l) * np as f64;
             w += np as f64;
             let (m, _) = fastreg_network::matching::argmax_matches(&f0, &f1);

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use super::ops::{
     BnCache, BnStats, ROW_CHUNK, Real, batchnorm_train, batchnorm_train_act, batchnorm_train_act_backward,
     batchnorm_train_backward, gate_max, gate_max_backward, l2_normalise, l2_normalise_backward, linear,
-    linear_backward, match_loss_opt,
+    linear_backward, match_loss,
 };
 use super::stack;
 use crate::attention::{Edges, cosine_knn_k, spatial_knn_graph_k};
@@ -975,7 +975,7 @@ impl<T: Real> TrainModel<T> {
             let (s, t) = (2 * b, 2 * b + 1);
             let fs = &norm[s * n3 * d..(s + 1) * n3 * d];
             let ft = &norm[t * n3 * d..(t + 1) * n3 * d];
-            let Some((lb, grad, npos)) = match_loss_opt(fs, ft, d, &pair.gt, temp, lambda, backward) else {
+            let Some((lb, grad, npos)) = match_loss(fs, ft, d, &pair.gt, temp, lambda, backward) else {
                 continue;
             };
             let w = npos as f64 / npos_total as f64;

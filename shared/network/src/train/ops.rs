@@ -606,29 +606,15 @@ pub fn gate_max_backward<T: Real>(
     [daf, das, dbf, dbs]
 }
 
-/// The official matching loss (spec §3) over one pair: `P = softmax_rows(F0 F1ᵀ / T)`;
-/// `loss = −mean_{pos} P + λ · mean_{neg} P` where row i's positive is `gt[i]` (rows without one are
-/// skipped) and its negatives are the other columns. Returns `(loss, dF0, dF1, positives)`; `None` when
-/// no row has a correspondence (the official code would produce NaN).
-pub fn match_loss<T: Real>(
-    f0: &[T],
-    f1: &[T],
-    d: usize,
-    gt: &[Option<u32>],
-    temperature: T,
-    lambda: T,
-) -> Option<(T, Vec<T>, Vec<T>, usize)> {
-    let (loss, grad, npos) = match_loss_opt(f0, f1, d, gt, temperature, lambda, true)?;
-    let (df0, df1) = grad?;
-    Some((loss, df0, df1, npos))
-}
-
 /// `(loss, Some((dF0, dF1)) when asked for, positives)`.
 pub type LossGrad<T> = (T, Option<(Vec<T>, Vec<T>)>, usize);
 
-/// [`match_loss`] with the gradient only when `grad`: validation and BN re-estimation skip the two
-/// backward products and get the same loss, bit for bit.
-pub fn match_loss_opt<T: Real>(
+/// The official matching loss (spec §3) over one pair: `P = softmax_rows(F0 F1ᵀ / T)`;
+/// `loss = −mean_{pos} P + λ · mean_{neg} P` where row i's positive is `gt[i]` (rows without one are
+/// skipped) and its negatives are the other columns. Returns `(loss, dF0/dF1 when grad, positives)`;
+/// `None` when no row has a correspondence (the official code would produce NaN). Without `grad`
+/// (validation, BN re-estimation) the two backward products are skipped; the loss is the same bit for bit.
+pub fn match_loss<T: Real>(
     f0: &[T],
     f1: &[T],
     d: usize,
@@ -855,19 +841,20 @@ mod tests {
         let f1 = l2_normalise(&rand(n1 * d, &mut r), d);
         let gt = vec![Some(2), None, Some(0), Some(6), None, Some(2)];
         let t = 0.5; // a soft temperature keeps finite differences well conditioned
-        let (loss, df0, df1, npos) = match_loss(&f0, &f1, d, &gt, t, 10.0).expect("has positives");
+        let (loss, grad, npos) = match_loss(&f0, &f1, d, &gt, t, 10.0, true).expect("has positives");
+        let (df0, df1) = grad.expect("asked for");
         assert_eq!(npos, 4);
-        check("match dF0", &f0, &df0, &|v| match_loss(v, &f1, d, &gt, t, 10.0).map_or(0.0, |x| x.0));
-        check("match dF1", &f1, &df1, &|v| match_loss(&f0, v, d, &gt, t, 10.0).map_or(0.0, |x| x.0));
+        check("match dF0", &f0, &df0, &|v| match_loss(v, &f1, d, &gt, t, 10.0, true).map_or(0.0, |x| x.0));
+        check("match dF1", &f1, &df1, &|v| match_loss(&f0, v, d, &gt, t, 10.0, true).map_or(0.0, |x| x.0));
         // spec §3: the negative term is (1 + loss_pos)/(N − 1) exactly
-        let lpos = match_loss(&f0, &f1, d, &gt, t, 0.0).expect("pos").0;
+        let lpos = match_loss(&f0, &f1, d, &gt, t, 0.0, true).expect("pos").0;
         assert!((loss - (lpos + 10.0 * (1.0 + lpos) / (n1 as f64 - 1.0))).abs() < 1e-12);
-        assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0).is_none(), "no correspondence: skipped, not NaN");
+        assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0, true).is_none(), "no correspondence: skipped, not NaN");
         assert_eq!(
-            match_loss_opt(&f0, &f1, d, &gt, t, 10.0, false),
+            match_loss(&f0, &f1, d, &gt, t, 10.0, false),
             Some((loss, None, npos)),
             "the loss alone, bit for bit"
         );
-        assert!(match_loss_opt(&f0, &f1, d, &[None; 6], t, 10.0, false).is_none());
+        assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0, false).is_none());
     }
 }
