@@ -187,9 +187,16 @@ impl Weights {
         sorted_header(&out)
     }
 
+    /// Writes beside `path` and renames, so that a reader (a watcher, a second process) never sees a
+    /// half-written file.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
-        std::fs::write(path, self.to_safetensors()?).map_err(|e| Error::Io { path: path.into(), source: e })
+        let bytes = self.to_safetensors()?;
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".part");
+        let tmp = std::path::PathBuf::from(tmp);
+        std::fs::write(&tmp, bytes).map_err(|e| Error::Io { path: tmp.clone(), source: e })?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::Io { path: path.into(), source: e })
     }
 
     /// A float tensor of exactly `shape`.
@@ -378,6 +385,25 @@ mod tests {
         assert!(at.windows(2).all(|p| p[0] < p[1]), "{header}");
         let back = Weights::from_safetensors(&first)?;
         assert_eq!((back.tensors, back.metadata), (w.tensors, w.metadata));
+        Ok(())
+    }
+
+    #[test]
+    fn save_replaces_the_file_and_leaves_no_partial_one() -> Result<()> {
+        let dir = std::env::temp_dir().join(format!("fastreg-weights-save-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
+        let path = dir.join("w.safetensors");
+        set(1.0, 5).save(&path)?;
+        let w = set(2.0, 7);
+        w.save(&path)?;
+        let back = Weights::load(&path)?;
+        assert_eq!((back.tensors, back.metadata), (w.tensors, w.metadata));
+        let names: Vec<_> = std::fs::read_dir(&dir)
+            .map_err(|e| Error::Io { path: dir.clone(), source: e })?
+            .filter_map(|e| e.ok().map(|e| e.file_name()))
+            .collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("w.safetensors")]);
+        let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }
 

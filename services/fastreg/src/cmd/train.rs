@@ -469,6 +469,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 }
                 st.log.push(row);
                 write_logs(&a.out, &st)?;
+                // the weights of the row just logged, so that every validated point can be evaluated
+                save_weights(&a.out.join("last.safetensors"), &model, &st, &cfg, "last")?;
             }
             if end_of_epoch {
                 st.epoch = epoch + 1;
