@@ -117,6 +117,10 @@ pub struct SimulateArgs {
     /// Snippets per split (default: 140 train, 30 val, 30 test).
     #[arg(long)]
     pub snippets: Option<usize>,
+    /// Towns to cycle through instead of the split's own, for a single split: `25-40`, `3,5,9`.
+    /// Towns of the other splits are refused (validation and test towns stay unseen in training).
+    #[arg(long)]
+    pub towns: Option<String>,
     #[arg(long, default_value_t = 125)]
     pub frames: usize,
     /// Fixed vehicle count (default: Binomial(20, 0.444) + 1 as CODD).

@@ -4,7 +4,7 @@ use anyhow::{Result, bail};
 use fastreg_datasets::codd::{PAIR_FRAMES, write_snippet};
 use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
 use fastreg_datasets::sim::town::Town;
-use fastreg_datasets::sim::{TOWN_HALF, map_style, split_maps};
+use fastreg_datasets::sim::{TOWN_HALF, map_style, parse_towns, split_maps};
 use fastreg_registration::rng::SplitMix;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -19,7 +19,13 @@ pub fn run(a: &SimulateArgs) -> Result<()> {
     let splits: Vec<&str> = if a.split == "all" { vec!["train", "val", "test"] } else { vec![a.split.as_str()] };
     let mut jobs = Vec::new();
     for split in &splits {
-        let Some(maps) = split_maps(split) else { bail!("unknown split `{split}`: use train, val, test or all") };
+        let Some(mut maps) = split_maps(split) else { bail!("unknown split `{split}`: use train, val, test or all") };
+        if let Some(spec) = &a.towns {
+            if a.split == "all" {
+                bail!("--towns needs a single --split (train, val or test)");
+            }
+            maps = parse_towns(split, spec).map_err(anyhow::Error::msg)?;
+        }
         for k in 0..a.snippets.unwrap_or_else(|| default_count(split)) {
             jobs.push((
                 split.to_string(),
