@@ -469,15 +469,16 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 }
                 st.log.push(row);
                 write_logs(&a.out, &st)?;
-                // the weights of the row just logged, so that every validated point can be evaluated
-                save_weights(&a.out.join("last.safetensors"), &model, &st, &cfg, "last")?;
             }
             if end_of_epoch {
                 st.epoch = epoch + 1;
                 st.batch = 0;
                 st.sums = (0.0, 0, 0, 0);
             }
-            if bench.is_none() && (end_of_epoch || last_ckpt.elapsed().as_secs_f64() > cfg.checkpoint_minutes * 60.0) {
+            // a checkpoint (and `last.safetensors`) at every validation too, so that each logged row's
+            // weights stay on disk until the next timed checkpoint, and can be evaluated
+            let timed = last_ckpt.elapsed().as_secs_f64() > cfg.checkpoint_minutes * 60.0;
+            if bench.is_none() && (end_of_epoch || periodic || timed) {
                 save_checkpoint(&a.out, &model, &adam, &st, &cfg)?;
                 save_weights(&a.out.join("last.safetensors"), &model, &st, &cfg, "last")?;
                 write_logs(&a.out, &st)?;

@@ -35,7 +35,7 @@ pub struct TrainConfig {
     pub attention: AttentionMode,
     /// Seed of the initialisation, the data order and the augmentation.
     pub seed: u64,
-    /// Minutes between checkpoints.
+    /// Minutes between checkpoints (there is one at every validation and epoch end as well).
     pub checkpoint_minutes: f64,
     /// Validation pairs evaluated per epoch (an evenly spread subset; 0: all).
     pub val_pairs: usize,
