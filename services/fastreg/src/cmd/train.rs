@@ -134,9 +134,8 @@ fn save_checkpoint(dir: &Path, model: &TrainModel<f32>, adam: &Adam, st: &State,
     w.metadata.insert("fastreg.state".into(), serde_json::to_string(st)?);
     w.metadata.insert("fastreg.adam_t".into(), adam.t.to_string());
     w.metadata.insert("fastreg.config".into(), toml::to_string(cfg)?);
-    let tmp = dir.join("checkpoint.safetensors.tmp");
-    w.save(&tmp)?;
-    std::fs::rename(&tmp, dir.join("checkpoint.safetensors"))?;
+    // `save` writes beside and renames: an interruption never leaves a torn checkpoint
+    w.save(dir.join("checkpoint.safetensors"))?;
     Ok(())
 }
 
