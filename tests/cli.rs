@@ -310,6 +310,58 @@ fn train_logs_and_resumes_exactly() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("log.csv"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// Kills the child process when the test ends, whether it passes or panics.
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// A long run writes `checkpoint.safetensors` and `last.safetensors` at every validation, not only
+/// at epoch ends and every few minutes: each logged row's weights can be evaluated while the run goes
+/// on. Here an epoch is 7 batches and validation every 2, so the first files must hold batch 2.
+#[test]
+fn train_checkpoints_at_every_validation() {
+    let d = temp_dir("cli-train-val-ckpt");
+    let ds = d.to_str().expect("utf8");
+    for split in ["train", "val"] {
+        let args = ["simulate", "--out", ds, "--split", split, "--snippets", "1", "--frames", "26", "--vehicles", "8"];
+        let out = run("fastreg", &[&args[..], &["--only-pair-frames"]].concat());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let out = d.join("run");
+    let log = std::fs::File::create(d.join("stderr.txt")).expect("log file");
+    let args =
+        ["train", ds, "--out", arg(&out), "--batch", "2", "--epochs", "50", "--val-pairs", "2", "--val-every", "2"];
+    let child = std::process::Command::new(common::bin("fastreg"))
+        .args([&args[..], &["--quiet"]].concat())
+        .stderr(log)
+        .spawn()
+        .expect("spawn fastreg train");
+    let mut child = KillOnDrop(child);
+    let last = out.join("last.safetensors");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    while !last.is_file() {
+        let exited = child.0.try_wait().expect("child status");
+        let stderr = std::fs::read_to_string(d.join("stderr.txt")).unwrap_or_default();
+        assert!(exited.is_none(), "the run ended before writing last.safetensors: {stderr}");
+        assert!(std::time::Instant::now() < deadline, "no last.safetensors after 300 s: {stderr}");
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    // `save` renames a complete file into place, so what is seen is whole
+    let w = fastreg_network::Weights::load(&last).expect("last.safetensors");
+    assert_eq!(w.metadata.get("fastreg.batches").map(String::as_str), Some("2"), "{:?}", w.metadata);
+    let ckpt = fastreg_network::Weights::load(out.join("checkpoint.safetensors")).expect("checkpoint");
+    let state: serde_json::Value =
+        serde_json::from_str(ckpt.metadata.get("fastreg.state").expect("run state")).expect("state json");
+    assert_eq!(state["total"], 2, "{state}");
+    assert_eq!(state["log"].as_array().map(Vec::len), Some(1), "one validation row at batch 2: {state}");
+    assert!(child.0.try_wait().expect("child status").is_none(), "the run goes on after the checkpoint");
+}
+
 /// `fastreg eval` on a generated test split with the shipped weights: the summary table is recomputed
 /// here from the per-pair records (buckets, means, recall), and the files and plots are written.
 #[test]
