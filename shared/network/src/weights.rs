@@ -1,10 +1,10 @@
 //! Named weight tensors with the official state-dict names (spec §7), read from safetensors or a
 //! PyTorch `.pth`, checked against the architecture, and written as safetensors.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use safetensors::{Dtype, SafeTensors};
 
 use crate::{Error, Result};
 
@@ -163,28 +163,45 @@ impl Weights {
         Ok(Self { tensors, metadata })
     }
 
+    /// The safetensors bytes, written in one pass with `safetensors::serialize`'s layout (the data of
+    /// 8-byte dtypes first, then by name) and a header of sorted keys, so that the same weights and
+    /// metadata always give the same bytes (`serialize` takes the metadata as a `HashMap`, whose order
+    /// changes from run to run).
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = self
-            .tensors
-            .iter()
-            .map(|(n, t)| match &t.data {
-                TensorData::F32(v) => {
-                    (n.clone(), Dtype::F32, t.shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
-                }
-                TensorData::I64(v) => {
-                    (n.clone(), Dtype::I64, t.shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
-                }
-            })
-            .collect();
-        let views = bytes
-            .iter()
-            .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)))
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| Error::tensor("<all>", e.to_string()))?;
-        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        let out = safetensors::serialize(views, (!meta.is_empty()).then_some(meta))
-            .map_err(|e| Error::tensor("<all>", e.to_string()))?;
-        sorted_header(&out)
+        let mut order: Vec<(&String, &Tensor)> = self.tensors.iter().collect();
+        // stable: names stay sorted within each dtype
+        order.sort_by_key(|(_, t)| matches!(t.data, TensorData::F32(_)));
+        let mut header: BTreeMap<String, serde_json::Value> = BTreeMap::new();
+        if !self.metadata.is_empty() {
+            header.insert("__metadata__".into(), serde_json::json!(self.metadata));
+        }
+        let mut offset = 0usize;
+        for (name, t) in &order {
+            let (len, dtype) = match &t.data {
+                TensorData::F32(v) => (v.len(), "F32"),
+                TensorData::I64(v) => (v.len(), "I64"),
+            };
+            if t.shape.iter().product::<usize>() != len {
+                return Err(Error::tensor(*name, format!("shape {:?} does not hold its {len} elements", t.shape)));
+            }
+            let bytes = len * if dtype == "F32" { 4 } else { 8 };
+            let entry = serde_json::json!({"data_offsets": [offset, offset + bytes], "dtype": dtype, "shape": t.shape});
+            header.insert((*name).clone(), entry);
+            offset += bytes;
+        }
+        let mut json = serde_json::to_vec(&header).map_err(|e| Error::tensor("<header>", e.to_string()))?;
+        // the format aligns the data to 8 bytes with trailing spaces in the header
+        json.resize(json.len().div_ceil(8) * 8, b' ');
+        let mut out = Vec::with_capacity(8 + json.len() + offset);
+        out.extend((json.len() as u64).to_le_bytes());
+        out.extend(json);
+        for (_, t) in &order {
+            match &t.data {
+                TensorData::F32(v) => v.iter().for_each(|x| out.extend(x.to_le_bytes())),
+                TensorData::I64(v) => v.iter().for_each(|x| out.extend(x.to_le_bytes())),
+            }
+        }
+        Ok(out)
     }
 
     /// Writes beside `path` and renames, so that a reader (a watcher, a second process) never sees a
@@ -299,32 +316,6 @@ pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
     Err(Error::Input("no weights: pass --weights FILE (.safetensors or .pth), or set FASTREG_WEIGHTS".into()))
 }
 
-/// Rewrites a safetensors file's JSON header with its keys sorted. `safetensors::serialize` takes the
-/// metadata as a `HashMap`, whose order changes from run to run; sorted, the same weights and metadata
-/// give the same bytes. The data offsets are relative to the end of the header, so the tensors stay.
-fn sorted_header(file: &[u8]) -> Result<Vec<u8>> {
-    let bad = |what: &str| Error::tensor("<header>", what.to_string());
-    let n =
-        file.get(..8).and_then(|b| <[u8; 8]>::try_from(b).ok()).map(u64::from_le_bytes).ok_or_else(|| bad("short"))?;
-    let end = usize::try_from(n)
-        .ok()
-        .and_then(|n| n.checked_add(8))
-        .filter(|&e| e <= file.len())
-        .ok_or_else(|| bad("length"))?;
-    // every top-level value (the metadata, each tensor's dtype/shape/offsets) is an object, and
-    // BTreeMaps serialise sorted whatever serde_json's features
-    let header: BTreeMap<String, BTreeMap<String, serde_json::Value>> =
-        serde_json::from_slice(&file[8..end]).map_err(|e| bad(&e.to_string()))?;
-    let mut json = serde_json::to_vec(&header).map_err(|e| bad(&e.to_string()))?;
-    // the format aligns the data to 8 bytes with trailing spaces in the header
-    json.resize(json.len().div_ceil(8) * 8, b' ');
-    let mut out = Vec::with_capacity(8 + json.len() + file.len() - end);
-    out.extend((json.len() as u64).to_le_bytes());
-    out.extend(json);
-    out.extend(&file[end..]);
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -385,6 +376,63 @@ mod tests {
         assert!(at.windows(2).all(|p| p[0] < p[1]), "{header}");
         let back = Weights::from_safetensors(&first)?;
         assert_eq!((back.tensors, back.metadata), (w.tensors, w.metadata));
+        Ok(())
+    }
+
+    /// A safetensors file's parsed header and its data bytes.
+    fn split(f: &[u8]) -> Result<(serde_json::Value, Vec<u8>)> {
+        let n = u64::from_le_bytes(f[..8].try_into().map_err(|_| Error::tensor("<header>", "short"))?) as usize;
+        let h = serde_json::from_slice(&f[8..8 + n]).map_err(|e| Error::tensor("<header>", e.to_string()))?;
+        Ok((h, f[8 + n..].to_vec()))
+    }
+
+    #[test]
+    fn the_layout_is_safetensors_serialize_s() -> Result<()> {
+        // integer and float tensors, and a float tensor of odd length before an 8-byte one
+        let mut w = set(1.5, 3);
+        w.tensors.insert("a.odd".into(), Tensor::f32(vec![3], vec![1.0, 2.0, 3.0]));
+        w.tensors.insert("z.int".into(), Tensor { shape: vec![2], data: TensorData::I64(vec![-4, 9]) });
+        let ours = w.to_safetensors()?;
+        let raw: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = w
+            .tensors
+            .iter()
+            .map(|(n, t)| match &t.data {
+                TensorData::F32(v) => {
+                    (n.clone(), Dtype::F32, t.shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+                TensorData::I64(v) => {
+                    (n.clone(), Dtype::I64, t.shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+                }
+            })
+            .collect();
+        let views = raw
+            .iter()
+            .map(|(n, d, s, b)| safetensors::tensor::TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)))
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| Error::tensor("<all>", e.to_string()))?;
+        let meta: std::collections::HashMap<String, String> = w.metadata.clone().into_iter().collect();
+        let theirs = safetensors::serialize(views, Some(meta)).map_err(|e| Error::tensor("<all>", e.to_string()))?;
+        let ((h1, d1), (h2, d2)) = (split(&ours)?, split(&theirs)?);
+        assert_eq!(h1, h2, "the same header entries");
+        assert!(d1 == d2, "the same data bytes in the same order");
+        SafeTensors::deserialize(&ours).map_err(|e| Error::tensor("<all>", e.to_string()))?;
+        // a shape that does not hold the data is refused, by name
+        w.tensors.insert("bad".into(), Tensor::f32(vec![2, 2], vec![0.0; 3]));
+        let e = w.to_safetensors().err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("bad") && e.contains("[2, 2]"), "{e}");
+        Ok(())
+    }
+
+    /// The shipped file was written by `safetensors::serialize` before headers were sorted: read
+    /// and written again, its header entries and its data bytes are the same.
+    #[test]
+    fn the_shipped_weights_are_rewritten_to_the_same_layout() -> Result<()> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
+        let again = Weights::from_safetensors(&bytes)?.to_safetensors()?;
+        let ((h1, d1), (h2, d2)) = (split(&again)?, split(&bytes)?);
+        assert_eq!(h1, h2);
+        assert!(d1 == d2, "the same data bytes in the same order");
         Ok(())
     }
 
