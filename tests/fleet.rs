@@ -5,8 +5,12 @@ mod common;
 
 use common::run;
 
+/// The demo at 1 Hz: the late-join and restart checks are about which frames are paired, so the
+/// sensor rate leaves the stages time to keep up while the other tests of this file run beside it on
+/// two cores (at 2 Hz, under that load, whole frames were dropped by the encoder's backpressure and
+/// the late agent's first pair came at frame 6).
 fn demo(extra: &[&str]) -> String {
-    let base = ["demo", "--frames", "7", "--late-frame", "3", "--rate-hz", "2", "--drain-s", "3"];
+    let base = ["demo", "--frames", "7", "--late-frame", "3", "--rate-hz", "1", "--drain-s", "3"];
     let out = run("fastreg", &[&base[..], extra].concat());
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
