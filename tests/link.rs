@@ -319,24 +319,34 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
         s.close().wait().expect("close");
     }
 
-    // the cut: veh-b's link dies; veh-a's local pair (2 → 0) keeps coming, and after the supervisor
-    // restarts veh-b's link, veh-a's link (never restarted) reconnects and remote pairs resume
+    // the cut: veh-b's link hangs, then dies; veh-a's local pair (2 → 0) keeps coming, and after the
+    // supervisor restarts veh-b's link, veh-a's link (never restarted) reconnects and remote pairs resume
     let victim = link_pid(&link_b).expect("veh-b's link is running");
     let a_link = link_pid(&link_a).expect("veh-a's link is running");
+    let n0 = got.len();
+    let last_remote = got.iter().filter(|m| m.source == 1).map(|m| m.source_seq).max().unwrap_or(0);
+    // first a hang of 3 s (SIGSTOP): the local pair keeps coming at the sensor's 2 Hz; then the death
+    // (SIGKILL), whose restart can be so quick that the cut alone leaves no window to count in
     // SAFETY: kill(2) on a process this test started.
+    unsafe {
+        libc_kill(victim, 19);
+    }
+    let hang = Instant::now();
+    while hang.elapsed() < Duration::from_secs(3) {
+        poll(&mut got, &mut seqs, &mut last_status);
+    }
+    let local_during = got[n0..].iter().filter(|m| m.source == 2).count();
+    assert!(local_during >= 2, "the local pair keeps coming while veh-b's link hangs ({local_during}); {logs}");
+    // SAFETY: as above.
     unsafe {
         libc_kill(victim, 9);
     }
     let cut = Instant::now();
-    let n0 = got.len();
-    let last_remote = got.iter().filter(|m| m.source == 1).map(|m| m.source_seq).max().unwrap_or(0);
     let resumed = |got: &[PairMsg]| got[n0..].iter().any(|m| m.source == 1 && m.source_seq > last_remote + 4);
     while !resumed(&got) && cut.elapsed() < Duration::from_secs(60) {
         poll(&mut got, &mut seqs, &mut last_status);
     }
     assert!(resumed(&got), "remote pairs resume after the cut; {logs}");
-    let local_during = got[n0..].iter().filter(|m| m.source == 2).count();
-    assert!(local_during >= 2, "the local pair keeps coming during the cut ({local_during}); {logs}");
     assert_eq!(link_pid(&link_a), Some(a_link), "veh-a's link was not restarted");
     assert_ne!(link_pid(&link_b), Some(victim), "veh-b's link was restarted by its supervisor");
 
