@@ -232,17 +232,22 @@ fn tensors(path: &std::path::Path) -> std::collections::BTreeMap<String, fastreg
     fastreg_network::Weights::load(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).tensors
 }
 
+/// One snippet of 26 frames and 8 vehicles per split in `ds` (train: 15 pairs, 7 batches of 2).
+fn tiny_training_set(ds: &str) {
+    for split in ["train", "val"] {
+        let args = ["simulate", "--out", ds, "--split", split, "--snippets", "1", "--frames", "26", "--vehicles", "8"];
+        let out = run("fastreg", &[&args[..], &["--only-pair-frames"]].concat());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+}
+
 /// `fastreg train` on a generated set: logs and curves are written, and a run interrupted after two
 /// batches and resumed ends bit-identical to an uninterrupted one.
 #[test]
 fn train_logs_and_resumes_exactly() {
     let d = temp_dir("cli-train");
     let ds = d.to_str().expect("utf8");
-    for split in ["train", "val"] {
-        let args = ["simulate", "--out", ds, "--split", split, "--snippets", "1", "--frames", "26", "--vehicles", "8"];
-        let out = run("fastreg", &[&args[..], &["--only-pair-frames"]].concat());
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    }
+    tiny_training_set(ds);
     let train = |out: &str, extra: &[&str]| {
         let base = ["train", ds, "--out", out, "--batch", "2", "--epochs", "3", "--val-pairs", "2", "--quiet"];
         let o = run("fastreg", &[&base[..], extra].concat());
@@ -327,11 +332,7 @@ impl Drop for KillOnDrop {
 fn train_checkpoints_at_every_validation() {
     let d = temp_dir("cli-train-val-ckpt");
     let ds = d.to_str().expect("utf8");
-    for split in ["train", "val"] {
-        let args = ["simulate", "--out", ds, "--split", split, "--snippets", "1", "--frames", "26", "--vehicles", "8"];
-        let out = run("fastreg", &[&args[..], &["--only-pair-frames"]].concat());
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    }
+    tiny_training_set(ds);
     let out = d.join("run");
     let log = std::fs::File::create(d.join("stderr.txt")).expect("log file");
     let args =

@@ -177,14 +177,14 @@ impl Weights {
         }
         let mut offset = 0usize;
         for (name, t) in &order {
-            let (len, dtype) = match &t.data {
-                TensorData::F32(v) => (v.len(), "F32"),
-                TensorData::I64(v) => (v.len(), "I64"),
+            let (len, dtype, size) = match &t.data {
+                TensorData::F32(v) => (v.len(), "F32", 4),
+                TensorData::I64(v) => (v.len(), "I64", 8),
             };
             if t.shape.iter().product::<usize>() != len {
                 return Err(Error::tensor(*name, format!("shape {:?} does not hold its {len} elements", t.shape)));
             }
-            let bytes = len * if dtype == "F32" { 4 } else { 8 };
+            let bytes = len * size;
             let entry = serde_json::json!({"data_offsets": [offset, offset + bytes], "dtype": dtype, "shape": t.shape});
             header.insert((*name).clone(), entry);
             offset += bytes;
