@@ -119,7 +119,7 @@ impl Fleet {
     fn stop(&mut self) -> std::process::ExitStatus {
         // SAFETY: kill(2) on our child: SIGINT is Ctrl-C for the supervisor.
         unsafe {
-            libc_kill(self.0.id() as i32, 2);
+            libc_kill(self.0.id() as i32, SIGINT);
         }
         self.0.wait().expect("fleet exit")
     }
@@ -329,7 +329,7 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     // (SIGKILL), whose restart can be so quick that the cut alone leaves no window to count in
     // SAFETY: kill(2) on a process this test started.
     unsafe {
-        libc_kill(victim, 19);
+        libc_kill(victim, SIGSTOP);
     }
     let hang = Instant::now();
     while hang.elapsed() < Duration::from_secs(3) {
@@ -339,7 +339,7 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     assert!(local_during >= 2, "the local pair keeps coming while veh-b's link hangs ({local_during}); {logs}");
     // SAFETY: as above.
     unsafe {
-        libc_kill(victim, 9);
+        libc_kill(victim, SIGKILL);
     }
     let cut = Instant::now();
     let resumed = |got: &[PairMsg]| got[n0..].iter().any(|m| m.source == 1 && m.source_seq > last_remote + 4);
@@ -386,3 +386,8 @@ unsafe extern "C" {
     #[link_name = "kill"]
     fn libc_kill(pid: i32, sig: i32) -> i32;
 }
+
+// Linux signal numbers (signal(7)).
+const SIGINT: i32 = 2;
+const SIGKILL: i32 = 9;
+const SIGSTOP: i32 = 19;
