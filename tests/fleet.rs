@@ -119,7 +119,7 @@ fn encoder_drops_malformed_and_oversized_clouds() {
         if let Ok(Some(s)) = sub.receive()
             && s.user_header().seq == 42
         {
-            assert_eq!(s.payload().len(), fastreg_messages::KEYPOINTS);
+            assert_eq!(s.payload().len(), fastreg_network::DEFAULT_KEYPOINTS);
             seq = Some(42);
         }
         std::thread::sleep(Duration::from_millis(50));

@@ -6,7 +6,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use fastreg_messages::ipc;
-use fastreg_messages::{FeatureRow, Header, KEYPOINTS, WirePoint};
+use fastreg_messages::{FeatureRow, Header, MAX_KEYPOINTS as KEYPOINTS, WirePoint};
 use iceoryx2::prelude::*;
 
 fn ipc_overhead(c: &mut Criterion) {

@@ -1,5 +1,5 @@
 //! Feature encoding: every agent's cloud is encoded once (encoder + self attention, both per cloud,
-//! spec §1-2) and its 512 keypoints with features are published on `fastreg/agent/<id>/features`, so
+//! spec §1-2) and its keypoints (`--keypoints`, 2048 by default) with features are published on `fastreg/agent/<id>/features`, so
 //! the matcher reuses them for every pair the agent is in.
 //!
 //! Agents are discovered by scanning for `fastreg/agent/*/cloud` services and join at run time; an
@@ -12,7 +12,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
-use fastreg_messages::{FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, MAX_CLOUD_POINTS, Stage, now_ns};
+use fastreg_messages::{
+    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, MAX_CLOUD_POINTS, MAX_KEYPOINTS, Stage, now_ns,
+};
 use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use iceoryx2::port::listener::Listener;
@@ -21,12 +23,19 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
+// the wire is sized for the network's largest keypoint count
+const _: () = assert!(MAX_KEYPOINTS == fastreg_network::MAX_KEYPOINTS);
+const _: () = assert!(fastreg_messages::MIN_KEYPOINTS == fastreg_network::MIN_KEYPOINTS);
+
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Encodes every agent's cloud once and publishes its features")]
 pub struct Args {
     /// Weights (default: `FASTREG_WEIGHTS`, else the shipped model).
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
+    /// Keypoints per cloud (512: the paper's; see `fastreg_network::Network::with_keypoints`).
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    pub keypoints: usize,
     /// Milliseconds between discovery scans.
     #[arg(long, default_value_t = 300)]
     pub discovery_ms: u64,
@@ -64,7 +73,7 @@ fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
     let features = ipc::features_service(node, agent)?;
     let publisher = features
         .publisher_builder()
-        .initial_max_slice_len(KEYPOINTS)
+        .initial_max_slice_len(MAX_KEYPOINTS)
         .max_loaned_samples(1)
         .create()
         .map_err(|x| anyhow::anyhow!("{}: {x:?}", e("features publisher")))?;
@@ -104,7 +113,9 @@ fn check(h: &Header, pts: &[fastreg_messages::WirePoint], agent: u32) -> std::re
 
 pub fn run(a: &Args) -> Result<()> {
     let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
-    let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display()))?;
+    let net = Network::load(&weights)
+        .and_then(|n| n.with_keypoints(a.keypoints))
+        .with_context(|| format!("loading {}", weights.display()))?;
     let fr = FastReg::new(net, FastRegConfig::default());
     let config = ipc::config()?;
     let node = ipc::node("encoder", &config)?;
@@ -113,7 +124,7 @@ pub fn run(a: &Args) -> Result<()> {
     let mut last_scan: Option<Instant> = None;
     let mut last_cloud = Instant::now();
     let mut dropped = 0u64;
-    tracing::info!(weights = %weights.display(), "encoder up");
+    tracing::info!(weights = %weights.display(), keypoints = a.keypoints, "encoder up");
     loop {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());
@@ -166,7 +177,7 @@ pub fn run(a: &Args) -> Result<()> {
                     continue;
                 }
             };
-            let mut out = match p.publisher.loan_slice_uninit(KEYPOINTS) {
+            let mut out = match p.publisher.loan_slice_uninit(enc.keypoints.len()) {
                 Ok(s) => s,
                 Err(e) => {
                     tracing::warn!(agent = id, "cannot loan a features sample: {e:?}");

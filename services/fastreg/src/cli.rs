@@ -28,6 +28,9 @@ pub enum Command {
         cloud: PathBuf,
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// Keypoints per cloud (the paper's 512 up to 2048).
+        #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+        keypoints: usize,
         #[arg(long)]
         out: PathBuf,
     },
@@ -150,6 +153,9 @@ pub struct RegisterArgs {
     /// Weights (.safetensors or .pth); defaults to the shipped `models/fastreg-sim.safetensors`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    pub keypoints: usize,
     /// Refine with point-to-point ICP on the voxelised clouds ("FastReg + ICP").
     #[arg(long)]
     pub icp: bool,
@@ -200,6 +206,9 @@ pub struct StatsArgs {
 pub struct DemoArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    pub keypoints: usize,
     /// Print every fused pose against the direct estimate of the same agent and frame.
     #[arg(long)]
     pub fusion_table: bool,
@@ -255,6 +264,9 @@ pub struct EvalArgs {
     /// FastReg weights (default: `FASTREG_WEIGHTS`, else the shipped model).
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    pub keypoints: usize,
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
     pub weights_no_att: Option<PathBuf>,
@@ -340,6 +352,9 @@ pub struct BenchArgs {
     pub target: PathBuf,
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    pub keypoints: usize,
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iterations: usize,

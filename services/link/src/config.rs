@@ -173,7 +173,7 @@ impl LinkConfig {
             },
             "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
             // zenoh reassembles fragmented messages before this process sees them: cap that at
-            // 1 MiB (a frame is at most `wire::MAX_FRAME`, 270 kB) instead of zenoh's 1 GiB
+            // 2 MiB (a frame is at most `wire::MAX_FRAME`, ~1.07 MB) instead of zenoh's 1 GiB
             "transport": { "link": { "rx": { "max_message_size": crate::ZENOH_MAX_MESSAGE } } },
         });
         if let Some(t) = &self.tls {

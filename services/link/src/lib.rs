@@ -1,4 +1,4 @@
-//! The link between vehicles: publishes this vehicle's agents' encoded features (512 keypoints ×
+//! The link between vehicles: publishes this vehicle's agents' encoded features (up to 2048 keypoints ×
 //! 128 features, float16 by default) on zenoh, and brings the configured peers' features into the
 //! local iceoryx2 bus on `fastreg/agent/<local id>/features`, exactly as the local encoder publishes
 //! them, so the matcher and fusion need no change.
@@ -23,8 +23,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
-    FEATURE_DIM, FeatureRow, Header, KEYPOINTS, LAYOUT_VERSION, LINK_REJECT_KINDS, LinkPeer, LinkReject, LinkStatusMsg,
-    Stage, now_ns, realtime_ns,
+    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, LINK_REJECT_KINDS, LinkPeer, LinkReject, LinkStatusMsg, Stage,
+    now_ns, realtime_ns,
 };
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -38,7 +38,7 @@ use crate::config::LinkConfig;
 use crate::wire::{Body, Envelope, Features, Frame, WireError};
 
 /// The largest message zenoh reassembles for the link (bytes); larger ones are dropped by zenoh.
-pub const ZENOH_MAX_MESSAGE: usize = 1 << 20;
+pub const ZENOH_MAX_MESSAGE: usize = 2 << 20;
 
 /// The root of the link's zenoh keys.
 pub const KEY_ROOT: &str = "fastreg/link";
@@ -103,10 +103,12 @@ fn open_outbound(node: &Node<Svc>, agent: u32) -> Result<Outbound> {
 
 fn open_inbound(node: &Node<Svc>, agent: u32) -> Result<Inbound> {
     let svc = ipc::features_service(node, agent)?;
-    let publisher =
-        svc.publisher_builder().initial_max_slice_len(KEYPOINTS).max_loaned_samples(1).create().map_err(|e| {
-            anyhow::anyhow!("agent {agent}: features publisher (is a local encoder publishing it?): {e:?}")
-        })?;
+    let publisher = svc
+        .publisher_builder()
+        .initial_max_slice_len(fastreg_messages::MAX_KEYPOINTS)
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|e| anyhow::anyhow!("agent {agent}: features publisher (is a local encoder publishing it?): {e:?}"))?;
     let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
     let notifier = events.notifier_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: notifier: {e:?}"))?;
     Ok(Inbound { _svc: svc, publisher, _events: events, notifier })
@@ -373,7 +375,7 @@ impl<'a> Bus<'a> {
                 }
             },
         };
-        let mut out = match port.publisher.loan_slice_uninit(KEYPOINTS) {
+        let mut out = match port.publisher.loan_slice_uninit(d.features.xyz.len() / 3) {
             Ok(s) => s,
             Err(e) => {
                 tracing::warn!(agent = d.local_agent, "cannot loan a features sample: {e:?}");
@@ -398,7 +400,8 @@ impl<'a> Bus<'a> {
 
 /// Why a local features sample is not sent.
 fn check_local(h: &Header, rows: &[FeatureRow], agent: u32) -> Option<String> {
-    if h.layout != LAYOUT_VERSION || h.agent != agent || rows.len() != KEYPOINTS {
+    let n = fastreg_messages::MIN_KEYPOINTS..=fastreg_messages::MAX_KEYPOINTS;
+    if h.layout != LAYOUT_VERSION || h.agent != agent || !n.contains(&rows.len()) {
         return Some(format!("layout {} agent {} rows {}", h.layout, h.agent, rows.len()));
     }
     None

@@ -23,14 +23,15 @@ pub const KIND_FEATURES: u8 = 1;
 pub const KIND_HELLO: u8 = 2;
 pub const FLAG_F32: u8 = 1;
 pub const FLAG_GT: u8 = 2;
-/// Keypoints and width a frame must carry (the local bus's fixed shape, spec §1).
-pub const KEYPOINTS: usize = fastreg_messages::KEYPOINTS;
+/// The keypoint counts a frame may carry and the width it must (the local bus's bounds, spec §1).
+pub const MIN_KEYPOINTS: usize = fastreg_messages::MIN_KEYPOINTS;
+pub const MAX_KEYPOINTS: usize = fastreg_messages::MAX_KEYPOINTS;
 pub const DIM: usize = fastreg_messages::FEATURE_DIM;
 pub const MAX_NAME: usize = 31;
 pub const MAX_ECHOES: usize = fastreg_messages::MAX_LINK_PEERS;
-/// The largest frame a receiver looks at (an f32 features frame is ~270 kB).
+/// The largest frame a receiver looks at (an f32 frame of 2048 keypoints is ~1.07 MB).
 pub const MAX_FRAME: usize =
-    4 + 2 + 1 + 1 + 4 + 24 + 1 + MAX_NAME + 4 + 8 + 2 + 2 + 32 + 96 + KEYPOINTS * (3 + DIM) * 4 + 4;
+    4 + 2 + 1 + 1 + 4 + 24 + 1 + MAX_NAME + 4 + 8 + 2 + 2 + 32 + 96 + MAX_KEYPOINTS * (3 + DIM) * 4 + 4;
 
 /// Feature and keypoint precision on the wire.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Deserialize, serde::Serialize, Default)]
@@ -59,7 +60,7 @@ pub struct Features {
     /// Sender realtime (ns) of sensor, ingest, encoder in, encoder out; 0 where unknown.
     pub stamps_ns: [i64; 4],
     pub gt_world_from_sensor: Option<[f64; 12]>,
-    /// `KEYPOINTS × 3` and `KEYPOINTS × DIM`, row-major.
+    /// `n × 3` and `n × DIM` for n keypoints, row-major.
     pub xyz: Vec<f32>,
     pub features: Vec<f32>,
 }
@@ -101,6 +102,8 @@ pub enum WireError {
     Checksum { got: u32, want: u32 },
     #[error("{what}: {got} (expected {want})")]
     Shape { what: &'static str, got: usize, want: usize },
+    #[error("keypoints: {0} (expected {MIN_KEYPOINTS}..={MAX_KEYPOINTS})")]
+    Keypoints(usize),
     #[error("vehicle name is not a short [a-z0-9_-] name")]
     Name,
     #[error("{0} is not finite")]
@@ -150,7 +153,11 @@ impl Writer {
 /// Encodes a frame. Panics never; a name longer than [`MAX_NAME`] is cut (callers validate names
 /// at configuration time).
 pub fn encode(frame: &Frame, precision: Precision) -> Vec<u8> {
-    let mut w = Writer(Vec::with_capacity(64 + KEYPOINTS * (3 + DIM) * 4));
+    let reals = match &frame.body {
+        Body::Features(f) => f.xyz.len() + f.features.len(),
+        Body::Hello(_) => 0,
+    };
+    let mut w = Writer(Vec::with_capacity(256 + reals * 4));
     w.0.extend_from_slice(MAGIC);
     w.u16(VERSION);
     let (kind, mut flags) = match &frame.body {
@@ -302,8 +309,8 @@ pub fn decode(b: &[u8]) -> Result<Frame, WireError> {
             let frame = r.u64("frame")?;
             let n = r.u16("keypoints")? as usize;
             let dim = r.u16("dim")? as usize;
-            if n != KEYPOINTS {
-                return Err(WireError::Shape { what: "keypoints", got: n, want: KEYPOINTS });
+            if !(MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&n) {
+                return Err(WireError::Keypoints(n));
             }
             if dim != DIM {
                 return Err(WireError::Shape { what: "feature width", got: dim, want: DIM });
@@ -373,8 +380,8 @@ mod tests {
     use super::*;
 
     fn features(gt: bool) -> Frame {
-        let xyz: Vec<f32> = (0..KEYPOINTS * 3).map(|i| (i as f32 * 0.37).sin() * 40.0).collect();
-        let features: Vec<f32> = (0..KEYPOINTS * DIM).map(|i| (i as f32 * 0.011).cos() * 3.0).collect();
+        let xyz: Vec<f32> = (0..MAX_KEYPOINTS * 3).map(|i| (i as f32 * 0.37).sin() * 40.0).collect();
+        let features: Vec<f32> = (0..MAX_KEYPOINTS * DIM).map(|i| (i as f32 * 0.011).cos() * 3.0).collect();
         Frame {
             envelope: Envelope { boot: 7, seq: 42, sent_ns: 1_700_000_000_123_456_789, vehicle: "veh-b".into() },
             body: Body::Features(Features {
@@ -439,12 +446,25 @@ mod tests {
     }
 
     #[test]
+    fn frames_carry_any_keypoint_count_in_range() {
+        for n in [MIN_KEYPOINTS, 512, 1024] {
+            let mut f = features(false);
+            let Body::Features(x) = &mut f.body else { panic!("kind") };
+            x.xyz.truncate(n * 3);
+            x.features.truncate(n * DIM);
+            assert_eq!(decode(&encode(&f, Precision::F32)).expect("in range"), f, "{n} keypoints");
+        }
+        let b = encode(&features(false), Precision::F32);
+        assert!(b.len() <= MAX_FRAME && b.len() <= crate::ZENOH_MAX_MESSAGE, "{} bytes", b.len());
+    }
+
+    #[test]
     fn a_well_formed_frame_of_the_wrong_shape_or_with_nan_is_refused() {
         let mut f = features(false);
         let Body::Features(x) = &mut f.body else { panic!("kind") };
-        x.xyz.truncate(300 * 3);
-        x.features.truncate(300 * DIM);
-        assert!(matches!(decode(&encode(&f, Precision::F16)), Err(WireError::Shape { what: "keypoints", .. })));
+        x.xyz.truncate(40 * 3);
+        x.features.truncate(40 * DIM);
+        assert_eq!(decode(&encode(&f, Precision::F16)), Err(WireError::Keypoints(40)));
         let mut f = features(false);
         let Body::Features(x) = &mut f.body else { panic!("kind") };
         x.features[77] = f32::NAN;

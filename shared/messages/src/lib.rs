@@ -3,8 +3,8 @@
 //!
 //! Services (one publish-subscribe service and an event service of the same name each):
 //! - `fastreg/agent/<id>/cloud`: header + `[WirePoint]`, the voxelised cloud (ingest → encoder);
-//! - `fastreg/agent/<id>/features`: header + `[FeatureRow]`, 512 keypoints with their self-attended
-//!   features (encoder → matcher);
+//! - `fastreg/agent/<id>/features`: header + `[FeatureRow]`, the keypoints (512 officially, 2048 by
+//!   default, at most [`MAX_KEYPOINTS`]) with their self-attended features (encoder → matcher);
 //! - `fastreg/pairs`: [`PairMsg`] (matcher → fusion);
 //! - `fastreg/poses`: [`PoseMsg`] (fusion → consumers);
 //! - `fastreg/link`: [`LinkStatusMsg`] (the zenoh link's peers, clock offsets and counters → `fastreg stats`).
@@ -16,9 +16,12 @@ pub mod log;
 
 /// Bumped whenever a wire type changes; receivers drop messages of another layout.
 pub const LAYOUT_VERSION: u32 = 1;
-/// Feature width and keypoints per cloud (spec §1).
+/// Feature width (spec §1).
 pub const FEATURE_DIM: usize = 128;
-pub const KEYPOINTS: usize = 512;
+/// Keypoints per feature message: publishers pre-size for the most, receivers accept any count in
+/// range (the encoder's `--keypoints`; the same bounds as `fastreg_network`).
+pub const MIN_KEYPOINTS: usize = 64;
+pub const MAX_KEYPOINTS: usize = 2048;
 /// The largest cloud a publisher pre-sizes for (points after voxelisation).
 pub const MAX_CLOUD_POINTS: usize = 200_000;
 
@@ -141,7 +144,7 @@ pub struct PairMsg {
     pub source_seq: u64,
     pub target_seq: u64,
     pub target_from_source: Rows,
-    /// RANSAC inlier fraction over the 512 matches.
+    /// RANSAC inlier fraction over the source keypoints' matches.
     pub fitness: f64,
     /// The newer of the two clouds' header stamps, with the matcher's stages filled in.
     pub stamps_ns: [u64; STAGES],

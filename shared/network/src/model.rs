@@ -207,4 +207,40 @@ impl Network {
     pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {
         Self::from_weights(&Weights::load(path)?)
     }
+
+    /// The keypoints per cloud: SA3's centre count (512 as built, spec §1).
+    pub fn keypoints(&self) -> usize {
+        self.sa.get(2).map_or(0, |l| l.npoint)
+    }
+
+    /// The same weights run at `k` keypoints: SA3 draws `k` centres, SA4 `k / 2` and SA2
+    /// `max(2048, 2k)`, so every level keeps the official ratio to the next; `k = 512` is the
+    /// official network. The layers are point-count agnostic; denser keypoints shrink the matching's
+    /// quantisation (docs/RESULTS.md, "Keypoints per cloud").
+    pub fn with_keypoints(mut self, k: usize) -> Result<Self> {
+        check_keypoints(k)?;
+        let sa2 = SA_LAYERS[1].0.max(2 * k);
+        for (l, n) in self.sa.iter_mut().zip([SA_LAYERS[0].0, sa2, k, k / 2]) {
+            l.npoint = n;
+        }
+        Ok(self)
+    }
+}
+
+/// Keypoints per cloud the CLI and the services run at unless told otherwise. The shipped weights
+/// were trained at the official 512; at 2048 they register 278 of 278 validation pairs at overlap
+/// > 0.4 against 251 at 512 (models/README.md, "Keypoints per cloud").
+pub const DEFAULT_KEYPOINTS: usize = 2048;
+/// The range `Network::with_keypoints` accepts: above the attention's 32 neighbours, and SA2's
+/// `2k` centres within SA1's 6000 (the wire types are sized for the maximum).
+pub const MIN_KEYPOINTS: usize = 64;
+pub const MAX_KEYPOINTS: usize = 2048;
+
+/// Whether `k` keypoints per cloud can run: an even count in `MIN_KEYPOINTS..=MAX_KEYPOINTS`.
+pub fn check_keypoints(k: usize) -> Result<()> {
+    if (MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&k) && k.is_multiple_of(2) {
+        Ok(())
+    } else {
+        Err(crate::Error::Input(format!("keypoints: {k} is not an even count in {MIN_KEYPOINTS}..={MAX_KEYPOINTS}")))
+    }
 }

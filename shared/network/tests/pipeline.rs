@@ -147,3 +147,37 @@ fn encoding_does_not_depend_on_the_thread_schedule() {
         }
     }
 }
+
+#[test]
+fn keypoints_per_cloud_are_a_setting_of_the_same_weights() {
+    let w = init_official(3);
+    let official = Network::from_weights(&w).expect("fresh weights build");
+    assert_eq!(official.keypoints(), 512);
+    assert_eq!(official.clone().with_keypoints(512).expect("512"), official, "512 is the official network");
+    let npoints = |n: &Network| n.sa.iter().map(|l| l.npoint).collect::<Vec<_>>();
+    let dense = official.clone().with_keypoints(1024).expect("1024");
+    assert_eq!(npoints(&dense), [6000, 2048, 1024, 512]);
+    assert_eq!(npoints(&official.clone().with_keypoints(2048).expect("2048")), [6000, 4096, 2048, 1024]);
+    for bad in [0, 62, 513, 2050, 4096] {
+        let e = official.clone().with_keypoints(bad).expect_err("out of range");
+        assert!(matches!(e, Error::Input(_)) && e.to_string().contains(&format!("keypoints: {bad}")), "{e}");
+    }
+    // a 1024-keypoint cloud registers against a 512-keypoint one (fleet agents may differ)
+    let mut r = fastreg_registration::rng::SplitMix::new(9);
+    let cloud = PointCloud::new(
+        (0..9000)
+            .map(|_| {
+                Point::new(r.unit() as f32 * 60.0 - 30.0, r.unit() as f32 * 60.0 - 30.0, r.unit() as f32 * 3.0, 0.5)
+            })
+            .collect(),
+    );
+    let (a, b) = (FastReg::new(dense, FastRegConfig::default()), FastReg::new(official, FastRegConfig::default()));
+    let ea = a.encode(&a.prepare(&cloud).expect("prepare")).expect("encode 1024");
+    let eb = b.encode(&b.prepare(&cloud).expect("prepare")).expect("encode 512");
+    assert_eq!((ea.keypoints.len(), ea.features.len()), (1024, 1024 * 128));
+    assert_eq!((eb.keypoints.len(), eb.features.len()), (512, 512 * 128));
+    let p = a.register_encoded(&ea, &eb).expect("1024 against 512");
+    assert_eq!(p.matches.len(), 1024);
+    assert!(p.matches.iter().all(|&j| (j as usize) < 512));
+    assert!(p.target_from_source.to_homogeneous().iter().all(|v| v.is_finite()));
+}

@@ -14,7 +14,7 @@ fn summary(v: &mut [f64]) -> (f64, f64, f64) {
 }
 
 pub fn run(a: &BenchArgs) -> Result<()> {
-    let fr = load(a.weights.as_deref())?;
+    let fr = load(a.weights.as_deref(), a.keypoints)?;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
     let n = a.iterations.max(1);

@@ -62,6 +62,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let weights = super::weights_path(a.weights.as_deref())?;
     let prefix = a.prefix.clone().unwrap_or_else(|| format!("demo{}_", std::process::id()));
     anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
+    fastreg_network::check_keypoints(a.keypoints)?;
     let last_agent = a.agents - 1;
     let late = format!("{last_agent}:{}", a.late_frame);
     let agent_list = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
@@ -70,6 +71,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let frames = format!("{}", a.frames);
     let map = format!("{}", a.map);
     let seed = format!("{}", a.seed);
+    let keypoints = a.keypoints.to_string();
     let spec = |name: &str, binary: &str, args: &[&str], delay: f64| ProcessSpec {
         name: name.into(),
         binary: binary.into(),
@@ -83,7 +85,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         processes: vec![
             spec("fusion", "fastreg-fusion", &["--ego", "0"], 0.0),
             spec("matcher", "fastreg-matcher", &["--ego", "0", "--policy", &a.policy], 0.0),
-            spec("encoder", "fastreg-encoder", &[], 0.3),
+            spec("encoder", "fastreg-encoder", &["--keypoints", &keypoints], 0.3),
             spec(
                 "ingest",
                 "fastreg-ingest",

@@ -25,7 +25,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Icp(a) => icp::run(&a),
         Command::Convert { src, dst } => register::convert(&src, &dst),
         Command::Register(a) => register::run(&a),
-        Command::Features { cloud, weights, out } => register::features(&cloud, weights.as_deref(), &out),
+        Command::Features { cloud, weights, keypoints, out } => {
+            register::features(&cloud, weights.as_deref(), keypoints, &out)
+        }
         Command::Bench(a) => bench::run(&a),
         Command::Simulate(a) => simulate::run(&a),
         Command::Train(a) => train::run(&a),

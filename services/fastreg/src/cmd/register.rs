@@ -22,14 +22,15 @@ pub fn convert(src: &Path, dst: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn load(weights: Option<&Path>) -> Result<FastReg> {
+/// The weights at `keypoints` per cloud, with the paper's pipeline settings.
+pub fn load(weights: Option<&Path>, keypoints: usize) -> Result<FastReg> {
     let p = weights_path(weights)?;
-    let net = Network::load(&p)?;
+    let net = Network::load(&p)?.with_keypoints(keypoints)?;
     Ok(FastReg::new(net, FastRegConfig::default()))
 }
 
 pub fn run(a: &RegisterArgs) -> Result<()> {
-    let mut fr = load(a.weights.as_deref())?;
+    let mut fr = load(a.weights.as_deref(), a.keypoints)?;
     fr.cfg.ransac.seed = a.seed;
     fr.cfg.ransac.refit = !a.no_refit;
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
@@ -88,8 +89,8 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn features(cloud: &Path, weights: Option<&Path>, out: &Path) -> Result<()> {
-    let fr = load(weights)?;
+pub fn features(cloud: &Path, weights: Option<&Path>, keypoints: usize, out: &Path) -> Result<()> {
+    let fr = load(weights, keypoints)?;
     let (c, _) = io::read(cloud)?;
     let v = fr.prepare(&c)?;
     let e = fr.encode(&v)?;
