@@ -156,15 +156,30 @@ fn convert_register_and_features_with_official_weights() {
     assert!(
         lv["sa1"]["fps_ms"].as_f64().expect("fps") > 0.0 && lv["sa1"]["mlp_thread_ms"].as_f64().expect("mlp") > 0.0
     );
-    // features: keypoints and features of one cloud
+    // features: keypoints and features of one cloud, at the default count and at the paper's
     let f = d.join("f.safetensors");
-    let out = run("fastreg", &["features", arg(&real.join("000000.bin")), "--weights", arg(&st), "--out", arg(&f)]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let bytes = std::fs::read(&f).expect("features file");
-    let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).expect("header");
-    assert_eq!(header["keypoints"]["shape"], serde_json::json!([512, 3]));
-    assert_eq!(header["features"]["shape"], serde_json::json!([512, 128]));
+    for (extra, k) in [(&[][..], fastreg_network::DEFAULT_KEYPOINTS), (&["--keypoints", "512"][..], 512)] {
+        let mut args = vec!["features", arg(&real.join("000000.bin")), "--weights", arg(&st), "--out", arg(&f)];
+        args.extend_from_slice(extra);
+        let out = run("fastreg", &args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let bytes = std::fs::read(&f).expect("features file");
+        let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+        let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).expect("header");
+        assert_eq!(header["keypoints"]["shape"], serde_json::json!([k, 3]));
+        assert_eq!(header["features"]["shape"], serde_json::json!([k, 128]));
+    }
+    // a keypoint count the network cannot run is refused, naming it
+    let out = run(
+        "fastreg",
+        &["register", arg(&real.join("000005.bin")), arg(&real.join("000000.bin")), "--keypoints", "100000"],
+    );
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("keypoints: 100000"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // a weights file that is not a checkpoint
     let junk = d.join("junk.safetensors");
     std::fs::write(&junk, b"\x02\x00\x00\x00\x00\x00\x00\x00{}").expect("write");

@@ -62,8 +62,12 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     } else {
         println!("target_from_source:\n{}", transform::format(&r.target_from_source));
         println!(
-            "inliers {} / 512 (fitness {:.3})  RANSAC iterations {}  converged {}",
-            r.ransac.inliers, r.ransac.fitness, r.ransac.iterations, r.ransac.converged
+            "inliers {} / {} (fitness {:.3})  RANSAC iterations {}  converged {}",
+            r.ransac.inliers,
+            r.matches.len(),
+            r.ransac.fitness,
+            r.ransac.iterations,
+            r.ransac.converged
         );
         if let Some(i) = &r.icp {
             println!("ICP fitness {:.3}  rmse {:.3} m  iterations {}", i.fitness, i.rmse, i.iterations);
