@@ -157,9 +157,9 @@ fn convert_register_and_features_with_official_weights() {
         lv["sa1"]["fps_ms"].as_f64().expect("fps") > 0.0 && lv["sa1"]["mlp_thread_ms"].as_f64().expect("mlp") > 0.0
     );
     // features: keypoints and features of one cloud, at the default count and at the paper's
-    let f = d.join("f.safetensors");
+    let (f, cloud0) = (d.join("f.safetensors"), real.join("000000.bin"));
     for (extra, k) in [(&[][..], fastreg_network::DEFAULT_KEYPOINTS), (&["--keypoints", "512"][..], 512)] {
-        let mut args = vec!["features", arg(&real.join("000000.bin")), "--weights", arg(&st), "--out", arg(&f)];
+        let mut args = vec!["features", arg(&cloud0), "--weights", arg(&st), "--out", arg(&f)];
         args.extend_from_slice(extra);
         let out = run("fastreg", &args);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

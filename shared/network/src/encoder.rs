@@ -39,11 +39,11 @@ pub struct EncoderOutput {
     pub sa_idx: Vec<Vec<u32>>,
     /// SA outputs, `npoint × channels` row-major.
     pub sa_feat: Vec<Vec<f32>>,
-    /// The SA3 centres: the 512 keypoints.
+    /// The SA3 centres: the keypoints (512 in the official network).
     pub keypoints: Vec<[f32; 3]>,
     /// The SA4 centres.
     pub sa4_xyz: Vec<[f32; 3]>,
-    /// Encoder output `f3 + fp1(...)`, `512 × 128`.
+    /// Encoder output `f3 + fp1(...)`, `keypoints × 128`.
     pub features: Vec<f32>,
     /// Multiply-adds the encoding performed (duplicate ball-query rows skipped), for GFLOP/s figures.
     pub macs: u64,

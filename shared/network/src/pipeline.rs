@@ -16,9 +16,10 @@ use crate::{Network, Result};
 /// what a fleet caches and reuses for every pair the cloud takes part in.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EncodedCloud {
-    /// 512 keypoints in the cloud's sensor frame (m).
+    /// The K keypoints (512 in the official network, `Network::with_keypoints`) in the cloud's sensor
+    /// frame (m).
     pub keypoints: Vec<[f32; 3]>,
-    /// `512 × 128` features after the self-attention layer (not yet normalised).
+    /// `K × 128` features after the self-attention layer (not yet normalised).
     pub features: Vec<f32>,
     /// Milliseconds spent in the encoder and in self attention.
     pub encode_ms: f64,
