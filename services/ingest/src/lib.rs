@@ -211,10 +211,14 @@ pub fn run(a: &Args) -> Result<()> {
     }
     let open = |agent: u32| -> Result<Ports> {
         let svc = ipc::cloud_service(&node, agent)?;
+        // Static: every cloud is loaded up front, so `largest` bounds every voxelised cloud, and a
+        // subscriber maps the segment when it connects. A growing (PowerOfTwo) segment is mapped at
+        // the first receive, and is lost if this process has exited by then (iceoryx2 "Lost chunk";
+        // seen when a busy encoder reached the last cloud after ingest's 500 ms linger).
         let publisher = svc
             .publisher_builder()
             .initial_max_slice_len(largest)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(1)
             .create()
             .map_err(|e| anyhow::anyhow!("cloud publisher of agent {agent}: {e:?}"))?;
