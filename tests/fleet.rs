@@ -5,12 +5,14 @@ mod common;
 
 use common::run;
 
-/// The demo at 1 Hz: the late-join and restart checks are about which frames are paired, so the
-/// sensor rate leaves the stages time to keep up while the other tests of this file run beside it on
-/// two cores (at 2 Hz, under that load, whole frames were dropped by the encoder's backpressure and
-/// the late agent's first pair came at frame 6).
+/// The demo at 1 Hz and the paper's 512 keypoints: the late-join and restart checks are about which
+/// frames are paired, so the sensor rate and the per-cloud cost leave the stages time to keep up
+/// while the other tests of this file run beside it on two cores (at 2 Hz, under that load, whole
+/// frames were dropped by the encoder's backpressure and the late agent's first pair came at frame 6;
+/// at the default 2048 keypoints, 2.5× the work per frame, it missed its window once beside an
+/// evaluation). The default count's fleet path is covered by the encoder test below and tests/link.rs.
 fn demo(extra: &[&str]) -> String {
-    let base = ["demo", "--frames", "7", "--late-frame", "3", "--rate-hz", "1", "--drain-s", "3"];
+    let base = ["demo", "--frames", "7", "--late-frame", "3", "--rate-hz", "1", "--drain-s", "3", "--keypoints", "512"];
     let out = run("fastreg", &[&base[..], extra].concat());
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
