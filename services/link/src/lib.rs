@@ -400,8 +400,7 @@ impl<'a> Bus<'a> {
 
 /// Why a local features sample is not sent.
 fn check_local(h: &Header, rows: &[FeatureRow], agent: u32) -> Option<String> {
-    let n = fastreg_messages::MIN_KEYPOINTS..=fastreg_messages::MAX_KEYPOINTS;
-    if h.layout != LAYOUT_VERSION || h.agent != agent || !n.contains(&rows.len()) {
+    if h.layout != LAYOUT_VERSION || h.agent != agent || !fastreg_messages::keypoints_in_range(rows.len()) {
         return Some(format!("layout {} agent {} rows {}", h.layout, h.agent, rows.len()));
     }
     None

@@ -309,7 +309,7 @@ pub fn decode(b: &[u8]) -> Result<Frame, WireError> {
             let frame = r.u64("frame")?;
             let n = r.u16("keypoints")? as usize;
             let dim = r.u16("dim")? as usize;
-            if !(MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&n) {
+            if !fastreg_messages::keypoints_in_range(n) {
                 return Err(WireError::Keypoints(n));
             }
             if dim != DIM {

@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
-    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, MAX_KEYPOINTS, MIN_KEYPOINTS, PairMsg, Stage, now_ns, pose_of,
-    rows_of,
+    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, MAX_KEYPOINTS, MIN_KEYPOINTS, PairMsg, Stage, keypoints_in_range,
+    now_ns, pose_of, rows_of,
 };
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use iceoryx2::port::listener::Listener;
@@ -135,7 +135,7 @@ pub fn run(a: &Args) -> Result<()> {
             let rows = s.payload();
             let bad = if h.layout != LAYOUT_VERSION {
                 Some(format!("layout {}", h.layout))
-            } else if h.agent != id || !(MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&rows.len()) {
+            } else if h.agent != id || !keypoints_in_range(rows.len()) {
                 Some(format!("agent {} with {} rows ({MIN_KEYPOINTS}..={MAX_KEYPOINTS} accepted)", h.agent, rows.len()))
             } else if rows.iter().any(|r| !r.f.iter().chain(&r.xyz).all(|v| v.is_finite())) {
                 Some("non-finite features".into())

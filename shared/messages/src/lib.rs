@@ -22,6 +22,11 @@ pub const FEATURE_DIM: usize = 128;
 /// range (the encoder's `--keypoints`; the same bounds as `fastreg_network`).
 pub const MIN_KEYPOINTS: usize = 64;
 pub const MAX_KEYPOINTS: usize = 2048;
+
+/// Whether a feature message of `n` keypoints is in range (what every receiver checks).
+pub fn keypoints_in_range(n: usize) -> bool {
+    (MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&n)
+}
 /// The largest cloud a publisher pre-sizes for (points after voxelisation).
 pub const MAX_CLOUD_POINTS: usize = 200_000;
 
