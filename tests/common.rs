@@ -27,3 +27,23 @@ pub fn temp_dir(tag: &str) -> PathBuf {
     std::fs::create_dir_all(&d).expect("temp dir");
     d
 }
+
+/// Removes what the deployments of these prefixes leave in `/dev/shm` when dropped, also when the
+/// test fails: declare it before the test's iceoryx2 ports so that it drops after them.
+pub struct Leftovers(pub Vec<String>);
+
+impl Drop for Leftovers {
+    fn drop(&mut self) {
+        for p in &self.0 {
+            fastreg_messages::ipc::remove_leftovers(p);
+            // the prefixes are the test's own (pid-unique): also drop what a kill -9'd process left
+            if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+                for e in dir.flatten() {
+                    if e.file_name().to_string_lossy().starts_with(p.as_str()) {
+                        let _ = std::fs::remove_file(e.path());
+                    }
+                }
+            }
+        }
+    }
+}

@@ -71,6 +71,7 @@ fn encoder_drops_malformed_and_oversized_clouds() {
     use std::time::{Duration, Instant};
 
     let prefix = format!("mal{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let log = common::temp_dir("fleet-malformed").join("encoder.log");
     let log_file = std::fs::File::create(&log).expect("log");
     let mut encoder = std::process::Command::new(common::bin("fastreg"))
@@ -135,14 +136,13 @@ fn encoder_drops_malformed_and_oversized_clouds() {
     for why in ["layout 99", "point 17 is not finite", "250000 points", "names agent 4"] {
         assert!(text.contains(why), "{why}\n{text}");
     }
-    drop((sub, features, notifier, ev, publisher, svc, node));
-    ipc::remove_leftovers(&prefix);
 }
 
 /// `fastreg stats` watching a running demo reports every stage's latency and writes a valid trace.
 #[test]
 fn stats_watches_a_running_fleet_and_writes_a_trace() {
     let prefix = format!("stats{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let trace = common::temp_dir("fleet-stats").join("trace.json");
     let stats = std::process::Command::new(common::bin("fastreg"))
         .args(["stats", "--prefix", &prefix, "--duration-s", "14", "--quiet", "--trace"])
@@ -162,7 +162,6 @@ fn stats_watches_a_running_fleet_and_writes_a_trace() {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&trace).expect("trace")).expect("json");
     let ev = v["traceEvents"].as_array().expect("events");
     assert!(ev.iter().filter(|e| e["ph"] == "X").count() > 0 && ev.iter().all(|e| e["pid"].is_u64()));
-    fastreg_messages::ipc::remove_leftovers(&prefix);
 }
 
 /// `fastreg fleet up` on a fleet description whose ingest reads a folder per agent (two real KITTI
@@ -182,6 +181,7 @@ fn fleet_up_registers_a_real_kitti_pair_from_a_folder_source() {
         std::fs::copy(real.join(scan), sub.join(scan)).expect("copy scan");
     }
     let prefix = format!("folder{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let weights = reference.join("checkpoints/fastreg-kitti-checkpoint.pth");
     let fleet = format!(
         r#"prefix = "{prefix}"
@@ -245,8 +245,6 @@ restart = "never"
     let re = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
     assert!(te < 0.6 && re < 5.0, "TE {te:.3} m, RE {re:.3}° (inliers {})", m.inliers);
     assert!(status.success(), "the supervisor stops cleanly on SIGINT: {status}");
-    drop((sub, svc, node));
-    ipc::remove_leftovers(&prefix);
 }
 
 unsafe extern "C" {

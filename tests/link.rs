@@ -81,25 +81,6 @@ restart = "never"
     s
 }
 
-/// Removes what the deployments leave in `/dev/shm` once everything else is dropped.
-struct Leftovers(Vec<String>);
-
-impl Drop for Leftovers {
-    fn drop(&mut self) {
-        for p in &self.0 {
-            ipc::remove_leftovers(p);
-            // the prefixes are this test's own (pid-unique): also drop what the kill -9'd link left
-            if let Ok(dir) = std::fs::read_dir("/dev/shm") {
-                for e in dir.flatten() {
-                    if e.file_name().to_string_lossy().starts_with(p.as_str()) {
-                        let _ = std::fs::remove_file(e.path());
-                    }
-                }
-            }
-        }
-    }
-}
-
 /// A running `fastreg fleet up`, stopped with SIGINT when dropped (also when the test fails).
 struct Fleet(Child);
 
@@ -188,7 +169,7 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     let pid = std::process::id();
     let (prefix_a, prefix_b) = (format!("lka{pid}_"), format!("lkb{pid}_"));
     // declared before the fleets and nodes, so dropped after them, also when the test fails
-    let _leftovers = Leftovers(vec![prefix_a.clone(), prefix_b.clone()]);
+    let _leftovers = common::Leftovers(vec![prefix_a.clone(), prefix_b.clone()]);
     let (fleet_a, fleet_b) = (root.join("fleet-a.toml"), root.join("fleet-b.toml"));
     // veh-a has two sensors of its own (0 and 2), veh-b one (1)
     write(&fleet_a, &fleet_toml(&prefix_a, Some(0), "0,2", &link_a));
