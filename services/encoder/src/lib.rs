@@ -34,7 +34,7 @@ pub struct Args {
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
     /// Keypoints per cloud (512: the paper's; see `fastreg_network::Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
     /// Milliseconds between discovery scans.
     #[arg(long, default_value_t = 300)]

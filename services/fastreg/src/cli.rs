@@ -29,7 +29,7 @@ pub enum Command {
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Keypoints per cloud (the paper's 512 up to 2048).
-        #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+        #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
         keypoints: usize,
         #[arg(long)]
         out: PathBuf,
@@ -154,7 +154,7 @@ pub struct RegisterArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
     /// Refine with point-to-point ICP on the voxelised clouds ("FastReg + ICP").
     #[arg(long)]
@@ -207,7 +207,7 @@ pub struct DemoArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
     /// Print every fused pose against the direct estimate of the same agent and frame.
     #[arg(long)]
@@ -265,7 +265,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
@@ -353,7 +353,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS)]
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 10)]

@@ -19,6 +19,6 @@ pub mod train;
 pub mod weights;
 
 pub use error::{Error, Result};
-pub use model::{DEFAULT_KEYPOINTS, MAX_KEYPOINTS, MIN_KEYPOINTS, Network, check_keypoints};
+pub use model::{DEFAULT_KEYPOINTS, MAX_KEYPOINTS, MIN_KEYPOINTS, Network, check_keypoints, parse_keypoints};
 pub use pipeline::{EncodedCloud, FastReg, PairResult, StageTimes};
 pub use weights::Weights;

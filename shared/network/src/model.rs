@@ -236,6 +236,13 @@ pub const DEFAULT_KEYPOINTS: usize = 2048;
 pub const MIN_KEYPOINTS: usize = 64;
 pub const MAX_KEYPOINTS: usize = 2048;
 
+/// `--keypoints` as every command line parses it: a count that [`check_keypoints`] accepts, so a bad
+/// one is refused before anything loads.
+pub fn parse_keypoints(s: &str) -> std::result::Result<usize, String> {
+    let k = s.parse::<usize>().map_err(|e| format!("keypoints: `{s}`: {e}"))?;
+    check_keypoints(k).map(|()| k).map_err(|e| e.to_string())
+}
+
 /// Whether `k` keypoints per cloud can run: an even count in `MIN_KEYPOINTS..=MAX_KEYPOINTS`.
 pub fn check_keypoints(k: usize) -> Result<()> {
     if (MIN_KEYPOINTS..=MAX_KEYPOINTS).contains(&k) && k.is_multiple_of(2) {

@@ -62,7 +62,6 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let weights = super::weights_path(a.weights.as_deref())?;
     let prefix = a.prefix.clone().unwrap_or_else(|| format!("demo{}_", std::process::id()));
     anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
-    fastreg_network::check_keypoints(a.keypoints)?;
     let last_agent = a.agents - 1;
     let late = format!("{last_agent}:{}", a.late_frame);
     let agent_list = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
