@@ -112,6 +112,8 @@ fn check(h: &Header, pts: &[fastreg_messages::WirePoint], agent: u32) -> std::re
 }
 
 pub fn run(a: &Args) -> Result<()> {
+    let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV)?;
+    tracing::info!(%simd, "kernels run at this SIMD level");
     let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
     let net = Network::load(&weights)
         .and_then(|n| n.with_keypoints(a.keypoints))

@@ -11,7 +11,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Print points, bounds and format of point-cloud files (.bin, .pcd, .ply).
+    /// Print points, bounds and format of point-cloud files (.bin, .pcd, .ply); without files, the
+    /// CPU and the SIMD level the kernels run on (`FASTREG_SIMD` overrides it).
     Info {
         files: Vec<PathBuf>,
         #[arg(long)]

@@ -89,6 +89,8 @@ pub fn pairs_for(policy: &str, ego: u32, changed: u32, present: &[u32]) -> Vec<(
 }
 
 pub fn run(a: &Args) -> Result<()> {
+    let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV)?;
+    tracing::info!(%simd, "kernels run at this SIMD level");
     anyhow::ensure!(a.policy == "ego" || a.policy == "all", "--policy {}: expected ego or all", a.policy);
     let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
     let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display()))?;

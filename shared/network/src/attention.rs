@@ -19,124 +19,105 @@ use crate::weights::FEATURE_DIM;
 pub const K: usize = 32;
 const D: usize = FEATURE_DIM;
 
-use crate::fastmath::gate;
+use crate::fastmath::vector::{exp2_half, ln1p, ln1p_tables, reduce};
+use fastreg_simd::Simd;
 
-fastreg_registration::simd_dispatch! {
-    fn gate_max(ai: &[f32], si: &[f32], bf: &[f32], bs: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
-        let (ai, si) = (&ai[..D], &si[..D]);
-        for &j in edges {
-            let j = j as usize;
-            let (bj, tj) = (&bf[j * D..(j + 1) * D], &bs[j * D..(j + 1) * D]);
-            for c in 0..D {
-                let m = gate(ai[c] + bj[c], si[c] + tj[c]);
-                aggr[c] = aggr[c].max(m);
-            }
-        }
-    }
-}
-
-/// Per-node factors of the gate's exponentials, `ROW = 6·D` values per node (see
-/// [`fastmath::avx512`](crate::fastmath::avx512)): `[s, 2^f, 2^−f, n, m_σ, n_σ]` with `s·log₂e = n + f`
-/// (so `e^{±(s_i + s_j)} = 2^{±(n_i + n_j)}·(2^{±f_i} 2^{±f_j})`) and `e^{−a} = 2^{n_σ}·m_σ` for the
-/// sigmoid's pre-activation a.
-#[cfg(target_arch = "x86_64")]
+/// Per-node factors of the gate's exponentials, `ROW = 6·D` values per node: `[s, 2^f, 2^−f, n,
+/// m_σ, n_σ]` with `s·log₂e = n + f` (so `e^{±(s_i + s_j)} = 2^{±(n_i + n_j)}·(2^{±f_i} 2^{±f_j})`)
+/// and `e^{−a} = 2^{n_σ}·m_σ` for the sigmoid's pre-activation a.
 const ROW: usize = 6 * D;
+
+/// Nodes per task of [`gate_factors`].
+const FACTOR_NODES: usize = 32;
 
 /// The factors of `n` nodes from their sigmoid (`sig`) and softplus (`sp`) pre-activations, in a
 /// scratch buffer (hand it back with `scratch::give`).
-#[cfg(target_arch = "x86_64")]
 fn gate_factors(sig: &[f32], sp: &[f32], n: usize) -> crate::aligned::AlignedF32 {
     let mut out = crate::scratch::take(n * ROW);
-    out.par_chunks_mut(ROW).enumerate().for_each(|(i, row)| {
-        // SAFETY: callers take this path only with AVX-512F; node i's rows of `sig` and `sp` exist.
-        unsafe { factor_row(&sig[i * D..(i + 1) * D], &sp[i * D..(i + 1) * D], row) }
+    out.par_chunks_mut(FACTOR_NODES * ROW).enumerate().for_each(|(t, rows)| {
+        let nodes = t * FACTOR_NODES * D..(t * FACTOR_NODES + rows.len() / ROW) * D;
+        factor_rows(&sig[nodes.clone()], &sp[nodes], rows)
     });
     out
 }
 
-/// One node's factors for 16 channels from its sigmoid (`a`) and softplus (`s`) pre-activations, in
+/// One vector of channels' factors from the sigmoid (`a`) and softplus (`s`) pre-activations, in
 /// [`ROW`] order.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-fn factor16(a: std::arch::x86_64::__m512, s: std::arch::x86_64::__m512) -> [std::arch::x86_64::__m512; 6] {
-    use crate::fastmath::avx512::{exp2_half16, reduce16};
-    use std::arch::x86_64::*;
-    let (n, f) = reduce16(s);
-    let (na, fa) = reduce16(_mm512_sub_ps(_mm512_setzero_ps(), a));
-    [s, exp2_half16(f), exp2_half16(_mm512_sub_ps(_mm512_setzero_ps(), f)), n, exp2_half16(fa), na]
+#[inline(always)]
+fn factor<S: Simd>(s: S, a: S::F, sp: S::F) -> [S::F; 6] {
+    let zero = s.splat(0.0);
+    let (n, f) = reduce(s, sp);
+    let (na, fa) = reduce(s, s.sub(zero, a));
+    [sp, exp2_half(s, f), exp2_half(s, s.sub(zero, f)), n, exp2_half(s, fa), na]
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn factor_row(sig: &[f32], sp: &[f32], row: &mut [f32]) {
-    use std::arch::x86_64::*;
-    // SAFETY: `sig` and `sp` hold D values, `row` 6·D.
-    unsafe {
-        for c in (0..D).step_by(16) {
-            let v = factor16(_mm512_loadu_ps(sig.as_ptr().add(c)), _mm512_loadu_ps(sp.as_ptr().add(c)));
-            for (k, v) in v.into_iter().enumerate() {
-                _mm512_storeu_ps(row.as_mut_ptr().add(k * D + c), v);
+fastreg_simd::dispatch! {
+    /// [`factor`] for every node of `sig` and `sp` (D values each) into `rows` (ROW each).
+    fn factor_rows / factor_rows_at <S>(s, sig: &[f32], sp: &[f32], rows: &mut [f32]) {
+        assert!(sig.len() == sp.len() && rows.len() == sig.len() / D * ROW, "gate factors: {} nodes", rows.len() / ROW);
+        for ((a, t), row) in sig.chunks_exact(D).zip(sp.chunks_exact(D)).zip(rows.chunks_exact_mut(ROW)) {
+            for c in (0..D).step_by(S::LANES) {
+                // SAFETY: c + LANES ≤ D (D is a multiple of every level's lanes); the row holds 6·D.
+                unsafe {
+                    let v = factor(s, s.load(a.as_ptr().add(c)), s.load(t.as_ptr().add(c)));
+                    for (k, v) in v.into_iter().enumerate() {
+                        s.store(row.as_mut_ptr().add(k * D + c), v);
+                    }
+                }
             }
         }
     }
 }
 
-/// [`gate_max`] from the factors: per edge and 16 channels, `y = e^{−|s|}` as the smaller of the two
-/// factored `e^{±s}`, `softplus(s) = max(s, 0) + ln(1 + y)`, `e^{−a}` factored (its exponent capped at
-/// 126 so `1 + e^{−a}` stays finite; the quotient then flushes to 0 as the exact one underflows), and
-/// the quotient by a refined reciprocal (≤ 1 ulp from the division). Subnormals are flushed.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn gate_max_factored(ai: &[f32], si: &[f32], src: &[f32], edges: &[u32], ln1p: &Ln1p, aggr: &mut [f32; D]) {
-    use std::arch::x86_64::*;
-    let _ftz = FlushSubnormals::new();
-    let (one, zero, cap) = (_mm512_set1_ps(1.0), _mm512_setzero_ps(), _mm512_set1_ps(126.0));
-    // SAFETY: `ai` and `si` hold D values, every edge's ROW lies inside `src` (checked by the
-    // caller), and `aggr` D values.
-    unsafe {
-        for c in (0..D).step_by(16) {
-            // the target node's own factors, in registers (only this row uses them)
-            let [s_i, mp_i, mn_i, n_i, ms_i, ns_i] =
-                factor16(_mm512_loadu_ps(ai.as_ptr().add(c)), _mm512_loadu_ps(si.as_ptr().add(c)));
-            let mut m = _mm512_loadu_ps(aggr.as_ptr().add(c));
-            for &j in edges {
-                let r = src.as_ptr().add(j as usize * ROW + c);
-                let l = |k: usize| _mm512_loadu_ps(r.add(k * D));
-                let s = _mm512_add_ps(s_i, l(0));
-                let n = _mm512_add_ps(n_i, l(3));
-                let yp = _mm512_scalef_ps(_mm512_mul_ps(mp_i, l(1)), n);
-                let yn = _mm512_scalef_ps(_mm512_mul_ps(mn_i, l(2)), _mm512_sub_ps(zero, n));
-                let sp = _mm512_add_ps(_mm512_max_ps(s, zero), ln1p.ln1p(_mm512_min_ps(yp, yn)));
-                let ns = _mm512_min_ps(_mm512_add_ps(ns_i, l(5)), cap);
-                let den = _mm512_add_ps(one, _mm512_scalef_ps(_mm512_mul_ps(ms_i, l(4)), ns));
-                let rc = _mm512_rcp14_ps(den);
-                let rc = _mm512_mul_ps(rc, _mm512_fnmadd_ps(den, rc, _mm512_set1_ps(2.0)));
-                let q = _mm512_mul_ps(sp, rc);
-                m = _mm512_max_ps(m, _mm512_fmadd_ps(_mm512_fnmadd_ps(den, q, sp), rc, q));
+fastreg_simd::dispatch! {
+    /// `aggr = max(aggr, max_{j ∈ edges} σ(a_i + b_j)·softplus(s_i + t_j))` from the target node's
+    /// pre-activations (`ai`, `si`) and the sources' factors (`src`, [`ROW`] per node): per edge and
+    /// vector, `y = e^{−|s|}` as the smaller of the two factored `e^{±s}`, `softplus(s) = max(s, 0) +
+    /// ln(1 + y)`, `e^{−a}` factored (its exponent capped at 126 so `1 + e^{−a}` stays finite; the
+    /// quotient then flushes to 0 as the exact one underflows), and the quotient by a refined
+    /// reciprocal and one residual step. Every edge must index a row of `src`.
+    fn gate_max / gate_max_at <S>(s, ai: &[f32], si: &[f32], src: &[f32], edges: &[u32], aggr: &mut [f32; D]) {
+        assert!(ai.len() == D && si.len() == D && edges.iter().all(|&j| (j as usize + 1) * ROW <= src.len()), "gate: edge out of range");
+        let t = ln1p_tables();
+        let t = (s.lut_new(&t.0), s.lut_new(&t.1));
+        let (one, zero, cap) = (s.splat(1.0), s.splat(0.0), s.splat(126.0));
+        for c in (0..D).step_by(S::LANES) {
+            // SAFETY: c + LANES ≤ D; every edge's ROW lies inside `src` (asserted above).
+            unsafe {
+                // the target node's own factors, in registers (only this row uses them)
+                let [s_i, mp_i, mn_i, n_i, ms_i, ns_i] = factor(s, s.load(ai.as_ptr().add(c)), s.load(si.as_ptr().add(c)));
+                let mut m = s.load(aggr.as_ptr().add(c));
+                for &j in edges {
+                    let r = src.as_ptr().add(j as usize * ROW + c);
+                    let l = |k: usize| s.load(r.add(k * D));
+                    let sum = s.add(s_i, l(0));
+                    let n = s.add(n_i, l(3));
+                    let yp = s.scale_pow2(s.mul(mp_i, l(1)), n);
+                    let yn = s.scale_pow2(s.mul(mn_i, l(2)), s.sub(zero, n));
+                    let sp = s.add(s.max(sum, zero), ln1p(s, &t, s.min(yp, yn)));
+                    let ns = s.min(s.add(ns_i, l(5)), cap);
+                    let den = s.add(one, s.scale_pow2(s.mul(ms_i, l(4)), ns));
+                    let rc = s.recip(den);
+                    let q = s.mul(sp, rc);
+                    m = s.max(m, s.mul_add(s.neg_mul_add(den, q, sp), rc, q));
+                }
+                s.store(aggr.as_mut_ptr().add(c), m);
             }
-            _mm512_storeu_ps(aggr.as_mut_ptr().add(c), m);
         }
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-use crate::fastmath::avx512::Ln1p;
-
-/// Flush-to-zero and denormals-are-zero on this thread until dropped. Messages below f32's smallest
-/// normal (1.2·10⁻³⁸) then become 0 instead of taking a microcode assist per vector; a max over
-/// messages next to BN's shift cannot see the difference.
-#[cfg(target_arch = "x86_64")]
+/// Flush-to-zero and denormals-are-zero on this thread until dropped (x86-64; elsewhere nothing).
+/// Messages below f32's smallest normal (1.2·10⁻³⁸) then become 0 instead of taking a microcode
+/// assist per vector; a max over messages next to BN's shift cannot see the difference.
 struct FlushSubnormals(u32);
 
-#[cfg(target_arch = "x86_64")]
 impl FlushSubnormals {
     fn new() -> Self {
         Self(crate::fastmath::flush_subnormals())
     }
 }
 
-#[cfg(target_arch = "x86_64")]
 impl Drop for FlushSubnormals {
     fn drop(&mut self) {
         crate::fastmath::restore_mxcsr(self.0);
@@ -172,14 +153,7 @@ fn k_smallest(keys: &[f32], k: usize, cand: &mut Vec<u64>, out: &mut Vec<(f32, u
         let mut sample: Vec<u32> = keys.iter().step_by(STRIDE).map(|&v| mono(v)).collect();
         let rank = (2 * k * sample.len()).div_ceil(n).min(sample.len()) - 1;
         let (_, &mut t, _) = sample.select_nth_unstable(rank);
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512F is present.
-            unsafe { filter_avx512(keys, t, cand) };
-        }
-        if cand.is_empty() {
-            filter_portable(keys, t, cand);
-        }
+        filter(keys, t, cand);
     }
     if cand.len() < k {
         cand.clear();
@@ -204,61 +178,45 @@ fn mono(v: f32) -> u32 {
     b ^ ((((b as i32) >> 31) as u32) | 0x8000_0000)
 }
 
-/// The packed `(image, index)` of every key whose monotone image is at most `t`, in index order,
-/// branch-free.
-fn filter_portable(keys: &[f32], t: u32, cand: &mut Vec<u64>) {
-    cand.clear();
-    cand.resize(keys.len() + 1, 0);
-    let mut c = 0;
-    for (i, &v) in keys.iter().enumerate() {
-        let m = mono(v);
-        cand[c] = (u64::from(m) << 32) | i as u64;
-        c += usize::from(m <= t);
-    }
-    cand.truncate(c);
-}
-
-/// [`filter_portable`] 16 keys at a time: the monotone images compared with `t` in
-/// registers, the indices of the keys at or below it compress-stored (into a per-thread buffer), then
-/// packed with their images. The CPU must have AVX-512F.
-#[cfg(target_arch = "x86_64")]
-unsafe fn filter_avx512(keys: &[f32], t: u32, cand: &mut Vec<u64>) {
+/// The packed `(image, index)` of every key whose monotone image is at most `t`, in index order.
+fn filter(keys: &[f32], t: u32, cand: &mut Vec<u64>) {
     thread_local! {
         static IDX: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
-    IDX.with_borrow_mut(|idx| {
-        // SAFETY: the caller's AVX-512F check carries over.
-        unsafe { filter_into(keys, t, idx, cand) }
-    });
+    IDX.with_borrow_mut(|idx| filter_into(keys, t, idx, cand));
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn filter_into(keys: &[f32], t: u32, idx: &mut Vec<u32>, cand: &mut Vec<u64>) {
-    use std::arch::x86_64::*;
-    let n = keys.len();
-    idx.resize(n + 16, 0);
-    let mut c = 0usize;
-    let (sign, tv) = (_mm512_set1_epi32(i32::MIN), _mm512_set1_epi32(t as i32));
-    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let mut k = 0;
-    // SAFETY: loads are masked to 0..n; each compress-store writes at most 16 values at c ≤ k, inside
-    // `idx` (n + 16 long).
-    unsafe {
-        while k < n {
-            let valid: __mmask16 = if n - k >= 16 { 0xffff } else { (1u16 << (n - k)) - 1 };
-            let b = _mm512_castps_si512(_mm512_maskz_loadu_ps(valid, keys.as_ptr().add(k)));
-            // flip every bit of negatives, the sign bit of positives (as `mono`)
-            let m = _mm512_xor_si512(b, _mm512_or_si512(_mm512_srai_epi32::<31>(b), sign));
-            let le = _mm512_mask_cmple_epu32_mask(valid, m, tv);
-            let i = _mm512_add_epi32(lanes, _mm512_set1_epi32(k as i32));
-            _mm512_mask_compressstoreu_epi32(idx.as_mut_ptr().add(c).cast(), le, i);
-            c += le.count_ones() as usize;
-            k += 16;
+fastreg_simd::dispatch! {
+    /// [`filter`] a vector of keys at a time: the monotone images compared with `t` in registers,
+    /// the indices of the keys at or below it compress-stored into `idx`, then packed with their
+    /// images; the tail lane by lane, branch-free.
+    fn filter_into / filter_into_at <S>(s, keys: &[f32], t: u32, idx: &mut Vec<u32>, cand: &mut Vec<u64>) {
+        let n = keys.len();
+        let l = S::LANES;
+        idx.clear();
+        idx.resize(n + l, 0);
+        let mut c = 0usize;
+        let (sign, tv) = (s.splat_u(0x8000_0000), s.splat_u(t));
+        let mut k = 0;
+        // SAFETY: loads read k..k + LANES ≤ n; each compress writes at most LANES values at c ≤ k,
+        // inside `idx` (n + LANES long).
+        unsafe {
+            while k + l <= n {
+                let b = s.to_bits(s.load(keys.as_ptr().add(k)));
+                // flip every bit of negatives, the sign bit of positives (as `mono`)
+                let m = s.xor_u(b, s.or_u(s.sign_smear(b), sign));
+                let le = s.le_u(m, tv);
+                c += s.compress_store(le, s.add_u(s.iota(), s.splat_u(k as u32)), idx.as_mut_ptr().add(c));
+                k += l;
+            }
         }
+        for (i, &v) in keys.iter().enumerate().skip(k) {
+            idx[c] = i as u32;
+            c += usize::from(mono(v) <= t);
+        }
+        cand.clear();
+        cand.extend(idx[..c].iter().map(|&i| (u64::from(mono(keys[i as usize])) << 32) | u64::from(i)));
     }
-    cand.clear();
-    cand.extend(idx[..c].iter().map(|&i| (u64::from(mono(keys[i as usize])) << 32) | u64::from(i)));
 }
 
 /// [`spatial_knn_graph`] with `k` neighbours.
@@ -337,37 +295,22 @@ impl CgConv {
                 o[c] = aggr[c] * self.bn.scale[c] + self.bn.shift[c] + x_tgt[i * D + c];
             }
         };
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") && edges.iter().flatten().all(|&j| (j as usize) < ns) {
-            let fs = gate_factors(&bf, &bs, ns);
-            // SAFETY: AVX-512F is present.
-            let ln1p = unsafe { Ln1p::new() };
-            out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
-                let mut aggr = [0f32; D];
-                if !edges[i].is_empty() {
-                    aggr = [f32::NEG_INFINITY; D];
-                    // SAFETY: AVX-512F is present; every source index is below `ns` (checked above).
-                    let row = i * D..(i + 1) * D;
-                    unsafe { gate_max_factored(&af[row.clone()], &as_[row], &fs, &edges[i], &ln1p, &mut aggr) };
-                }
-                finish(i, o, &aggr);
-            });
-            for v in [fs, af, bf, as_, bs] {
-                crate::scratch::give(v);
-            }
-            return out;
-        }
+        assert!(
+            edges.len() == nt && edges.iter().flatten().all(|&j| (j as usize) < ns),
+            "CGConv: an edge leaves the graph"
+        );
+        let fs = gate_factors(&bf, &bs, ns);
         out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
             let mut aggr = [0f32; D];
             if !edges[i].is_empty() {
                 aggr = [f32::NEG_INFINITY; D];
-                #[cfg(target_arch = "x86_64")]
                 let _ftz = FlushSubnormals::new();
-                gate_max(&af[i * D..(i + 1) * D], &as_[i * D..(i + 1) * D], &bf, &bs, &edges[i], &mut aggr);
+                let row = i * D..(i + 1) * D;
+                gate_max(&af[row.clone()], &as_[row], &fs, &edges[i], &mut aggr);
             }
             finish(i, o, &aggr);
         });
-        for v in [af, bf, as_, bs] {
+        for v in [fs, af, bf, as_, bs] {
             crate::scratch::give(v);
         }
         out
@@ -454,47 +397,29 @@ mod tests {
     }
 
     #[test]
-    fn both_gate_paths_match_f64() {
-        // every regime, the pre-activations at ±5000 included: the factored AVX-512 path (where the
-        // CPU has it) against exact sums, the portable one against f32-rounded sums
+    fn the_gate_matches_f64_at_every_level() {
+        // every regime, the pre-activations at ±5000 included, against exact sums in f64
         let mut r = SplitMix::new(8);
         let n = 64;
-        let avx512 = cfg!(target_arch = "x86_64") && std::arch::is_x86_feature_detected!("avx512f");
         let close = |x: f32, y: f64| f64::from(x) == y || (f64::from(x) - y).abs() <= 1e-30 + 2e-6 * y.abs();
         for scale in [1.0f32, 30.0, 3000.0] {
             let [ai, si, bf, bs] = gate_inputs(&mut r, n, scale);
-            #[cfg(target_arch = "x86_64")]
-            let factors = avx512.then(|| {
-                // SAFETY: AVX-512F is present.
-                (gate_factors(&bf, &bs, n), unsafe { Ln1p::new() })
-            });
-            for i in 0..n {
-                let edges: Vec<u32> = (0..(i % 33) as u32).map(|k| (k * 5 + i as u32) % n as u32).collect();
-                let row = i * D..(i + 1) * D;
-                let mut portable = [f32::NEG_INFINITY; D];
-                gate_max(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, &mut portable);
-                let want = gate_max_f64(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, true);
-                for c in 0..D {
-                    // the portable gate's log1p(y) is ln(1 + y): 2⁻²⁴ absolute
-                    let (x, y) = (portable[c], want[c]);
-                    assert!(
-                        close(x, y) || (f64::from(x) - y).abs() <= 6e-8,
-                        "portable: scale {scale}, node {i}, channel {c}: {x} vs {y}"
-                    );
-                }
-                #[cfg(target_arch = "x86_64")]
-                if let Some((fs, ln1p)) = &factors {
+            for level in fastreg_simd::available() {
+                let mut fs = vec![0f32; n * ROW];
+                factor_rows_at(level, &bf, &bs, &mut fs);
+                let _ftz = FlushSubnormals::new();
+                for i in 0..n {
+                    let edges: Vec<u32> = (0..(i % 33) as u32).map(|k| (k * 5 + i as u32) % n as u32).collect();
+                    let row = i * D..(i + 1) * D;
                     let mut fast = [f32::NEG_INFINITY; D];
-                    // SAFETY: AVX-512F is present; the edges index rows of `fs`.
-                    unsafe { gate_max_factored(&ai[row.clone()], &si[row.clone()], fs, &edges, ln1p, &mut fast) };
+                    gate_max_at(level, &ai[row.clone()], &si[row.clone()], &fs, &edges, &mut fast);
                     let want = gate_max_f64(&ai[row.clone()], &si[row.clone()], &bf, &bs, &edges, false);
                     for c in 0..D {
-                        assert!(
-                            close(fast[c], want[c]),
-                            "factored: scale {scale}, node {i}, channel {c}: {} vs {}",
-                            fast[c],
-                            want[c]
-                        );
+                        // the scalar level has no FMA: the bin's `u·inv − 1` rounds twice (≤ 2·10⁻⁶)
+                        let ok = close(fast[c], want[c])
+                            || (level == fastreg_simd::Level::Scalar
+                                && (f64::from(fast[c]) - want[c]).abs() <= 1e-30 + 4e-6 * want[c].abs());
+                        assert!(ok, "{level}: scale {scale}, node {i}, channel {c}: {} vs {}", fast[c], want[c]);
                     }
                 }
             }
@@ -513,15 +438,18 @@ mod tests {
             want.truncate(k);
             k_smallest(&keys, k, &mut best, &mut out);
             assert_eq!(out, want, "n {n} k {k} levels {levels}");
-            // the vector filter against the portable one, at a threshold from the keys
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx512f") && n > 0 {
+            // the filter at every level against its definition, at a threshold from the keys
+            if n > 0 {
                 let t = mono(keys[n / 2]);
-                let (mut a, mut b) = (Vec::new(), Vec::new());
-                filter_portable(&keys, t, &mut a);
-                // SAFETY: AVX-512F is present.
-                unsafe { filter_avx512(&keys, t, &mut b) };
-                assert_eq!(a, b, "n {n}: vector filter");
+                let want: Vec<u64> = (0..n)
+                    .filter(|&i| mono(keys[i]) <= t)
+                    .map(|i| (u64::from(mono(keys[i])) << 32) | i as u64)
+                    .collect();
+                for level in fastreg_simd::available() {
+                    let (mut idx, mut got) = (Vec::new(), Vec::new());
+                    filter_into_at(level, &keys, t, &mut idx, &mut got);
+                    assert_eq!(got, want, "{level}: n {n}: filter");
+                }
             }
         }
     }
@@ -541,59 +469,29 @@ mod timing {
             let [ai, si, bf, bs] = gate_inputs(&mut r, n, scale);
             let edges: Vec<Vec<u32>> =
                 (0..n).map(|i| (0..K as u32).map(|k| (k * 13 + i as u32 * 7) % n as u32).collect()).collect();
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Ln1p::new` runs only where AVX-512F is present (the `then` condition).
-            let factored = std::arch::is_x86_feature_detected!("avx512f")
-                .then(|| (gate_factors(&bf, &bs, n), unsafe { Ln1p::new() }));
-            // one target row through the factored path (a no-op without AVX-512)
-            let fast_row = |i: usize, aggr: &mut [f32; D]| {
-                #[cfg(target_arch = "x86_64")]
-                if let Some((fs, ln1p)) = &factored {
-                    let row = i * D..(i + 1) * D;
-                    // SAFETY: AVX-512F is present; the edges index rows of `fs`.
-                    unsafe { gate_max_factored(&ai[row.clone()], &si[row], fs, &edges[i], ln1p, aggr) };
-                }
-                #[cfg(not(target_arch = "x86_64"))]
-                let _ = (i, &aggr);
-            };
             let per_layer = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3 / 20.0;
-            if cfg!(target_arch = "x86_64") && std::arch::is_x86_feature_detected!("avx512f") {
+            for level in fastreg_simd::available().into_iter().chain(fastreg_simd::available()) {
+                let mut fs = vec![0f32; n * ROW];
                 let t = std::time::Instant::now();
                 for _ in 0..20 {
-                    crate::scratch::give(gate_factors(&ai, &si, n));
+                    factor_rows_at(level, &bf, &bs, &mut fs);
                 }
-                eprintln!("scale {scale} factors of {n} nodes: {:.3} ms", per_layer(t));
-            }
-            for name in ["portable", "factored", "portable", "factored"] {
+                let factors = per_layer(t);
+                let _ftz = FlushSubnormals::new();
                 let t = std::time::Instant::now();
                 let mut acc = 0f32;
                 for _ in 0..20 {
                     for i in 0..n {
                         let mut aggr = [f32::NEG_INFINITY; D];
                         let row = i * D..(i + 1) * D;
-                        if name == "portable" {
-                            gate_max(&ai[row.clone()], &si[row], &bf, &bs, &edges[i], &mut aggr);
-                        } else {
-                            fast_row(i, &mut aggr);
-                        }
+                        gate_max_at(level, &ai[row.clone()], &si[row], &fs, &edges[i], &mut aggr);
                         acc += aggr[0];
                     }
                 }
-                eprintln!("scale {scale} {name}: {:.2} ms per layer on one thread ({acc})", per_layer(t));
-                if name == "factored" {
-                    let t = std::time::Instant::now();
-                    for _ in 0..20 {
-                        fastreg_registration::pool::in_pool(|| {
-                            let mut out = vec![0f32; n * D];
-                            out.par_chunks_mut(D).enumerate().for_each(|(i, o)| {
-                                let mut aggr = [f32::NEG_INFINITY; D];
-                                fast_row(i, &mut aggr);
-                                o.copy_from_slice(&aggr);
-                            });
-                        });
-                    }
-                    eprintln!("scale {scale} factored, the pool: {:.2} ms per layer", per_layer(t));
-                }
+                eprintln!(
+                    "scale {scale} {level}: factors {factors:.3} ms, gate {:.2} ms per layer on one thread ({acc})",
+                    per_layer(t)
+                );
             }
         }
     }
@@ -614,7 +512,6 @@ mod timing {
         };
         let mut dots = vec![0f32; n * n];
         time("matmul_abt", &mut || fastreg_registration::pool::in_pool(|| matmul_abt(&f, n, &g, n, D, &mut dots)));
-        time("matmul_wt (1 thread)", &mut || crate::gemm::matmul_wt(&f, n, D, &g, n, &mut dots));
         let (mut best, mut out) = (Vec::new(), Vec::new());
         time("k_smallest x512 (1 thread)", &mut || {
             for row in dots.chunks(n) {

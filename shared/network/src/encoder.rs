@@ -20,7 +20,6 @@ use rayon::prelude::*;
 
 use crate::aligned::AlignedF32;
 use crate::dense::dense_relu;
-use crate::gemm::matmul_wt;
 use crate::model::{Linear, Network, SetAbstraction};
 use crate::{Error, Result};
 
@@ -229,7 +228,7 @@ impl Setup {
             return Self { query, pf: Vec::new(), wx, wf1: wf };
         }
         let mut pf = vec![0f32; xyz.len() * c1];
-        matmul_wt(feat, xyz.len(), cin, &wf, c1, &mut pf);
+        crate::dense::dense(&Linear::new(cin, c1, wf, vec![0.0; c1]), feat, xyz.len(), &mut pf, false);
         Self { query, pf, wx, wf1: Vec::new() }
     }
 }
@@ -247,11 +246,11 @@ struct SaCtx<'a> {
     cout: usize,
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// One chunk of an SA layer's centres (with their ball-query rows): gather the distinct group rows through
     /// the first layer, run the remaining layers as GEMMs, max-pool into `o`. Compiled for the widest
     /// vector unit (the gather, bias/ReLU and max loops are elementwise).
-    fn sa_chunk(ctx: &SaCtx, centres: &[[f32; 3]], groups: &[u32], o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) -> usize {
+    fn sa_chunk / sa_chunk_at <S>(_s, ctx: &SaCtx, centres: &[[f32; 3]], groups: &[u32], o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) -> usize {
         let (ns, c1, cout) = (ctx.ns, ctx.c1, ctx.cout);
         let l0 = &ctx.layer.mlp[0];
         let count = o.len() / cout;

@@ -121,13 +121,13 @@ mod mxcsr_tests {
     }
 }
 
-/// AVX-512 pieces of the factored gate (`attention`): `e^{x_i + x_j} = 2^{n_i + n_j} · m_i m_j` with
-/// `x·log₂e = n + f` and `m = 2^f` precomputed per node, so an edge costs a product and a `vscalefps`
-/// instead of an exponential, for any range of the pre-activations (they reach ±5000); and
-/// `ln(1 + y)` by a 32-entry table and a short series, with the rounding of `1 + y` restored.
-#[cfg(target_arch = "x86_64")]
-pub(crate) mod avx512 {
-    use std::arch::x86_64::*;
+/// The vector pieces of the factored gate (`attention`), over [`fastreg_simd::Simd`]:
+/// `e^{x_i + x_j} = 2^{n_i + n_j} · m_i m_j` with `x·log₂e = n + f` and `m = 2^f` precomputed per node,
+/// so an edge costs a product and a power-of-two scale instead of an exponential, for any range of the
+/// pre-activations (they reach ±5000); and `ln(1 + y)` by a 32-entry table and a short series, with
+/// the rounding of `1 + y` restored.
+pub(crate) mod vector {
+    use fastreg_simd::Simd;
 
     use super::LOG2E;
 
@@ -135,73 +135,61 @@ pub(crate) mod avx512 {
     const LOG2E_LO: f32 = 1.925_963e-8;
 
     /// `x·log₂e = n + f` with n integral and |f| ≤ ½ + 2⁻²³; the product's rounding error is recovered
-    /// by an FMA, so f is exact to its own rounding for |x| up to 2²⁰.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    pub(crate) fn reduce16(x: __m512) -> (__m512, __m512) {
-        let hi = _mm512_mul_ps(x, _mm512_set1_ps(LOG2E));
-        let lo = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2E_LO), _mm512_fmsub_ps(x, _mm512_set1_ps(LOG2E), hi));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(hi);
+    /// exactly ([`Simd::prod_err`]), so f is exact to its own rounding for |x| up to 2²⁰.
+    #[inline(always)]
+    pub(crate) fn reduce<S: Simd>(s: S, x: S::F) -> (S::F, S::F) {
+        let l2e = s.splat(LOG2E);
+        let hi = s.mul(x, l2e);
+        let lo = s.mul_add(x, s.splat(LOG2E_LO), s.prod_err(x, l2e, hi));
+        let n = s.round(hi);
         // hi − n is exact (Sterbenz, or n = 0)
-        (n, _mm512_add_ps(_mm512_sub_ps(hi, n), lo))
+        (n, s.add(s.sub(hi, n), lo))
     }
 
     /// `2^f` for |f| ≤ ½ + ε: [`super::exp`]'s polynomial on `r = f·ln 2`.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    pub(crate) fn exp2_half16(f: __m512) -> __m512 {
-        let r = _mm512_mul_ps(f, _mm512_set1_ps(std::f32::consts::LN_2));
-        let mut p = _mm512_set1_ps(1.987_569_1e-4);
+    #[inline(always)]
+    pub(crate) fn exp2_half<S: Simd>(s: S, f: S::F) -> S::F {
+        let r = s.mul(f, s.splat(std::f32::consts::LN_2));
+        let mut p = s.splat(1.987_569_1e-4);
         for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
-            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+            p = s.mul_add(p, r, s.splat(c));
         }
-        _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.0))
+        s.add(s.mul_add(s.mul(p, r), r, r), s.splat(1.0))
     }
 
-    /// `ln(1 + y)` for y ∈ [0, 1]. With `u = 1 + y` (rounded; its error `e = y − (u − 1)` is exact)
-    /// in bin k = the top 5 mantissa bits, `ln(1 + y) = −ln c_k + log1p(r)`, `r = u·c_k − 1 + e·c_k`,
-    /// |r| ≤ 1/64 (bin 0: c = 1 and r ∈ [0, 1/32], so small y keep their relative accuracy), and
-    /// `log1p(r)` by its series to r⁵ (error ≤ r⁶/6, 2·10⁻¹⁰ absolute).
-    #[derive(Clone, Copy)]
-    pub(crate) struct Ln1p {
-        inv: [__m512; 2],
-        ln_c: [__m512; 2],
-    }
-
-    impl Ln1p {
-        #[target_feature(enable = "avx512f")]
-        pub(crate) fn new() -> Self {
-            let mut inv = [0f32; 32];
-            let mut ln_c = [0f32; 32];
+    /// The bins of [`ln1p`]: `1/c_k` and `−ln c_k` for `c_k = 1 + (k + ½)/32` (bin 0: c = 1).
+    pub(crate) fn ln1p_tables() -> &'static ([f32; 32], [f32; 32]) {
+        static T: std::sync::OnceLock<([f32; 32], [f32; 32])> = std::sync::OnceLock::new();
+        T.get_or_init(|| {
+            let (mut inv, mut ln_c) = ([0f32; 32], [0f32; 32]);
             for k in 1..32 {
                 inv[k] = (1.0 / (1.0 + (k as f64 + 0.5) / 32.0)) as f32;
                 // c_k is 1/inv exactly, so u·inv − 1 is exactly u/c − 1 up to the FMA's rounding
                 ln_c[k] = (-f64::from(inv[k]).ln()) as f32;
             }
             inv[0] = 1.0;
-            // SAFETY: each array holds 32 values, two vectors' worth.
-            unsafe {
-                let ld = |a: &[f32; 32], h: usize| _mm512_loadu_ps(a.as_ptr().add(16 * h));
-                Self { inv: [ld(&inv, 0), ld(&inv, 1)], ln_c: [ld(&ln_c, 0), ld(&ln_c, 1)] }
-            }
-        }
+            (inv, ln_c)
+        })
+    }
 
-        #[target_feature(enable = "avx512f")]
-        #[inline]
-        pub(crate) fn ln1p(&self, y: __m512) -> __m512 {
-            let one = _mm512_set1_ps(1.0);
-            // 1 + y rounds to 2 only for y > 1 − 2⁻²⁴; keep u in [1, 2) and let e carry the rest
-            let u = _mm512_min_ps(_mm512_add_ps(one, y), _mm512_set1_ps(2.0 - f32::EPSILON));
-            let e = _mm512_sub_ps(y, _mm512_sub_ps(u, one));
-            let idx = _mm512_srli_epi32::<18>(_mm512_castps_si512(u));
-            let inv = _mm512_permutex2var_ps(self.inv[0], idx, self.inv[1]);
-            let ln_c = _mm512_permutex2var_ps(self.ln_c[0], idx, self.ln_c[1]);
-            let r = _mm512_fmadd_ps(e, inv, _mm512_fmsub_ps(u, inv, one));
-            let p = _mm512_fmadd_ps(r, _mm512_set1_ps(0.2), _mm512_set1_ps(-0.25));
-            let p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 3.0));
-            let p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(-0.5));
-            _mm512_add_ps(ln_c, _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r))
-        }
+    /// `ln(1 + y)` for y ∈ [0, 1]. With `u = 1 + y` (rounded; its error `e = y − (u − 1)` is exact)
+    /// in bin k = the top 5 mantissa bits, `ln(1 + y) = −ln c_k + log1p(r)`, `r = u·c_k − 1 + e·c_k`,
+    /// |r| ≤ 1/64 (bin 0: c = 1 and r ∈ [0, 1/32], so small y keep their relative accuracy), and
+    /// `log1p(r)` by its series to r⁵ (error ≤ r⁶/6, 2·10⁻¹⁰ absolute). `t` holds the tables of
+    /// [`ln1p_tables`] as `(inv, ln_c)`.
+    #[inline(always)]
+    pub(crate) fn ln1p<S: Simd>(s: S, t: &(S::Lut, S::Lut), y: S::F) -> S::F {
+        let one = s.splat(1.0);
+        // 1 + y rounds to 2 only for y > 1 − 2⁻²⁴; keep u in [1, 2) and let e carry the rest
+        let u = s.min(s.add(one, y), s.splat(2.0 - f32::EPSILON));
+        let e = s.sub(y, s.sub(u, one));
+        let idx = s.shr_u(s.to_bits(u), 18);
+        let (inv, ln_c) = (s.lut(&t.0, idx), s.lut(&t.1, idx));
+        let r = s.mul_add(e, inv, s.mul_sub(u, inv, one));
+        let p = s.mul_add(r, s.splat(0.2), s.splat(-0.25));
+        let p = s.mul_add(p, r, s.splat(1.0 / 3.0));
+        let p = s.mul_add(p, r, s.splat(-0.5));
+        s.add(ln_c, s.mul_add(p, s.mul(r, r), r))
     }
 }
 
@@ -234,15 +222,37 @@ mod tests {
         assert!(worst.0 < 5e-7 && worst.1 < 5e-7, "exp {:e}, ln {:e}", worst.0, worst.1);
     }
 
-    #[test]
-    #[cfg(target_arch = "x86_64")]
-    fn vector_pieces_match_f64() {
-        use std::arch::x86_64::*;
-        if !std::arch::is_x86_feature_detected!("avx512f") {
-            eprintln!("no AVX-512 here: the vector gate is not used");
-            return;
+    fastreg_simd::dispatch! {
+        /// `(n ln 2 + ln 2^f − x)` per x, and ln1p per y, through the vector pieces.
+        fn pieces / pieces_at <S>(s, xs: &[f32], ys: &[f32]) -> (Vec<f64>, Vec<f32>) {
+            let t = vector::ln1p_tables();
+            let t = (s.lut_new(&t.0), s.lut_new(&t.1));
+            let (mut err, mut out) = (Vec::new(), vec![0f32; ys.len()]);
+            let l = S::LANES;
+            for c in xs.chunks_exact(l) {
+                let (mut nn, mut m) = (vec![0f32; l], vec![0f32; l]);
+                // SAFETY: every chunk and buffer holds LANES values.
+                unsafe {
+                    let (n, f) = vector::reduce(s, s.load(c.as_ptr()));
+                    s.store(nn.as_mut_ptr(), n);
+                    s.store(m.as_mut_ptr(), vector::exp2_half(s, f));
+                }
+                for k in 0..l {
+                    // compare ln of both sides: n ln 2 + ln m against x
+                    let got = f64::from(nn[k]) * std::f64::consts::LN_2 + f64::from(m[k]).ln();
+                    err.push((got - f64::from(c[k])).abs());
+                }
+            }
+            for (y, o) in ys.chunks_exact(l).zip(out.chunks_exact_mut(l)) {
+                // SAFETY: both chunks hold LANES values.
+                unsafe { s.store(o.as_mut_ptr(), vector::ln1p(s, &t, s.load(y.as_ptr()))) };
+            }
+            (err, out)
         }
-        let (mut worst_e, mut worst_l) = (0f64, 0f64);
+    }
+
+    #[test]
+    fn vector_pieces_match_f64_at_every_level() {
         // 2^n·2^f against exp in f64, over the whole pre-activation range
         let mut xs: Vec<f32> = Vec::new();
         let mut x = -6000.0f32;
@@ -250,39 +260,29 @@ mod tests {
             xs.push(x);
             x += 0.0937;
         }
+        xs.truncate(xs.len() / 16 * 16);
         // ln(1 + y) over [0, 1], dense near 0 and near 1
         let mut ys: Vec<f32> = (0..200_000).map(|i| i as f32 / 200_000.0).collect();
         ys.extend((0..2000).map(|i| 1e-30f32 * 1.05f32.powi(i)).filter(|y| *y <= 1.0));
         ys.extend((0..64).map(|i| 1.0 - i as f32 * f32::EPSILON / 2.0));
-        // SAFETY: AVX-512F is present (checked above); every chunk holds 16 values.
-        unsafe {
-            let t = avx512::Ln1p::new();
-            for c in xs.chunks_exact(16) {
-                let (n, f) = avx512::reduce16(_mm512_loadu_ps(c.as_ptr()));
-                let (mut nn, mut m) = ([0f32; 16], [0f32; 16]);
-                _mm512_storeu_ps(nn.as_mut_ptr(), n);
-                _mm512_storeu_ps(m.as_mut_ptr(), avx512::exp2_half16(f));
-                for k in 0..16 {
-                    // compare ln of both sides: n ln 2 + ln m against x
-                    let got = f64::from(nn[k]) * std::f64::consts::LN_2 + f64::from(m[k]).ln();
-                    worst_e = worst_e.max((got - f64::from(c[k])).abs());
+        ys.truncate(ys.len() / 16 * 16);
+        for level in fastreg_simd::available() {
+            let (err, out) = pieces_at(level, &xs, &ys);
+            let worst_e = err.iter().copied().fold(0f64, f64::max);
+            let mut worst_l = 0f64;
+            for (y, o) in ys.iter().zip(&out) {
+                let want = f64::from(*y).ln_1p();
+                if want > 0.0 {
+                    worst_l = worst_l.max((f64::from(*o) - want).abs() / want);
+                } else {
+                    assert_eq!(*o, 0.0);
                 }
             }
-            for c in ys.chunks_exact(16) {
-                let mut out = [0f32; 16];
-                _mm512_storeu_ps(out.as_mut_ptr(), t.ln1p(_mm512_loadu_ps(c.as_ptr())));
-                for k in 0..16 {
-                    let want = f64::from(c[k]).ln_1p();
-                    if want > 0.0 {
-                        worst_l = worst_l.max((f64::from(out[k]) - want).abs() / want);
-                    } else {
-                        assert_eq!(out[k], 0.0);
-                    }
-                }
-            }
+            // ln of a relative error: 3·10⁻⁷ is about 2.5 ulp; the scalar level rounds `u·inv − 1`
+            // before the subtraction (no FMA), 2·10⁻⁶ relative at worst
+            let tol_l = if level == fastreg_simd::Level::Scalar { 2.5e-6 } else { 3e-7 };
+            assert!(worst_e < 3e-7 && worst_l < tol_l, "{level}: exp factors {worst_e:e}, ln1p {worst_l:e}");
         }
-        // ln of a relative error: 3·10⁻⁷ is about 2.5 ulp
-        assert!(worst_e < 3e-7 && worst_l < 3e-7, "exp factors {worst_e:e}, ln1p {worst_l:e}");
     }
 
     #[test]

@@ -19,6 +19,8 @@ pub mod train;
 pub mod weights;
 
 pub use error::{Error, Result};
+/// The SIMD layer the kernels run on (for binaries that report or check the level).
+pub use fastreg_simd as simd;
 pub use model::{DEFAULT_KEYPOINTS, MAX_KEYPOINTS, MIN_KEYPOINTS, Network, check_keypoints, parse_keypoints};
 pub use pipeline::{EncodedCloud, FastReg, PairResult, StageTimes};
 pub use weights::Weights;

@@ -118,7 +118,10 @@ fn check_case(dir: &std::path::Path, file: &str, ckpt: &str) {
             mism += 1;
         }
     }
-    eprintln!("{file}: cross-kNN rows flipped {flipped}, matches differing {mism}/512");
+    eprintln!(
+        "{file} at SIMD level {}: cross-kNN rows flipped {flipped}, matches differing {mism}/512",
+        fastreg_simd::active()
+    );
     for (n, w) in report {
         eprintln!("  {n:<22} {w:.4} of tolerance");
     }
@@ -140,6 +143,45 @@ fn codd_pair_matches_golden() {
 fn kitti_small_matches_golden() {
     let Some(dir) = reference() else { return };
     check_case(&dir, "fastreg-kitti-small.safetensors", "fastreg-kitti-checkpoint.pth");
+}
+
+/// Set in the children of [`every_simd_level_matches_golden`].
+const CHILD: &str = "FASTREG_GOLDEN_LEVEL_CHILD";
+
+/// The golden cases again at every other SIMD level this CPU runs: this test binary re-runs itself
+/// with `FASTREG_SIMD` set (the level is decided once per process), and each child must pass and
+/// report the level it ran at.
+#[test]
+fn every_simd_level_matches_golden() {
+    if std::env::var_os(CHILD).is_some() {
+        return;
+    }
+    let Some(_) = reference() else { return };
+    let exe = std::env::current_exe().expect("test binary path");
+    for level in fastreg_simd::available() {
+        if level == fastreg_simd::active() {
+            continue;
+        }
+        let run = std::process::Command::new(&exe)
+            .args(["golden", "--nocapture", "--test-threads=2", "--skip", "every_simd_level"])
+            .env(fastreg_simd::ENV, level.name())
+            .env(CHILD, "1")
+            .output();
+        let out = match run {
+            Ok(out) => out,
+            // under qemu-user without binfmt a child cannot be started: the level is run by
+            // setting FASTREG_SIMD for the whole binary instead (README, aarch64)
+            Err(e) => {
+                eprintln!("{level}: cannot re-run the test binary ({e}); run with {}={level}", fastreg_simd::ENV);
+                continue;
+            }
+        };
+        let text = String::from_utf8_lossy(&out.stderr).into_owned() + &String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "golden at {level} failed:\n{text}");
+        let ran = text.matches(&format!("at SIMD level {level}:")).count();
+        assert_eq!(ran, 3, "golden at {level}: expected the three cases to report the level:\n{text}");
+        eprintln!("golden at {level}: the three cases pass");
+    }
 }
 
 #[test]

@@ -100,10 +100,10 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
     farthest_point_sampling_streaming(points, m, &mut |_| {})
 }
 
-crate::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// [`farthest_point_sampling`], handing each index to `on_pick` as soon as it is chosen (so a
     /// consumer can work on the first centres while later ones are still being sampled).
-    pub fn farthest_point_sampling_streaming(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
+    pub fn farthest_point_sampling_streaming / farthest_point_sampling_streaming_at <S>(_s, points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
         fps_bucketed(points, m, on_pick)
     }
 }

@@ -14,7 +14,6 @@ pub mod procrustes;
 pub mod ransac;
 pub mod rng;
 pub mod search;
-pub mod simd;
 pub mod transform;
 pub mod voxel;
 

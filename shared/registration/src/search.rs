@@ -341,12 +341,11 @@ impl BallGrid {
 
     /// The first `out.len()` indices in array order with `d² < r²`, padded with the first hit.
     fn query(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>) {
-        self.query_with(c, r, out, hits, true)
+        self.query_with(c, r, out, hits, fastreg_simd::active())
     }
 
-    /// [`query`](Self::query) with the cell scan chosen: AVX-512 where `vector` and the CPU has it,
-    /// else portable.
-    fn query_with(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>, vector: bool) {
+    /// [`query`](Self::query) with the cell scan at the given SIMD level.
+    fn query_with(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>, level: fastreg_simd::Level) {
         let r2 = r * r;
         hits.clear();
         // `v.max(0) as usize` is `floor(v).max(0)` (the cast truncates, and both are 0 below zero);
@@ -357,30 +356,11 @@ impl BallGrid {
             (lo, hi)
         };
         let (rx, ry, rz) = (range(0), range(1), range(2));
-        #[cfg(target_arch = "x86_64")]
-        let vector = vector && std::arch::is_x86_feature_detected!("avx512f");
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = vector;
         for x in rx.0..=rx.1 {
             for y in ry.0..=ry.1 {
                 let base = (x * self.dims[1] + y) * self.dims[2];
                 let (s, e) = (self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
-                #[cfg(target_arch = "x86_64")]
-                if vector {
-                    // SAFETY: AVX-512F is present; s..e lies inside the grid's arrays (cell starts).
-                    unsafe { self.scan_avx512(c, r2, s, e, hits) };
-                    continue;
-                }
-                // branch-free compaction; d² in `dist2`'s operation order
-                let len = hits.len();
-                hits.resize(len + (e - s), 0);
-                let mut n = len;
-                for (k, ((x, y), z)) in self.xs[s..e].iter().zip(&self.ys[s..e]).zip(&self.zs[s..e]).enumerate() {
-                    let (dx, dy, dz) = (c[0] - x, c[1] - y, c[2] - z);
-                    hits[n] = self.order[s + k];
-                    n += usize::from((dx * dx + dy * dy) + dz * dz < r2);
-                }
-                hits.truncate(n);
+                scan_at(level, c, r2, &self.xs[s..e], &self.ys[s..e], &self.zs[s..e], &self.order[s..e], hits);
             }
         }
         let ns = out.len();
@@ -397,37 +377,36 @@ impl BallGrid {
     }
 }
 
-impl BallGrid {
-    /// The scan of one run `s..e` of cell-ordered points, 16 at a time: the same d² (`dist2`'s order,
-    /// no FMA) and strict `< r²`, hits appended by a masked compress-store.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn scan_avx512(&self, c: [f32; 3], r2: f32, s: usize, e: usize, hits: &mut Vec<u32>) {
-        use std::arch::x86_64::*;
-        hits.reserve(e - s + 16);
-        let mut n = hits.len();
-        let (cx, cy, cz, rr) = (_mm512_set1_ps(c[0]), _mm512_set1_ps(c[1]), _mm512_set1_ps(c[2]), _mm512_set1_ps(r2));
-        let mut k = s;
-        // SAFETY: loads are masked to k..e, inside the arrays; the compress-store writes popcount ≤ 16
-        // values at n, inside the reserved capacity, and every one of them is initialised before
-        // set_len.
+fastreg_simd::dispatch! {
+    /// The scan of one run of cell-ordered points, a vector at a time: the same d² as `dist2` (its
+    /// operation order, no FMA) and strict `< r²`, the hits' indices appended by a compress-store; the
+    /// tail lane by lane, branch-free.
+    fn scan / scan_at <S>(s, c: [f32; 3], r2: f32, xs: &[f32], ys: &[f32], zs: &[f32], order: &[u32], hits: &mut Vec<u32>) {
+        let len = xs.len().min(ys.len()).min(zs.len()).min(order.len());
+        let start = hits.len();
+        hits.resize(start + len + S::LANES, 0);
+        let mut n = start;
+        let (cx, cy, cz, rr) = (s.splat(c[0]), s.splat(c[1]), s.splat(c[2]), s.splat(r2));
+        let mut k = 0;
+        // SAFETY: loads read k..k + LANES ≤ len; each compress writes at most LANES values at
+        // n ≤ start + k, inside the resized buffer.
         unsafe {
-            while k < e {
-                let valid: __mmask16 = if e - k >= 16 { 0xffff } else { (1u16 << (e - k)) - 1 };
-                let x = _mm512_maskz_loadu_ps(valid, self.xs.as_ptr().add(k));
-                let y = _mm512_maskz_loadu_ps(valid, self.ys.as_ptr().add(k));
-                let z = _mm512_maskz_loadu_ps(valid, self.zs.as_ptr().add(k));
-                let (dx, dy, dz) = (_mm512_sub_ps(cx, x), _mm512_sub_ps(cy, y), _mm512_sub_ps(cz, z));
-                let d2 =
-                    _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
-                let m = _mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(valid, d2, rr);
-                let idx = _mm512_maskz_loadu_epi32(valid, self.order.as_ptr().add(k).cast());
-                _mm512_mask_compressstoreu_epi32(hits.as_mut_ptr().add(n).cast(), m, idx);
-                n += m.count_ones() as usize;
-                k += 16;
+            while k + S::LANES <= len {
+                let dx = s.sub(cx, s.load(xs.as_ptr().add(k)));
+                let dy = s.sub(cy, s.load(ys.as_ptr().add(k)));
+                let dz = s.sub(cz, s.load(zs.as_ptr().add(k)));
+                let d2 = s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz));
+                let m = s.lt(d2, rr);
+                n += s.compress_store(m, s.load_u(order.as_ptr().add(k)), hits.as_mut_ptr().add(n));
+                k += S::LANES;
             }
-            hits.set_len(n);
         }
+        for k in k..len {
+            let (dx, dy, dz) = (c[0] - xs[k], c[1] - ys[k], c[2] - zs[k]);
+            hits[n] = order[k];
+            n += usize::from((dx * dx + dy * dy) + dz * dz < r2);
+        }
+        hits.truncate(n);
     }
 }
 
@@ -471,12 +450,14 @@ mod grid_tests {
                 q.row(*ctr, rad, row, &mut hits);
             }
             assert_eq!(c, b, "r = {rad}, centre by centre");
-            // the portable cell scan, which the AVX-512 one replaces where the CPU has it
-            if let Some(grid) = BallGrid::new(&pts, rad) {
+            // the cell scan at every SIMD level this CPU runs
+            let grid = BallGrid::new(&pts, rad).expect("a dense grid for this cloud");
+            for level in fastreg_simd::available() {
+                c.fill(u32::MAX);
                 for (row, ctr) in c.chunks_mut(ns).zip(&centres) {
-                    grid.query_with(*ctr, rad, row, &mut hits, false);
+                    grid.query_with(*ctr, rad, row, &mut hits, level);
                 }
-                assert_eq!(c, b, "r = {rad}, portable scan");
+                assert_eq!(c, b, "r = {rad}, {level} scan");
             }
         }
     }

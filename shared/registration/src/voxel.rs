@@ -95,10 +95,10 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f64) -> Result<PointCloud> {
     Ok(PointCloud::new(points))
 }
 
-crate::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// Per-axis minimum and maximum of the coordinates (of a non-empty cloud); `None` if any
     /// coordinate or intensity is not finite. Branch-free, so it vectorises (`f32::min`'s NaN rule does not).
-    fn finite_bounds(points: &[Point]) -> Option<([f32; 3], [f32; 3])> {
+    fn finite_bounds / finite_bounds_at <S>(_s, points: &[Point]) -> Option<([f32; 3], [f32; 3])> {
         // lanes x y z i x y z i …: 16 points per step in independent accumulators, so the loop is
         // neither NaN-rule nor latency bound
         const W: usize = 64;
@@ -127,53 +127,22 @@ crate::simd_dispatch! {
     }
 }
 
-/// `key = ix << 42 | iy << 21 | iz` with `i = floor((p − vmin) / s)` in f64. `p − vmin ≥ s/2 > 0`, so
-/// the truncating cast is the floor (`floor` itself is a libm call on the baseline x86-64 target).
-fn voxel_keys(points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512dq") {
-        // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { voxel_keys_avx512(points, vmin, s, keys) };
+fastreg_simd::dispatch! {
+    /// `key = ix << 42 | iy << 21 | iz` with `i = floor((p − vmin) / s)` in f64. `p − vmin ≥ s/2 > 0`,
+    /// so the truncating cast is the floor (`floor` itself is a libm call on the baseline x86-64
+    /// target), and i < 2²¹ (checked by the caller), so the cast through i32 is exact. A
+    /// compiler-vectorised body (f64 lanes, which the `Simd` layer does not carry), compiled per level.
+    fn voxel_keys / voxel_keys_at <S>(_s, points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
+        for (k, p) in keys.iter_mut().zip(points) {
+            let q = [p.x, p.y, p.z];
+            *k = voxel_key(std::array::from_fn(|a| ((f64::from(q[a]) - vmin[a]) / s) as i32 as u64));
+        }
     }
-    voxel_keys_portable(points, vmin, s, keys);
 }
 
-#[inline]
+#[inline(always)]
 fn voxel_key(q: [u64; 3]) -> u64 {
     (q[0] << (2 * AXIS_BITS)) | (q[1] << AXIS_BITS) | q[2]
-}
-
-fn voxel_keys_portable(points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
-    for (k, p) in keys.iter_mut().zip(points) {
-        let q = [p.x, p.y, p.z];
-        *k = voxel_key(std::array::from_fn(|a| ((f64::from(q[a]) - vmin[a]) / s) as u64));
-    }
-}
-
-/// Two points (lanes x y z i x y z i) per step: the same f64 subtraction, division and truncation as
-/// the portable loop, eight lanes at a time; the intensity lanes are dropped.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512dq")]
-fn voxel_keys_avx512(points: &[Point], vmin: [f64; 3], s: f64, keys: &mut [u64]) {
-    use std::arch::x86_64::*;
-    let n = points.len().min(keys.len());
-    let flat: &[f32] = bytemuck::cast_slice(&points[..n]);
-    let vm = _mm512_setr_pd(vmin[0], vmin[1], vmin[2], 0.0, vmin[0], vmin[1], vmin[2], 0.0);
-    let sv = _mm512_set1_pd(s);
-    let mut q = [0u64; 8];
-    for (k, c) in keys[..n].chunks_exact_mut(2).zip(flat.chunks_exact(8)) {
-        // SAFETY: `c` holds 8 f32 and `q` 8 u64; both accesses are unaligned.
-        unsafe {
-            let p = _mm512_cvtps_pd(_mm256_loadu_ps(c.as_ptr()));
-            let d = _mm512_div_pd(_mm512_sub_pd(p, vm), sv);
-            _mm512_storeu_si512(q.as_mut_ptr().cast(), _mm512_cvttpd_epu64(d));
-        }
-        k[0] = voxel_key([q[0], q[1], q[2]]);
-        k[1] = voxel_key([q[4], q[5], q[6]]);
-    }
-    if n % 2 == 1 {
-        voxel_keys_portable(&points[n - 1..n], vmin, s, &mut keys[n - 1..n]);
-    }
 }
 
 /// Indices of `hashes` (distinct) in ascending order: a counting sort on the top bits (the hashes are
@@ -269,7 +238,7 @@ mod tests {
     }
 
     #[test]
-    fn vector_keys_equal_portable_keys() {
+    fn keys_at_every_level_equal_the_definition() {
         let mut rng = crate::rng::SplitMix::new(3);
         for n in [0usize, 1, 2, 7, 1001] {
             let pts: Vec<Point> = (0..n)
@@ -281,10 +250,15 @@ mod tests {
                 })
                 .collect();
             let vmin = [-45.15, -45.15, -45.15];
-            let (mut a, mut b) = (vec![0u64; n], vec![1u64; n]);
-            voxel_keys(&pts, vmin, 0.3, &mut a);
-            voxel_keys_portable(&pts, vmin, 0.3, &mut b);
-            assert_eq!(a, b, "n = {n}");
+            let want: Vec<u64> = pts
+                .iter()
+                .map(|p| voxel_key([p.x, p.y, p.z].map(|v| ((f64::from(v) + 45.15) / 0.3).floor() as u64)))
+                .collect();
+            for level in fastreg_simd::available() {
+                let mut got = vec![1u64; n];
+                voxel_keys_at(level, &pts, vmin, 0.3, &mut got);
+                assert_eq!(got, want, "{level}: n = {n}");
+            }
         }
     }
 

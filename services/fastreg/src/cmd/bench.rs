@@ -87,10 +87,11 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"iterations": n, "threads": rayon_threads(), "stages": v, "encoder_levels": enc})
+                &json!({"iterations": n, "threads": rayon_threads(), "runtime": super::info::runtime(), "stages": v, "encoder_levels": enc})
             )?
         );
     } else {
+        println!("{}", super::info::runtime_line());
         println!("{n} iterations, {} threads (per cloud for voxel/encode/self attention)", rayon_threads());
         println!("{:<16} {:>9} {:>9} {:>9}", "stage", "mean ms", "p50 ms", "min ms");
         for (k, (mean, p50, min)) in rows {

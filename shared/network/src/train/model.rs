@@ -547,9 +547,9 @@ fn plinear_backward<T: Real>(
     (dx, dw)
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `relu(γ x̂ + β)` row by row (the recomputed input of a linear layer's backward).
-    fn bn_relu_rows<T: Real>(xhat: &[T], g: &[T], be: &[T]) -> Vec<T> {
+    fn bn_relu_rows / bn_relu_rows_at <S, T: Real>(_s, xhat: &[T], g: &[T], be: &[T]) -> Vec<T> {
         let c = g.len();
         let mut out = vec![T::zero(); xhat.len()];
         for (o, h) in out.chunks_exact_mut(c).zip(xhat.chunks_exact(c)) {

@@ -82,9 +82,7 @@ macro_rules! real_impl {
             }
             fn gemm_kn_uninit(m: usize, k: usize, n: usize, a: &[Self], bt: &[Self], c: &mut [MaybeUninit<Self>]) {
                 assert!(c.len() == m * n, "gemm_kn_uninit: {m}×{n} into {}", c.len());
-                if !crate::dense::product_uninit(a, m, k, bt, n, c) {
-                    Self::gemm_uninit(m, k, n, a, bt, n as isize, 1, c)
-                }
+                crate::dense::product_uninit(a, m, k, bt, n, c)
             }
         });
     };
@@ -369,9 +367,9 @@ struct BnGradSums<'a, T> {
 // The BatchNorm passes are the training step's memory-bound bulk: compiled for the CPU's vector unit
 // (the loops vectorise across channels, each channel's sums keep their row order, so every path
 // gives the same bits).
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// Weighted sums `Σ m x`, `Σ m x²` (f64) and `Σ m` over one block of rows starting at row `r0`.
-    pub(crate) fn bn_stats_block<T: Real>(block: &[T], c: usize, r0: usize, mult: Option<&[T]>) -> (Vec<f64>, Vec<f64>, f64) {
+    pub(crate) fn bn_stats_block / bn_stats_block_at <S, T: Real>(_s, block: &[T], c: usize, r0: usize, mult: Option<&[T]>) -> (Vec<f64>, Vec<f64>, f64) {
         let (mut s1, mut s2, mut n) = (vec![0f64; c], vec![0f64; c], 0f64);
         let (a1, a2) = (&mut s1[..c], &mut s2[..c]);
         for (i, row) in block.chunks_exact(c).enumerate() {
@@ -387,9 +385,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `x̂ = (x − μ)·inv_std` and `y = γ x̂ + β` (then ReLU) over one block.
-    fn bn_apply_block<T: Real>(x: &[T], c: usize, f: &BnAffine<T>, h: &mut [MaybeUninit<T>], y: &mut [MaybeUninit<T>]) {
+    fn bn_apply_block / bn_apply_block_at <S, T: Real>(_s, x: &[T], c: usize, f: &BnAffine<T>, h: &mut [MaybeUninit<T>], y: &mut [MaybeUninit<T>]) {
         // every element of `h` and `y` is written (the callers rely on it)
         assert!(h.len() == x.len() && y.len() == x.len() && x.len().is_multiple_of(c), "bn_apply_block: ragged block");
         let floor = if f.relu { T::zero() } else { T::neg_infinity() };
@@ -404,9 +402,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `Σ g x̂` and `Σ g` per channel over one block, `g` masked by the fused ReLU (`γ x̂ + thr > 0`).
-    fn bn_grad_sums_block<T: Real>(dy: &[T], xhat: &[T], c: usize, gamma: &[T], thr: &[T]) -> (Vec<T>, Vec<T>) {
+    fn bn_grad_sums_block / bn_grad_sums_block_at <S, T: Real>(_s, dy: &[T], xhat: &[T], c: usize, gamma: &[T], thr: &[T]) -> (Vec<T>, Vec<T>) {
         let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
         let (sg_, sb_, gamma, thr) = (&mut sg[..c], &mut sb[..c], &gamma[..c], &thr[..c]);
         for (g, h) in dy.chunks_exact(c).zip(xhat.chunks_exact(c)) {
@@ -420,9 +418,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `dx = a·(N·g − m·Σg − m·x̂·Σg x̂)` over one block (`mult`: this block's multiplicities).
-    fn bn_dx_block<T: Real>(dy: &[T], xhat: &[T], mult: Option<&[T]>, c: usize, s: &BnGradSums<T>, out: &mut [MaybeUninit<T>]) {
+    fn bn_dx_block / bn_dx_block_at <S, T: Real>(_s, dy: &[T], xhat: &[T], mult: Option<&[T]>, c: usize, s: &BnGradSums<T>, out: &mut [MaybeUninit<T>]) {
         // every element of `out` is written (the caller relies on it)
         assert!(dy.len() == out.len() && xhat.len() == out.len() && out.len().is_multiple_of(c), "bn_dx_block: ragged block");
         let (a, dg, db, gamma, thr, n) = (&s.a[..c], &s.dgamma[..c], &s.dbeta[..c], &s.gamma[..c], &s.thr[..c], s.n);
@@ -469,9 +467,9 @@ pub fn segment_max<T: Real>(x: &[T], c: usize, seg: &[usize]) -> (Vec<T>, Vec<u3
     (out, arg)
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// One segment of [`segment_max`] (`rows` start at row `first`; none: zeros, the first row's index).
-    fn segment_max_one<T: Real>(rows: &[T], first: usize, o: &mut [T], a: &mut [u32]) {
+    fn segment_max_one / segment_max_one_at <S, T: Real>(_s, rows: &[T], first: usize, o: &mut [T], a: &mut [u32]) {
         let c = o.len();
         a.iter_mut().for_each(|v| *v = first as u32);
         if rows.is_empty() {
@@ -552,9 +550,9 @@ pub fn gate_max<T: Real>(af: &[T], as_: &[T], bf: &[T], bs: &[T], edges: &[Vec<u
     (out, arg)
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// One target node of [`gate_max`]: the max over its edges and the winning source per channel.
-    fn gate_max_node<T: Real>(ai: &[T], si: &[T], bf: &[T], bs: &[T], edges: &[u32], o: &mut [T], a: &mut [u32]) {
+    fn gate_max_node / gate_max_node_at <S, T: Real>(_s, ai: &[T], si: &[T], bf: &[T], bs: &[T], edges: &[u32], o: &mut [T], a: &mut [u32]) {
         let d = o.len();
         o.iter_mut().for_each(|v| *v = T::neg_infinity());
         for &j in edges {
@@ -730,13 +728,6 @@ mod tests {
             f32::gemm(m, k, n, &a, &bt, n as isize, 1, &mut want, false);
             let mut got = vec![MaybeUninit::new(f32::NAN); m * n];
             f32::gemm_kn_uninit(m, k, n, &a, &bt, &mut got);
-            // where AVX-512 is present the tiled kernel itself must take these shapes (else this
-            // would only compare the fallback with itself)
-            #[cfg(target_arch = "x86_64")]
-            if n.is_multiple_of(16) && std::arch::is_x86_feature_detected!("avx512f") {
-                let mut probe = vec![MaybeUninit::new(0f32); m * n];
-                assert!(crate::dense::product_uninit(&a, m, k, &bt, n, &mut probe), "{m}×{k}×{n}: kernel not used");
-            }
             // SAFETY: every element was initialised (to NaN) before the call.
             let got: Vec<f32> = got.iter().map(|v| unsafe { v.assume_init() }).collect();
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {

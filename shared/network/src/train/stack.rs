@@ -355,9 +355,9 @@ fn winner_rows<T: Real>(c: usize, seg: &[usize], arg: &[u32], dout: &[T], r0: us
     g
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `h[i] += pf[src[i]]` row by row (rows of `pf`'s width, `h.len() / src.len()`).
-    fn add_rows<T: Real>(h: &mut [T], pf: &[T], src: &[u32]) {
+    fn add_rows / add_rows_at <S, T: Real>(_s, h: &mut [T], pf: &[T], src: &[u32]) {
         let c = h.len() / src.len().max(1);
         for (row, &s) in h.chunks_exact_mut(c.max(1)).zip(src) {
             let p = &pf[s as usize * c..(s as usize + 1) * c];
@@ -368,9 +368,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `relu(γ (h − μ)·inv_std + β)` row by row into `o` (every element written).
-    fn bn_relu_h<T: Real>(h: &[T], nm: &Norm<T>, o: &mut [MaybeUninit<T>]) {
+    fn bn_relu_h / bn_relu_h_at <S, T: Real>(_s, h: &[T], nm: &Norm<T>, o: &mut [MaybeUninit<T>]) {
         let c = nm.gamma.len();
         assert!(o.len() == h.len() && h.len().is_multiple_of(c), "bn_relu_h: ragged rows");
         let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
@@ -408,10 +408,10 @@ impl<T: Real> BlockNorm<T> {
     }
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// One group of [`group_max`]: the max over its rows of the layer's map, the winning rows and
     /// their x̂ (none: zeros and the first row's index; ties: the first).
-    fn group_max_one<T: Real>(h: &[T], first: usize, nm: &Norm<T>, o: &mut [T], a: &mut [u32], xw: &mut [T]) {
+    fn group_max_one / group_max_one_at <S, T: Real>(_s, h: &[T], first: usize, nm: &Norm<T>, o: &mut [T], a: &mut [u32], xw: &mut [T]) {
         let c = o.len();
         a.iter_mut().for_each(|v| *v = first as u32);
         if h.is_empty() {
@@ -452,9 +452,9 @@ fastreg_registration::simd_dispatch! {
     }
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// `Σ g x̂` and `Σ g` per channel over one chunk, `g` masked by the ReLU (`γ x̂ + β > 0`), `x̂` from `h`.
-    fn bn_grad_sums_h<T: Real>(dy: &[T], h: &[T], nm: &Norm<T>) -> (Vec<T>, Vec<T>) {
+    fn bn_grad_sums_h / bn_grad_sums_h_at <S, T: Real>(_s, dy: &[T], h: &[T], nm: &Norm<T>) -> (Vec<T>, Vec<T>) {
         let c = nm.gamma.len();
         let (mut sg, mut sb) = (vec![T::zero(); c], vec![T::zero(); c]);
         for (c0, w) in blocks(c) {
@@ -493,10 +493,10 @@ struct DxSums<'a, T> {
     n: T,
 }
 
-fastreg_registration::simd_dispatch! {
+fastreg_simd::dispatch! {
     /// BN backward for one chunk from `h`: `dx = a·(N·g − m·Σg − m·x̂·Σg x̂)`, `g` masked by the ReLU
     /// (`γ x̂ + β > 0`); every element of `o` written.
-    fn bn_dx_h<T: Real>(g: &[T], h: &[T], mult: &[T], nm: &Norm<T>, s: &DxSums<T>, o: &mut [MaybeUninit<T>]) {
+    fn bn_dx_h / bn_dx_h_at <S, T: Real>(_s, g: &[T], h: &[T], mult: &[T], nm: &Norm<T>, s: &DxSums<T>, o: &mut [MaybeUninit<T>]) {
         let c = s.a.len();
         assert!(g.len() == o.len() && h.len() == o.len() && o.len() == mult.len() * c, "bn_dx_h: ragged chunk");
         let (mean, inv_std, gamma, beta) = (&nm.mean[..c], &nm.inv_std[..c], &nm.gamma[..c], &nm.beta[..c]);
