@@ -9,6 +9,7 @@
 //! the same order as the brute-force kernel, so the output is identical ([`farthest_point_sampling_brute`]).
 
 use crate::search::dist2;
+use fastreg_simd::Simd;
 
 const INIT: f32 = 1e10;
 const LEAF: usize = 32;
@@ -103,13 +104,46 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize) -> Vec<u32> {
 fastreg_simd::dispatch! {
     /// [`farthest_point_sampling`], handing each index to `on_pick` as soon as it is chosen (so a
     /// consumer can work on the first centres while later ones are still being sampled).
-    pub fn farthest_point_sampling_streaming / farthest_point_sampling_streaming_at <S>(_s, points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
-        fps_bucketed(points, m, on_pick)
+    pub fn farthest_point_sampling_streaming / farthest_point_sampling_streaming_at <S>(s, points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
+        fps_bucketed(s, points, m, on_pick)
     }
 }
 
+/// One leaf's pass: `temp = min(temp, d²(p, c))` over its points (the golden d², no FMA), returning
+/// the new maximum of `temp`. Compare-and-select rather than `f32::min`/`max`, whose NaN rule costs
+/// more vector operations (the coordinates are finite, so the values are the same).
 #[inline(always)]
-fn fps_bucketed(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
+fn leaf_pass<S: Simd>(s: S, c: [f32; 3], xs: &[f32], ys: &[f32], zs: &[f32], temp: &mut [f32]) -> f32 {
+    let n = temp.len().min(xs.len()).min(ys.len()).min(zs.len());
+    let (cx, cy, cz) = (s.splat(c[0]), s.splat(c[1]), s.splat(c[2]));
+    let mut best = s.splat(-1.0);
+    let mut k = 0;
+    // SAFETY: every access reads or writes k..k + LANES ≤ n.
+    unsafe {
+        while k + S::LANES <= n {
+            let dx = s.sub(s.load(xs.as_ptr().add(k)), cx);
+            let dy = s.sub(s.load(ys.as_ptr().add(k)), cy);
+            let dz = s.sub(s.load(zs.as_ptr().add(k)), cz);
+            let d = s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz));
+            let v = s.min(d, s.load(temp.as_ptr().add(k)));
+            s.store(temp.as_mut_ptr().add(k), v);
+            best = s.max(v, best);
+            k += S::LANES;
+        }
+    }
+    let mut best = s.reduce_max(best);
+    for k in k..n {
+        let (dx, dy, dz) = (xs[k] - c[0], ys[k] - c[1], zs[k] - c[2]);
+        let d = (dx * dx + dy * dy) + dz * dz;
+        let v = if d < temp[k] { d } else { temp[k] };
+        temp[k] = v;
+        best = if v > best { v } else { best };
+    }
+    best
+}
+
+#[inline(always)]
+fn fps_bucketed<S: Simd>(s: S, points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> Vec<u32> {
     let n = points.len();
     if n == 0 || m == 0 {
         return Vec::new();
@@ -177,21 +211,12 @@ fn fps_bucketed(points: &[[f32; 3]], m: usize, on_pick: &mut dyn FnMut(u32)) -> 
                     continue;
                 }
                 changed = true;
-                // pass 1 (vectorised): the golden d² and the running minimum, and the leaf's maximum
-                let (s, e) = (l.start, l.end);
-                let mut best = -1.0f32;
-                for ((t, x), (y, z)) in temp[s..e].iter_mut().zip(&xs[s..e]).zip(ys[s..e].iter().zip(&zs[s..e])) {
-                    let (dx, dy, dz) = (x - c[0], y - c[1], z - c[2]);
-                    // compare-and-select, not `f32::min`/`max`, whose NaN rule costs two more vector
-                    // operations each (the coordinates are finite, so the values are the same)
-                    let d = (dx * dx + dy * dy) + dz * dz;
-                    let v = if d < *t { d } else { *t };
-                    *t = v;
-                    best = if v > best { v } else { best };
-                }
+                // pass 1: the golden d² and the running minimum, and the leaf's maximum
+                let (s0, e) = (l.start, l.end);
+                let best = leaf_pass(s, c, &xs[s0..e], &ys[s0..e], &zs[s0..e], &mut temp[s0..e]);
                 // pass 2: the lowest original index holding the maximum
                 let mut besti = u32::MAX;
-                for k in s..e {
+                for k in s0..e {
                     if temp[k] == best && order[k] < besti {
                         besti = order[k];
                     }
@@ -248,9 +273,12 @@ mod tests {
             let pts = cloud(n, seed, q);
             let want = farthest_point_sampling_brute(&pts, m);
             assert_eq!(farthest_point_sampling(&pts, m), want, "n={n} m={m}");
-            let mut streamed = Vec::new();
-            farthest_point_sampling_streaming(&pts, m, &mut |i| streamed.push(i));
-            assert_eq!(streamed, want, "n={n} m={m}, streamed");
+            for level in fastreg_simd::available() {
+                let mut streamed = Vec::new();
+                let got = farthest_point_sampling_streaming_at(level, &pts, m, &mut |i| streamed.push(i));
+                assert_eq!(got, want, "{level}: n={n} m={m}");
+                assert_eq!(streamed, want, "{level}: n={n} m={m}, streamed");
+            }
         }
     }
 

@@ -102,6 +102,16 @@ pub trait Simd: Copy + Send + Sync + std::fmt::Debug + 'static {
     /// # Safety
     /// `dst` is valid for `LANES` writes.
     unsafe fn compress_store(self, mask: u64, v: Self::U, dst: *mut u32) -> usize;
+
+    /// The largest lane, by `>` from lane 0 on (the first of equal lanes; a NaN lane is skipped
+    /// unless it is lane 0).
+    #[inline(always)]
+    fn reduce_max(self, a: Self::F) -> f32 {
+        let mut buf = [0f32; 16];
+        // SAFETY: LANES ≤ 16.
+        unsafe { self.store(buf.as_mut_ptr(), a) };
+        buf[1..Self::LANES].iter().fold(buf[0], |m, &v| if v > m { v } else { m })
+    }
 }
 
 /// Defines `fn NAME(args) -> R` and `fn NAME_AT(level, args) -> R` from one body generic over a
