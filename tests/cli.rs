@@ -33,6 +33,36 @@ fn info_reads_every_real_file_as_json() {
 }
 
 #[test]
+fn info_reports_the_simd_level_and_its_override() {
+    let level = |env: Option<&str>| {
+        let mut c = std::process::Command::new(common::bin("fastreg"));
+        c.args(["info", "--json"]);
+        if let Some(v) = env {
+            c.env("FASTREG_SIMD", v);
+        }
+        c.output().expect("spawn")
+    };
+    let out = level(None);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let available: Vec<&str> =
+        v["simd"]["available"].as_array().expect("levels").iter().filter_map(|l| l.as_str()).collect();
+    assert_eq!(v["simd"]["active"], v["simd"]["detected"], "{v}");
+    assert!(available.contains(&"scalar") && available.contains(&v["simd"]["active"].as_str().expect("active")), "{v}");
+    // forced to scalar; a level the CPU lacks is capped to one it has; a typo is refused by name
+    let v: serde_json::Value = serde_json::from_slice(&level(Some("scalar")).stdout).expect("json");
+    assert_eq!(v["simd"]["active"], "scalar", "{v}");
+    let missing = if cfg!(target_arch = "x86_64") { "neon" } else { "avx512" };
+    let v: serde_json::Value = serde_json::from_slice(&level(Some(missing)).stdout).expect("json");
+    assert_eq!(v["simd"]["capped"], true, "{v}");
+    assert!(available.contains(&v["simd"]["active"].as_str().expect("active")), "{v}");
+    let out = level(Some("avx9000"));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("FASTREG_SIMD") && err.contains("avx9000"), "{err}");
+}
+
+#[test]
 fn info_names_a_broken_file_and_fails() {
     let d = temp_dir("cli-info");
     let good = d.join("good.pcd");

@@ -32,7 +32,7 @@ pub(crate) fn dense_at(level: fastreg_simd::Level, l: &Linear, src: &[f32], rows
     );
     // SAFETY: f32 → MaybeUninit<f32> is a valid view; the kernel writes only initialised values.
     let dst = unsafe { &mut *(dst as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]) };
-    product_at(level, src, rows, l.inp, &l.wt, l.out, Some(&l.b), relu, dst)
+    product_at(level, src, rows, l.inp, &l.wt, l.out, Some(&l.b), relu, dst, l.out)
 }
 
 /// `c[rows × n] = a[rows × k] · bt[k × n]` (row-major, no bias) into memory that need not be
@@ -45,16 +45,20 @@ pub(crate) fn product_uninit(
     n: usize,
     c: &mut [std::mem::MaybeUninit<f32>],
 ) {
-    product(a, rows, k, bt, n, None, false, c)
+    product(a, rows, k, bt, n, None, false, c, n)
 }
 
 fastreg_simd::dispatch! {
     /// `c[rows × n] = a[rows × k] · wt[k × n]` (+ b, then ReLU, as asked), all row-major: column
     /// panels of J vectors, the last narrower, and the columns past the last whole vector one at a
-    /// time. `c` is only written, so it need not be initialised.
-    fn product / product_at <S>(s, a: &[f32], rows: usize, k: usize, wt: &[f32], n: usize, b: Option<&[f32]>, relu: bool, c: &mut [std::mem::MaybeUninit<f32>]) {
+    /// time. `c` has row stride `ldc` ≥ n and is only written, so it need not be initialised.
+    pub(crate) fn product / product_at <S>(s, a: &[f32], rows: usize, k: usize, wt: &[f32], n: usize, b: Option<&[f32]>, relu: bool, c: &mut [std::mem::MaybeUninit<f32>], ldc: usize) {
         assert!(
-            a.len() >= rows * k && wt.len() >= k * n && c.len() >= rows * n && b.is_none_or(|b| b.len() >= n),
+            a.len() >= rows * k
+                && wt.len() >= k * n
+                && ldc >= n
+                && (rows == 0 || c.len() >= (rows - 1) * ldc + n)
+                && b.is_none_or(|b| b.len() >= n),
             "product: {rows}×{k} · {k}×{n} into {}",
             c.len()
         );
@@ -68,31 +72,31 @@ fastreg_simd::dispatch! {
                 let (w, b, c) = (wt.add(c0), b.map(|b| b.add(c0)), c.add(c0));
                 match (l, j) {
                     (8, 1) | (1, 1..=3) => {
-                        panel::<S, 12, 1>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 12, 1>(s, a, k, rows, w, n, b, relu, c, ldc);
                         1
                     }
                     (8, _) => {
-                        panel::<S, 6, 2>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 6, 2>(s, a, k, rows, w, n, b, relu, c, ldc);
                         2
                     }
                     (1, _) => {
-                        panel::<S, 4, 4>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 4, 4>(s, a, k, rows, w, n, b, relu, c, ldc);
                         4
                     }
                     (_, 4) => {
-                        panel::<S, 6, 4>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 6, 4>(s, a, k, rows, w, n, b, relu, c, ldc);
                         4
                     }
                     (_, 3) => {
-                        panel::<S, 8, 3>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 8, 3>(s, a, k, rows, w, n, b, relu, c, ldc);
                         3
                     }
                     (_, 2) => {
-                        panel::<S, 12, 2>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 12, 2>(s, a, k, rows, w, n, b, relu, c, ldc);
                         2
                     }
                     _ => {
-                        panel::<S, 24, 1>(s, a, k, rows, w, n, b, relu, c, n);
+                        panel::<S, 24, 1>(s, a, k, rows, w, n, b, relu, c, ldc);
                         1
                     }
                 }
@@ -102,7 +106,7 @@ fastreg_simd::dispatch! {
         // the remaining columns, one at a time
         while c0 < n {
             // SAFETY: column c0 < n of every row.
-            unsafe { panel::<Scalar, 4, 1>(Scalar, a, k, rows, wt.add(c0), n, b.map(|b| b.add(c0)), relu, c.add(c0), n) };
+            unsafe { panel::<Scalar, 4, 1>(Scalar, a, k, rows, wt.add(c0), n, b.map(|b| b.add(c0)), relu, c.add(c0), ldc) };
             c0 += 1;
         }
     }

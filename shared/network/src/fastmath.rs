@@ -117,6 +117,8 @@ mod mxcsr_tests {
         let kept = std::hint::black_box(tiny) * std::hint::black_box(1e-10f32);
         #[cfg(target_arch = "x86_64")]
         assert_eq!(flushed, 0.0);
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = flushed;
         assert!(kept > 0.0, "the register was not restored");
     }
 }

@@ -162,20 +162,25 @@ fn every_simd_level_matches_golden() {
         if level == fastreg_simd::active() {
             continue;
         }
-        let run = std::process::Command::new(&exe)
+        // a cross run (qemu-user) starts the child through the same runner cargo used
+        let runner = std::env::vars()
+            .find(|(k, _)| k.starts_with("CARGO_TARGET_") && k.ends_with("_RUNNER"))
+            .map(|(_, v)| v.split_whitespace().map(String::from).collect::<Vec<_>>())
+            .filter(|r| !r.is_empty());
+        let mut cmd = match &runner {
+            Some(r) => {
+                let mut c = std::process::Command::new(&r[0]);
+                c.args(&r[1..]).arg(&exe);
+                c
+            }
+            None => std::process::Command::new(&exe),
+        };
+        let out = cmd
             .args(["golden", "--nocapture", "--test-threads=2", "--skip", "every_simd_level"])
             .env(fastreg_simd::ENV, level.name())
             .env(CHILD, "1")
-            .output();
-        let out = match run {
-            Ok(out) => out,
-            // under qemu-user without binfmt a child cannot be started: the level is run by
-            // setting FASTREG_SIMD for the whole binary instead (README, aarch64)
-            Err(e) => {
-                eprintln!("{level}: cannot re-run the test binary ({e}); run with {}={level}", fastreg_simd::ENV);
-                continue;
-            }
-        };
+            .output()
+            .expect("re-run the test binary");
         let text = String::from_utf8_lossy(&out.stderr).into_owned() + &String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "golden at {level} failed:\n{text}");
         let ran = text.matches(&format!("at SIMD level {level}:")).count();

@@ -27,7 +27,9 @@ pub use transform::Pose;
 /// The folder of reference material (`../shared` beside a checkout: real scans, golden tensors, official
 /// checkpoints), from the environment variable `FASTREG_REFERENCE`. Tests that need it use this.
 pub fn reference_dir() -> Option<std::path::PathBuf> {
-    std::env::var_os("FASTREG_REFERENCE").map(std::path::PathBuf::from).filter(|p| p.is_dir())
+    // a relative path would resolve against each test's package folder, not where cargo was started:
+    // only a folder that holds the reference data counts
+    std::env::var_os("FASTREG_REFERENCE").map(std::path::PathBuf::from).filter(|p| p.join("data/real").is_dir())
 }
 
 /// For tests: the reference folder, or `None` with a note on stderr when `FASTREG_REFERENCE` is not set.
@@ -37,9 +39,9 @@ pub fn reference_or_skip() -> Option<std::path::PathBuf> {
     if dir.is_none() {
         assert!(
             std::env::var_os("CI").is_none(),
-            "FASTREG_REFERENCE is not set or not a folder: CI must point it at ../shared"
+            "FASTREG_REFERENCE is not set or not the reference folder: CI must point it at ../shared (an absolute path)"
         );
-        eprintln!("skipped: FASTREG_REFERENCE is not set (point it at the reference folder ../shared)");
+        eprintln!("skipped: FASTREG_REFERENCE is not set to the reference folder (FASTREG_REFERENCE=$PWD/../shared)");
     }
     dir
 }

@@ -185,7 +185,8 @@ macro_rules! dispatch {
     };
 }
 
-/// Indices of the set bits of an 8-bit mask, packed to the front (the AVX2 and NEON compress).
+/// Indices of the set bits of an 8-bit mask, packed to the front (the AVX2 compress).
+#[cfg(target_arch = "x86_64")]
 pub(crate) const fn compress_table() -> [[u32; 8]; 256] {
     let mut t = [[0u32; 8]; 256];
     let mut m = 0;
