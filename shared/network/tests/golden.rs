@@ -145,15 +145,14 @@ fn kitti_small_matches_golden() {
     check_case(&dir, "fastreg-kitti-small.safetensors", "fastreg-kitti-checkpoint.pth");
 }
 
-/// Set in the children of [`every_simd_level_matches_golden`].
-const CHILD: &str = "FASTREG_GOLDEN_LEVEL_CHILD";
-
 /// The golden cases again at every other SIMD level this CPU runs: this test binary re-runs itself
 /// with `FASTREG_SIMD` set (the level is decided once per process), and each child must pass and
-/// report the level it ran at.
+/// report the level it ran at. Where `FASTREG_SIMD` is already set (a child, or a run that chose its
+/// level), only that level runs.
 #[test]
 fn every_simd_level_matches_golden() {
-    if std::env::var_os(CHILD).is_some() {
+    if std::env::var_os(fastreg_simd::ENV).is_some() {
+        eprintln!("{} is set: the golden cases run at {} only", fastreg_simd::ENV, fastreg_simd::active());
         return;
     }
     let Some(_) = reference() else { return };
@@ -178,7 +177,6 @@ fn every_simd_level_matches_golden() {
         let out = cmd
             .args(["golden", "--nocapture", "--test-threads=2", "--skip", "every_simd_level"])
             .env(fastreg_simd::ENV, level.name())
-            .env(CHILD, "1")
             .output()
             .expect("re-run the test binary");
         let text = String::from_utf8_lossy(&out.stderr).into_owned() + &String::from_utf8_lossy(&out.stdout);
