@@ -383,13 +383,14 @@ fastreg_simd::dispatch! {
     /// tail lane by lane, branch-free.
     fn scan / scan_at <S>(s, c: [f32; 3], r2: f32, xs: &[f32], ys: &[f32], zs: &[f32], order: &[u32], hits: &mut Vec<u32>) {
         let len = xs.len().min(ys.len()).min(zs.len()).min(order.len());
-        let start = hits.len();
-        hits.resize(start + len + S::LANES, 0);
-        let mut n = start;
+        hits.reserve(len + S::LANES);
+        let mut n = hits.len();
+        let out = hits.as_mut_ptr();
         let (cx, cy, cz, rr) = (s.splat(c[0]), s.splat(c[1]), s.splat(c[2]), s.splat(r2));
         let mut k = 0;
-        // SAFETY: loads read k..k + LANES ≤ len; each compress writes at most LANES values at
-        // n ≤ start + k, inside the resized buffer.
+        // SAFETY: loads read k..k + LANES ≤ len; each store writes at most LANES values at
+        // n ≤ len₀ + k, inside the reserved capacity, and every value below the final n is written
+        // (kept lanes by the compress, tail hits by the store that precedes the count) before set_len.
         unsafe {
             while k + S::LANES <= len {
                 let dx = s.sub(cx, s.load(xs.as_ptr().add(k)));
@@ -397,16 +398,16 @@ fastreg_simd::dispatch! {
                 let dz = s.sub(cz, s.load(zs.as_ptr().add(k)));
                 let d2 = s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz));
                 let m = s.lt(d2, rr);
-                n += s.compress_store(m, s.load_u(order.as_ptr().add(k)), hits.as_mut_ptr().add(n));
+                n += s.compress_store(m, s.load_u(order.as_ptr().add(k)), out.add(n));
                 k += S::LANES;
             }
+            for k in k..len {
+                let (dx, dy, dz) = (c[0] - xs[k], c[1] - ys[k], c[2] - zs[k]);
+                out.add(n).write(order[k]);
+                n += usize::from((dx * dx + dy * dy) + dz * dz < r2);
+            }
+            hits.set_len(n);
         }
-        for k in k..len {
-            let (dx, dy, dz) = (c[0] - xs[k], c[1] - ys[k], c[2] - zs[k]);
-            hits[n] = order[k];
-            n += usize::from((dx * dx + dy * dy) + dz * dz < r2);
-        }
-        hits.truncate(n);
     }
 }
 
