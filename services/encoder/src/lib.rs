@@ -1,5 +1,5 @@
 //! Feature encoding: every agent's cloud is encoded once (encoder + self attention, both per cloud,
-//! spec §1-2) and its keypoints (`--keypoints`, 2048 by default) with their features are published
+//! semantics §1-2) and its keypoints (`--keypoints`, 2048 by default) with their features are published
 //! on `fastreg/agent/<id>/features`, so the matcher reuses them for every pair the agent is in.
 //!
 //! Agents are discovered by scanning for `fastreg/agent/*/cloud` services and join at run time; an

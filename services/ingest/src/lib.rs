@@ -1,4 +1,4 @@
-//! Lidar ingest: reads agents' sweeps from a source, voxelises them (0.3 m, spec §4) and publishes
+//! Lidar ingest: reads agents' sweeps from a source, voxelises them (0.3 m, semantics §4) and publishes
 //! each agent's cloud on `fastreg/agent/<id>/cloud` at sensor rate (or as fast as possible).
 //!
 //! Sources:

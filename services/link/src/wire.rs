@@ -23,7 +23,7 @@ pub const KIND_FEATURES: u8 = 1;
 pub const KIND_HELLO: u8 = 2;
 pub const FLAG_F32: u8 = 1;
 pub const FLAG_GT: u8 = 2;
-/// The keypoint counts a frame may carry and the width it must (the local bus's bounds, spec §1).
+/// The keypoint counts a frame may carry and the width it must (the local bus's bounds, semantics §1).
 pub const MIN_KEYPOINTS: usize = fastreg_messages::MIN_KEYPOINTS;
 pub const MAX_KEYPOINTS: usize = fastreg_messages::MAX_KEYPOINTS;
 pub const DIM: usize = fastreg_messages::FEATURE_DIM;

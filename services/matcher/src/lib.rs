@@ -1,5 +1,5 @@
 //! Cross-agent matching: keeps the newest encoded features of every agent and, for each pair the
-//! policy selects, runs the pair half of FastReg (cross attention, matching, RANSAC; spec §2-4) on
+//! policy selects, runs the pair half of FastReg (cross attention, matching, RANSAC; semantics §2-4) on
 //! the cached features, publishing `target_from_source` on `fastreg/pairs`. A new frame of one agent
 //! re-matches only the pairs it is in; nothing is re-encoded.
 

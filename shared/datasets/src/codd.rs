@@ -1,4 +1,4 @@
-//! CODD (Arnold et al., cooperative driving data set; spec §9): HDF5 snippets of simultaneous lidar
+//! CODD (Arnold et al., cooperative driving data set; semantics §9): HDF5 snippets of simultaneous lidar
 //! sweeps from every vehicle, read and written in CODD's layout, and the paper's pair protocol.
 //!
 //! Layout (all gzip 9, h5py's automatic chunking): `point_cloud` float16 `[frames, vehicles, 50000, 4]`
@@ -243,7 +243,7 @@ pub struct Pair {
     pub frame: usize,
     pub source: usize,
     pub target: usize,
-    /// `inv(T_c1) · T_c0` (spec §9).
+    /// `inv(T_c1) · T_c0` (semantics §9).
     pub target_from_source: Pose,
     pub distance: f64,
 }

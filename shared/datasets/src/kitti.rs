@@ -1,4 +1,4 @@
-//! KITTI odometry (spec §9, the FCGF/DGR protocol the official loader follows): scans
+//! KITTI odometry (semantics §9, the FCGF/DGR protocol the official loader follows): scans
 //! `sequences/XX/velodyne/NNNNNN.bin`, camera poses `poses/XX.txt`, calibration
 //! `sequences/XX/calib.txt`; pairs at most 10 m apart; train 0-5, validation 6-7, test 8-10.
 //!
@@ -19,7 +19,7 @@ use crate::{Error, Result};
 pub const TRAIN: std::ops::RangeInclusive<u32> = 0..=5;
 pub const VAL: std::ops::RangeInclusive<u32> = 6..=7;
 pub const TEST: std::ops::RangeInclusive<u32> = 8..=10;
-/// Pairs are at most this far apart (m), spec §9.
+/// Pairs are at most this far apart (m), semantics §9.
 pub const MIN_DIST: f64 = 10.0;
 
 /// How the ICP refinement is composed with the pose-derived transform.

@@ -1,5 +1,5 @@
 //! Data for FastReg: a CODD-like multi-vehicle lidar simulator, and the CODD reader and writer with
-//! the paper's pair protocol (spec §9).
+//! the paper's pair protocol (semantics §9).
 
 pub mod codd;
 pub mod kitti;

@@ -1,5 +1,5 @@
 //! Wire types of the fleet: `#[repr(C)]`, `ZeroCopySend`, with stable type names, so every process
-//! maps the same bytes in shared memory (iceoryx2 0.10, `../shared/spec/iceoryx2-0.10-notes.md`).
+//! maps the same bytes in shared memory (iceoryx2 0.10; `ARCHITECTURE.md` has the data flow).
 //!
 //! Services (one publish-subscribe service and an event service of the same name each):
 //! - `fastreg/agent/<id>/cloud`: header + `[WirePoint]`, the voxelised cloud (ingest → encoder);
@@ -16,7 +16,7 @@ pub mod log;
 
 /// Bumped whenever a wire type changes; receivers drop messages of another layout.
 pub const LAYOUT_VERSION: u32 = 1;
-/// Feature width (spec §1).
+/// Feature width (semantics §1).
 pub const FEATURE_DIM: usize = 128;
 /// Keypoints per feature message: publishers pre-size for the most, receivers accept any count in
 /// range (the encoder's `--keypoints`; the same bounds as `fastreg_network`).

@@ -1,4 +1,4 @@
-//! Graph attention (spec §2): CGConv over spatial neighbours (self), then CGConv over cosine-nearest
+//! Graph attention (semantics §2): CGConv over spatial neighbours (self), then CGConv over cosine-nearest
 //! features (cross), with PyG 1.7.2 / torch_cluster 1.5.9 semantics.
 //!
 //! `[x_i ‖ x_j] W = x_i W_top + x_j W_bot`, so each linear map is two per-node products (512 × 128 ×
@@ -338,7 +338,7 @@ impl Network {
         })
     }
 
-    /// Cross attention (conv2): messages flow from source nodes to target nodes only (spec §2); a source
+    /// Cross attention (conv2): messages flow from source nodes to target nodes only (semantics §2); a source
     /// node receives none, so its output is `x + BN2(0)`.
     pub fn cross_attention(&self, src: &[f32], tgt: &[f32]) -> CrossOutput {
         fastreg_registration::pool::in_pool(|| {

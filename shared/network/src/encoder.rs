@@ -1,4 +1,4 @@
-//! PointNet++ encoder (spec §1): four set-abstraction layers and one feature-propagation layer.
+//! PointNet++ encoder (semantics §1): four set-abstraction layers and one feature-propagation layer.
 //!
 //! SA: FPS centres → ball query (first `nsample` in array order) → `[x_nbr − centre, f_nbr]` →
 //! (conv + BN + ReLU)* → max over neighbours. Two exact rewrites make it fast:
@@ -359,7 +359,7 @@ fn feature_propagation(fp: &[Linear], xyz3: &[[f32; 3]], xyz4: &[[f32; 3]], f3: 
 }
 
 impl Network {
-    /// Encodes one cloud given as positions and intensities (raw metres in the sensor frame; spec §1:
+    /// Encodes one cloud given as positions and intensities (raw metres in the sensor frame; semantics §1:
     /// no normalisation). Clouds with fewer than 6000 points are accepted: FPS then repeats index 0
     /// once every point is taken, exactly as the CUDA kernel does, and the duplicated centres carry
     /// duplicated features. Remove zero padding before calling (see `pipeline`).

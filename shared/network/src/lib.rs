@@ -1,7 +1,7 @@
 //! The learned half of FastReg (Arnold et al., RA-L 2022), inference: a PointNet++ encoder
 //! (4 SA + 1 FP, 512 keypoints × 128 features), CGConv graph attention (one self layer over spatial
 //! neighbours, one cross layer over cosine-nearest features), L2 normalisation and argmax matching,
-//! with the official code's exact semantics (`fastreg-official-code.md` §1-3, cited as "spec §n").
+//! with the official code's exact semantics (`docs/semantics.md` §1-3, cited as "semantics §n").
 
 pub mod aligned;
 pub mod attention;

@@ -1,4 +1,4 @@
-//! Matching (spec §3): L2-normalised features, similarity `S = F_src F_tgtᵀ`, one argmax match per
+//! Matching (semantics §3): L2-normalised features, similarity `S = F_src F_tgtᵀ`, one argmax match per
 //! source keypoint (no mutual check, no threshold); `softmax(S / T)` with T = 0.01 is what training
 //! scores, and its argmax is the argmax of S.
 
@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use crate::gemm::matmul_abt;
 use crate::weights::FEATURE_DIM;
 
-/// The softmax temperature of the similarity (spec §3).
+/// The softmax temperature of the similarity (semantics §3).
 pub const TEMPERATURE: f32 = 0.01;
 
 /// `f / (‖f‖₂ + 1e-6)` per row (the sum of squares in channel order; rows in parallel).

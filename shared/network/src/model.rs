@@ -1,5 +1,5 @@
 //! The network's parameters in inference form: every conv + eval-mode BN folded into one affine map,
-//! `W' = W·γ/√(σ² + ε)`, `b' = β − μ·γ/√(σ² + ε)` (computed in f64), ε = 1e-5 (spec §1).
+//! `W' = W·γ/√(σ² + ε)`, `b' = β − μ·γ/√(σ² + ε)` (computed in f64), ε = 1e-5 (semantics §1).
 
 use serde::{Deserialize, Serialize};
 
@@ -65,13 +65,13 @@ pub struct SetAbstraction {
 }
 
 /// CGConv (PyG 1.7.2): `msg = σ(lin_f [x_i‖x_j]) ⊙ softplus(lin_s [x_i‖x_j])`, max aggregation,
-/// `out = BN(aggr) + x_i` (spec §2).
+/// `out = BN(aggr) + x_i` (semantics §2).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CgConv {
     pub lin_f: Linear,
     pub lin_s: Linear,
     pub bn: Affine,
-    /// `[x_i ‖ x_j] Wᵀ = x_i W_topᵀ + x_j W_botᵀ` (spec §2): the per-node maps `[f_top + b_f, f_bot,
+    /// `[x_i ‖ x_j] Wᵀ = x_i W_topᵀ + x_j W_botᵀ` (semantics §2): the per-node maps `[f_top + b_f, f_bot,
     /// s_top + b_s, s_bot]`, built at load.
     pub split: [Linear; 4],
 }
@@ -208,7 +208,7 @@ impl Network {
         Self::from_weights(&Weights::load(path)?)
     }
 
-    /// The keypoints per cloud: SA3's centre count (512 as built, spec §1).
+    /// The keypoints per cloud: SA3's centre count (512 as built, semantics §1).
     pub fn keypoints(&self) -> usize {
         self.sa.get(2).map_or(0, |l| l.npoint)
     }

@@ -1,4 +1,4 @@
-//! The registration pipeline (spec §0): voxelise → encode + self attention (per cloud, cacheable) →
+//! The registration pipeline (semantics §0): voxelise → encode + self attention (per cloud, cacheable) →
 //! cross attention → normalise → argmax matches → RANSAC → optional ICP on the voxelised clouds.
 
 use std::time::Instant;
@@ -94,7 +94,7 @@ impl FastReg {
     }
 
     /// Removes `(0,0,0,0)` padding rows and voxelises. The official loader keeps the padding, which
-    /// becomes one voxel at the origin (spec §10.5); dropping it is the documented deviation.
+    /// becomes one voxel at the origin (semantics §10.5); dropping it is the documented deviation.
     pub fn prepare(&self, cloud: &PointCloud) -> Result<PointCloud> {
         // copy only when something must go (a raw scan is megabytes)
         if cloud.points.iter().all(|p| p.is_finite() && *p != fastreg_registration::Point::default()) {

@@ -1,4 +1,4 @@
-//! Named weight tensors with the official state-dict names (spec §7), read from safetensors or a
+//! Named weight tensors with the official state-dict names (semantics §7), read from safetensors or a
 //! PyTorch `.pth`, checked against the architecture, and written as safetensors.
 
 use std::collections::BTreeMap;
@@ -42,7 +42,7 @@ impl Tensor {
     }
 }
 
-/// The SA layers' (npoint, radius m, nsample, conv channel list incl. the 3 relative-xyz inputs), spec §1.
+/// The SA layers' (npoint, radius m, nsample, conv channel list incl. the 3 relative-xyz inputs), semantics §1.
 pub const SA_LAYERS: [(usize, f32, usize, &[usize]); 4] = [
     (6000, 1.6, 48, &[4, 16, 32, 64]),
     (2048, 3.2, 32, &[67, 64, 64]),
@@ -86,7 +86,7 @@ pub fn official_shapes() -> Vec<(String, Vec<usize>)> {
     v
 }
 
-/// Freshly initialised weights with the official initialisation (spec §1-2): conv weights
+/// Freshly initialised weights with the official initialisation (semantics §1-2): conv weights
 /// Kaiming-normal (fan-in, gain √2), BN γ = 1, β = 0, running mean 0 and variance 1; CGConv linears
 /// U(±1/√fan_in) for weight and bias. Deterministic for a seed.
 pub fn init_official(seed: u64) -> Weights {
@@ -290,7 +290,7 @@ impl Weights {
         Ok(Weights { tensors: sum, metadata })
     }
 
-    /// Trainable parameters (conv and linear weights and biases, BN affine), spec §8: 417 248.
+    /// Trainable parameters (conv and linear weights and biases, BN affine), semantics §8: 417 248.
     pub fn trainable_parameters(&self) -> usize {
         self.tensors
             .iter()

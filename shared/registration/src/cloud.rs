@@ -81,7 +81,7 @@ impl PointCloud {
         before - self.points.len()
     }
     /// Drops the all-zero `(0, 0, 0, 0)` rows that padded data sets (CODD, the official KITTI loader)
-    /// carry (spec §6, §10.5); returns how many were dropped.
+    /// carry (semantics §6, §10.5); returns how many were dropped.
     pub fn strip_zero_padding(&mut self) -> usize {
         let before = self.points.len();
         self.points.retain(|p| *p != Point::default());

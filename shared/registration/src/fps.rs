@@ -1,4 +1,4 @@
-//! Farthest point sampling with the official CUDA semantics (spec §1 "Sampling", `sampling_gpu.cu`):
+//! Farthest point sampling with the official CUDA semantics (semantics §1 "Sampling", `sampling_gpu.cu`):
 //! start at index 0, a running minimum of squared distances initialised to 1e10, the next point is the
 //! argmax with ties to the **lower index**. When `m` exceeds the number of distinct points, the
 //! remaining picks are index 0 (every running minimum is 0 and the lowest index wins), as the kernel does.

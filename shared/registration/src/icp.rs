@@ -1,4 +1,4 @@
-//! Iterative closest point (spec §4 "ICP refinement", Open3D 0.13 `registration_icp`).
+//! Iterative closest point (semantics §4 "ICP refinement", Open3D 0.13 `registration_icp`).
 //!
 //! Each iteration pairs every transformed source point with its nearest target point closer than
 //! `max_correspondence_distance`, estimates an update (Kabsch for point-to-point; the linearised

@@ -1,7 +1,7 @@
 //! The non-learned half of FastReg (Arnold et al., RA-L 2022): point clouds and their file formats,
 //! voxel downsampling, spatial search, farthest point sampling, Procrustes, RANSAC, ICP and the
 //! evaluation metrics. No logging and no IPC live here; every function is a pure computation whose
-//! exact semantics follow `fastreg-official-code.md` (cited as "spec §n").
+//! exact semantics follow `docs/semantics.md` (cited as "semantics §n").
 
 pub mod cloud;
 pub mod error;

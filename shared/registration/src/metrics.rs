@@ -1,4 +1,4 @@
-//! Evaluation metrics (spec §6): translation error, rotation error, recall thresholds, overlap ratio.
+//! Evaluation metrics (semantics §6): translation error, rotation error, recall thresholds, overlap ratio.
 
 use rayon::prelude::*;
 

@@ -1,4 +1,4 @@
-//! RANSAC over putative correspondences `(source[i], target[i])` (spec §4, Open3D 0.13
+//! RANSAC over putative correspondences `(source[i], target[i])` (semantics §4, Open3D 0.13
 //! `registration_ransac_based_on_correspondence`), made deterministic and parallel:
 //!
 //! - each iteration draws 3 distinct correspondences from its own counter-based stream (seed,

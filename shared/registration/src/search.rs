@@ -160,7 +160,7 @@ impl NearestSearch for KdIndex {
     }
 }
 
-/// The PointNet++ ball query (spec §1, `ball_query_gpu.cu`): for each centre, the **first** `nsample`
+/// The PointNet++ ball query (semantics §1, `ball_query_gpu.cu`): for each centre, the **first** `nsample`
 /// indices in array order with `d² < r²` (strict), empty slots filled with the first index found.
 /// Returns `centres.len() × nsample` indices, row-major. A centre with no point in range (possible
 /// only when centres are not drawn from the points) gets index 0 throughout, as the kernel's zeroed

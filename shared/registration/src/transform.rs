@@ -99,7 +99,7 @@ pub fn apply_f32(m: &[[f32; 4]; 3], p: [f32; 3]) -> [f32; 3] {
     std::array::from_fn(|r| m[r][0] * p[0] + m[r][1] * p[1] + m[r][2] * p[2] + m[r][3])
 }
 
-/// A rotation about z by `yaw` radians (the training augmentation of spec §5).
+/// A rotation about z by `yaw` radians (the training augmentation of semantics §5).
 pub fn yaw(yaw: f64) -> Pose {
     Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw))
 }

@@ -1,10 +1,10 @@
-//! Voxel downsampling to voxel means (spec §4, Open3D 0.13 `voxel_down_sample`).
+//! Voxel downsampling to voxel means (semantics §4, Open3D 0.13 `voxel_down_sample`).
 //!
 //! Voxel index `floor((p − (min − s/2)) / s)` in f64; each voxel's mean is the f64 sum in input order
 //! divided by the count, cast to f32; intensity is averaged the same way. The output order is a fixed
 //! pseudo-random spatial order, ascending `splitmix64((ix << 42) | (iy << 21) | iz)`: the ball query
 //! takes the *first* k points in array order, so a sorted (spatially biased) order would change what the
-//! encoder sees (spec §1 "Grouping"). This is the order of the golden tensors.
+//! encoder sees (semantics §1 "Grouping"). This is the order of the golden tensors.
 
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};

@@ -1,4 +1,4 @@
-//! `fastreg eval`: the paper's evaluation (spec §6, Table II) on a CODD-layout split, for FastReg,
+//! `fastreg eval`: the paper's evaluation (semantics §6, Table II) on a CODD-layout split, for FastReg,
 //! FastReg + ICP, FastReg without attention (given its weights) and ICP from identity.
 //!
 //! Per pair: TE, RE, success (TE < 0.6 m and RE < 5°), one-sided overlap on the voxelised clouds and

@@ -42,7 +42,7 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
         let (te, re) = (translation_error(&r.target_from_source, &g), rotation_error_deg(&r.target_from_source, &g));
         (te, re, is_success(te, re))
     });
-    // overlap ratio under the ground truth, on the voxelised clouds (spec §6)
+    // overlap ratio under the ground truth, on the voxelised clouds (semantics §6)
     let overlap = gt.as_ref().map(|g| overlap_ratio(&vs.xyz(), &vt.xyz(), g, OVERLAP_GAMMA));
     if a.json {
         let v = json!({

@@ -1,4 +1,4 @@
-//! `fastreg train`: the official training recipe (spec §5) over CODD-layout snippets, with
+//! `fastreg train`: the official training recipe (semantics §5) over CODD-layout snippets, with
 //! checkpoints that resume exactly, a progress bar, CSV logs and a PNG of the curves.
 //!
 //! Determinism: epoch e visits the pairs in the order of a seeded shuffle of (seed, e), and every
@@ -37,7 +37,7 @@ fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     v
 }
 
-/// A training pair with its random yaws applied: `p' = Rz(y)·p`, `T' = R1 · T · R0⁻¹` (spec §5).
+/// A training pair with its random yaws applied: `p' = Rz(y)·p`, `T' = R1 · T · R0⁻¹` (semantics §5).
 fn augmented(reader: &mut Reader, arch: &Arch, cfg: &TrainConfig, epoch: usize, k: usize) -> Result<PreparedPair> {
     let (s, t, gt) = reader.clouds(k)?;
     let mut r = SplitMix::new(mix(cfg.seed ^ mix((epoch as u64) << 32 ^ k as u64) ^ 0x5eed));

@@ -1,4 +1,4 @@
-//! CODD's lidar (spec §9, CARLA `sensor.lidar.ray_cast`): 64 channels from −25° to +10°, 100 m range,
+//! CODD's lidar (semantics §9, CARLA `sensor.lidar.ray_cast`): 64 channels from −25° to +10°, 100 m range,
 //! 50 000 rays per 360° sweep at 5 Hz, intensity `exp(−0.004 · range)`, no noise and no dropout by
 //! default. Rays are cast against the static town (a BVH) and the moving objects (oriented boxes).
 

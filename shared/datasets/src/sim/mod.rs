@@ -1,4 +1,4 @@
-//! A procedural multi-vehicle lidar simulator faithful to how CODD was made (spec §9).
+//! A procedural multi-vehicle lidar simulator faithful to how CODD was made (semantics §9).
 
 pub mod bvh;
 pub mod lidar;

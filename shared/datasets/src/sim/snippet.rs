@@ -1,4 +1,4 @@
-//! Snippets as CODD makes them (spec §9): 125 frames at 5 Hz; Binomial(20, 0.444) + 1 vehicles spawned
+//! Snippets as CODD makes them (semantics §9): 125 frames at 5 Hz; Binomial(20, 0.444) + 1 vehicles spawned
 //! on lanes within 50 m of one random waypoint, driving along the roads; Binomial(8, 0.5) + 1
 //! pedestrians on the sidewalks; every vehicle carries CODD's lidar at CODD's mount height.
 

@@ -1,4 +1,4 @@
-//! Adam (Kingma & Ba 2015) as PyTorch's `torch.optim.Adam` with no weight decay (spec §5: lr 0.1,
+//! Adam (Kingma & Ba 2015) as PyTorch's `torch.optim.Adam` with no weight decay (semantics §5: lr 0.1,
 //! eps 1e-4, betas 0.9/0.999).
 
 /// Optimiser state over a flat parameter vector.

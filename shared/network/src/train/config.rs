@@ -1,4 +1,4 @@
-//! Training settings (spec §5) with the official defaults; read from TOML with unknown keys refused.
+//! Training settings (semantics §5) with the official defaults; read from TOML with unknown keys refused.
 
 use serde::{Deserialize, Serialize};
 
@@ -20,7 +20,7 @@ pub struct TrainConfig {
     pub adam_eps: f64,
     pub adam_beta1: f64,
     pub adam_beta2: f64,
-    /// Softmax temperature T and the weight λ of the negative term (spec §3).
+    /// Softmax temperature T and the weight λ of the negative term (semantics §3).
     pub temperature: f64,
     pub lambda: f64,
     /// Ground-truth correspondence radius between keypoints (m).

@@ -1,10 +1,10 @@
 //! The trainable FastReg network: the forward pass in training mode (BatchNorm on batch statistics,
-//! spec §1-2) and its backward pass, over a batch of pairs, built from [`super::ops`].
+//! semantics §1-2) and its backward pass, over a batch of pairs, built from [`super::ops`].
 //!
-//! Layout of a batch: cloud `2b` is pair b's source, `2b + 1` its target (spec §1 "Input"). BatchNorm
+//! Layout of a batch: cloud `2b` is pair b's source, `2b + 1` its target (semantics §1 "Input"). BatchNorm
 //! pools every cloud of the batch (SA/FP: all grouped rows, duplicates counted by multiplicity); the
 //! self-attention conv runs once over the sources and once over the targets (two BN batches, running
-//! stats updated twice); the cross conv runs over all nodes, cloud-0 nodes aggregating 0 (spec §2).
+//! stats updated twice); the cross conv runs over all nodes, cloud-0 nodes aggregating 0 (semantics §2).
 
 use std::collections::{BTreeMap, HashMap};
 use std::mem::MaybeUninit;
@@ -192,7 +192,7 @@ pub struct BatchStats {
 }
 
 impl<T: Real> TrainModel<T> {
-    /// The official initialisation (spec §1-2): conv Kaiming-normal (fan-in), BN γ = 1, β = 0; CGConv
+    /// The official initialisation (semantics §1-2): conv Kaiming-normal (fan-in), BN γ = 1, β = 0; CGConv
     /// linears U(±1/√fan_in); running mean 0, variance 1.
     pub fn init(arch: Arch, seed: u64) -> Result<Self> {
         arch.validate()?;
@@ -367,7 +367,7 @@ impl CloudGeometry {
 pub struct PreparedPair {
     /// Source and target: geometry and per-point intensity.
     pub clouds: [(CloudGeometry, Vec<f32>); 2],
-    /// Ground-truth target keypoint per source keypoint (spec §3: NN of `T·kp0` among kp1, < 1.6 m).
+    /// Ground-truth target keypoint per source keypoint (semantics §3: NN of `T·kp0` among kp1, < 1.6 m).
     pub gt: Vec<Option<u32>>,
 }
 
@@ -416,7 +416,7 @@ pub fn ground_truth(kp0: &[[f32; 3]], kp1: &[[f32; 3]], target_from_source: &Pos
         .collect()
 }
 
-/// Loss settings (spec §3).
+/// Loss settings (semantics §3).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LossConfig {
     pub temperature: f64,
@@ -825,7 +825,7 @@ impl<T: Real> TrainModel<T> {
         (df3, df4)
     }
 
-    /// CGConv (spec §2) with sources = targets = the rows of `x`: `out_i = BN(max_{j→i} σ(lin_f
+    /// CGConv (semantics §2) with sources = targets = the rows of `x`: `out_i = BN(max_{j→i} σ(lin_f
     /// [x_i‖x_j]) softplus(lin_s [x_i‖x_j])) + x_i`, 0 aggregated by nodes without edges.
     fn cg_forward(&self, conv: usize, x: &[T], edges: &Edges, stats: &mut Vec<BatchStats>) -> (Vec<T>, CgCache<T>) {
         let d = self.arch.dim();
@@ -878,7 +878,7 @@ impl<T: Real> TrainModel<T> {
     }
 
     /// Forward and backward over a batch; `None` when no pair has a ground-truth correspondence (the
-    /// official code would divide by zero, spec §3).
+    /// official code would divide by zero, semantics §3).
     pub fn step(&self, batch: &[PreparedPair], loss_cfg: &LossConfig) -> Option<StepOutput<T>> {
         self.run(batch, loss_cfg, true)
     }
@@ -966,7 +966,7 @@ impl<T: Real> TrainModel<T> {
             cross_cache = Some(cache);
         }
 
-        // loss (spec §3), batch-normalised: pair b's loss weighs npos_b / N_pos
+        // loss (semantics §3), batch-normalised: pair b's loss weighs npos_b / N_pos
         let norm = l2_normalise(&f, d);
         let mut dnorm = if backward { vec![T::zero(); f.len()] } else { Vec::new() };
         let (mut loss, mut correct) = (0f64, 0usize);

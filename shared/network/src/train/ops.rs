@@ -1,7 +1,7 @@
 //! Forward and backward of the network's operations.
 //!
 //! Rows may carry multiplicities: the ball query repeats a group's first hit, and training-mode
-//! BatchNorm counts every copy (spec §1 "BN in training"). A unique row with multiplicity m stands for
+//! BatchNorm counts every copy (semantics §1 "BN in training"). A unique row with multiplicity m stands for
 //! m identical rows, and the gradient it receives is the sum over its copies; the BatchNorm statistics
 //! and backward below weight rows accordingly, which is exact.
 
@@ -535,7 +535,7 @@ fn softplus<T: Real>(x: T) -> T {
     if x > T::cast(20.0) { x } else { x.exp().ln_1p() }
 }
 
-/// The CGConv gate with max aggregation (spec §2): `aggr[i] = max_{j ∈ edges[i]} σ(af_i + bf_j) ·
+/// The CGConv gate with max aggregation (semantics §2): `aggr[i] = max_{j ∈ edges[i]} σ(af_i + bf_j) ·
 /// softplus(as_i + bs_j)`, 0 for a node without edges. `af`, `as` are the target halves (bias
 /// included), `bf`, `bs` the source halves. Returns the aggregate and the winning source per (i, c).
 pub fn gate_max<T: Real>(af: &[T], as_: &[T], bf: &[T], bs: &[T], edges: &[Vec<u32>], d: usize) -> (Vec<T>, Vec<u32>) {
@@ -607,7 +607,7 @@ pub fn gate_max_backward<T: Real>(
 /// `(loss, Some((dF0, dF1)) when asked for, positives)`.
 pub type LossGrad<T> = (T, Option<(Vec<T>, Vec<T>)>, usize);
 
-/// The official matching loss (spec §3) over one pair: `P = softmax_rows(F0 F1ᵀ / T)`;
+/// The official matching loss (semantics §3) over one pair: `P = softmax_rows(F0 F1ᵀ / T)`;
 /// `loss = −mean_{pos} P + λ · mean_{neg} P` where row i's positive is `gt[i]` (rows without one are
 /// skipped) and its negatives are the other columns. Returns `(loss, dF0/dF1 when grad, positives)`;
 /// `None` when no row has a correspondence (the official code would produce NaN). Without `grad`
@@ -837,7 +837,7 @@ mod tests {
         assert_eq!(npos, 4);
         check("match dF0", &f0, &df0, &|v| match_loss(v, &f1, d, &gt, t, 10.0, true).map_or(0.0, |x| x.0));
         check("match dF1", &f1, &df1, &|v| match_loss(&f0, v, d, &gt, t, 10.0, true).map_or(0.0, |x| x.0));
-        // spec §3: the negative term is (1 + loss_pos)/(N − 1) exactly
+        // semantics §3: the negative term is (1 + loss_pos)/(N − 1) exactly
         let lpos = match_loss(&f0, &f1, d, &gt, t, 0.0, true).expect("pos").0;
         assert!((loss - (lpos + 10.0 * (1.0 + lpos) / (n1 as f64 - 1.0))).abs() < 1e-12);
         assert!(match_loss(&f0, &f1, d, &[None; 6], t, 10.0, true).is_none(), "no correspondence: skipped, not NaN");

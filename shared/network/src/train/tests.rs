@@ -149,7 +149,7 @@ fn weights_round_trip_and_running_stats_follow_pytorch() {
     let back = TrainModel::<f32>::from_weights(arch, &w).expect("reload");
     assert_eq!(back.params, model.params);
     assert_eq!(back.stats, model.stats);
-    // conv1 runs twice per step (sources, targets): two updates, as num_batches_tracked in spec §7
+    // conv1 runs twice per step (sources, targets): two updates, as num_batches_tracked in semantics §7
     assert_eq!(model.stats["gnn.conv1.bn"].batches, 2);
     assert_eq!(model.stats["gnn.conv2.bn"].batches, 1);
     let b = out.stats.iter().find(|s| s.prefix == "enc.fp1.mlp.layer0.bn.bn").expect("fp stats");
