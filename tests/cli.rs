@@ -79,6 +79,36 @@ fn info_names_a_broken_file_and_fails() {
 }
 
 #[test]
+fn icp_defaults_run_to_convergence_on_a_real_pair_started_3_degrees_off() {
+    let Some(dir) = reference() else { return };
+    let real = dir.join("data/real/kitti-ppp");
+    let gt = real.join("target_from_source_000005_to_000000.txt");
+    let gt_pose = fastreg_registration::transform::read(&gt).expect("gt");
+    let init =
+        fastreg_registration::transform::from_translation_rotvec([0.0; 3], [0.0, 0.0, 3f64.to_radians()]) * gt_pose;
+    let init_s = fastreg_registration::transform::format(&init);
+    let src = real.join("000005.bin");
+    let tgt = real.join("000000.bin");
+    let args = |extra: &[&str]| {
+        let mut a = vec!["icp", src.to_str().expect("utf8"), tgt.to_str().expect("utf8"), "--init", &init_s, "--json"];
+        a.extend_from_slice(extra);
+        let out = run("fastreg", &a);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).expect("json")
+    };
+    let gt_s = gt.to_str().expect("utf8");
+    let v = args(&["--gt", gt_s]);
+    assert_eq!(v["converged"], true, "{v}");
+    assert!(v["iterations"].as_u64().expect("iterations") < 100, "{v}");
+    assert!(v["te_m"].as_f64().expect("te") < 0.1 && v["re_deg"].as_f64().expect("re") < 0.5, "{v}");
+    // the pipeline's official 10 iterations, and Open3D's cap of 30, stop before it converges
+    for cap in ["10", "30"] {
+        let v = args(&["--max-iterations", cap, "--gt", gt_s]);
+        assert_eq!((v["converged"].as_bool(), v["iterations"].to_string()), (Some(false), cap.to_string()), "{v}");
+    }
+}
+
+#[test]
 fn icp_refines_kitti_pair_from_perturbed_start() {
     let Some(dir) = reference() else { return };
     let real = dir.join("data/real/kitti-ppp");

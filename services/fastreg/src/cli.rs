@@ -378,9 +378,17 @@ pub struct IcpArgs {
     /// Correspondence distance (m).
     #[arg(long, default_value_t = 0.5)]
     pub max_distance: f64,
-    #[arg(long, default_value_t = 10)]
+    /// Iteration cap. The standalone verb runs to convergence: Open3D's thresholds (changes of 1e-6)
+    /// under a cap of 100, since Open3D's cap of 30 stops point-to-point ICP on the real KITTI pair
+    /// started 3° off before it converges (it does at 42). The FastReg + ICP pipeline keeps the
+    /// official 10 iterations and 1e-4 (semantics §4).
+    #[arg(long, default_value_t = 100)]
     pub max_iterations: usize,
-    #[arg(long, default_value_t = 1e-4)]
+    /// Stop when the relative change of fitness is below this (and that of the RMSE below
+    /// `--relative-rmse`).
+    #[arg(long, default_value_t = 1e-6)]
+    pub relative_fitness: f64,
+    #[arg(long, default_value_t = 1e-6)]
     pub relative_rmse: f64,
     /// Ground-truth `target_from_source` (file or numbers): prints TE and RE against it.
     #[arg(long)]

@@ -26,6 +26,7 @@ pub fn run(a: &IcpArgs) -> Result<()> {
         },
         max_correspondence_distance: a.max_distance,
         max_iterations: a.max_iterations,
+        relative_fitness: a.relative_fitness,
         relative_rmse: a.relative_rmse,
         ..Default::default()
     };
