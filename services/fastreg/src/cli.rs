@@ -268,6 +268,10 @@ pub struct EvalArgs {
     /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
     #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
+    /// SA2,SA3,SA4 centre counts instead of `--keypoints`'s (SA3 is the keypoint count), e.g.
+    /// `2048,2048,256`: dense keypoints with the coarser levels sampled as at 512.
+    #[arg(long, value_parser = fastreg_network::parse_centres)]
+    pub centres: Option<[usize; 3]>,
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
     pub weights_no_att: Option<PathBuf>,
@@ -356,6 +360,10 @@ pub struct BenchArgs {
     /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
     #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
     pub keypoints: usize,
+    /// SA2,SA3,SA4 centre counts instead of `--keypoints`'s (SA3 is the keypoint count), e.g.
+    /// `2048,2048,256`: dense keypoints with the coarser levels sampled as at 512.
+    #[arg(long, value_parser = fastreg_network::parse_centres)]
+    pub centres: Option<[usize; 3]>,
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iterations: usize,

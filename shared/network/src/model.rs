@@ -227,6 +227,44 @@ impl Network {
     }
 }
 
+impl Network {
+    /// The same weights with SA2, SA3 and SA4 drawing `centres` (SA3's count is the keypoint count);
+    /// `with_keypoints(k)` is `[max(2048, 2k), k, k / 2]`. For settings that keep dense keypoints but
+    /// sample the coarser levels less (docs/RESULTS.md, "SIMD levels", the cost frontier).
+    pub fn with_centres(mut self, centres: [usize; 3]) -> Result<Self> {
+        check_centres(centres)?;
+        for (l, n) in self.sa[1..].iter_mut().zip(centres) {
+            l.npoint = n;
+        }
+        Ok(self)
+    }
+}
+
+/// Whether SA2, SA3, SA4 can draw `[sa2, sa3, sa4]` centres: SA3 a keypoint count
+/// ([`check_keypoints`]), each level at most its input (SA1's 6000 for SA2), and SA4 at least the 3
+/// centres feature propagation interpolates from.
+pub fn check_centres([sa2, sa3, sa4]: [usize; 3]) -> Result<()> {
+    check_keypoints(sa3)?;
+    if (3..=sa3).contains(&sa4) && (sa3..=SA_LAYERS[0].0).contains(&sa2) {
+        Ok(())
+    } else {
+        Err(crate::Error::Input(format!(
+            "centres: SA2 {sa2}, SA3 {sa3}, SA4 {sa4}: need 3 ≤ SA4 ≤ SA3 ≤ SA2 ≤ {}",
+            SA_LAYERS[0].0
+        )))
+    }
+}
+
+/// `--centres SA2,SA3,SA4` as the command line parses it.
+pub fn parse_centres(s: &str) -> std::result::Result<[usize; 3], String> {
+    let v: Vec<usize> = s
+        .split(',')
+        .map(|x| x.trim().parse::<usize>().map_err(|e| format!("centres: `{x}`: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    let c: [usize; 3] = v.try_into().map_err(|_| format!("centres: `{s}`: expected SA2,SA3,SA4"))?;
+    check_centres(c).map(|()| c).map_err(|e| e.to_string())
+}
+
 /// Keypoints per cloud the CLI and the services run at unless told otherwise. The shipped weights
 /// were trained at the official 512; at 2048 they register 278 of 278 validation pairs at overlap
 /// > 0.4 against 251 at 512 (models/README.md, "Keypoints per cloud").

@@ -162,6 +162,21 @@ fn keypoints_per_cloud_are_a_setting_of_the_same_weights() {
         let e = official.clone().with_keypoints(bad).expect_err("out of range");
         assert!(matches!(e, Error::Input(_)) && e.to_string().contains(&format!("keypoints: {bad}")), "{e}");
     }
+    // explicit centre counts: the keypoint presets are special cases, impossible ones are refused
+    for k in [512, 1024, 2048] {
+        let preset = official.clone().with_keypoints(k).expect("preset");
+        let explicit = official.clone().with_centres([2048usize.max(2 * k), k, k / 2]).expect("explicit");
+        assert_eq!(npoints(&explicit), npoints(&preset), "{k}");
+    }
+    let lean = official.clone().with_centres([2048, 2048, 256]).expect("lean");
+    assert_eq!(npoints(&lean), [6000, 2048, 2048, 256]);
+    for bad in [[2048, 2048, 2], [1024, 2048, 256], [7000, 2048, 256], [2048, 2049, 256], [2048, 512, 600]] {
+        let e = official.clone().with_centres(bad).expect_err("impossible centres");
+        let m = e.to_string();
+        assert!(matches!(e, Error::Input(_)) && (m.contains("centres") || m.contains("keypoints")), "{bad:?}: {m}");
+    }
+    assert_eq!(fastreg_network::parse_centres("2048, 2048,256"), Ok([2048, 2048, 256]));
+    assert!(fastreg_network::parse_centres("2048,2048").expect_err("two counts").contains("SA2,SA3,SA4"));
     // a 1024-keypoint cloud registers against a 512-keypoint one (fleet agents may differ)
     let mut r = fastreg_registration::rng::SplitMix::new(9);
     let cloud = PointCloud::new(

@@ -24,8 +24,17 @@ pub fn convert(src: &Path, dst: &Path) -> Result<()> {
 
 /// The weights at `keypoints` per cloud, with the paper's pipeline settings.
 pub fn load(weights: Option<&Path>, keypoints: usize) -> Result<FastReg> {
+    load_with(weights, keypoints, None)
+}
+
+/// [`load`], with SA2-SA4's centre counts set instead when `centres` is given.
+pub fn load_with(weights: Option<&Path>, keypoints: usize, centres: Option<[usize; 3]>) -> Result<FastReg> {
     let p = weights_path(weights)?;
     let net = Network::load(&p)?.with_keypoints(keypoints)?;
+    let net = match centres {
+        Some(c) => net.with_centres(c)?,
+        None => net,
+    };
     Ok(FastReg::new(net, FastRegConfig::default()))
 }
 
