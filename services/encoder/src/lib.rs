@@ -33,9 +33,11 @@ pub struct Args {
     /// Weights (default: `FASTREG_WEIGHTS`, else the shipped model).
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
-    /// Keypoints per cloud (512: the paper's; see `fastreg_network::Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
-    pub keypoints: usize,
+    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
+    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
+    /// in the official network.
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
     /// Milliseconds between discovery scans.
     #[arg(long, default_value_t = 300)]
     pub discovery_ms: u64,
@@ -116,7 +118,7 @@ pub fn run(a: &Args) -> Result<()> {
     tracing::info!(%simd, "kernels run at this SIMD level");
     let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
     let net = Network::load(&weights)
-        .and_then(|n| n.with_keypoints(a.keypoints))
+        .and_then(|n| n.with_density(a.keypoints))
         .with_context(|| format!("loading {}", weights.display()))?;
     let fr = FastReg::new(net, FastRegConfig::default());
     let config = ipc::config()?;
@@ -126,7 +128,7 @@ pub fn run(a: &Args) -> Result<()> {
     let mut last_scan: Option<Instant> = None;
     let mut last_cloud = Instant::now();
     let mut dropped = 0u64;
-    tracing::info!(weights = %weights.display(), keypoints = a.keypoints, "encoder up");
+    tracing::info!(weights = %weights.display(), density = %a.keypoints, "encoder up");
     loop {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());

@@ -30,8 +30,8 @@ pub enum Command {
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Keypoints per cloud (the paper's 512 up to 2048).
-        #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
-        keypoints: usize,
+        #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+        keypoints: fastreg_network::Centres,
         #[arg(long)]
         out: PathBuf,
     },
@@ -154,9 +154,11 @@ pub struct RegisterArgs {
     /// Weights (.safetensors or .pth); defaults to the shipped `models/fastreg-sim.safetensors`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
-    pub keypoints: usize,
+    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
+    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
+    /// in the official network.
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
     /// Refine with point-to-point ICP on the voxelised clouds ("FastReg + ICP").
     #[arg(long)]
     pub icp: bool,
@@ -207,9 +209,11 @@ pub struct StatsArgs {
 pub struct DemoArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
-    pub keypoints: usize,
+    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
+    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
+    /// in the official network.
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
     /// Print every fused pose against the direct estimate of the same agent and frame.
     #[arg(long)]
     pub fusion_table: bool,
@@ -265,13 +269,11 @@ pub struct EvalArgs {
     /// FastReg weights (default: `FASTREG_WEIGHTS`, else the shipped model).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
-    pub keypoints: usize,
-    /// SA2,SA3,SA4 centre counts instead of `--keypoints`'s (SA3 is the keypoint count), e.g.
-    /// `2048,2048,256`: dense keypoints with the coarser levels sampled as at 512.
-    #[arg(long, value_parser = fastreg_network::parse_centres)]
-    pub centres: Option<[usize; 3]>,
+    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
+    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
+    /// in the official network.
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
     pub weights_no_att: Option<PathBuf>,
@@ -357,13 +359,11 @@ pub struct BenchArgs {
     pub target: PathBuf,
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Keypoints per cloud (the paper's 512 up to 2048; `Network::with_keypoints`).
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_KEYPOINTS, value_parser = fastreg_network::parse_keypoints)]
-    pub keypoints: usize,
-    /// SA2,SA3,SA4 centre counts instead of `--keypoints`'s (SA3 is the keypoint count), e.g.
-    /// `2048,2048,256`: dense keypoints with the coarser levels sampled as at 512.
-    #[arg(long, value_parser = fastreg_network::parse_centres)]
-    pub centres: Option<[usize; 3]>,
+    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
+    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
+    /// in the official network.
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iterations: usize,

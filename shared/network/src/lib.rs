@@ -22,8 +22,8 @@ pub use error::{Error, Result};
 /// The SIMD layer the kernels run on (for binaries that report or check the level).
 pub use fastreg_simd as simd;
 pub use model::{
-    DEFAULT_KEYPOINTS, MAX_KEYPOINTS, MIN_KEYPOINTS, Network, check_centres, check_keypoints, parse_centres,
-    parse_keypoints,
+    Centres, DEFAULT_CENTRES, DEFAULT_KEYPOINTS, MAX_KEYPOINTS, MIN_KEYPOINTS, Network, check_centres, check_keypoints,
+    parse_density,
 };
 pub use pipeline::{EncodedCloud, FastReg, PairResult, StageTimes};
 pub use weights::Weights;

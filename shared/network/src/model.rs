@@ -216,21 +216,75 @@ impl Network {
     /// The same weights run at `k` keypoints: SA3 draws `k` centres, SA4 `k / 2` and SA2
     /// `max(2048, 2k)`, so every level keeps the official ratio to the next; `k = 512` is the
     /// official network. The layers are point-count agnostic; denser keypoints shrink the matching's
-    /// quantisation (docs/RESULTS.md, "Keypoints per cloud").
-    pub fn with_keypoints(mut self, k: usize) -> Result<Self> {
-        check_keypoints(k)?;
-        let sa2 = SA_LAYERS[1].0.max(2 * k);
-        for (l, n) in self.sa.iter_mut().zip([SA_LAYERS[0].0, sa2, k, k / 2]) {
-            l.npoint = n;
-        }
-        Ok(self)
+    /// quantisation (docs/RESULTS.md, "The cost frontier").
+    pub fn with_keypoints(self, k: usize) -> Result<Self> {
+        self.with_density(Centres::preset(k)?)
     }
 }
 
+/// The centre counts of SA2, SA3 and SA4: the network's density setting (SA1 always draws 6000). SA3's
+/// count is the keypoint count. What `--keypoints` sets: a count `K` means the preset
+/// `[max(2048, 2K), K, K/2]` ([`Network::with_keypoints`]), `SA2,SA3,SA4` the counts themselves.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Centres(pub [usize; 3]);
+
+impl Centres {
+    /// The preset for `k` keypoints: every level keeps the official ratio to the next.
+    pub fn preset(k: usize) -> Result<Self> {
+        check_keypoints(k)?;
+        Ok(Self([SA_LAYERS[1].0.max(2 * k), k, k / 2]))
+    }
+
+    /// Checked counts.
+    pub fn new(c: [usize; 3]) -> Result<Self> {
+        check_centres(c).map(|()| Self(c))
+    }
+
+    /// Keypoints per cloud (SA3's centres).
+    pub fn keypoints(self) -> usize {
+        self.0[1]
+    }
+}
+
+impl std::fmt::Display for Centres {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [a, b, c] = self.0;
+        write!(f, "{a},{b},{c}")
+    }
+}
+
+impl std::str::FromStr for Centres {
+    type Err = crate::Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        if s.contains(',') {
+            let v: Vec<usize> = s
+                .split(',')
+                .map(|x| x.trim().parse::<usize>().map_err(|e| crate::Error::Input(format!("centres: `{x}`: {e}"))))
+                .collect::<Result<_>>()?;
+            let c: [usize; 3] =
+                v.try_into().map_err(|_| crate::Error::Input(format!("centres: `{s}`: expected SA2,SA3,SA4")))?;
+            Self::new(c)
+        } else {
+            let k = s.trim().parse::<usize>().map_err(|e| crate::Error::Input(format!("keypoints: `{s}`: {e}")))?;
+            Self::preset(k)
+        }
+    }
+}
+
+/// The density the CLI and the services run at unless told otherwise: 2048 keypoints, with SA2 and
+/// SA4 at the official network's 2048 and 256 centres. Chosen on the two validation sets over the
+/// preset `[4096, 2048, 1024]`: 278 / 278 pairs at overlap > 0.4 for both and 599 / 600 against 597 /
+/// 600 over all overlaps, with 38 % fewer encoder multiply-adds (docs/RESULTS.md, "The cost frontier").
+pub const DEFAULT_CENTRES: Centres = Centres([2048, 2048, 256]);
+
 impl Network {
-    /// The same weights with SA2, SA3 and SA4 drawing `centres` (SA3's count is the keypoint count);
-    /// `with_keypoints(k)` is `[max(2048, 2k), k, k / 2]`. For settings that keep dense keypoints but
-    /// sample the coarser levels less (docs/RESULTS.md, "SIMD levels", the cost frontier).
+    /// The same weights at a density setting.
+    pub fn with_density(self, c: Centres) -> Result<Self> {
+        self.with_centres(c.0)
+    }
+
+    /// The same weights with SA2, SA3 and SA4 drawing `centres` (SA3's count is the keypoint count).
     pub fn with_centres(mut self, centres: [usize; 3]) -> Result<Self> {
         check_centres(centres)?;
         for (l, n) in self.sa[1..].iter_mut().zip(centres) {
@@ -255,31 +309,20 @@ pub fn check_centres([sa2, sa3, sa4]: [usize; 3]) -> Result<()> {
     }
 }
 
-/// `--centres SA2,SA3,SA4` as the command line parses it.
-pub fn parse_centres(s: &str) -> std::result::Result<[usize; 3], String> {
-    let v: Vec<usize> = s
-        .split(',')
-        .map(|x| x.trim().parse::<usize>().map_err(|e| format!("centres: `{x}`: {e}")))
-        .collect::<std::result::Result<_, _>>()?;
-    let c: [usize; 3] = v.try_into().map_err(|_| format!("centres: `{s}`: expected SA2,SA3,SA4"))?;
-    check_centres(c).map(|()| c).map_err(|e| e.to_string())
+/// `--keypoints` as every command line parses it: `K` (a preset) or `SA2,SA3,SA4`, refused by name
+/// before anything loads when the network cannot run it.
+pub fn parse_density(s: &str) -> std::result::Result<Centres, String> {
+    s.parse::<Centres>().map_err(|e| e.to_string())
 }
 
-/// Keypoints per cloud the CLI and the services run at unless told otherwise. The shipped weights
-/// were trained at the official 512; at 2048 they register 278 of 278 validation pairs at overlap
-/// > 0.4 against 251 at 512 (models/README.md, "Keypoints per cloud").
-pub const DEFAULT_KEYPOINTS: usize = 2048;
+/// Keypoints per cloud the CLI and the services run at unless told otherwise ([`DEFAULT_CENTRES`]'s).
+/// The shipped weights were trained at the official 512; at 2048 they register 278 of 278 validation
+/// pairs at overlap > 0.4 against 251 at 512 (models/README.md, "Evaluation").
+pub const DEFAULT_KEYPOINTS: usize = DEFAULT_CENTRES.0[1];
 /// The range `Network::with_keypoints` accepts: above the attention's 32 neighbours, and SA2's
 /// `2k` centres within SA1's 6000 (the wire types are sized for the maximum).
 pub const MIN_KEYPOINTS: usize = 64;
 pub const MAX_KEYPOINTS: usize = 2048;
-
-/// `--keypoints` as every command line parses it: a count that [`check_keypoints`] accepts, so a bad
-/// one is refused before anything loads.
-pub fn parse_keypoints(s: &str) -> std::result::Result<usize, String> {
-    let k = s.parse::<usize>().map_err(|e| format!("keypoints: `{s}`: {e}"))?;
-    check_keypoints(k).map(|()| k).map_err(|e| e.to_string())
-}
 
 /// Whether `k` keypoints per cloud can run: an even count in `MIN_KEYPOINTS..=MAX_KEYPOINTS`.
 pub fn check_keypoints(k: usize) -> Result<()> {

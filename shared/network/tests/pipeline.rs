@@ -175,8 +175,13 @@ fn keypoints_per_cloud_are_a_setting_of_the_same_weights() {
         let m = e.to_string();
         assert!(matches!(e, Error::Input(_)) && (m.contains("centres") || m.contains("keypoints")), "{bad:?}: {m}");
     }
-    assert_eq!(fastreg_network::parse_centres("2048, 2048,256"), Ok([2048, 2048, 256]));
-    assert!(fastreg_network::parse_centres("2048,2048").expect_err("two counts").contains("SA2,SA3,SA4"));
+    use fastreg_network::{Centres, DEFAULT_CENTRES, parse_density};
+    assert_eq!(parse_density("2048, 2048,256"), Ok(Centres([2048, 2048, 256])));
+    assert_eq!(parse_density("1024"), Ok(Centres([2048, 1024, 512])), "a count is the preset");
+    assert_eq!(parse_density(&DEFAULT_CENTRES.to_string()), Ok(DEFAULT_CENTRES), "the default round-trips");
+    assert!(parse_density("2048,2048").expect_err("two counts").contains("SA2,SA3,SA4"));
+    assert!(parse_density("513").expect_err("odd").contains("keypoints: 513"));
+    assert!(parse_density("2048,2048,2").expect_err("SA4 too small").contains("centres"));
     // a 1024-keypoint cloud registers against a 512-keypoint one (fleet agents may differ)
     let mut r = fastreg_registration::rng::SplitMix::new(9);
     let cloud = PointCloud::new(

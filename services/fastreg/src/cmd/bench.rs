@@ -4,7 +4,7 @@ use anyhow::Result;
 use fastreg_registration::io;
 use serde_json::json;
 
-use super::register::load_with;
+use super::register::load;
 use crate::cli::BenchArgs;
 
 fn summary(v: &mut [f64]) -> (f64, f64, f64) {
@@ -14,7 +14,7 @@ fn summary(v: &mut [f64]) -> (f64, f64, f64) {
 }
 
 pub fn run(a: &BenchArgs) -> Result<()> {
-    let fr = load_with(a.weights.as_deref(), a.keypoints, a.centres)?;
+    let fr = load(a.weights.as_deref(), a.keypoints)?;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
     let n = a.iterations.max(1);

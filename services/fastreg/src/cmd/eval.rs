@@ -157,14 +157,10 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Loads weights into a pipeline with the paper's settings at `keypoints` per cloud.
-fn pipeline(path: &Path, keypoints: usize, centres: Option<[usize; 3]>, seed: u64) -> Result<FastReg> {
+/// Loads weights into a pipeline with the paper's settings at a density (`--keypoints`).
+fn pipeline(path: &Path, density: fastreg_network::Centres, seed: u64) -> Result<FastReg> {
     let net = Network::load(path)
-        .and_then(|n| n.with_keypoints(keypoints))
-        .and_then(|n| match centres {
-            Some(c) => n.with_centres(c),
-            None => Ok(n),
-        })
+        .and_then(|n| n.with_density(density))
         .with_context(|| format!("weights {}", path.display()))?;
     let mut cfg = FastRegConfig::default();
     cfg.ransac.seed = seed;
@@ -242,8 +238,8 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let dir = a.data.join(&a.split);
     let split = Split::load(&dir)?;
     let weights = super::weights_path(a.weights.as_deref())?;
-    let main = pipeline(&weights, a.keypoints, a.centres, a.seed)?;
-    let no_att = a.weights_no_att.as_deref().map(|p| pipeline(p, a.keypoints, a.centres, a.seed)).transpose()?;
+    let main = pipeline(&weights, a.keypoints, a.seed)?;
+    let no_att = a.weights_no_att.as_deref().map(|p| pipeline(p, a.keypoints, a.seed)).transpose()?;
     let mut methods = vec!["fastreg".to_string(), "fastreg+icp".to_string()];
     if no_att.is_some() {
         methods.push("fastreg-att".into());

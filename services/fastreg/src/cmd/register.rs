@@ -4,7 +4,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::weights::{Tensor, Weights};
-use fastreg_network::{FastReg, Network};
+use fastreg_network::{Centres, FastReg, Network};
 use fastreg_registration::metrics::{OVERLAP_GAMMA, is_success, overlap_ratio, rotation_error_deg, translation_error};
 use fastreg_registration::{io, transform};
 use serde_json::json;
@@ -22,19 +22,10 @@ pub fn convert(src: &Path, dst: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The weights at `keypoints` per cloud, with the paper's pipeline settings.
-pub fn load(weights: Option<&Path>, keypoints: usize) -> Result<FastReg> {
-    load_with(weights, keypoints, None)
-}
-
-/// [`load`], with SA2-SA4's centre counts set instead when `centres` is given.
-pub fn load_with(weights: Option<&Path>, keypoints: usize, centres: Option<[usize; 3]>) -> Result<FastReg> {
+/// The weights at a density (`--keypoints`), with the paper's pipeline settings.
+pub fn load(weights: Option<&Path>, density: Centres) -> Result<FastReg> {
     let p = weights_path(weights)?;
-    let net = Network::load(&p)?.with_keypoints(keypoints)?;
-    let net = match centres {
-        Some(c) => net.with_centres(c)?,
-        None => net,
-    };
+    let net = Network::load(&p)?.with_density(density)?;
     Ok(FastReg::new(net, FastRegConfig::default()))
 }
 
@@ -102,7 +93,7 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn features(cloud: &Path, weights: Option<&Path>, keypoints: usize, out: &Path) -> Result<()> {
+pub fn features(cloud: &Path, weights: Option<&Path>, keypoints: Centres, out: &Path) -> Result<()> {
     let fr = load(weights, keypoints)?;
     let (c, _) = io::read(cloud)?;
     let v = fr.prepare(&c)?;
