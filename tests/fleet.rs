@@ -5,27 +5,22 @@ mod common;
 
 use common::run;
 
-/// The demo at 1 Hz and the paper's 512 keypoints: the late-join and restart checks are about which
-/// frames are paired, so the sensor rate and the per-cloud cost leave the stages time to keep up
-/// while the other tests of this file run beside it on two cores (at 2 Hz, under that load, whole
-/// frames were dropped by the encoder's backpressure and the late agent's first pair came at frame 6;
-/// at the default 2048 keypoints, 2.5× the work per frame, it missed its window once beside an
-/// evaluation). The default count's fleet path is covered by the encoder test below and tests/link.rs.
+/// The demo as shipped (5 Hz, the default density), shortened: agent 3 joins at frame 5.
 fn demo(extra: &[&str]) -> String {
-    let base = ["demo", "--frames", "7", "--late-frame", "3", "--rate-hz", "1", "--drain-s", "3", "--keypoints", "512"];
+    let base = ["demo", "--pairs", "--frames", "20", "--late-frame", "5", "--drain-s", "3"];
     let out = run("fastreg", &[&base[..], extra].concat());
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
     text
 }
 
-/// Rows of the demo's pair table: (frame, source, target, ok).
+/// Rows of the demo's pair table: (frame, source, target, ok), every status included.
 fn pairs(text: &str) -> Vec<(u64, u32, u32, bool)> {
     text.lines()
         .filter_map(|l| {
             let f: Vec<&str> = l.split_whitespace().collect();
             let (s, t) = f.get(1)?.split_once('→')?;
-            Some((f[0].parse().ok()?, s.parse().ok()?, t.parse().ok()?, f.get(4)? == &"yes"))
+            Some((f[0].parse().ok()?, s.parse().ok()?, t.parse().ok()?, f.get(7)? == &"yes"))
         })
         .collect()
 }
@@ -40,8 +35,8 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
     assert!(p.iter().all(|&(_, _, t, _)| t == 0), "ego policy: every pair targets agent 0\n{text}");
     assert!(p.iter().any(|&(_, s, _, ok)| s == 1 && ok), "agent 1 (near the ego) is registered\n{text}");
     let first3 = p.iter().filter(|r| r.1 == 3).map(|r| r.0).min();
-    assert!(first3.is_some_and(|f| (3..=5).contains(&f)), "agent 3 joins at frame 3: first pair {first3:?}\n{text}");
-    assert!(!p.iter().any(|r| r.1 == 3 && r.0 < 3), "agent 3 is not registered before it joins\n{text}");
+    assert!(first3.is_some_and(|f| (5..=8).contains(&f)), "agent 3 joins at frame 5: first pair {first3:?}\n{text}");
+    assert!(!p.iter().any(|r| r.1 == 3 && r.0 < 5), "agent 3 is not paired before it joins\n{text}");
     for stage in ["encode + self attention", "match (cross att. + RANSAC)", "sensor → fused pose"] {
         let row = text.lines().find(|l| l.starts_with(stage)).unwrap_or_else(|| panic!("no `{stage}` row\n{text}"));
         let n: usize = row[30..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("count");
@@ -58,7 +53,7 @@ fn killed_encoder_is_restarted_and_the_fleet_recovers() {
     assert_eq!(restarted, vec!["restarted: encoder ×1"], "{text}");
     let p = pairs(&text);
     let last = p.iter().map(|r| r.0).max().expect("pairs");
-    assert!(last >= 5, "pairs continue after the restart (last frame {last})\n{text}");
+    assert!(last >= 15, "pairs continue after the restart (last frame {last})\n{text}");
 }
 
 /// Malformed and oversized clouds sent to a running encoder are counted and dropped; the encoder
@@ -190,7 +185,7 @@ weights = "{}"
 [[process]]
 name = "matcher"
 binary = "fastreg-matcher"
-args = ["--ego", "0"]
+args = ["--ego", "0", "--global-deadline-ms", "0"]
 
 [[process]]
 name = "encoder"
@@ -222,7 +217,10 @@ restart = "never"
     let t = Instant::now();
     let mut got = None;
     while got.is_none() && t.elapsed() < Duration::from_secs(60) {
-        if let Ok(Some(s)) = sub.receive() {
+        // the first frames announce "no track yet"; the first registration follows
+        if let Ok(Some(s)) = sub.receive()
+            && fastreg_messages::Status::try_from(s.status).is_ok_and(fastreg_messages::Status::is_reported)
+        {
             got = Some(*s);
         }
         std::thread::sleep(Duration::from_millis(50));

@@ -344,7 +344,11 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     // and they register against veh-a's own
     let errs: Vec<(f64, f64, u64, u32)> = got
         .iter()
-        .filter(|m| m.source == 1 && m.target == 0)
+        .filter(|m| {
+            m.source == 1
+                && m.target == 0
+                && fastreg_messages::Status::try_from(m.status).is_ok_and(fastreg_messages::Status::is_reported)
+        })
         .map(|m| {
             let (te, re) = errors(m);
             (te, re, m.source_seq % 7, m.inliers)

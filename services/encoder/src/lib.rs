@@ -12,9 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
-use fastreg_messages::{
-    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, MAX_CLOUD_POINTS, MAX_KEYPOINTS, Stage, now_ns,
-};
+use fastreg_messages::{FEATURE_DIM, FeatureRow, Header, MAX_KEYPOINTS, Stage, now_ns};
 use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use iceoryx2::port::listener::Listener;
@@ -47,6 +45,22 @@ pub struct Args {
     /// Exit after this many seconds without any cloud (0: run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0.0)]
     pub idle_exit_s: f64,
+    /// `demand`: encode only the agents the matcher asks for while its demand is fresh (tracked
+    /// pairs need no features), every agent otherwise; `all`: every agent's every cloud.
+    #[arg(long, value_enum, default_value_t = Encode::Demand)]
+    pub encode: Encode,
+    /// A demand older than this is stale (ms): the encoder then encodes every agent.
+    #[arg(long, default_value_t = 1500)]
+    pub demand_fresh_ms: u64,
+    /// Scheduling niceness added at start (the matcher's tracking must not wait behind encodings).
+    #[arg(long, default_value_t = 0)]
+    pub nice: i32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Encode {
+    Demand,
+    All,
 }
 
 struct AgentPorts {
@@ -96,23 +110,6 @@ fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
     })
 }
 
-/// Why a cloud message was dropped.
-fn check(h: &Header, pts: &[fastreg_messages::WirePoint], agent: u32) -> std::result::Result<(), String> {
-    if h.layout != LAYOUT_VERSION {
-        return Err(format!("layout {} (expected {LAYOUT_VERSION})", h.layout));
-    }
-    if h.agent != agent {
-        return Err(format!("header names agent {} on agent {agent}'s service", h.agent));
-    }
-    if pts.is_empty() || pts.len() > MAX_CLOUD_POINTS {
-        return Err(format!("{} points (1..={MAX_CLOUD_POINTS} accepted)", pts.len()));
-    }
-    if let Some(i) = pts.iter().position(|p| ![p.x, p.y, p.z, p.intensity].iter().all(|v| v.is_finite())) {
-        return Err(format!("point {i} is not finite"));
-    }
-    Ok(())
-}
-
 pub fn run(a: &Args) -> Result<()> {
     let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV)?;
     tracing::info!(%simd, "kernels run at this SIMD level");
@@ -121,8 +118,19 @@ pub fn run(a: &Args) -> Result<()> {
         .and_then(|n| n.with_density(a.keypoints))
         .with_context(|| format!("loading {}", weights.display()))?;
     let fr = FastReg::new(net, FastRegConfig::default());
+    if a.nice != 0 {
+        // SAFETY: nice(2) only changes this process's scheduling priority.
+        let r = unsafe { libc::nice(a.nice) };
+        tracing::info!(nice = r, "scheduling priority lowered");
+    }
     let config = ipc::config()?;
     let node = ipc::node("encoder", &config)?;
+    let demand_svc = ipc::demand_service(&node)?;
+    let demand_sub =
+        demand_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("demand subscriber: {e:?}"))?;
+    // the newest demand: agents, most valuable first, and when it arrived
+    let mut demand: Option<(Vec<u32>, Instant)> = None;
+    let (mut skipped, mut encoded_total) = (0u64, 0u64);
     let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
     let mut agents: BTreeMap<u32, AgentPorts> = BTreeMap::new();
     let mut last_scan: Option<Instant> = None;
@@ -142,10 +150,39 @@ pub fn run(a: &Args) -> Result<()> {
         }
         let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
         if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {
-            tracing::info!("termination requested");
+            tracing::info!(dropped, skipped, encoded = encoded_total, "termination requested");
             return Ok(());
         }
+        while let Ok(Some(d)) = demand_sub.receive() {
+            match d.agents() {
+                Ok(ag) => demand = Some((ag.to_vec(), Instant::now())),
+                Err(why) => {
+                    dropped += 1;
+                    tracing::warn!(dropped, "dropped a malformed demand: {why}");
+                }
+            }
+        }
+        let wanted: Option<&[u32]> = match (&demand, a.encode) {
+            (Some((ag, at)), Encode::Demand) if at.elapsed() < Duration::from_millis(a.demand_fresh_ms) => Some(ag),
+            _ => None,
+        };
+        // demanded agents in the demand's order, then (without a demand) everyone
+        let mut order: Vec<u32> = match wanted {
+            Some(w) => w.iter().copied().filter(|id| agents.contains_key(id)).collect(),
+            None => agents.keys().copied().collect(),
+        };
+        order.dedup();
         for (&id, p) in agents.iter_mut() {
+            // not needed now: the newest clouds stay queued (safe overflow keeps the newest) for
+            // when a demand names the agent; the agent is still alive
+            if !order.contains(&id) && p.subscriber.has_samples().unwrap_or(false) {
+                skipped += 1;
+                p.last_seen = Instant::now();
+                last_cloud = Instant::now();
+            }
+        }
+        for id in order {
+            let Some(p) = agents.get_mut(&id) else { continue };
             // the newest cloud only
             let mut newest = None;
             loop {
@@ -163,7 +200,7 @@ pub fn run(a: &Args) -> Result<()> {
             last_cloud = Instant::now();
             let received = now_ns();
             let h = *sample.user_header();
-            if let Err(why) = check(&h, sample.payload(), id) {
+            if let Err(why) = fastreg_messages::check_cloud(&h, sample.payload(), id) {
                 dropped += 1;
                 tracing::warn!(agent = id, dropped, "dropped a malformed cloud: {why}");
                 continue;
@@ -203,10 +240,11 @@ pub fn run(a: &Args) -> Result<()> {
             }
             let _ = p.notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
             p.encoded += 1;
+            encoded_total += 1;
             tracing::debug!(agent = id, seq = h.seq, ms = enc.encode_ms + enc.self_attention_ms, "encoded");
         }
         if a.idle_exit_s > 0.0 && last_cloud.elapsed().as_secs_f64() > a.idle_exit_s {
-            tracing::info!(agents = agents.len(), dropped, "idle; exiting");
+            tracing::info!(agents = agents.len(), dropped, skipped, encoded = encoded_total, "idle; exiting");
             return Ok(());
         }
     }

@@ -184,6 +184,70 @@ pub enum FleetCommand {
         #[arg(long)]
         logs: Option<PathBuf>,
     },
+    /// Replay simulated scenes offline through the matcher's pair trackers and schedule (global
+    /// registrations in process): right share, precision, and cost of tracking against global.
+    Replay(ReplayArgs),
+    /// Fit the confidence model on validation towns and print its precision–recall table.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SceneArgs {
+    /// Simulated towns (17-20: validation, 21-24: test).
+    #[arg(long, value_delimiter = ',', default_value = "17,18,19,20")]
+    pub maps: Vec<u32>,
+    /// Scene seeds per town.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub seeds: Vec<u64>,
+    #[arg(long, default_value_t = 8)]
+    pub agents: usize,
+    #[arg(long, default_value_t = 50)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 5.0)]
+    pub rate_hz: f64,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
+    /// `ego` or `all`.
+    #[arg(long, default_value = "ego")]
+    pub policy: String,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Also replay with a global registration of every pair at every frame (no tracking), on the
+    /// same frames.
+    #[arg(long)]
+    pub compare_global: bool,
+    /// A confidence model (default: the shipped `models/confidence.json`).
+    #[arg(long)]
+    pub confidence: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CalibrateArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Global samples at every N-th frame.
+    #[arg(long, default_value_t = 5)]
+    pub every: usize,
+    /// Lowest precision the chosen threshold must reach on these samples.
+    #[arg(long, default_value_t = 0.995)]
+    pub precision: f64,
+    /// Write the fitted model here (JSON, the format of `models/confidence.json`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write the precision–recall curves (PNG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Write every sample (evidence and whether it was right) as JSON lines.
+    #[arg(long)]
+    pub samples: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -218,13 +282,13 @@ pub struct DemoArgs {
     #[arg(long)]
     pub fusion_table: bool,
     /// Frames each agent publishes.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 50)]
     pub frames: usize,
     /// Sensor rate (Hz).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 5.0)]
     pub rate_hz: f64,
     /// The frame at which agent 3 joins.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 10)]
     pub late_frame: usize,
     /// Simulated town (21-24: the test towns).
     #[arg(long, default_value_t = 21)]
@@ -232,8 +296,14 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 3)]
     pub seed: u64,
     /// Seconds to keep collecting after ingest finished.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 2.0)]
     pub drain_s: f64,
+    /// Register every pair globally at every frame (the fleet without tracking), for comparison.
+    #[arg(long)]
+    pub no_tracking: bool,
+    /// Print one line per pair estimate.
+    #[arg(long)]
+    pub pairs: bool,
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 120.0)]
     pub timeout_s: f64,

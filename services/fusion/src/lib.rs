@@ -1,17 +1,18 @@
-//! Pose fusion: collects the pair estimates of each frame from `fastreg/pairs`, fuses them
-//! (`fastreg_fusion::FleetFusion`: pose graph with outlier rejection, then a per-agent filter) and
-//! publishes every agent's pose in the ego frame on `fastreg/poses`.
-//!
-//! A frame is fused when a pair of a newer frame arrives or when no pair came for `--settle-ms`.
+//! Pose fusion: every agent's pose in the ego frame, published as the pair estimates of a frame
+//! arrive (incremental, no settle wait). Each arrival re-solves the frame's robust pose graph
+//! (`fastreg_fusion::graph`: Cauchy kernel, triangle-cycle checks) over the estimates the matcher
+//! vouches for (registered or tracked) and publishes every agent the graph places that was not yet
+//! published as well for this frame: directly, or through a third agent. An agent the graph cannot
+//! place gets its pair's own status (a track's prediction, or unknown) with the reason.
 
+use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use fastreg_fusion::filter::{FilterConfig, TrackStatus};
-use fastreg_fusion::fleet::{FleetFusion, PairEstimate};
-use fastreg_fusion::graph::SolveConfig;
+use fastreg_fusion::graph::{Edge, EdgeVerdict, PoseGraph, SolveConfig};
 use fastreg_messages::ipc::{self, EV_DATA, Svc};
-use fastreg_messages::{LAYOUT_VERSION, PairMsg, PoseMsg, STAGES, Stage, now_ns, pose_of, rows_of};
+use fastreg_messages::{LAYOUT_VERSION, PairMsg, PoseMsg, Reason, Stage, Status, now_ns, pose_of, rows_of};
+use fastreg_registration::Pose;
 use iceoryx2::prelude::*;
 use nalgebra::Matrix6;
 
@@ -21,23 +22,16 @@ pub struct Args {
     /// The ego agent: poses are reported in its frame.
     #[arg(long, default_value_t = 0)]
     pub ego: u32,
-    /// Fuse a frame after this long without a new pair of it (ms).
-    #[arg(long, default_value_t = 150)]
-    pub settle_ms: u64,
-    /// Registrations with fewer RANSAC inliers are not fused.
-    #[arg(long, default_value_t = 10)]
-    pub min_inliers: u32,
     /// Exit after this many seconds without any pair (0: run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0.0)]
     pub idle_exit_s: f64,
 }
 
-/// Information of one RANSAC estimate over (ω, t): isotropic, growing with the inlier count
-/// (σ_rot ≈ 0.5°, σ_t ≈ 0.1 m per axis at 50 inliers; 0.22 m at 10: what correct registrations of
-/// the simulated test towns show, docs/RESULTS.md; wrong ones are the gate's and the graph's job).
-pub fn information(inliers: u32) -> Matrix6<f64> {
-    let k = f64::from(inliers.max(1)) / 50.0;
-    let (r, t) = (0.5f64.to_radians(), 0.1);
+/// Information of a verified estimate over (ω, t): σ_rot 0.3°, σ_t 0.08 m per axis (what verified
+/// refinements of the simulated validation towns show, docs/RESULTS.md), scaled by its confidence.
+pub fn information(confidence: f64) -> Matrix6<f64> {
+    let (r, t) = (0.3f64.to_radians(), 0.08);
+    let k = confidence.clamp(0.05, 1.0);
     Matrix6::from_diagonal(&nalgebra::Vector6::new(
         k / (r * r),
         k / (r * r),
@@ -48,12 +42,141 @@ pub fn information(inliers: u32) -> Matrix6<f64> {
     ))
 }
 
-fn status_code(s: TrackStatus) -> u32 {
+/// A pair estimate as fusion takes it.
+#[derive(Clone, Debug)]
+pub struct Estimate {
+    pub source: u32,
+    pub target: u32,
+    pub status: Status,
+    pub reason: Reason,
+    pub confidence: f64,
+    /// Present for every status but unknown.
+    pub target_from_source: Option<Pose>,
+}
+
+/// Why a pair message was refused.
+pub fn estimate_of(m: &PairMsg) -> std::result::Result<Estimate, String> {
+    if m.layout != LAYOUT_VERSION {
+        return Err(format!("layout {} (expected {LAYOUT_VERSION})", m.layout));
+    }
+    let status = Status::try_from(m.status).map_err(|c| format!("status code {c}"))?;
+    let reason = Reason::try_from(m.reason).map_err(|c| format!("reason code {c}"))?;
+    if !(0.0..=1.0).contains(&m.confidence) {
+        return Err(format!("confidence {}", m.confidence));
+    }
+    let target_from_source = match status {
+        Status::Unknown => None,
+        _ => Some(pose_of(&m.target_from_source).ok_or("pose rows are not a rigid transform")?),
+    };
+    Ok(Estimate { source: m.source, target: m.target, status, reason, confidence: m.confidence, target_from_source })
+}
+
+/// One agent's pose of the frame being fused.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AgentPose {
+    pub agent: u32,
+    pub status: Status,
+    pub reason: Reason,
+    pub confidence: f64,
+    pub ego_from_agent: Option<Pose>,
+    pub covariance_diag: [f64; 6],
+}
+
+/// The frame being fused: its estimates and what was published for it.
+#[derive(Debug, Default)]
+pub struct Frame {
+    pub estimates: Vec<Estimate>,
+    pub published: BTreeMap<u32, Status>,
+}
+
+fn rank(s: Status) -> u8 {
     match s {
-        TrackStatus::Unknown => 0,
-        TrackStatus::Registered => 1,
-        TrackStatus::Predicted => 2,
-        TrackStatus::Lost => 3,
+        Status::Unknown => 0,
+        Status::Predicted => 1,
+        Status::Tracked => 2,
+        Status::Registered => 3,
+    }
+}
+
+impl Frame {
+    /// Adds an estimate and returns the agents whose pose is new or better for this frame.
+    pub fn add(&mut self, ego: u32, e: Estimate, solve: &SolveConfig) -> Vec<AgentPose> {
+        self.estimates.push(e);
+        let mut out = Vec::new();
+        // the graph over the vouched-for estimates
+        let reported: Vec<&Estimate> = self.estimates.iter().filter(|e| e.status.is_reported()).collect();
+        let mut ids: Vec<u32> = vec![ego];
+        for e in &reported {
+            for a in [e.source, e.target] {
+                if !ids.contains(&a) {
+                    ids.push(a);
+                }
+            }
+        }
+        let index = |a: u32| ids.iter().position(|&x| x == a).unwrap_or(0);
+        let mut g = PoseGraph::new(ids.len(), 0);
+        for e in &reported {
+            if let Some(p) = e.target_from_source {
+                g.edges.push(Edge {
+                    source: index(e.source),
+                    target: index(e.target),
+                    target_from_source: p,
+                    information: information(e.confidence),
+                });
+            }
+        }
+        let sol = g.solve(solve);
+        for (k, &id) in ids.iter().enumerate().skip(1) {
+            let Some(p) = &sol.poses[k] else { continue };
+            if !(p.covariance.iter().all(|v| v.is_finite()) && p.covariance.trace() > 0.0) {
+                continue;
+            }
+            // the strongest accepted estimate at this agent names its status and confidence
+            let best = reported
+                .iter()
+                .zip(&sol.verdicts)
+                .filter(|(e, v)| (e.source == id || e.target == id) && matches!(v, EdgeVerdict::Accepted { .. }))
+                .map(|(e, _)| *e)
+                .max_by(|a, b| a.confidence.total_cmp(&b.confidence));
+            let Some(best) = best else { continue };
+            if self.published.get(&id).is_some_and(|s| rank(*s) >= rank(best.status)) {
+                continue;
+            }
+            self.published.insert(id, best.status);
+            out.push(AgentPose {
+                agent: id,
+                status: best.status,
+                reason: Reason::None,
+                confidence: best.confidence,
+                ego_from_agent: Some(p.ego_from_agent),
+                covariance_diag: std::array::from_fn(|i| p.covariance[(i, i)]),
+            });
+        }
+        // an estimate the graph cannot vouch for: its agent gets the pair's own status once
+        let Some(e) = self.estimates.last() else { return out };
+        let other = if e.target == ego {
+            Some(e.source)
+        } else if e.source == ego {
+            Some(e.target)
+        } else {
+            None
+        };
+        if let Some(id) = other
+            && !self.published.contains_key(&id)
+            && !e.status.is_reported()
+        {
+            let ego_from_agent = e.target_from_source.map(|p| if e.target == ego { p } else { p.inverse() });
+            self.published.insert(id, e.status);
+            out.push(AgentPose {
+                agent: id,
+                status: e.status,
+                reason: e.reason,
+                confidence: e.confidence,
+                ego_from_agent,
+                covariance_diag: [0.0; 6],
+            });
+        }
+        out
     }
 }
 
@@ -69,84 +192,120 @@ pub fn run(a: &Args) -> Result<()> {
     let pose_events = ipc::event_service(&node, fastreg_messages::POSES_SERVICE)?;
     let notifier = pose_events.notifier_builder().create().map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
     let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
-    let mut fusion = FleetFusion::new(a.ego, SolveConfig::default(), FilterConfig::default());
-    // the frame being collected: (seq, estimates, newest stamps, last arrival)
-    let mut pending: Option<(u64, Vec<PairEstimate>, [u64; STAGES], Instant)> = None;
+    let solve = SolveConfig::default();
+    // frames by their sequence number; the newest few are kept for late estimates
+    let mut frames: BTreeMap<u64, Frame> = BTreeMap::new();
     let mut last_pair = Instant::now();
-    let (mut dropped, mut fused) = (0u64, 0u64);
+    let (mut dropped, mut published) = (0u64, 0u64);
     tracing::info!(ego = a.ego, "fusion up");
-    let mut flush = |pending: &mut Option<(u64, Vec<PairEstimate>, [u64; STAGES], Instant)>| {
-        let Some((seq, est, stamps, _)) = pending.take() else { return };
-        let _span = tracing::debug_span!("fuse", seq, pairs = est.len()).entered();
-        let t = stamps[Stage::Sensor as usize] as f64 * 1e-9;
-        let report = fusion.step(t, &est);
-        let mut stamps = stamps;
-        stamps[Stage::FusionOut as usize] = now_ns();
-        for s in &report.agents {
-            let mut cov = [0.0; 6];
-            for (i, c) in cov.iter_mut().enumerate() {
-                *c = s.covariance[(i, i)];
-            }
-            let m = PoseMsg {
-                ego: a.ego,
-                agent: s.agent,
-                status: status_code(s.status),
-                seq,
-                ego_from_agent: s.ego_from_agent.as_ref().map_or(fastreg_messages::IDENTITY, rows_of),
-                covariance_diag: cov,
-                age_s: s.age,
-                stamps_ns: stamps,
-                ..Default::default()
-            };
-            if let Err(e) = publisher.send_copy(m) {
-                tracing::warn!("sending a pose failed: {e:?}");
-            }
-        }
-        let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
-        fused += 1;
-        tracing::debug!(seq, pairs = est.len(), fused, verdicts = ?report.verdicts, updates = ?report.updates, "fused a frame");
-    };
     loop {
-        if !ipc::wait_any(&waitset, &[&listener], Duration::from_millis(a.settle_ms.max(10)))? {
-            flush(&mut pending);
-            tracing::info!(dropped, "termination requested");
+        if !ipc::wait_any(&waitset, &[&listener], Duration::from_millis(100))? {
+            tracing::info!(dropped, published, "termination requested");
             return Ok(());
         }
         while let Ok(Some(s)) = subscriber.receive() {
             let m: PairMsg = *s;
             last_pair = Instant::now();
-            let Some(target_from_source) = pose_of(&m.target_from_source).filter(|_| m.layout == LAYOUT_VERSION) else {
-                dropped += 1;
-                tracing::warn!(dropped, "dropped a malformed pair message");
-                continue;
+            let e = match estimate_of(&m) {
+                Ok(e) => e,
+                Err(why) => {
+                    dropped += 1;
+                    tracing::warn!(dropped, "dropped a malformed pair message: {why}");
+                    continue;
+                }
             };
-            if m.inliers < a.min_inliers {
-                continue;
-            }
-            let seq = m.source_seq.max(m.target_seq);
-            if pending.as_ref().is_some_and(|p| seq > p.0) {
-                flush(&mut pending);
-            }
             let mut stamps = m.stamps_ns;
             stamps[Stage::FusionIn as usize] = now_ns();
-            let p = pending.get_or_insert_with(|| (seq, Vec::new(), stamps, Instant::now()));
-            if seq == p.0 {
-                p.1.push(PairEstimate {
-                    source: m.source,
-                    target: m.target,
-                    target_from_source,
-                    information: information(m.inliers),
-                });
-                p.3 = Instant::now();
+            let seq = m.source_seq.max(m.target_seq);
+            let _span = tracing::debug_span!("fuse", seq, source = m.source, target = m.target).entered();
+            let out = frames.entry(seq).or_default().add(a.ego, e, &solve);
+            while frames.len() > 8 {
+                frames.pop_first();
             }
-        }
-        if pending.as_ref().is_some_and(|p| p.3.elapsed() >= Duration::from_millis(a.settle_ms)) {
-            flush(&mut pending);
+            stamps[Stage::FusionOut as usize] = now_ns();
+            for p in out {
+                let msg = PoseMsg {
+                    ego: a.ego,
+                    agent: p.agent,
+                    status: p.status as u32,
+                    reason: p.reason as u32,
+                    seq,
+                    ego_from_agent: p.ego_from_agent.as_ref().map_or(fastreg_messages::IDENTITY, rows_of),
+                    covariance_diag: p.covariance_diag,
+                    confidence: p.confidence,
+                    stamps_ns: stamps,
+                    ..Default::default()
+                };
+                match publisher.send_copy(msg) {
+                    Ok(_) => published += 1,
+                    Err(e) => tracing::warn!("sending a pose failed: {e:?}"),
+                }
+            }
+            let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
         }
         if a.idle_exit_s > 0.0 && last_pair.elapsed().as_secs_f64() > a.idle_exit_s {
-            flush(&mut pending);
-            tracing::info!(dropped, "idle; exiting");
+            tracing::info!(dropped, published, "idle; exiting");
             return Ok(());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fastreg_registration::transform::from_translation_rotvec;
+
+    fn est(source: u32, target: u32, status: Status, conf: f64, p: Pose) -> Estimate {
+        Estimate { source, target, status, reason: Reason::None, confidence: conf, target_from_source: Some(p) }
+    }
+
+    #[test]
+    fn poses_go_out_as_estimates_arrive_and_a_third_agent_places_a_missing_one() {
+        let solve = SolveConfig::default();
+        let e1 = from_translation_rotvec([10.0, 0.0, 0.0], [0.0, 0.0, 0.1]);
+        let e2 = from_translation_rotvec([0.0, 12.0, 0.0], [0.0, 0.0, -0.2]);
+        let mut f = Frame::default();
+        let out = f.add(0, est(1, 0, Status::Tracked, 0.99, e1), &solve);
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].agent, out[0].status), (1, Status::Tracked));
+        // agent 2 has no estimate of its own against the ego: a prediction first
+        let out = f.add(
+            0,
+            Estimate {
+                status: Status::Predicted,
+                reason: Reason::LowConfidence,
+                ..est(2, 0, Status::Predicted, 0.3, e2)
+            },
+            &solve,
+        );
+        assert_eq!((out[0].agent, out[0].status, out[0].reason), (2, Status::Predicted, Reason::LowConfidence));
+        // then 2 → 1 arrives: the graph places 2 through 1, and that is better than the prediction
+        let one_from_two = e1.inverse() * e2;
+        let out = f.add(0, est(2, 1, Status::Registered, 0.97, one_from_two), &solve);
+        let two = out.iter().find(|p| p.agent == 2).expect("agent 2 placed through agent 1");
+        assert_eq!(two.status, Status::Registered);
+        let d = two.ego_from_agent.expect("pose").inverse() * e2;
+        assert!(d.translation.vector.norm() < 1e-6, "{d:?}");
+        // nothing new for agent 1, already published as well
+        assert!(out.iter().all(|p| p.agent != 1 || p.status == Status::Registered));
+    }
+
+    #[test]
+    fn unknown_estimates_publish_unknown_and_garbage_is_refused() {
+        let mut f = Frame::default();
+        let u = Estimate {
+            source: 3,
+            target: 0,
+            status: Status::Unknown,
+            reason: Reason::NoTrack,
+            confidence: 0.0,
+            target_from_source: None,
+        };
+        let out = f.add(0, u, &SolveConfig::default());
+        assert_eq!((out[0].agent, out[0].status, out[0].ego_from_agent), (3, Status::Unknown, None));
+        let m = PairMsg { status: 9, ..Default::default() };
+        assert!(estimate_of(&m).expect_err("refused").contains("status code 9"));
+        let m = PairMsg { status: Status::Tracked as u32, target_from_source: [f64::NAN; 12], ..Default::default() };
+        assert!(estimate_of(&m).is_err());
     }
 }

@@ -1,30 +1,44 @@
-//! Cross-agent matching: keeps the newest encoded features of every agent and, for each pair the
-//! policy selects, runs the pair half of FastReg (cross attention, matching, RANSAC; semantics §2-4) on
-//! the cached features, publishing `target_from_source` on `fastreg/pairs`. A new frame of one agent
-//! re-matches only the pairs it is in; nothing is re-encoded.
+//! Cross-agent matching and tracking. For each pair the policy selects, a pair with a track is
+//! refined from the track's prediction on the agents' voxelised clouds (`fastreg_tracking`, a few
+//! milliseconds); a pair without one, or one due for a check, is registered globally by the pair
+//! half of FastReg (cross attention, matching, RANSAC; semantics §2-4) on the agents' cached
+//! features, which the matcher asks the encoder for on `fastreg/demand`. Every estimate is verified
+//! and published on `fastreg/pairs` with its status and calibrated confidence; one below the
+//! threshold goes out as "no registration" with its reason. Work older than its deadline is dropped
+//! and counted.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
+use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
-    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, MAX_KEYPOINTS, MIN_KEYPOINTS, PairMsg, Stage, keypoints_in_range,
-    now_ns, pose_of, rows_of,
+    DemandMsg, FEATURE_DIM, FeatureRow, Header, MAX_DEMAND, PairMsg, Reason, Stage, Status, WirePoint, now_ns, pose_of,
+    rows_of,
 };
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
+use fastreg_registration::{Point, PointCloud};
+use fastreg_tracking::cloud::CloudConfig;
+use fastreg_tracking::{Abstain, ConfidenceModel, Outcome, PairConfig, PairTracker, Schedule, TrackCloud};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Policy {
+    /// Every agent against the ego.
+    Ego,
+    /// Every pair (fusion then has cycles and second paths).
+    All,
+}
+
 #[derive(Debug, Clone, clap::Parser)]
-#[command(about = "Registers agent pairs from cached features and publishes the estimates")]
+#[command(about = "Registers and tracks agent pairs and publishes the estimates with their confidence")]
 pub struct Args {
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
-    /// `ego`: every agent against the ego; `all`: every pair.
-    #[arg(long, default_value = "ego")]
-    pub policy: String,
+    #[arg(long, value_enum, default_value_t = Policy::Ego)]
+    pub policy: Policy,
     /// The ego agent (default: the lowest id seen).
     #[arg(long)]
     pub ego: Option<u32>,
@@ -35,121 +49,266 @@ pub struct Args {
     pub discovery_ms: u64,
     #[arg(long, default_value_t = 3.0)]
     pub stale_s: f64,
-    /// Exit after this many seconds without any features (0: run until SIGINT/SIGTERM).
+    /// Exit after this many seconds without any cloud or features (0: run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0.0)]
     pub idle_exit_s: f64,
+    /// A tracked pair whose newer cloud is older than this when its turn comes is dropped (ms).
+    #[arg(long, default_value_t = 150)]
+    pub deadline_ms: u64,
+    /// A global registration whose features are older than this is dropped (ms; 0: never, for
+    /// sources replayed faster than real time).
+    #[arg(long, default_value_t = 600)]
+    pub global_deadline_ms: u64,
+    /// Global registrations started per ego frame at most.
+    #[arg(long, default_value_t = 1)]
+    pub globals_per_frame: usize,
+    /// A healthy track is checked by a global registration after this long (s).
+    #[arg(long, default_value_t = 5.0)]
+    pub recheck_s: f64,
+    /// Register every pair globally at every frame (no tracking): the fleet before tracking.
+    #[arg(long)]
+    pub no_tracking: bool,
+    /// A confidence model (default: the shipped `models/confidence.json`).
+    #[arg(long)]
+    pub confidence: Option<std::path::PathBuf>,
 }
 
-struct AgentPorts {
-    _features: FeatureService,
+struct CloudPorts {
+    _svc: CloudService,
+    subscriber: Subscriber<Svc, [WirePoint], Header>,
+    _events: EventService,
+    listener: Listener<Svc>,
+    last_seen: Instant,
+    /// The newest clouds, oldest first (a global registration verifies on the clouds of its frame).
+    recent: Vec<(Header, std::sync::Arc<TrackCloud>)>,
+}
+
+struct FeaturePorts {
+    _svc: FeatureService,
     subscriber: Subscriber<Svc, [FeatureRow], Header>,
     _events: EventService,
     listener: Listener<Svc>,
     last_seen: Instant,
-    /// The newest features and their header.
     latest: Option<(Header, EncodedCloud)>,
 }
 
-fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
-    let features = ipc::features_service(node, agent)?;
-    let subscriber = features
+/// Clouds kept per agent.
+const RECENT: usize = 4;
+
+fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
+    let svc = ipc::cloud_service(node, agent)?;
+    let subscriber =
+        svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: cloud subscriber: {e:?}"))?;
+    let events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
+    let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: listener: {e:?}"))?;
+    Ok(CloudPorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), recent: Vec::new() })
+}
+
+fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts> {
+    let svc = ipc::features_service(node, agent)?;
+    let subscriber = svc
         .subscriber_builder()
         .history_request(1)
         .create()
         .map_err(|e| anyhow::anyhow!("agent {agent}: features subscriber: {e:?}"))?;
     let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
     let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: listener: {e:?}"))?;
-    Ok(AgentPorts {
-        _features: features,
-        subscriber,
-        _events: events,
-        listener,
-        last_seen: Instant::now(),
-        latest: None,
-    })
+    Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
 }
 
-/// The pairs (source, target) to match when `changed` has new features.
-pub fn pairs_for(policy: &str, ego: u32, changed: u32, present: &[u32]) -> Vec<(u32, u32)> {
+/// Every (source, target) pair of `present` under the policy.
+pub fn pairs_of(policy: Policy, ego: u32, present: &[u32]) -> Vec<(u32, u32)> {
     match policy {
-        "all" => present
-            .iter()
-            .filter(|&&x| x != changed)
-            .map(|&x| if x < changed { (changed, x) } else { (x, changed) })
-            .collect(),
-        _ if changed == ego => present.iter().filter(|&&x| x != ego).map(|&x| (x, ego)).collect(),
-        _ => {
-            if present.contains(&ego) {
-                vec![(changed, ego)]
-            } else {
-                Vec::new()
-            }
+        Policy::All => {
+            present.iter().flat_map(|&t| present.iter().filter(move |&&s| s > t).map(move |&s| (s, t))).collect()
         }
+        Policy::Ego if present.contains(&ego) => present.iter().filter(|&&x| x != ego).map(|&x| (x, ego)).collect(),
+        Policy::Ego => Vec::new(),
     }
+}
+
+fn sensor_s(h: &Header) -> f64 {
+    h.stamps_ns[Stage::Sensor as usize] as f64 * 1e-9
+}
+
+fn reason_code(r: Option<Abstain>) -> Reason {
+    match r {
+        None => Reason::None,
+        Some(Abstain::TooFewInliers) => Reason::TooFewInliers,
+        Some(Abstain::LowConfidence) => Reason::LowConfidence,
+        Some(Abstain::DisagreesWithTrack) => Reason::DisagreesWithTrack,
+        Some(Abstain::OutOfRange) => Reason::OutOfRange,
+    }
+}
+
+fn status_code(s: fastreg_tracking::Status) -> Status {
+    match s {
+        fastreg_tracking::Status::Unknown => Status::Unknown,
+        fastreg_tracking::Status::Registered => Status::Registered,
+        fastreg_tracking::Status::Tracked => Status::Tracked,
+        fastreg_tracking::Status::Predicted => Status::Predicted,
+    }
+}
+
+/// The pair message of an outcome (stamps of the newer cloud, ground truth when both carried it).
+fn pair_msg(s: u32, t: u32, hs: &Header, ht: &Header, o: &Outcome, inliers: u32, fitness: f64) -> PairMsg {
+    let newer = if hs.stamps_ns[Stage::Sensor as usize] >= ht.stamps_ns[Stage::Sensor as usize] { hs } else { ht };
+    let mut m = PairMsg {
+        source: s,
+        target: t,
+        inliers,
+        status: status_code(o.status) as u32,
+        reason: reason_code(o.reason) as u32,
+        source_seq: hs.seq,
+        target_seq: ht.seq,
+        target_from_source: o.target_from_source.as_ref().map_or(fastreg_messages::IDENTITY, rows_of),
+        fitness,
+        confidence: o.confidence,
+        stamps_ns: newer.stamps_ns,
+        ..Default::default()
+    };
+    if hs.has_gt == 1
+        && ht.has_gt == 1
+        && let (Some(wt), Some(ws)) = (pose_of(&ht.gt_world_from_sensor), pose_of(&hs.gt_world_from_sensor))
+    {
+        m.gt_target_from_source = rows_of(&(wt.inverse() * ws));
+        m.has_gt = 1;
+    }
+    m
+}
+
+/// Per pair: the tracker, the frames already handled, and a pending global request.
+struct PairState {
+    tracker: PairTracker,
+    /// (source seq, target seq) of the last tracked or announced frame, and of the last global.
+    tracked: Option<(u64, u64)>,
+    globaled: Option<(u64, u64)>,
+    /// A global registration asked for at this instant.
+    wanted: Option<Instant>,
+}
+
+/// Counters the matcher logs.
+#[derive(Debug, Default)]
+struct Counts {
+    malformed: u64,
+    published: u64,
+    tracked: u64,
+    globals: u64,
+    stale: u64,
+    expired: u64,
 }
 
 pub fn run(a: &Args) -> Result<()> {
     let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV)?;
     tracing::info!(%simd, "kernels run at this SIMD level");
-    anyhow::ensure!(a.policy == "ego" || a.policy == "all", "--policy {}: expected ego or all", a.policy);
     let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
     let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display()))?;
     let fr = FastReg::new(net, FastRegConfig::default());
+    let model = match &a.confidence {
+        Some(p) => ConfidenceModel::from_json(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )?,
+        None => ConfidenceModel::shipped(),
+    };
+    let schedule = Schedule { globals_per_frame: a.globals_per_frame, recheck_s: a.recheck_s, ..Default::default() };
+    let cloud_cfg = CloudConfig::default();
     let config = ipc::config()?;
     let node = ipc::node("matcher", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
     let publisher = pairs_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("pairs publisher: {e:?}"))?;
     let pair_events = ipc::event_service(&node, fastreg_messages::PAIRS_SERVICE)?;
     let notifier = pair_events.notifier_builder().create().map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
+    let demand_svc = ipc::demand_service(&node)?;
+    let demand_pub = demand_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("demand publisher: {e:?}"))?;
     let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
-    let mut agents: BTreeMap<u32, AgentPorts> = BTreeMap::new();
+    let mut clouds: BTreeMap<u32, CloudPorts> = BTreeMap::new();
+    let mut features: BTreeMap<u32, FeaturePorts> = BTreeMap::new();
+    let mut pairs: BTreeMap<(u32, u32), PairState> = BTreeMap::new();
     let mut last_scan: Option<Instant> = None;
-    let mut last_features = Instant::now();
-    let (mut dropped, mut matched) = (0u64, 0u64);
-    tracing::info!(policy = %a.policy, "matcher up");
+    let mut last_input = Instant::now();
+    let mut last_demand: (Vec<u32>, Option<Instant>) = (Vec::new(), None);
+    let mut ego_seq: Option<u64> = None;
+    let mut n = Counts::default();
+    let send = |m: PairMsg, n: &mut Counts| {
+        let mut m = m;
+        m.stamps_ns[Stage::MatcherOut as usize] = now_ns();
+        match publisher.send_copy(m) {
+            Ok(_) => {
+                n.published += 1;
+                let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+            }
+            Err(e) => tracing::warn!("sending a pair failed: {e:?}"),
+        }
+    };
+    tracing::info!(policy = ?a.policy, tracking = !a.no_tracking, "matcher up");
     loop {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());
+            let opener = |e: anyhow::Error| Box::new(format!("{e:#}")) as Box<dyn std::fmt::Display>;
+            ipc::rediscover(
+                &config,
+                "cloud",
+                &mut clouds,
+                |id| open_clouds(&node, id).map_err(opener),
+                |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
+            )?;
             ipc::rediscover(
                 &config,
                 "features",
-                &mut agents,
-                |id| open_agent(&node, id).map_err(|e| Box::new(format!("{e:#}")) as _),
+                &mut features,
+                |id| open_features(&node, id).map_err(opener),
                 |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
             )?;
         }
-        let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
-        if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {
-            tracing::info!(matched, dropped, "termination requested");
+        let listeners: Vec<&Listener<Svc>> =
+            clouds.values().map(|p| &p.listener).chain(features.values().map(|p| &p.listener)).collect();
+        if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(50))? {
+            tracing::info!(?n, "termination requested");
             return Ok(());
         }
-        let mut changed = Vec::new();
-        for (&id, p) in agents.iter_mut() {
+        // newest clouds: prepared once per agent and frame for every pair it is in
+        for (&id, p) in clouds.iter_mut() {
+            while let Ok(Some(s)) = p.subscriber.receive() {
+                p.last_seen = Instant::now();
+                last_input = Instant::now();
+                let mut h = *s.user_header();
+                if let Err(why) = fastreg_messages::check_cloud(&h, s.payload(), id) {
+                    n.malformed += 1;
+                    tracing::warn!(agent = id, malformed = n.malformed, "dropped a malformed cloud: {why}");
+                    continue;
+                }
+                h.stamps_ns[Stage::MatcherIn as usize] = now_ns();
+                let pc = PointCloud::new(s.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
+                drop(s);
+                match TrackCloud::new(&pc, &cloud_cfg) {
+                    Ok(tc) => {
+                        p.recent.push((h, std::sync::Arc::new(tc)));
+                        if p.recent.len() > RECENT {
+                            p.recent.remove(0);
+                        }
+                    }
+                    Err(e) => tracing::warn!(agent = id, seq = h.seq, "cloud not usable for tracking: {e}"),
+                }
+            }
+        }
+        for (&id, p) in features.iter_mut() {
             let mut newest = None;
             while let Ok(Some(s)) = p.subscriber.receive() {
                 newest = Some(s);
             }
             let Some(s) = newest else { continue };
             p.last_seen = Instant::now();
-            last_features = Instant::now();
-            let received = now_ns();
+            last_input = Instant::now();
             let mut h = *s.user_header();
             let rows = s.payload();
-            let bad = if h.layout != LAYOUT_VERSION {
-                Some(format!("layout {}", h.layout))
-            } else if h.agent != id || !keypoints_in_range(rows.len()) {
-                Some(format!("agent {} with {} rows ({MIN_KEYPOINTS}..={MAX_KEYPOINTS} accepted)", h.agent, rows.len()))
-            } else if rows.iter().any(|r| !r.f.iter().chain(&r.xyz).all(|v| v.is_finite())) {
-                Some("non-finite features".into())
-            } else {
-                None
-            };
-            if let Some(why) = bad {
-                dropped += 1;
-                tracing::warn!(agent = id, dropped, "dropped malformed features: {why}");
+            if let Err(why) = fastreg_messages::check_features(&h, rows, id) {
+                n.malformed += 1;
+                tracing::warn!(agent = id, malformed = n.malformed, "dropped malformed features: {why}");
                 continue;
             }
-            h.stamps_ns[Stage::MatcherIn as usize] = received;
+            if h.stamps_ns[Stage::MatcherIn as usize] == 0 {
+                h.stamps_ns[Stage::MatcherIn as usize] = now_ns();
+            }
             let enc = EncodedCloud {
                 keypoints: rows.iter().map(|r| r.xyz).collect(),
                 features: rows.iter().flat_map(|r| r.f.iter().copied()).collect(),
@@ -160,21 +319,162 @@ pub fn run(a: &Args) -> Result<()> {
             };
             debug_assert_eq!(enc.features.len(), rows.len() * FEATURE_DIM);
             p.latest = Some((h, enc));
-            changed.push(id);
         }
-        let present: Vec<u32> = agents.iter().filter(|(_, p)| p.latest.is_some()).map(|(id, _)| *id).collect();
+        let mut present: Vec<u32> = clouds
+            .iter()
+            .filter(|(_, p)| !p.recent.is_empty())
+            .map(|(id, _)| *id)
+            .chain(features.iter().filter(|(_, p)| p.latest.is_some()).map(|(id, _)| *id))
+            .collect();
+        present.sort_unstable();
+        present.dedup();
         let Some(ego) = a.ego.or_else(|| present.first().copied()) else { continue };
-        let mut todo: Vec<(u32, u32)> = changed.iter().flat_map(|&c| pairs_for(&a.policy, ego, c, &present)).collect();
-        todo.sort_unstable();
-        todo.dedup();
-        for (s, t) in todo {
-            let (Some((hs, es)), Some((ht, et))) = (&agents[&s].latest, &agents[&t].latest) else { continue };
-            let skew =
-                (hs.stamps_ns[Stage::Sensor as usize] as f64 - ht.stamps_ns[Stage::Sensor as usize] as f64).abs();
-            if skew > a.max_skew_ms * 1e6 {
+        let wanted_pairs = pairs_of(a.policy, ego, &present);
+        pairs.retain(|k, _| wanted_pairs.contains(k));
+        for k in &wanted_pairs {
+            pairs.entry(*k).or_insert_with(|| PairState {
+                tracker: PairTracker::new(PairConfig::default()),
+                tracked: None,
+                globaled: None,
+                wanted: None,
+            });
+        }
+        let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
+        // 1. tracking: every pair whose clouds are new since its last frame
+        for (&(s, t), st) in pairs.iter_mut() {
+            let (Some((hs, cs)), Some((ht, ct))) = (newest_cloud(s), newest_cloud(t)) else { continue };
+            let key = (hs.seq, ht.seq);
+            if st.tracked.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1)
+                || (sensor_s(&hs) - sensor_s(&ht)).abs() * 1e3 > a.max_skew_ms
+            {
                 continue;
             }
-            let _span = tracing::debug_span!("match", source = s, target = t, seq = ht.seq).entered();
+            st.tracked = Some(key);
+            let newer = sensor_s(&hs).max(sensor_s(&ht));
+            if now_ns() as f64 * 1e-9 - newer > a.deadline_ms as f64 * 1e-3 {
+                n.stale += 1;
+                tracing::debug!(source = s, target = t, stale = n.stale, "dropped a stale pair frame");
+                continue;
+            }
+            if a.no_tracking || !st.tracker.is_tracking() {
+                // announce the frame: no track, a global registration is pending or scheduled
+                let o = Outcome {
+                    status: fastreg_tracking::Status::Unknown,
+                    target_from_source: None,
+                    confidence: 0.0,
+                    reason: None,
+                    evidence: None,
+                    candidate: None,
+                };
+                let mut m = pair_msg(s, t, &hs, &ht, &o, 0, 0.0);
+                m.reason = Reason::NoTrack as u32;
+                send(m, &mut n);
+                continue;
+            }
+            let _span = tracing::debug_span!("track", source = s, target = t, seq = ht.seq).entered();
+            let t0 = Instant::now();
+            match st.tracker.track(newer, &cs, &ct, &model) {
+                Ok(o) => {
+                    n.tracked += 1;
+                    let mut m = pair_msg(s, t, &hs, &ht, &o, 0, 0.0);
+                    m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
+                    send(m, &mut n);
+                }
+                Err(e) => tracing::warn!(source = s, target = t, "tracking failed: {e}"),
+            }
+        }
+        // 2. the schedule: at each new ego frame, which pairs get a global registration
+        let ego_now = newest_cloud(ego)
+            .map(|(h, _)| h)
+            .or_else(|| features.get(&ego).and_then(|p| p.latest.as_ref().map(|l| l.0)));
+        if let Some(h) = ego_now
+            && ego_seq != Some(h.seq)
+        {
+            ego_seq = Some(h.seq);
+            let t_now = sensor_s(&h);
+            // an agent known only by its features (a remote vehicle over the link) cannot be tracked
+            // on clouds: its pairs are registered globally at every frame
+            let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
+            let untrackable = |&(s, t): &(u32, u32)| a.no_tracking || !has_cloud(s) || !has_cloud(t);
+            let mut picked: Vec<(u32, u32)> = pairs.keys().copied().filter(untrackable).collect();
+            let ready =
+                pairs.iter().filter(|(k, st)| st.wanted.is_none() && !untrackable(k)).map(|(k, st)| (*k, &st.tracker));
+            picked.extend(schedule.pick(t_now, ready).into_iter().map(|(k, _)| k));
+            for k in picked {
+                if let Some(st) = pairs.get_mut(&k) {
+                    st.wanted = Some(Instant::now());
+                }
+            }
+        }
+        // expire requests that found no features in time
+        for st in pairs.values_mut() {
+            if a.global_deadline_ms > 0
+                && st.wanted.is_some_and(|w| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
+            {
+                st.wanted = None;
+                n.expired += 1;
+            }
+        }
+        // 3. the demand: the agents of pending globals, ego first
+        let mut demand: Vec<u32> = Vec::new();
+        for (&(s, t), st) in &pairs {
+            if st.wanted.is_some() {
+                for x in [t, s] {
+                    if !demand.contains(&x) {
+                        demand.push(x);
+                    }
+                }
+            }
+        }
+        demand.sort_by_key(|&x| (x != ego, x));
+        demand.truncate(MAX_DEMAND);
+        if demand != last_demand.0 || last_demand.1.is_none_or(|t| t.elapsed() > Duration::from_millis(500)) {
+            let mut d = DemandMsg { agents_len: demand.len() as u32, issued_ns: now_ns(), ..Default::default() };
+            d.agents[..demand.len()].copy_from_slice(&demand);
+            if let Err(e) = demand_pub.send_copy(d) {
+                tracing::warn!("sending the demand failed: {e:?}");
+            }
+            last_demand = (demand, Some(Instant::now()));
+        }
+        // 4. global registrations whose features have arrived
+        for (&(s, t), st) in pairs.iter_mut() {
+            if st.wanted.is_none() {
+                continue;
+            }
+            let (Some((hs, es)), Some((ht, et))) =
+                (features.get(&s).and_then(|p| p.latest.as_ref()), features.get(&t).and_then(|p| p.latest.as_ref()))
+            else {
+                continue;
+            };
+            let key = (hs.seq, ht.seq);
+            if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1)
+                || (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 > a.max_skew_ms
+            {
+                continue;
+            }
+            let newer = sensor_s(hs).max(sensor_s(ht));
+            if a.global_deadline_ms > 0 && now_ns() as f64 * 1e-9 - newer > a.global_deadline_ms as f64 * 1e-3 {
+                continue;
+            }
+            // verify on the clouds of the same frames; an agent known only by its features (over the
+            // link) is verified on its keypoints
+            let cloud_at = |id: u32, h: &Header, e: &EncodedCloud| -> Option<std::sync::Arc<TrackCloud>> {
+                if let Some(c) = clouds.get(&id).and_then(|p| p.recent.iter().find(|(x, _)| x.seq == h.seq)) {
+                    return Some(c.1.clone());
+                }
+                let pc = PointCloud::new(e.keypoints.iter().map(|p| Point::new(p[0], p[1], p[2], 0.0)).collect());
+                TrackCloud::new(&pc, &CloudConfig { sample_voxel: 0.3, ..cloud_cfg.clone() })
+                    .ok()
+                    .map(std::sync::Arc::new)
+            };
+            let (Some(cs), Some(ct)) = (cloud_at(s, hs, es), cloud_at(t, ht, et)) else { continue };
+            st.globaled = Some(key);
+            st.wanted = None;
+            let untrackable = a.no_tracking
+                || clouds.get(&s).is_none_or(|p| p.recent.is_empty())
+                || clouds.get(&t).is_none_or(|p| p.recent.is_empty());
+            let was_tracking = st.tracker.is_tracking() && !untrackable;
+            let _span = tracing::debug_span!("global", source = s, target = t, seq = ht.seq).entered();
             let t0 = Instant::now();
             let r = match fr.register_encoded(es, et) {
                 Ok(r) => r,
@@ -183,42 +483,28 @@ pub fn run(a: &Args) -> Result<()> {
                     continue;
                 }
             };
-            let newer = if hs.stamps_ns[Stage::MatcherIn as usize] >= ht.stamps_ns[Stage::MatcherIn as usize] {
-                hs
-            } else {
-                ht
-            };
-            let mut m = PairMsg {
-                source: s,
-                target: t,
-                inliers: r.ransac.inliers as u32,
-                source_seq: hs.seq,
-                target_seq: ht.seq,
-                target_from_source: rows_of(&r.target_from_source),
-                fitness: r.ransac.fitness,
-                stamps_ns: newer.stamps_ns,
-                match_ms: t0.elapsed().as_secs_f64() * 1e3,
-                ..Default::default()
-            };
-            if hs.has_gt == 1
-                && ht.has_gt == 1
-                && let (Some(wt), Some(ws)) = (pose_of(&ht.gt_world_from_sensor), pose_of(&hs.gt_world_from_sensor))
-            {
-                let gt = wt.inverse() * ws;
-                m.gt_target_from_source = rows_of(&gt);
-                m.has_gt = 1;
+            if untrackable {
+                st.tracker = PairTracker::new(PairConfig::default());
             }
-            m.stamps_ns[Stage::MatcherOut as usize] = now_ns();
-            match publisher.send_copy(m) {
-                Ok(_) => {
-                    matched += 1;
-                    let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+            let o = match st.tracker.global(newer, &r.ransac, &cs, &ct, &model) {
+                Ok(o) => o,
+                Err(e) => {
+                    tracing::warn!(source = s, target = t, "verification failed: {e}");
+                    continue;
                 }
-                Err(e) => tracing::warn!("sending a pair failed: {e:?}"),
+            };
+            n.globals += 1;
+            // a check that did not change a healthy track's frame says nothing new downstream
+            if was_tracking && o.status != fastreg_tracking::Status::Registered {
+                tracing::debug!(source = s, target = t, reason = ?o.reason, "global check did not confirm the track");
+                continue;
             }
+            let mut m = pair_msg(s, t, hs, ht, &o, r.ransac.inliers as u32, r.ransac.fitness);
+            m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
+            send(m, &mut n);
         }
-        if a.idle_exit_s > 0.0 && last_features.elapsed().as_secs_f64() > a.idle_exit_s {
-            tracing::info!(matched, dropped, "idle; exiting");
+        if a.idle_exit_s > 0.0 && last_input.elapsed().as_secs_f64() > a.idle_exit_s {
+            tracing::info!(?n, "idle; exiting");
             return Ok(());
         }
     }
@@ -226,14 +512,13 @@ pub fn run(a: &Args) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::pairs_for;
+    use super::{Policy, pairs_of};
 
     #[test]
-    fn policies_rematch_only_the_changed_agents_pairs() {
+    fn policies_pair_every_agent_with_the_ego_or_everyone() {
         let present = [0, 1, 2, 3];
-        assert_eq!(pairs_for("ego", 0, 2, &present), vec![(2, 0)]);
-        assert_eq!(pairs_for("ego", 0, 0, &present), vec![(1, 0), (2, 0), (3, 0)]);
-        assert_eq!(pairs_for("ego", 0, 2, &[1, 2]), Vec::<(u32, u32)>::new());
-        assert_eq!(pairs_for("all", 0, 2, &present), vec![(2, 0), (2, 1), (3, 2)]);
+        assert_eq!(pairs_of(Policy::Ego, 0, &present), vec![(1, 0), (2, 0), (3, 0)]);
+        assert_eq!(pairs_of(Policy::Ego, 0, &[1, 2]), Vec::<(u32, u32)>::new());
+        assert_eq!(pairs_of(Policy::All, 0, &[0, 1, 2]), vec![(1, 0), (2, 0), (2, 1)]);
     }
 }

@@ -8,7 +8,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
 use iceoryx2::waitset::WaitSetRunResult;
 
-use crate::{FeatureRow, Header, LinkStatusMsg, PairMsg, PoseMsg, WirePoint, agent_of};
+use crate::{DemandMsg, FeatureRow, Header, LinkStatusMsg, PairMsg, PoseMsg, WirePoint, agent_of};
 
 pub type Svc = ipc::Service;
 pub type CloudService = publish_subscribe::PortFactory<Svc, [WirePoint], Header>;
@@ -16,6 +16,7 @@ pub type FeatureService = publish_subscribe::PortFactory<Svc, [FeatureRow], Head
 pub type PairService = publish_subscribe::PortFactory<Svc, PairMsg, ()>;
 pub type PoseService = publish_subscribe::PortFactory<Svc, PoseMsg, ()>;
 pub type LinkService = publish_subscribe::PortFactory<Svc, LinkStatusMsg, ()>;
+pub type DemandService = publish_subscribe::PortFactory<Svc, DemandMsg, ()>;
 pub type EventService = event::PortFactory<Svc>;
 
 /// Event ids on every service's event twin.
@@ -78,7 +79,7 @@ fn agent_stream<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
         .publish_subscribe::<[T]>()
         .user_header::<Header>()
         .max_publishers(1)
-        .max_subscribers(4)
+        .max_subscribers(6)
         .subscriber_max_buffer_size(2)
         .subscriber_max_borrowed_samples(2)
         .history_size(1)
@@ -120,6 +121,19 @@ pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(fail(format!("opening {}", crate::POSES_SERVICE)))
+}
+
+/// The matcher's demand: the newest one in history for a restarted encoder.
+pub fn demand_service(node: &Node<Svc>) -> Result<DemandService> {
+    node.service_builder(&name(crate::DEMAND_SERVICE)?)
+        .publish_subscribe::<DemandMsg>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(4)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(fail(format!("opening {}", crate::DEMAND_SERVICE)))
 }
 
 /// The link's status: the newest one in history for a late `fastreg stats`.

@@ -7,6 +7,8 @@
 //!   default, at most [`MAX_KEYPOINTS`]) with their self-attended features (encoder → matcher);
 //! - `fastreg/pairs`: [`PairMsg`] (matcher → fusion);
 //! - `fastreg/poses`: [`PoseMsg`] (fusion → consumers);
+//! - `fastreg/demand`: [`DemandMsg`], the agents whose clouds the matcher needs encoded (matcher →
+//!   encoder);
 //! - `fastreg/link`: [`LinkStatusMsg`] (the zenoh link's peers, clock offsets and counters → `fastreg stats`).
 
 use iceoryx2::prelude::*;
@@ -15,7 +17,7 @@ pub mod ipc;
 pub mod log;
 
 /// Bumped whenever a wire type changes; receivers drop messages of another layout.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 /// Feature width (semantics §1).
 pub const FEATURE_DIM: usize = 128;
 /// Keypoints per feature message: publishers pre-size for the most, receivers accept any count in
@@ -29,6 +31,40 @@ pub fn keypoints_in_range(n: usize) -> bool {
 }
 /// The largest cloud a publisher pre-sizes for (points after voxelisation).
 pub const MAX_CLOUD_POINTS: usize = 200_000;
+
+fn check_header(h: &Header, agent: u32) -> Result<(), String> {
+    if h.layout != LAYOUT_VERSION {
+        return Err(format!("layout {} (expected {LAYOUT_VERSION})", h.layout));
+    }
+    if h.agent != agent {
+        return Err(format!("header names agent {} on agent {agent}'s service", h.agent));
+    }
+    Ok(())
+}
+
+/// Why a cloud message on `agent`'s service is malformed, if it is (every receiver checks this).
+pub fn check_cloud(h: &Header, pts: &[WirePoint], agent: u32) -> Result<(), String> {
+    check_header(h, agent)?;
+    if pts.is_empty() || pts.len() > MAX_CLOUD_POINTS {
+        return Err(format!("{} points (1..={MAX_CLOUD_POINTS} accepted)", pts.len()));
+    }
+    if let Some(i) = pts.iter().position(|p| ![p.x, p.y, p.z, p.intensity].iter().all(|v| v.is_finite())) {
+        return Err(format!("point {i} is not finite"));
+    }
+    Ok(())
+}
+
+/// Why a features message on `agent`'s service is malformed, if it is.
+pub fn check_features(h: &Header, rows: &[FeatureRow], agent: u32) -> Result<(), String> {
+    check_header(h, agent)?;
+    if !keypoints_in_range(rows.len()) {
+        return Err(format!("{} rows ({MIN_KEYPOINTS}..={MAX_KEYPOINTS} accepted)", rows.len()));
+    }
+    if let Some(i) = rows.iter().position(|r| !r.f.iter().chain(&r.xyz).all(|v| v.is_finite())) {
+        return Err(format!("row {i} is not finite"));
+    }
+    Ok(())
+}
 
 /// Stages a message passed, in order; `Header::stamps_ns[stage]` is CLOCK_MONOTONIC at that point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -137,6 +173,89 @@ impl Default for FeatureRow {
     }
 }
 
+/// What a pair estimate or a fused pose is. Downstream users filter on this one field: registered
+/// and tracked poses passed verification at the calibrated confidence threshold.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Status {
+    /// No pose (never registered, or the track was lost); the pose rows are the identity.
+    Unknown = 0,
+    /// A global (prior-free) registration that passed verification.
+    Registered = 1,
+    /// Refined from the track's prediction and verified.
+    Tracked = 2,
+    /// The track's prediction: this frame's estimate did not pass (see the reason).
+    Predicted = 3,
+}
+
+impl Status {
+    pub const ALL: [Self; 4] = [Self::Unknown, Self::Registered, Self::Tracked, Self::Predicted];
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Unknown => "unknown",
+            Self::Registered => "registered",
+            Self::Tracked => "tracked",
+            Self::Predicted => "predicted",
+        }
+    }
+    /// Registered or tracked: a pose the fleet vouches for.
+    pub fn is_reported(self) -> bool {
+        matches!(self, Self::Registered | Self::Tracked)
+    }
+}
+
+impl TryFrom<u32> for Status {
+    type Error = u32;
+    fn try_from(v: u32) -> Result<Self, u32> {
+        Self::ALL.get(v as usize).copied().ok_or(v)
+    }
+}
+
+/// Why an estimate is not registered or tracked.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Reason {
+    None = 0,
+    /// RANSAC found fewer consistent matches than a registration needs.
+    TooFewInliers = 1,
+    /// Verified confidence below the threshold.
+    LowConfidence = 2,
+    /// A confident global estimate that contradicts a confident track.
+    DisagreesWithTrack = 3,
+    /// The estimate puts the agents beyond the pair range.
+    OutOfRange = 4,
+    /// No track yet, and no global registration has been made for this frame.
+    NoTrack = 5,
+}
+
+impl Reason {
+    pub const ALL: [Self; 6] = [
+        Self::None,
+        Self::TooFewInliers,
+        Self::LowConfidence,
+        Self::DisagreesWithTrack,
+        Self::OutOfRange,
+        Self::NoTrack,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "",
+            Self::TooFewInliers => "too few inliers",
+            Self::LowConfidence => "low confidence",
+            Self::DisagreesWithTrack => "disagrees with the track",
+            Self::OutOfRange => "outside range",
+            Self::NoTrack => "no track yet",
+        }
+    }
+}
+
+impl TryFrom<u32> for Reason {
+    type Error = u32;
+    fn try_from(v: u32) -> Result<Self, u32> {
+        Self::ALL.get(v as usize).copied().ok_or(v)
+    }
+}
+
 /// One pairwise registration (matcher → fusion).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -145,12 +264,19 @@ pub struct PairMsg {
     pub layout: u32,
     pub source: u32,
     pub target: u32,
+    /// RANSAC inliers of a global registration (0 when tracked).
     pub inliers: u32,
+    /// A [`Status`] code.
+    pub status: u32,
+    /// A [`Reason`] code (0 when registered or tracked).
+    pub reason: u32,
     pub source_seq: u64,
     pub target_seq: u64,
     pub target_from_source: Rows,
-    /// RANSAC inlier fraction over the source keypoints' matches.
+    /// RANSAC inlier fraction over the source keypoints' matches (global registrations).
     pub fitness: f64,
+    /// Calibrated probability that this frame's estimate is within 0.6 m / 5° (0 when none was made).
+    pub confidence: f64,
     /// The newer of the two clouds' header stamps, with the matcher's stages filled in.
     pub stamps_ns: [u64; STAGES],
     /// Matcher compute time: cross attention + matching + RANSAC (ms).
@@ -168,10 +294,13 @@ impl Default for PairMsg {
             source: 0,
             target: 0,
             inliers: 0,
+            status: Status::Unknown as u32,
+            reason: Reason::None as u32,
             source_seq: 0,
             target_seq: 0,
             target_from_source: IDENTITY,
             fitness: 0.0,
+            confidence: 0.0,
             stamps_ns: [0; STAGES],
             match_ms: 0.0,
             gt_target_from_source: IDENTITY,
@@ -189,13 +318,18 @@ pub struct PoseMsg {
     pub layout: u32,
     pub ego: u32,
     pub agent: u32,
-    /// 0 unknown, 1 tracking, 2 coasting, 3 lost (see `fastreg_fusion::filter::TrackStatus`).
+    /// A [`Status`] code.
     pub status: u32,
+    /// A [`Reason`] code (0 when registered or tracked).
+    pub reason: u32,
+    pub _pad: u32,
     pub seq: u64,
     pub ego_from_agent: Rows,
     /// Diagonal of the 6×6 covariance over (ωx, ωy, ωz, tx, ty, tz).
     pub covariance_diag: [f64; 6],
     pub age_s: f64,
+    /// Calibrated probability that the pose is within 0.6 m / 5°.
+    pub confidence: f64,
     pub stamps_ns: [u64; STAGES],
 }
 
@@ -205,13 +339,51 @@ impl Default for PoseMsg {
             layout: LAYOUT_VERSION,
             ego: 0,
             agent: 0,
-            status: 0,
+            status: Status::Unknown as u32,
+            reason: Reason::None as u32,
+            _pad: 0,
             seq: 0,
             ego_from_agent: IDENTITY,
             covariance_diag: [0.0; 6],
             age_s: 0.0,
+            confidence: 0.0,
             stamps_ns: [0; STAGES],
         }
+    }
+}
+
+/// Agents a [`DemandMsg`] names at most.
+pub const MAX_DEMAND: usize = 64;
+
+/// The agents whose newest clouds the matcher needs encoded (for global registrations), most
+/// valuable first. The encoder follows the newest demand while one is fresh, and encodes every
+/// agent when none is (a fleet without a tracking matcher).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fastreg::DemandMsg")]
+pub struct DemandMsg {
+    pub layout: u32,
+    pub agents_len: u32,
+    pub agents: [u32; MAX_DEMAND],
+    /// CLOCK_MONOTONIC when issued.
+    pub issued_ns: u64,
+}
+
+impl Default for DemandMsg {
+    fn default() -> Self {
+        Self { layout: LAYOUT_VERSION, agents_len: 0, agents: [0; MAX_DEMAND], issued_ns: 0 }
+    }
+}
+
+impl DemandMsg {
+    /// The named agents, or why the message is malformed.
+    pub fn agents(&self) -> Result<&[u32], String> {
+        if self.layout != LAYOUT_VERSION {
+            return Err(format!("demand layout {} (expected {LAYOUT_VERSION})", self.layout));
+        }
+        self.agents
+            .get(..self.agents_len as usize)
+            .ok_or_else(|| format!("demand names {} agents (at most {MAX_DEMAND})", self.agents_len))
     }
 }
 
@@ -370,6 +542,7 @@ pub fn features_service(agent: u32) -> String {
 pub const PAIRS_SERVICE: &str = "fastreg/pairs";
 pub const POSES_SERVICE: &str = "fastreg/poses";
 pub const LINK_SERVICE: &str = "fastreg/link";
+pub const DEMAND_SERVICE: &str = "fastreg/demand";
 
 /// The agent id in an agent service name `fastreg/agent/<id>/<kind>`.
 pub fn agent_of(service: &str, kind: &str) -> Option<u32> {
@@ -403,6 +576,23 @@ mod tests {
         for (i, r) in LinkReject::ALL.iter().enumerate() {
             assert_eq!(*r as usize, i, "{r:?}");
         }
+    }
+
+    #[test]
+    fn status_and_reason_codes_round_trip_and_garbage_is_refused() {
+        for s in Status::ALL {
+            assert_eq!(Status::try_from(s as u32), Ok(s));
+        }
+        for r in Reason::ALL {
+            assert_eq!(Reason::try_from(r as u32), Ok(r));
+        }
+        assert_eq!(Status::try_from(9), Err(9));
+        assert_eq!(Reason::try_from(77), Err(77));
+        let mut d = DemandMsg { agents_len: 2, ..Default::default() };
+        d.agents[..2].copy_from_slice(&[3, 0]);
+        assert_eq!(d.agents(), Ok(&[3, 0][..]));
+        d.agents_len = 65;
+        assert!(d.agents().is_err());
     }
 
     #[test]

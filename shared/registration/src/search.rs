@@ -111,13 +111,18 @@ impl NearestSearch for KdIndex {
     }
     fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
         let t = self.tree.as_ref()?;
-        let n = t.nearest_one::<SquaredEuclidean>(&q);
-        let i = n.item as usize;
-        let d = dist2(q, self.pts[i]);
+        // The two nearest: when the second is clearly farther, the first is the answer whatever the
+        // tree's rounding; otherwise (a tie or a near tie) resolve among everything at that distance.
+        let two = t.nearest_n::<SquaredEuclidean>(&q, NonZeroUsize::MIN.saturating_add(1));
+        let n = two.first()?;
         if n.distance > inflate(max_d2) {
             return None;
         }
-        // Exact ties or tree rounding: resolve among everything at that distance.
+        let i = n.item as usize;
+        let d = dist2(q, self.pts[i]);
+        if two.get(1).is_none_or(|m| m.distance > inflate(n.distance.max(d))) {
+            return (d < max_d2).then_some((i, d));
+        }
         let best = t
             .within_unsorted::<SquaredEuclidean>(&q, inflate(d))
             .into_iter()

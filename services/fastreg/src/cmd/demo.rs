@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
 use fastreg_messages::ipc;
-use fastreg_messages::{PairMsg, PoseMsg, Rows, STAGES, Stage};
+use fastreg_messages::{PairMsg, PoseMsg, Reason, Rows, STAGES, Stage, Status};
+use fastreg_tracking::replay::{PAIR_RANGE_M, PairRecord, Summary, summarise};
 
 /// Wire rows as a pose (identity for rows that are not a rigid transform; printed as a failure).
 fn pose_of(r: &Rows) -> Pose {
@@ -83,8 +84,26 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         weights: Some(weights.clone()),
         processes: vec![
             spec("fusion", "fastreg-fusion", &["--ego", "0"], 0.0),
-            spec("matcher", "fastreg-matcher", &["--ego", "0", "--policy", &a.policy], 0.0),
-            spec("encoder", "fastreg-encoder", &["--keypoints", &keypoints], 0.3),
+            spec(
+                "matcher",
+                "fastreg-matcher",
+                &if a.no_tracking {
+                    vec!["--ego", "0", "--policy", &a.policy, "--no-tracking"]
+                } else {
+                    vec!["--ego", "0", "--policy", &a.policy]
+                },
+                0.0,
+            ),
+            spec(
+                "encoder",
+                "fastreg-encoder",
+                &if a.no_tracking {
+                    vec!["--keypoints", &keypoints, "--encode", "all"]
+                } else {
+                    vec!["--keypoints", &keypoints, "--nice", "5"]
+                },
+                0.3,
+            ),
             spec(
                 "ingest",
                 "fastreg-ingest",
@@ -157,7 +176,12 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let mut got_poses: Vec<PoseMsg> = Vec::new();
     let mut done_at: Option<Instant> = None;
     let started = Instant::now();
-    println!("{:>5} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}", "frame", "pair", "TE m", "RE °", "ok", "inliers", "e2e ms");
+    if a.pairs {
+        println!(
+            "{:>5} {:>6} {:>7} {:>10} {:>6} {:>8} {:>8} {:>4} {:>8}  reason",
+            "frame", "pair", "dist m", "status", "conf", "TE m", "RE °", "ok", "e2e ms"
+        );
+    }
     while !stop_requested() {
         sup.poll()?;
         if let Some((name, at)) = &kill
@@ -174,21 +198,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         }
         while let Ok(Some(s)) = pairs.receive() {
             let m = *s;
-            let (est, gt) = (pose_of(&m.target_from_source), pose_of(&m.gt_target_from_source));
-            let (te, re) = (translation_error(&est, &gt), rotation_error_deg(&est, &gt));
-            let e2e = (m.stamps_ns[Stage::MatcherOut as usize].saturating_sub(m.stamps_ns[Stage::Sensor as usize]))
-                as f64
-                * 1e-6;
-            println!(
-                "{:>5} {:>8} {:>8.3} {:>8.3} {:>8} {:>8} {:>9.1}",
-                m.target_seq,
-                format!("{}→{}", m.source, m.target),
-                te,
-                re,
-                if m.has_gt == 1 { if is_success(te, re) { "yes" } else { "no" } } else { "?" },
-                m.inliers,
-                e2e
-            );
+            if a.pairs {
+                println!("{}", pair_line(&m));
+            }
             got_pairs.push(m);
         }
         while let Ok(Some(s)) = poses.receive() {
@@ -223,32 +235,18 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     drop(cloud_subs);
     drop((pairs, poses, pairs_svc, poses_svc, node));
     ipc::remove_leftovers(&prefix);
-    // fused poses of the last fused frame, against ground truth from that frame's pairs
+    let gt = ground_truth(&got_pairs);
+    // fused poses of the last frame
     if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
         println!("\nfused poses in agent 0's frame at frame {last}:");
-        let gt: BTreeMap<u32, Pose> = got_pairs
-            .iter()
-            .filter(|p| p.target == 0 && p.target_seq == last && p.has_gt == 1)
-            .map(|p| (p.source, pose_of(&p.gt_target_from_source)))
-            .collect();
-        for p in got_poses.iter().filter(|p| p.seq == last) {
-            let est = pose_of(&p.ego_from_agent);
-            let status = ["unknown", "registered", "predicted", "lost"].get(p.status as usize).copied().unwrap_or("?");
-            match gt.get(&p.agent) {
-                Some(g) => println!(
-                    "  agent {}: {status:<10} TE {:.3} m, RE {:.3}°",
-                    p.agent,
-                    translation_error(&est, g),
-                    rotation_error_deg(&est, g)
-                ),
-                None => println!("  agent {}: {status}", p.agent),
-            }
+        for p in latest_poses(&got_poses).values().filter(|p| p.seq == last) {
+            println!("  {}", pose_line(p, gt.get(&(p.agent, p.seq))));
         }
     }
     if let (Some(path), Some(last)) = (&a.merged_cloud, got_poses.iter().map(|p| p.seq).max()) {
-        let states: Vec<AgentState> = got_poses
-            .iter()
-            .filter(|p| p.seq == last && (p.status == 1 || p.status == 2))
+        let states: Vec<AgentState> = latest_poses(&got_poses)
+            .values()
+            .filter(|p| p.seq == last && Status::try_from(p.status).is_ok_and(Status::is_reported))
             .map(|p| AgentState {
                 agent: p.agent,
                 ego_from_agent: Some(pose_of(&p.ego_from_agent)),
@@ -256,6 +254,13 @@ pub fn run(a: &DemoArgs) -> Result<()> {
                 status: TrackStatus::Registered,
                 age: p.age_s,
             })
+            .chain(std::iter::once(AgentState {
+                agent: 0,
+                ego_from_agent: Some(Pose::identity()),
+                covariance: nalgebra::Matrix6::zeros(),
+                status: TrackStatus::Registered,
+                age: 0.0,
+            }))
             .collect();
         let frame: Vec<(u32, Vec<[f32; 4]>)> =
             clouds.iter().filter(|((_, seq), _)| *seq == last).map(|((id, _), c)| (*id, c.clone())).collect();
@@ -271,55 +276,12 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             path.display()
         );
     }
-    let with_gt: Vec<&PairMsg> = got_pairs.iter().filter(|p| p.has_gt == 1).collect();
-    let ok = with_gt
-        .iter()
-        .filter(|p| {
-            let (e, g) = (pose_of(&p.target_from_source), pose_of(&p.gt_target_from_source));
-            is_success(translation_error(&e, &g), rotation_error_deg(&e, &g))
-        })
-        .count();
-    println!("\n{} pair estimates, {ok} within 0.6 m / 5° of ground truth", got_pairs.len());
-    // fused poses against the direct pairwise estimates of the same agent and frame (issue 7's check)
-    let gt_of: BTreeMap<(u32, u64), Pose> = got_pairs
-        .iter()
-        .filter(|p| p.target == 0 && p.has_gt == 1 && p.source_seq == p.target_seq)
-        .map(|p| ((p.source, p.target_seq), pose_of(&p.gt_target_from_source)))
-        .collect();
-    let direct: BTreeMap<(u32, u64), Pose> = got_pairs
-        .iter()
-        .filter(|p| p.target == 0 && p.source_seq == p.target_seq)
-        .map(|p| ((p.source, p.target_seq), pose_of(&p.target_from_source)))
-        .collect();
-    let (mut n, mut fused_ok, mut direct_ok) = (0usize, 0usize, 0usize);
-    for p in got_poses.iter().filter(|p| p.agent != 0 && (p.status == 1 || p.status == 2)) {
-        let Some(g) = gt_of.get(&(p.agent, p.seq)) else { continue };
-        n += 1;
-        let f = pose_of(&p.ego_from_agent);
-        fused_ok += usize::from(is_success(translation_error(&f, g), rotation_error_deg(&f, g)));
-        if a.fusion_table {
-            if n == 1 {
-                println!("{:>5} {:>5} {:>10} {:>13} {:>13}", "frame", "agent", "status", "fused m / °", "direct m / °");
-            }
-            let status = if p.status == 1 { "registered" } else { "predicted" };
-            let direct = direct
-                .get(&(p.agent, p.seq))
-                .map_or("-".into(), |d| format!("{:.2} / {:.1}", translation_error(d, g), rotation_error_deg(d, g)));
-            println!(
-                "{:>5} {:>5} {status:>10} {:>13} {direct:>13}",
-                p.seq,
-                p.agent,
-                format!("{:.2} / {:.1}", translation_error(&f, g), rotation_error_deg(&f, g))
-            );
-        }
-        if let Some(d) = direct.get(&(p.agent, p.seq)) {
-            direct_ok += usize::from(is_success(translation_error(d, g), rotation_error_deg(d, g)));
-        }
-    }
-    if n > 0 {
-        println!(
-            "fused poses: {fused_ok}/{n} within 0.6 m / 5° (the direct agent→ego estimates of the same frames: {direct_ok}/{n})"
-        );
+    let fused = summary_of(&got_poses, &gt);
+    let direct = summary_of(&direct_poses(&got_pairs), &gt);
+    println!("\n{}", super::replay::summary_table("fused poses (what the fleet publishes)", &fused));
+    println!("{}", super::replay::summary_table("direct agent → ego estimates of the same frames", &direct));
+    if a.fusion_table {
+        println!("{}", fusion_table(&got_poses, &got_pairs, &gt));
     }
     if let Some(path) = &a.trace {
         let t0 = got_pairs.iter().map(|p| p.stamps_ns[Stage::Sensor as usize]).filter(|&v| v > 0).min().unwrap_or(0);
@@ -330,9 +292,19 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         std::fs::write(path, format!("{{\"traceEvents\":[\n{}\n]}}\n", ev.join(",\n")))?;
         println!("trace written to {}", path.display());
     }
-    let mut stamps: Vec<[u64; STAGES]> = got_poses.iter().map(|p| p.stamps_ns).collect();
-    stamps.extend(got_pairs.iter().map(|p| p.stamps_ns));
-    println!("\nlatency per stage (pairs and fused poses):\n{}", latency_table(&stamps));
+    let reported = |s: u32| Status::try_from(s).is_ok_and(Status::is_reported);
+    let mut stamps: Vec<[u64; STAGES]> = got_poses.iter().filter(|p| reported(p.status)).map(|p| p.stamps_ns).collect();
+    stamps.extend(got_pairs.iter().filter(|p| reported(p.status)).map(|p| p.stamps_ns));
+    println!("latency per stage (registered and tracked estimates and poses):\n{}", latency_table(&stamps));
+    let registrable = gt.values().filter(|g| g.translation.vector.norm() <= PAIR_RANGE_M).count();
+    let answered = latest_poses(&got_poses)
+        .values()
+        .filter(|p| gt.get(&(p.agent, p.seq)).is_some_and(|g| g.translation.vector.norm() <= PAIR_RANGE_M))
+        .count();
+    println!(
+        "registrable agent frames without any fused pose (dropped or late): {} of {registrable}",
+        registrable.saturating_sub(answered)
+    );
     for (name, n) in &restarts {
         println!("restarted: {name} ×{n}");
     }
@@ -341,4 +313,159 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         bail!("no pair estimate arrived (see the process logs in {})", log_dir.display());
     }
     Ok(())
+}
+
+fn status_name(code: u32) -> &'static str {
+    Status::try_from(code).map_or("?", Status::name)
+}
+
+fn reason_name(code: u32) -> &'static str {
+    Reason::try_from(code).map_or("?", Reason::name)
+}
+
+/// One pair estimate against ground truth.
+fn pair_line(m: &PairMsg) -> String {
+    let (est, gt) = (pose_of(&m.target_from_source), pose_of(&m.gt_target_from_source));
+    let has_pose = Status::try_from(m.status).is_ok_and(|s| s != Status::Unknown);
+    let (te, re) = (translation_error(&est, &gt), rotation_error_deg(&est, &gt));
+    let e2e = m.stamps_ns[Stage::MatcherOut as usize].saturating_sub(m.stamps_ns[Stage::Sensor as usize]) as f64 * 1e-6;
+    let (dist, err, ok) = if m.has_gt == 1 {
+        let ok = if !has_pose {
+            "-"
+        } else if is_success(te, re) {
+            "yes"
+        } else {
+            "no"
+        };
+        let err = if has_pose { format!("{te:>8.3} {re:>8.3}") } else { format!("{:>8} {:>8}", "-", "-") };
+        (format!("{:.1}", gt.translation.vector.norm()), err, ok)
+    } else {
+        ("?".into(), format!("{:>8} {:>8}", "?", "?"), "?")
+    };
+    format!(
+        "{:>5} {:>6} {dist:>7} {:>10} {:>6.3} {err} {ok:>4} {e2e:>8.1}  {}",
+        m.source_seq.max(m.target_seq),
+        format!("{}→{}", m.source, m.target),
+        status_name(m.status),
+        m.confidence,
+        reason_name(m.reason)
+    )
+}
+
+fn pose_line(p: &PoseMsg, gt: Option<&Pose>) -> String {
+    let est = pose_of(&p.ego_from_agent);
+    let head = format!("agent {}: {:<10} confidence {:.3}", p.agent, status_name(p.status), p.confidence);
+    match gt {
+        Some(g) if p.status != Status::Unknown as u32 => format!(
+            "{head}  TE {:.3} m, RE {:.3}° ({:.1} m away)",
+            translation_error(&est, g),
+            rotation_error_deg(&est, g),
+            g.translation.vector.norm()
+        ),
+        Some(g) => format!("{head}  {} ({:.1} m away)", reason_name(p.reason), g.translation.vector.norm()),
+        None => head,
+    }
+}
+
+/// Ground truth `ego_from_agent` per (agent, frame), from the pair messages against agent 0.
+fn ground_truth(pairs: &[PairMsg]) -> BTreeMap<(u32, u64), Pose> {
+    pairs
+        .iter()
+        .filter(|p| p.target == 0 && p.has_gt == 1 && p.source_seq == p.target_seq)
+        .map(|p| ((p.source, p.target_seq), pose_of(&p.gt_target_from_source)))
+        .collect()
+}
+
+fn rank(code: u32) -> u8 {
+    match Status::try_from(code) {
+        Ok(Status::Registered) => 3,
+        Ok(Status::Tracked) => 2,
+        Ok(Status::Predicted) => 1,
+        _ => 0,
+    }
+}
+
+/// The best pose published per (agent, frame) (fusion upgrades a frame's pose as estimates arrive).
+fn latest_poses(poses: &[PoseMsg]) -> BTreeMap<(u32, u64), PoseMsg> {
+    let mut out: BTreeMap<(u32, u64), PoseMsg> = BTreeMap::new();
+    for p in poses.iter().filter(|p| p.agent != 0) {
+        let e = out.entry((p.agent, p.seq)).or_insert(*p);
+        if rank(p.status) >= rank(e.status) {
+            *e = *p;
+        }
+    }
+    out
+}
+
+/// The direct agent → ego estimates as poses (the best per agent and frame).
+fn direct_poses(pairs: &[PairMsg]) -> Vec<PoseMsg> {
+    pairs
+        .iter()
+        .filter(|p| p.target == 0 && p.source_seq == p.target_seq)
+        .map(|p| PoseMsg {
+            agent: p.source,
+            status: p.status,
+            reason: p.reason,
+            seq: p.target_seq,
+            ego_from_agent: p.target_from_source,
+            confidence: p.confidence,
+            stamps_ns: p.stamps_ns,
+            ..Default::default()
+        })
+        .collect()
+}
+
+/// Fused (or direct) poses against ground truth, in the replay's terms.
+fn summary_of(poses: &[PoseMsg], gt: &BTreeMap<(u32, u64), Pose>) -> Summary {
+    let best = latest_poses(poses);
+    let records: Vec<PairRecord> = gt
+        .iter()
+        .map(|(&(agent, seq), g)| {
+            let p = best.get(&(agent, seq));
+            let status = match p.map(|p| Status::try_from(p.status)) {
+                Some(Ok(Status::Registered)) => fastreg_tracking::Status::Registered,
+                Some(Ok(Status::Tracked)) => fastreg_tracking::Status::Tracked,
+                Some(Ok(Status::Predicted)) => fastreg_tracking::Status::Predicted,
+                _ => fastreg_tracking::Status::Unknown,
+            };
+            let error = p.filter(|_| status != fastreg_tracking::Status::Unknown).map(|p| {
+                let e = pose_of(&p.ego_from_agent);
+                (translation_error(&e, g), rotation_error_deg(&e, g))
+            });
+            PairRecord {
+                frame: seq as usize,
+                source: agent as usize,
+                target: 0,
+                gt_distance_m: g.translation.vector.norm(),
+                status,
+                confidence: p.map_or(0.0, |p| p.confidence),
+                reason: None,
+                kind: None,
+                error,
+                cost_ms: 0.0,
+            }
+        })
+        .collect();
+    summarise(&records)
+}
+
+/// Every fused pose against the direct estimate of the same agent and frame.
+fn fusion_table(poses: &[PoseMsg], pairs: &[PairMsg], gt: &BTreeMap<(u32, u64), Pose>) -> String {
+    let direct = latest_poses(&direct_poses(pairs));
+    let mut s =
+        format!("{:>5} {:>5} {:>10} {:>13} {:>10} {:>13}\n", "frame", "agent", "fused", "m / °", "direct", "m / °");
+    for ((agent, seq), p) in latest_poses(poses) {
+        let Some(g) = gt.get(&(agent, seq)) else { continue };
+        let err = |m: &PoseMsg| {
+            if m.status == Status::Unknown as u32 {
+                "-".to_string()
+            } else {
+                let e = pose_of(&m.ego_from_agent);
+                format!("{:.2} / {:.1}", translation_error(&e, g), rotation_error_deg(&e, g))
+            }
+        };
+        let (ds, de) = direct.get(&(agent, seq)).map_or(("-", "-".to_string()), |d| (status_name(d.status), err(d)));
+        s += &format!("{seq:>5} {agent:>5} {:>10} {:>13} {ds:>10} {de:>13}\n", status_name(p.status), err(&p));
+    }
+    s
 }

@@ -15,6 +15,7 @@ mod icp;
 mod info;
 mod live;
 mod register;
+mod replay;
 mod simulate;
 mod stats;
 mod train;
@@ -40,6 +41,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Demo(a) => demo::run(&a),
         Command::Stats(a) => live::run(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => fleet::up(&file, logs.as_deref()),
+        Command::Fleet { command: crate::cli::FleetCommand::Replay(a) } => replay::replay(&a),
+        Command::Fleet { command: crate::cli::FleetCommand::Calibrate(a) } => replay::calibrate(&a),
         Command::Ingest(a) => service(|| fastreg_ingest::run(&a)),
         Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),
         Command::Matcher(a) => service(|| fastreg_matcher::run(&a)),

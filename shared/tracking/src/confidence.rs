@@ -1,0 +1,235 @@
+//! Calibrated confidence: the probability that an estimate is right (within 0.6 m / 5°, the paper's
+//! success criterion), from the evidence a verification leaves. One logistic model per kind of
+//! estimate (global or tracked), fitted on the validation towns (`fastreg fleet calibrate`); the
+//! shipped fit is `models/confidence.json`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// Where an estimate came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Kind {
+    /// FastReg from scratch (RANSAC on matched features), then refined.
+    Global,
+    /// Refined from the track's prediction.
+    Tracked,
+}
+
+/// What verification says about one estimate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evidence {
+    pub kind: Kind,
+    /// RANSAC inliers (global estimates; 0 when tracked).
+    pub inliers: u32,
+    /// Structure agreement after refinement ([`crate::Refined::agreement`]).
+    pub agreement: f64,
+    pub rmse: f64,
+    /// How far refinement moved the prior (m, degrees).
+    pub moved_m: f64,
+    pub moved_deg: f64,
+    /// The estimate's translation (m).
+    pub distance_m: f64,
+}
+
+/// Feature count of the logistic models.
+pub const FEATURES: usize = 7;
+pub const FEATURE_NAMES: [&str; FEATURES] =
+    ["bias", "ln(1+inliers)", "agreement", "rmse", "moved m", "moved deg / 10", "distance / 30 m"];
+
+impl Evidence {
+    /// The model's inputs (bounded, so that one wild value cannot dominate).
+    pub fn features(&self) -> [f64; FEATURES] {
+        [
+            1.0,
+            f64::from(self.inliers).ln_1p(),
+            self.agreement,
+            self.rmse.min(2.0),
+            self.moved_m.min(5.0),
+            self.moved_deg.min(30.0) / 10.0,
+            self.distance_m.min(100.0) / 30.0,
+        ]
+    }
+}
+
+/// `p = σ(w · x)`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Logistic {
+    pub weights: [f64; FEATURES],
+}
+
+impl Logistic {
+    pub fn probability(&self, x: &[f64; FEATURES]) -> f64 {
+        let z: f64 = self.weights.iter().zip(x).map(|(w, v)| w * v).sum();
+        1.0 / (1.0 + (-z).exp())
+    }
+
+    /// Maximum likelihood with a small ridge (`l2`, not on the bias), by Newton's method (IRLS).
+    pub fn fit(samples: &[([f64; FEATURES], bool)], l2: f64) -> Result<Self> {
+        if samples.iter().all(|s| s.1) || samples.iter().all(|s| !s.1) {
+            return Err(Error::Invalid(format!(
+                "calibration needs right and wrong estimates; {} samples, all {}",
+                samples.len(),
+                if samples.first().is_some_and(|s| s.1) { "right" } else { "wrong" }
+            )));
+        }
+        type M = nalgebra::SMatrix<f64, FEATURES, FEATURES>;
+        type V = nalgebra::SVector<f64, FEATURES>;
+        let mut w = V::zeros();
+        for _ in 0..50 {
+            let mut h = M::zeros();
+            let mut g = V::zeros();
+            for (x, y) in samples {
+                let x = V::from_column_slice(x);
+                let p = 1.0 / (1.0 + (-w.dot(&x)).exp());
+                g += x * (p - f64::from(u8::from(*y)));
+                h += x * x.transpose() * (p * (1.0 - p)).max(1e-9);
+            }
+            for i in 1..FEATURES {
+                g[i] += l2 * w[i];
+                h[(i, i)] += l2;
+            }
+            let Some(step) = h.lu().solve(&g) else {
+                return Err(Error::Invalid("calibration: singular Hessian".into()));
+            };
+            w -= step;
+            if step.norm() < 1e-9 {
+                break;
+            }
+        }
+        Ok(Self { weights: w.into() })
+    }
+}
+
+/// The two models and the publishing threshold.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConfidenceModel {
+    pub global: Logistic,
+    pub tracked: Logistic,
+    /// Estimates below this confidence are published as "no registration".
+    pub threshold: f64,
+    /// How the fit was made (command, towns, sample counts).
+    pub provenance: String,
+}
+
+/// The shipped calibration.
+const SHIPPED: &str = include_str!("../../../models/confidence.json");
+
+impl ConfidenceModel {
+    pub fn shipped() -> Self {
+        #[allow(clippy::expect_used)]
+        Self::from_json(SHIPPED).expect("models/confidence.json is checked by a test")
+    }
+
+    pub fn from_json(s: &str) -> Result<Self> {
+        let m: Self = serde_json::from_str(s).map_err(|e| Error::Invalid(format!("confidence model: {e}")))?;
+        let ok = m.global.weights.iter().chain(&m.tracked.weights).all(|w| w.is_finite());
+        if !ok || !(0.0..=1.0).contains(&m.threshold) {
+            return Err(Error::Invalid("confidence model: weights must be finite and the threshold in [0, 1]".into()));
+        }
+        Ok(m)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    pub fn confidence(&self, e: &Evidence) -> f64 {
+        let x = e.features();
+        match e.kind {
+            Kind::Global => self.global.probability(&x),
+            Kind::Tracked => self.tracked.probability(&x),
+        }
+    }
+}
+
+/// One row of a precision–recall curve: publishing the estimates at or above `threshold`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PrPoint {
+    pub threshold: f64,
+    pub published: usize,
+    pub right: usize,
+    /// Right among published.
+    pub precision: f64,
+    /// Right published among all right estimates.
+    pub recall: f64,
+}
+
+/// Precision and recall by threshold over `(confidence, right)` samples.
+pub fn pr_curve(samples: &[(f64, bool)], thresholds: &[f64]) -> Vec<PrPoint> {
+    let total_right = samples.iter().filter(|s| s.1).count();
+    thresholds
+        .iter()
+        .map(|&t| {
+            let published = samples.iter().filter(|s| s.0 >= t).count();
+            let right = samples.iter().filter(|s| s.0 >= t && s.1).count();
+            PrPoint {
+                threshold: t,
+                published,
+                right,
+                precision: if published == 0 { 1.0 } else { right as f64 / published as f64 },
+                recall: if total_right == 0 { 0.0 } else { right as f64 / total_right as f64 },
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_model_loads_and_orders_evidence() {
+        let m = ConfidenceModel::shipped();
+        let good = Evidence {
+            kind: Kind::Global,
+            inliers: 80,
+            agreement: 0.8,
+            rmse: 0.15,
+            moved_m: 0.1,
+            moved_deg: 0.3,
+            distance_m: 12.0,
+        };
+        let bad = Evidence { inliers: 4, agreement: 0.1, rmse: 0.4, moved_m: 3.0, moved_deg: 10.0, ..good };
+        assert!(m.confidence(&good) > m.threshold, "{}", m.confidence(&good));
+        assert!(m.confidence(&bad) < m.threshold, "{}", m.confidence(&bad));
+        let t = Evidence { kind: Kind::Tracked, inliers: 0, ..good };
+        assert!(m.confidence(&t) > m.threshold);
+        assert!(ConfidenceModel::from_json("{}").is_err());
+    }
+
+    #[test]
+    fn fitting_recovers_a_separating_rule() {
+        // right when agreement is high: the fit must rank by agreement
+        let mut s = Vec::new();
+        for i in 0..200 {
+            let a = f64::from(i) / 200.0;
+            let noise = ((i * 7919) % 13) as f64 / 13.0 - 0.5;
+            let e = Evidence {
+                kind: Kind::Tracked,
+                inliers: 0,
+                agreement: a,
+                rmse: 0.2,
+                moved_m: 0.1,
+                moved_deg: 0.1,
+                distance_m: 10.0,
+            };
+            s.push((e.features(), a + 0.1 * noise > 0.5));
+        }
+        let w = Logistic::fit(&s, 1e-3).expect("fit");
+        assert!(w.weights[2] > 5.0, "{:?}", w.weights);
+        let lo = w.probability(&s[20].0);
+        let hi = w.probability(&s[180].0);
+        assert!(lo < 0.1 && hi > 0.9, "{lo} {hi}");
+        assert!(Logistic::fit(&s[..50], 1e-3).is_err(), "all wrong");
+    }
+
+    #[test]
+    fn pr_curve_counts() {
+        let s = [(0.9, true), (0.8, false), (0.7, true), (0.2, true)];
+        let c = pr_curve(&s, &[0.0, 0.75, 1.0]);
+        assert_eq!((c[0].published, c[0].right), (4, 3));
+        assert!((c[1].precision - 0.5).abs() < 1e-12 && (c[1].recall - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!(c[2].published, 0);
+    }
+}

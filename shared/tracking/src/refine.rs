@@ -1,0 +1,110 @@
+//! Refinement from a prior: point-to-point ICP (semantics §4) of a cloud's sample against the other
+//! cloud's voxels, coarse to fine (a wide correspondence radius pulls a prediction that is off by a
+//! metre or two into range, a narrow one then fits), and the agreement of the result.
+
+use fastreg_registration::metrics::overlap_ratio_indexed;
+use fastreg_registration::{IcpConfig, IcpMethod, Pose, icp};
+
+use crate::Result;
+use crate::cloud::TrackCloud;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RefineConfig {
+    /// Correspondence radii of the stages (m), widest first, and iterations per stage.
+    pub stages: Vec<(f64, usize)>,
+    /// A structure point agrees when a target point is this close (m).
+    pub agree_distance: f32,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self { stages: vec![(3.0, 10), (1.0, 8), (0.5, 8)], agree_distance: 0.4 }
+    }
+}
+
+/// A refined estimate and how well the clouds agree under it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Refined {
+    pub target_from_source: Pose,
+    /// Fraction of the source's structure points with a target point within `agree_distance`.
+    pub agreement: f64,
+    /// The last stage's ICP fitness and rmse (m) over the whole sample.
+    pub fitness: f64,
+    pub rmse: f64,
+    pub iterations: usize,
+    /// How far refinement moved the prior (m, degrees).
+    pub moved_m: f64,
+    pub moved_deg: f64,
+}
+
+/// Refines `init` (`target_from_source`).
+pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &RefineConfig) -> Result<Refined> {
+    let index = target.index();
+    let mut pose = *init;
+    let (mut fitness, mut rmse, mut iterations) = (0.0, 0.0, 0);
+    for &(radius, max_iterations) in &cfg.stages {
+        let r = icp(
+            &source.sample,
+            index,
+            &pose,
+            &IcpConfig {
+                method: IcpMethod::PointToPoint,
+                max_correspondence_distance: radius,
+                max_iterations,
+                relative_fitness: 1e-6,
+                relative_rmse: 1e-4,
+                normal_neighbours: 0,
+            },
+        )?;
+        pose = r.target_from_source;
+        (fitness, rmse) = (r.fitness, r.rmse);
+        iterations += r.iterations;
+    }
+    let agreement = overlap_ratio_indexed(&source.structure, index, &pose, cfg.agree_distance);
+    let d = init.inverse() * pose;
+    Ok(Refined {
+        target_from_source: pose,
+        agreement,
+        fitness,
+        rmse,
+        iterations,
+        moved_m: d.translation.vector.norm(),
+        moved_deg: d.rotation.angle().to_degrees(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cloud::CloudConfig;
+    use crate::replay::scene;
+
+    #[test]
+    fn refinement_pulls_a_drifted_prediction_back_and_scores_agreement() {
+        let sc = scene(17, 1, 2, 1, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        let (s, t) =
+            (TrackCloud::new(&sc.clouds[0][1], &cfg).expect("s"), TrackCloud::new(&sc.clouds[0][0], &cfg).expect("t"));
+        let gt = sc.gt(0, 1, 0);
+        let prior =
+            nalgebra::Isometry3::new(nalgebra::Vector3::new(0.8, -0.6, 0.1), nalgebra::Vector3::new(0.0, 0.0, 0.04))
+                * gt;
+        let t0 = std::time::Instant::now();
+        let r = refine(&s, &t, &prior, &RefineConfig::default()).expect("refine");
+        eprintln!(
+            "sample {} structure {} target {}: {:.1} ms, {} iterations",
+            s.sample.len(),
+            s.structure.len(),
+            t.points().len(),
+            t0.elapsed().as_secs_f64() * 1e3,
+            r.iterations
+        );
+        let d = gt.inverse() * r.target_from_source;
+        assert!(d.translation.vector.norm() < 0.2 && d.rotation.angle().to_degrees() < 1.0, "{d:?}");
+        // far off, the clouds disagree
+        let wrong =
+            nalgebra::Isometry3::new(nalgebra::Vector3::new(6.0, 4.0, 0.0), nalgebra::Vector3::new(0.0, 0.0, 0.7)) * gt;
+        let w = refine(&s, &t, &wrong, &RefineConfig::default()).expect("refine");
+        assert!(w.agreement < 0.5 * r.agreement, "{} vs {}", w.agreement, r.agreement);
+    }
+}

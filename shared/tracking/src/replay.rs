@@ -1,0 +1,360 @@
+//! The offline fleet protocol: a simulated scene (a town, its traffic, one lidar per vehicle) replayed
+//! frame by frame through the same pair trackers and schedule the matcher runs, with global
+//! registrations computed in process. It measures what tracking buys against global registration on
+//! the same frames, and gathers the calibration samples of the confidence model.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use fastreg_datasets::codd::get_transform;
+use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
+use fastreg_datasets::sim::town::Town;
+use fastreg_datasets::sim::{TOWN_HALF, map_style};
+use fastreg_network::{EncodedCloud, FastReg};
+use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
+use fastreg_registration::{Point, PointCloud, Pose};
+
+use crate::cloud::{CloudConfig, TrackCloud};
+use crate::confidence::{ConfidenceModel, Evidence, Kind};
+use crate::pair::{Abstain, PairConfig, PairTracker, Status};
+use crate::refine::refine;
+use crate::schedule::{Schedule, Want};
+use crate::{Error, Result};
+
+/// The paper's pair range: agents within it are registrable (m).
+pub const PAIR_RANGE_M: f64 = 30.0;
+
+/// One simulated drive: every agent's voxelised cloud and true `world_from_sensor` per frame.
+#[derive(Debug)]
+pub struct Scene {
+    pub rate_hz: f64,
+    /// `[frame][agent]`.
+    pub clouds: Vec<Vec<PointCloud>>,
+    pub world_from_sensor: Vec<Vec<Pose>>,
+}
+
+/// Simulates `frames` frames of `agents` vehicles in town `map` as the fleet's ingest does (smooth
+/// turns, four pedestrians), voxelised at `voxel`.
+pub fn scene(map: u32, seed: u64, agents: usize, frames: usize, rate_hz: f64, voxel: f64) -> Result<Scene> {
+    let town = Town::generate(map_style(map), u64::from(map), TOWN_HALF);
+    let cfg = SnippetConfig {
+        frames,
+        fps: rate_hz,
+        vehicles: Some(agents.max(2)),
+        pedestrians: Some(4),
+        seed,
+        turn_smoothing_s: Some(1.0),
+        ..Default::default()
+    };
+    let s = simulate(&town, &cfg, &|_| {});
+    let mut clouds = Vec::new();
+    let mut poses = Vec::new();
+    for f in 0..frames {
+        let mut cs = Vec::new();
+        let mut ps = Vec::new();
+        for a in 0..agents {
+            let c =
+                PointCloud::new(s.clouds[f][a].iter().copied().filter(|p: &Point| *p != Point::default()).collect());
+            cs.push(fastreg_registration::voxel::voxel_downsample(&c, voxel)?);
+            ps.push(
+                get_transform(&s.lidar_pose[f][a]).map_err(|e| Error::Invalid(format!("frame {f} agent {a}: {e}")))?,
+            );
+        }
+        clouds.push(cs);
+        poses.push(ps);
+    }
+    Ok(Scene { rate_hz, clouds, world_from_sensor: poses })
+}
+
+impl Scene {
+    pub fn gt(&self, frame: usize, source: usize, target: usize) -> Pose {
+        self.world_from_sensor[frame][target].inverse() * self.world_from_sensor[frame][source]
+    }
+}
+
+/// How pairs are chosen: every agent against agent 0, or every pair.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    Ego,
+    All,
+}
+
+impl Policy {
+    pub fn pairs(self, agents: usize) -> Vec<(usize, usize)> {
+        match self {
+            Policy::Ego => (1..agents).map(|a| (a, 0)).collect(),
+            Policy::All => (0..agents).flat_map(|t| (t + 1..agents).map(move |s| (s, t))).collect(),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Track once registered; globals by the schedule.
+    Track,
+    /// Register every pair globally at every frame (the fleet without tracking).
+    GlobalEveryFrame,
+}
+
+#[derive(Clone, Debug)]
+pub struct ReplayConfig {
+    pub policy: Policy,
+    pub mode: Mode,
+    pub pair: PairConfig,
+    pub schedule: Schedule,
+    pub cloud: CloudConfig,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            policy: Policy::Ego,
+            mode: Mode::Track,
+            pair: PairConfig::default(),
+            schedule: Schedule::default(),
+            cloud: CloudConfig::default(),
+        }
+    }
+}
+
+/// One pair at one frame.
+#[derive(Clone, Debug)]
+pub struct PairRecord {
+    pub frame: usize,
+    pub source: usize,
+    pub target: usize,
+    pub gt_distance_m: f64,
+    pub status: Status,
+    pub confidence: f64,
+    pub reason: Option<Abstain>,
+    pub kind: Option<Kind>,
+    /// Error of the published pose (registered, tracked or predicted), if any.
+    pub error: Option<(f64, f64)>,
+    /// Compute for this pair at this frame (ms): refinement, plus encoding and matching when global
+    /// (an encoding is charged to the first pair that needs it in its frame).
+    pub cost_ms: f64,
+}
+
+impl PairRecord {
+    pub fn registrable(&self) -> bool {
+        self.gt_distance_m <= PAIR_RANGE_M
+    }
+    pub fn reported(&self) -> bool {
+        matches!(self.status, Status::Registered | Status::Tracked)
+    }
+    pub fn right(&self) -> bool {
+        self.error.is_some_and(|(te, re)| is_success(te, re))
+    }
+}
+
+fn err(est: &Pose, gt: &Pose) -> (f64, f64) {
+    (translation_error(est, gt), rotation_error_deg(est, gt))
+}
+
+/// Replays a scene.
+pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &ConfidenceModel) -> Result<Vec<PairRecord>> {
+    let agents = scene.clouds.first().map_or(0, Vec::len);
+    let pairs = cfg.policy.pairs(agents);
+    let mut trackers: BTreeMap<(usize, usize), PairTracker> =
+        pairs.iter().map(|&p| (p, PairTracker::new(cfg.pair.clone()))).collect();
+    let mut out = Vec::new();
+    for (f, clouds) in scene.clouds.iter().enumerate() {
+        let t = f as f64 / scene.rate_hz;
+        let tc: Vec<TrackCloud> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud)).collect::<Result<_>>()?;
+        let mut encoded: BTreeMap<usize, EncodedCloud> = BTreeMap::new();
+        let picked: Vec<((usize, usize), Want)> = match cfg.mode {
+            Mode::Track => cfg.schedule.pick(t, trackers.iter().map(|(k, p)| (*k, p))),
+            Mode::GlobalEveryFrame => pairs.iter().map(|&p| (p, Want::Acquire)).collect(),
+        };
+        for &(s, g) in &pairs {
+            let gt = scene.gt(f, s, g);
+            let p = trackers.get_mut(&(s, g)).ok_or_else(|| Error::Invalid("pair without a tracker".into()))?;
+            let t0 = Instant::now();
+            let global = picked.iter().any(|(k, _)| *k == (s, g));
+            let mut kind = None;
+            let o = if global {
+                for a in [s, g] {
+                    if let std::collections::btree_map::Entry::Vacant(e) = encoded.entry(a) {
+                        e.insert(fr.encode(&clouds[a]).map_err(|x| Error::Invalid(format!("encode: {x}")))?);
+                    }
+                }
+                let r = fr
+                    .register_encoded(&encoded[&s], &encoded[&g])
+                    .map_err(|x| Error::Invalid(format!("register: {x}")))?;
+                kind = Some(Kind::Global);
+                let mut o = p.global(t, &r.ransac, &tc[s], &tc[g], model)?;
+                // a global check of a healthy track that agreed is the track's frame as well
+                if o.status != Status::Registered && p.is_tracking() && cfg.mode == Mode::Track {
+                    o = p.track(t, &tc[s], &tc[g], model)?;
+                    kind = Some(Kind::Tracked);
+                }
+                o
+            } else if p.is_tracking() {
+                kind = Some(Kind::Tracked);
+                p.track(t, &tc[s], &tc[g], model)?
+            } else {
+                crate::Outcome {
+                    status: Status::Unknown,
+                    target_from_source: None,
+                    confidence: 0.0,
+                    reason: None,
+                    evidence: None,
+                    candidate: None,
+                }
+            };
+            let cost_ms = t0.elapsed().as_secs_f64() * 1e3;
+            out.push(PairRecord {
+                frame: f,
+                source: s,
+                target: g,
+                gt_distance_m: gt.translation.vector.norm(),
+                status: o.status,
+                confidence: o.confidence,
+                reason: o.reason,
+                kind,
+                error: o.target_from_source.as_ref().map(|e| err(e, &gt)),
+                cost_ms,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// One calibration sample: the evidence of an estimate and whether it was right.
+pub type Sample = (Evidence, bool);
+
+/// Calibration samples from a scene: a global registration of every pair at every `every`-th frame,
+/// and refinements from the true pose perturbed as a track's prediction can be off between frames
+/// (up to 3 m and 6°, uniform per axis at four levels), so that the tracked model sees failures as
+/// well as successes.
+pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, every: usize) -> Result<Vec<Sample>> {
+    let agents = scene.clouds.first().map_or(0, Vec::len);
+    let pairs = cfg.policy.pairs(agents);
+    let mut out = Vec::new();
+    let mut rng = fastreg_registration::rng::SplitMix::new(0x00ca_11b7);
+    let null = ConfidenceModel { threshold: 0.0, ..ConfidenceModel::shipped() };
+    for (f, clouds) in scene.clouds.iter().enumerate().step_by(every.max(1)) {
+        let tc: Vec<TrackCloud> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud)).collect::<Result<_>>()?;
+        let enc: Vec<EncodedCloud> = clouds
+            .iter()
+            .map(|c| fr.encode(c).map_err(|x| Error::Invalid(format!("encode: {x}"))))
+            .collect::<Result<_>>()?;
+        for &(s, g) in &pairs {
+            let gt = scene.gt(f, s, g);
+            if gt.translation.vector.norm() > 2.0 * PAIR_RANGE_M {
+                continue;
+            }
+            let r = fr.register_encoded(&enc[s], &enc[g]).map_err(|x| Error::Invalid(format!("register: {x}")))?;
+            let mut p = PairTracker::new(cfg.pair.clone());
+            let o = p.global(0.0, &r.ransac, &tc[s], &tc[g], &null)?;
+            if let (Some(e), Some(c)) = (o.evidence, o.candidate) {
+                let (te, re) = err(&c, &gt);
+                out.push((e, is_success(te, re)));
+            }
+            for level in [0.3, 0.8, 1.5, 3.0] {
+                let mut u = || 2.0 * rng.unit() - 1.0;
+                let dt = nalgebra::Vector3::new(u(), u(), 0.2 * u()) * level;
+                let dr = nalgebra::Vector3::new(0.05 * u(), 0.05 * u(), u()) * (level * 2.0).to_radians();
+                let prior = nalgebra::Isometry3::new(dt, dr) * gt;
+                let rf = refine(&tc[s], &tc[g], &prior, &cfg.pair.refine)?;
+                let e = Evidence {
+                    kind: Kind::Tracked,
+                    inliers: 0,
+                    agreement: rf.agreement,
+                    rmse: rf.rmse,
+                    moved_m: rf.moved_m,
+                    moved_deg: rf.moved_deg,
+                    distance_m: rf.target_from_source.translation.vector.norm(),
+                };
+                let (te, re) = err(&rf.target_from_source, &gt);
+                out.push((e, is_success(te, re)));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Distance buckets of the summary (m).
+pub const BUCKETS: [(f64, f64); 4] = [(0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, f64::INFINITY)];
+
+/// What a replay (or a live fleet run) delivered.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Summary {
+    pub pair_frames: usize,
+    pub registrable: usize,
+    /// Registrable pair frames with a right pose (registered, tracked or predicted).
+    pub registrable_right: usize,
+    /// Registrable pair frames with a right registered or tracked pose.
+    pub registrable_reported_right: usize,
+    pub reported: usize,
+    pub reported_right: usize,
+    /// Per status: unknown, registered, tracked, predicted.
+    pub by_status: [usize; 4],
+    /// Per bucket of [`BUCKETS`]: (reported right, reported wrong, pair frames).
+    pub by_distance: [(usize, usize, usize); 4],
+    /// Mean compute per tracked and per global pair frame (ms), and per frame overall.
+    pub tracked_ms: f64,
+    pub global_ms: f64,
+    pub globals: usize,
+    pub ms_per_frame: f64,
+}
+
+impl Summary {
+    pub fn recall(&self) -> f64 {
+        self.registrable_right as f64 / self.registrable.max(1) as f64
+    }
+    pub fn precision(&self) -> f64 {
+        if self.reported == 0 { 1.0 } else { self.reported_right as f64 / self.reported as f64 }
+    }
+}
+
+pub fn status_index(s: Status) -> usize {
+    match s {
+        Status::Unknown => 0,
+        Status::Registered => 1,
+        Status::Tracked => 2,
+        Status::Predicted => 3,
+    }
+}
+
+pub fn summarise(records: &[PairRecord]) -> Summary {
+    let mut s = Summary { pair_frames: records.len(), ..Default::default() };
+    let (mut tracked, mut global) = ((0.0, 0usize), (0.0, 0usize));
+    let mut frames = std::collections::BTreeSet::new();
+    let mut total = 0.0;
+    for r in records {
+        frames.insert(r.frame);
+        total += r.cost_ms;
+        s.by_status[status_index(r.status)] += 1;
+        if r.registrable() {
+            s.registrable += 1;
+            s.registrable_right += usize::from(r.right());
+            s.registrable_reported_right += usize::from(r.right() && r.reported());
+        }
+        if r.reported() {
+            s.reported += 1;
+            s.reported_right += usize::from(r.right());
+        }
+        if let Some(b) = BUCKETS.iter().position(|(lo, hi)| r.gt_distance_m >= *lo && r.gt_distance_m < *hi) {
+            let e = &mut s.by_distance[b];
+            e.2 += 1;
+            if r.reported() {
+                if r.right() {
+                    e.0 += 1;
+                } else {
+                    e.1 += 1;
+                }
+            }
+        }
+        match r.kind {
+            Some(Kind::Global) => global = (global.0 + r.cost_ms, global.1 + 1),
+            Some(Kind::Tracked) => tracked = (tracked.0 + r.cost_ms, tracked.1 + 1),
+            None => {}
+        }
+    }
+    s.tracked_ms = tracked.0 / tracked.1.max(1) as f64;
+    s.global_ms = global.0 / global.1.max(1) as f64;
+    s.globals = global.1;
+    s.ms_per_frame = total / frames.len().max(1) as f64;
+    s
+}
