@@ -358,14 +358,7 @@ pub fn run(a: &Args) -> Result<()> {
             }
             if a.no_tracking || !st.tracker.is_tracking() {
                 // announce the frame: no track, a global registration is pending or scheduled
-                let o = Outcome {
-                    status: fastreg_tracking::Status::Unknown,
-                    target_from_source: None,
-                    confidence: 0.0,
-                    reason: None,
-                    evidence: None,
-                    candidate: None,
-                };
+                let o = Outcome::unknown();
                 let mut m = pair_msg(s, t, &hs, &ht, &o, 0, 0.0);
                 m.reason = Reason::NoTrack as u32;
                 send(m, &mut n);

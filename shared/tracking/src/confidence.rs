@@ -38,6 +38,19 @@ pub const FEATURE_NAMES: [&str; FEATURES] =
     ["bias", "ln(1+inliers)", "agreement", "rmse", "moved m", "moved deg / 10", "distance / 30 m"];
 
 impl Evidence {
+    /// The evidence a refinement leaves (`inliers`: RANSAC's, 0 when tracked).
+    pub fn of(kind: Kind, inliers: u32, r: &crate::Refined) -> Self {
+        Self {
+            kind,
+            inliers,
+            agreement: r.agreement,
+            rmse: r.rmse,
+            moved_m: r.moved_m,
+            moved_deg: r.moved_deg,
+            distance_m: r.target_from_source.translation.vector.norm(),
+        }
+    }
+
     /// The model's inputs (bounded, so that one wild value cannot dominate).
     pub fn features(&self) -> [f64; FEATURES] {
         [

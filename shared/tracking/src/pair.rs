@@ -82,6 +82,20 @@ pub struct Outcome {
     pub candidate: Option<Pose>,
 }
 
+impl Outcome {
+    /// No estimate at all (no track, nothing registered).
+    pub fn unknown() -> Self {
+        Self {
+            status: Status::Unknown,
+            target_from_source: None,
+            confidence: 0.0,
+            reason: None,
+            evidence: None,
+            candidate: None,
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct PairTracker {
     cfg: PairConfig,
@@ -144,10 +158,6 @@ impl PairTracker {
         Some(p2 * exp(&(xi * (t - t2))))
     }
 
-    fn advance(&mut self, t: f64) -> Option<Pose> {
-        self.predict(t)
-    }
-
     fn accept(&mut self, t: f64, pose: &Pose) {
         if self.history.last().is_some_and(|(l, _)| (t - l).abs() < 1e-6) {
             self.history.pop();
@@ -190,27 +200,12 @@ impl PairTracker {
         target: &TrackCloud,
         model: &ConfidenceModel,
     ) -> Result<Outcome> {
-        let Some(prediction) = self.advance(t) else {
-            return Ok(Outcome {
-                status: Status::Unknown,
-                target_from_source: None,
-                confidence: 0.0,
-                reason: None,
-                evidence: None,
-                candidate: None,
-            });
+        let Some(prediction) = self.predict(t) else {
+            return Ok(Outcome::unknown());
         };
         let r = refine(source, target, &prediction, &self.cfg.refine)?;
-        let distance_m = r.target_from_source.translation.vector.norm();
-        let e = Evidence {
-            kind: Kind::Tracked,
-            inliers: 0,
-            agreement: r.agreement,
-            rmse: r.rmse,
-            moved_m: r.moved_m,
-            moved_deg: r.moved_deg,
-            distance_m,
-        };
+        let e = Evidence::of(Kind::Tracked, 0, &r);
+        let distance_m = e.distance_m;
         let c = model.confidence(&e);
         if c >= model.threshold && distance_m <= self.cfg.max_range_m {
             self.accept(t, &r.target_from_source);
@@ -247,7 +242,7 @@ impl PairTracker {
         model: &ConfidenceModel,
     ) -> Result<Outcome> {
         self.last_attempt = Some(t);
-        let prediction = self.advance(t);
+        let prediction = self.predict(t);
         let fail = |s: &mut Self, o: Outcome| {
             if !s.is_tracking() {
                 s.failed_attempts += 1;
@@ -259,16 +254,8 @@ impl PairTracker {
             return Ok(fail(self, o));
         }
         let r = refine(source, target, &ransac.target_from_source, &self.cfg.refine)?;
-        let distance_m = r.target_from_source.translation.vector.norm();
-        let e = Evidence {
-            kind: Kind::Global,
-            inliers: ransac.inliers as u32,
-            agreement: r.agreement,
-            rmse: r.rmse,
-            moved_m: r.moved_m,
-            moved_deg: r.moved_deg,
-            distance_m,
-        };
+        let e = Evidence::of(Kind::Global, ransac.inliers as u32, &r);
+        let distance_m = e.distance_m;
         let c = model.confidence(&e);
         let mut o = if distance_m > self.cfg.max_range_m {
             self.abstain(prediction, Abstain::OutOfRange, Some(e), c)

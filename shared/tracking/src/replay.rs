@@ -193,14 +193,7 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
                 kind = Some(Kind::Tracked);
                 p.track(t, &tc[s], &tc[g], model)?
             } else {
-                crate::Outcome {
-                    status: Status::Unknown,
-                    target_from_source: None,
-                    confidence: 0.0,
-                    reason: None,
-                    evidence: None,
-                    candidate: None,
-                }
+                crate::Outcome::unknown()
             };
             let cost_ms = t0.elapsed().as_secs_f64() * 1e3;
             out.push(PairRecord {
@@ -257,15 +250,7 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
                 let dr = nalgebra::Vector3::new(0.05 * u(), 0.05 * u(), u()) * (level * 2.0).to_radians();
                 let prior = nalgebra::Isometry3::new(dt, dr) * gt;
                 let rf = refine(&tc[s], &tc[g], &prior, &cfg.pair.refine)?;
-                let e = Evidence {
-                    kind: Kind::Tracked,
-                    inliers: 0,
-                    agreement: rf.agreement,
-                    rmse: rf.rmse,
-                    moved_m: rf.moved_m,
-                    moved_deg: rf.moved_deg,
-                    distance_m: rf.target_from_source.translation.vector.norm(),
-                };
+                let e = Evidence::of(Kind::Tracked, 0, &rf);
                 let (te, re) = err(&rf.target_from_source, &gt);
                 out.push((e, is_success(te, re)));
             }
