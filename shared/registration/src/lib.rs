@@ -21,7 +21,7 @@ pub use cloud::{Point, PointCloud};
 pub use error::{Error, Result};
 pub use icp::{IcpConfig, IcpMethod, IcpResult, icp};
 pub use ransac::{RansacConfig, RegistrationResult, ransac};
-pub use search::{BruteForce, KdIndex, NearestSearch};
+pub use search::{AnyNearest, BruteForce, KdIndex, NearestSearch};
 pub use transform::Pose;
 
 /// The folder of reference material (`../shared` beside a checkout: real scans, golden tensors, official

@@ -165,6 +165,30 @@ impl NearestSearch for KdIndex {
     }
 }
 
+/// Nearest-neighbour search over a [`KdIndex`] that returns any one of equally near points: one tree
+/// descent per query, without the exact index-order tie resolution of [`KdIndex`]. For ICP on
+/// voxelised clouds, where which of two equidistant points answers carries no meaning.
+#[derive(Clone, Copy, Debug)]
+pub struct AnyNearest<'a>(pub &'a KdIndex);
+
+impl NearestSearch for AnyNearest<'_> {
+    fn points(&self) -> &[[f32; 3]] {
+        &self.0.pts
+    }
+    fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
+        let n = self.0.tree.as_ref()?.nearest_one::<SquaredEuclidean>(&q);
+        let i = n.item as usize;
+        let d = dist2(q, *self.0.pts.get(i)?);
+        (d < max_d2).then_some((i, d))
+    }
+    fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
+        self.0.knn(q, k)
+    }
+    fn radius(&self, q: [f32; 3], r: f32) -> Vec<(usize, f32)> {
+        self.0.radius(q, r)
+    }
+}
+
 /// The PointNet++ ball query (semantics §1, `ball_query_gpu.cu`): for each centre, the **first** `nsample`
 /// indices in array order with `d² < r²` (strict), empty slots filled with the first index found.
 /// Returns `centres.len() × nsample` indices, row-major. A centre with no point in range (possible
@@ -251,6 +275,43 @@ mod tests {
         }
     }
 
+    /// The grid as a nearest search: the same answers as brute force, ties included, for queries
+    /// inside and far outside the cloud and radii below and above the cell size.
+    #[test]
+    fn grid_matches_brute_force() {
+        let pts = cloud(3000, 5);
+        let grid = BallGrid::new(&pts, 1.0).expect("grid");
+        let bf = BruteForce::new(&pts);
+        let mut queries = cloud(200, 6);
+        queries.extend([[40.0, 0.0, 0.0], [-30.0, -30.0, 5.0], [9.9, 9.9, 9.9]]);
+        for q in queries {
+            for r2 in [0.05, 0.7, 4.0, 1e9] {
+                assert_eq!(grid.nearest_within(q, r2), bf.nearest_within(q, r2), "{q:?} within {r2}");
+            }
+            assert_eq!(grid.knn(q, 17), bf.knn(q, 17), "{q:?}");
+            assert_eq!(grid.radius(q, 1.5), bf.radius(q, 1.5));
+        }
+        assert_eq!(grid.knn([0.0; 3], 5000).len(), 3000);
+    }
+
+    /// Any nearest point: the distance is the exact nearest distance (the index may be another of
+    /// equally near points), and nothing is returned beyond the radius.
+    #[test]
+    fn any_nearest_finds_the_nearest_distance() {
+        let pts = cloud(3000, 3);
+        let kd = KdIndex::new(&pts);
+        let any = AnyNearest(&kd);
+        let bf = BruteForce::new(&pts);
+        for q in cloud(300, 4) {
+            for r2 in [0.05, 0.7, 1e9] {
+                let (a, b) = (any.nearest_within(q, r2), bf.nearest_within(q, r2));
+                assert_eq!(a.map(|x| x.1), b.map(|x| x.1), "{q:?} within {r2}");
+                assert!(a.is_none_or(|(i, d)| dist2(q, pts[i]) == d));
+            }
+        }
+        assert!(AnyNearest(&KdIndex::new(&[])).nearest_within([0.0; 3], 1.0).is_none());
+    }
+
     #[test]
     fn ball_query_is_first_in_array_order() {
         let pts = cloud(4000, 3);
@@ -284,9 +345,12 @@ mod tests {
 }
 
 /// A uniform grid of cell size `r` for the ball query: the candidates of a centre lie in the cells
-/// its `r`-box overlaps, and each cell lists its points in ascending index order.
+/// its `r`-box overlaps, and each cell lists its points in ascending index order. As a
+/// [`NearestSearch`] it answers exactly (ties to the lower index) for any radius, and is fastest for
+/// radii up to about the cell size (a query scans at most 3 × 3 columns of cells).
 #[derive(Debug)]
 pub struct BallGrid {
+    pts: Vec<[f32; 3]>,
     /// The points' coordinates in cell order (structure of arrays, so a cell run is one contiguous,
     /// vectorisable scan); `order[k]` is the original index of the k-th.
     xs: Vec<f32>,
@@ -341,7 +405,39 @@ impl BallGrid {
             fill[k as usize] += 1;
         }
         let axis = |a: usize| order.iter().map(|&i| points[i as usize][a]).collect();
-        Some(Self { xs: axis(0), ys: axis(1), zs: axis(2), origin: lo, inv, dims, starts, order })
+        Some(Self { pts: points.to_vec(), xs: axis(0), ys: axis(1), zs: axis(2), origin: lo, inv, dims, starts, order })
+    }
+
+    /// The contiguous runs `s..e` (in cell order) of the cells that the box of half-width `r` about
+    /// `c` overlaps: one run per (x, y) column.
+    fn runs(&self, c: [f32; 3], r: f32, mut f: impl FnMut(usize, usize)) {
+        // `v.max(0) as usize` is `floor(v).max(0)` (the cast truncates, and both are 0 below zero);
+        // `floor` itself is a libm call on the baseline x86-64 target.
+        let range = |a: usize| -> (usize, usize) {
+            let lo = (((c[a] - r - self.origin[a]) * self.inv).max(0.0) as usize).min(self.dims[a] - 1);
+            let hi = (((c[a] + r - self.origin[a]) * self.inv).max(0.0) as usize).min(self.dims[a] - 1);
+            (lo, hi)
+        };
+        let (rx, ry, rz) = (range(0), range(1), range(2));
+        for x in rx.0..=rx.1 {
+            for y in ry.0..=ry.1 {
+                let base = (x * self.dims[1] + y) * self.dims[2];
+                f(self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
+            }
+        }
+    }
+
+    /// Every point with `d² < r²` as (index, d²), unsorted.
+    fn within(&self, c: [f32; 3], r: f32, out: &mut Vec<(usize, f32)>) {
+        let r2 = r * r;
+        self.runs(c, r, |s, e| {
+            for k in s..e {
+                let d = dist2(c, [self.xs[k], self.ys[k], self.zs[k]]);
+                if d < r2 {
+                    out.push((self.order[k] as usize, d));
+                }
+            }
+        });
     }
 
     /// The first `out.len()` indices in array order with `d² < r²`, padded with the first hit.
@@ -353,21 +449,9 @@ impl BallGrid {
     fn query_with(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>, level: fastreg_simd::Level) {
         let r2 = r * r;
         hits.clear();
-        // `v.max(0) as usize` is `floor(v).max(0)` (the cast truncates, and both are 0 below zero);
-        // `floor` itself is a libm call on the baseline x86-64 target.
-        let range = |a: usize| -> (usize, usize) {
-            let lo = ((c[a] - r - self.origin[a]) * self.inv).max(0.0) as usize;
-            let hi = (((c[a] + r - self.origin[a]) * self.inv).max(0.0) as usize).min(self.dims[a] - 1);
-            (lo, hi)
-        };
-        let (rx, ry, rz) = (range(0), range(1), range(2));
-        for x in rx.0..=rx.1 {
-            for y in ry.0..=ry.1 {
-                let base = (x * self.dims[1] + y) * self.dims[2];
-                let (s, e) = (self.starts[base + rz.0] as usize, self.starts[base + rz.1 + 1] as usize);
-                scan_at(level, c, r2, &self.xs[s..e], &self.ys[s..e], &self.zs[s..e], &self.order[s..e], hits);
-            }
-        }
+        self.runs(c, r, |s, e| {
+            scan_at(level, c, r2, &self.xs[s..e], &self.ys[s..e], &self.zs[s..e], &self.order[s..e], hits);
+        });
         let ns = out.len();
         if hits.len() > ns {
             hits.select_nth_unstable(ns - 1);
@@ -379,6 +463,69 @@ impl BallGrid {
         for slot in &mut out[hits.len()..] {
             *slot = first;
         }
+    }
+}
+
+impl NearestSearch for BallGrid {
+    fn points(&self) -> &[[f32; 3]] {
+        &self.pts
+    }
+    fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
+        // no ball (also NaN)
+        if max_d2.is_nan() || max_d2 <= 0.0 {
+            return None;
+        }
+        let mut best: Option<(usize, f32)> = None;
+        self.runs(q, max_d2.sqrt(), |s, e| {
+            for k in s..e {
+                let d = dist2(q, [self.xs[k], self.ys[k], self.zs[k]]);
+                let i = self.order[k] as usize;
+                if d < max_d2 && best.is_none_or(|(bi, bd)| d < bd || (d == bd && i < bi)) {
+                    best = Some((i, d));
+                }
+            }
+        });
+        best
+    }
+    fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
+        let k = k.min(self.pts.len());
+        if k == 0 {
+            return Vec::new();
+        }
+        // widen the ball until it holds k points: then it holds the k nearest
+        let mut r = 1.0 / self.inv;
+        let mut all = Vec::new();
+        loop {
+            all.clear();
+            self.within(q, r, &mut all);
+            if all.len() >= k || self.covers(q, r) {
+                break;
+            }
+            r *= 2.0;
+        }
+        all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        all.truncate(k);
+        all
+    }
+    fn radius(&self, q: [f32; 3], r: f32) -> Vec<(usize, f32)> {
+        let mut out = Vec::new();
+        if r > 0.0 {
+            self.within(q, r, &mut out);
+        }
+        out.sort_unstable_by_key(|c| c.0);
+        out
+    }
+}
+
+impl BallGrid {
+    /// Whether the ball of radius `r` about `q` contains the whole grid.
+    fn covers(&self, q: [f32; 3], r: f32) -> bool {
+        (0..3).all(|a| {
+            let lo = self.origin[a];
+            let hi = lo + self.dims[a] as f32 / self.inv;
+            let far = (q[a] - lo).abs().max((q[a] - hi).abs());
+            far * 3f32.sqrt() < r
+        })
     }
 }
 
