@@ -1,11 +1,17 @@
 //! One agent's cloud as tracking uses it: the voxelised points (the ICP target, indexed on first
 //! use), a sparser sample (the ICP source) and the sample's structure points (above the ground),
 //! over which agreement is scored — the ground plane agrees with almost any yaw, so it says little.
+//!
+//! The target is searched on a uniform grid of [`GRID_CELL`] cells for radii up to
+//! [`GRID_MAX_RADIUS`] and on a k-d tree beyond. On a voxelised drive (`fastreg-tracking`'s
+//! `nn_bench`, AMD EPYC AVX2) a nearest query within 0.5 m costs 114 ns on the grid against 862 ns
+//! on the tree, 301 against 843 ns within 1.5 m, and about the same within 3 m.
 
 use std::sync::OnceLock;
 
+use fastreg_registration::search::BallGrid;
 use fastreg_registration::voxel::voxel_downsample;
-use fastreg_registration::{KdIndex, PointCloud};
+use fastreg_registration::{AnyNearest, KdIndex, NearestSearch, PointCloud};
 
 use crate::{Error, Result};
 
@@ -34,6 +40,46 @@ pub struct TrackCloud {
     /// The sample's points above the ground.
     pub structure: Vec<[f32; 3]>,
     index: OnceLock<KdIndex>,
+    grid: OnceLock<Option<BallGrid>>,
+}
+
+/// The grid's cell (m).
+pub const GRID_CELL: f32 = 1.5;
+/// Radii up to this are searched on the grid (m).
+pub const GRID_MAX_RADIUS: f64 = 3.0;
+
+/// The search of a tracking target: the grid or the tree (any of equally near points answers).
+#[derive(Clone, Copy, Debug)]
+pub enum Search<'a> {
+    Grid(&'a BallGrid),
+    Tree(AnyNearest<'a>),
+}
+
+impl NearestSearch for Search<'_> {
+    fn points(&self) -> &[[f32; 3]] {
+        match self {
+            Search::Grid(g) => g.points(),
+            Search::Tree(t) => t.points(),
+        }
+    }
+    fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
+        match self {
+            Search::Grid(g) => g.nearest_within(q, max_d2),
+            Search::Tree(t) => t.nearest_within(q, max_d2),
+        }
+    }
+    fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
+        match self {
+            Search::Grid(g) => g.knn(q, k),
+            Search::Tree(t) => t.knn(q, k),
+        }
+    }
+    fn radius(&self, q: [f32; 3], r: f32) -> Vec<(usize, f32)> {
+        match self {
+            Search::Grid(g) => g.radius(q, r),
+            Search::Tree(t) => t.radius(q, r),
+        }
+    }
 }
 
 impl TrackCloud {
@@ -56,7 +102,13 @@ impl TrackCloud {
                 sample.len()
             )));
         }
-        Ok(Self { points: cloud.points.iter().map(|p| p.xyz()).collect(), sample, structure, index: OnceLock::new() })
+        Ok(Self {
+            points: cloud.points.iter().map(|p| p.xyz()).collect(),
+            sample,
+            structure,
+            index: OnceLock::new(),
+            grid: OnceLock::new(),
+        })
     }
 
     /// The voxelised points.
@@ -67,5 +119,16 @@ impl TrackCloud {
     /// The k-d index over the voxelised points (built once, on first use as a target).
     pub fn index(&self) -> &KdIndex {
         self.index.get_or_init(|| KdIndex::new(&self.points))
+    }
+
+    /// The fastest search for nearest queries within `radius` (m); each structure is built once, on
+    /// first use.
+    pub fn search(&self, radius: f64) -> Search<'_> {
+        if radius <= GRID_MAX_RADIUS
+            && let Some(g) = self.grid.get_or_init(|| BallGrid::new(&self.points, GRID_CELL))
+        {
+            return Search::Grid(g);
+        }
+        Search::Tree(AnyNearest(self.index()))
     }
 }

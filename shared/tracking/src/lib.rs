@@ -1,7 +1,7 @@
 //! Pair tracking: what the fleet knows about a pair of agents from one frame to the next.
 //!
 //! A pair is registered globally (FastReg, prior-free) once; later frames start from the track's
-//! constant-velocity prediction and refine it by ICP on the voxelised clouds ([`refine`]), which costs
+//! prediction (the two agents' own lidar odometry, [`odometry`]) and refine it by ICP on the voxelised clouds ([`refine`]), which costs
 //! a few milliseconds instead of two encodings and a cross attention. Every estimate, global or
 //! tracked, is verified against the clouds and given a calibrated confidence ([`confidence`]); below
 //! the threshold it is published as "no registration" with its reason, never as a pose. Global
@@ -12,6 +12,7 @@
 
 pub mod cloud;
 pub mod confidence;
+pub mod odometry;
 pub mod pair;
 pub mod refine;
 pub mod replay;
@@ -19,7 +20,8 @@ pub mod schedule;
 
 pub use cloud::TrackCloud;
 pub use confidence::{ConfidenceModel, Evidence};
-pub use pair::{Abstain, Outcome, PairConfig, PairTracker, Status};
+pub use odometry::{Odometry, OdometryConfig};
+pub use pair::{Abstain, Outcome, PairConfig, PairFrame, PairTracker, Status};
 pub use refine::{RefineConfig, Refined, refine};
 pub use schedule::{Schedule, Want};
 

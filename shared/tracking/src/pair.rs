@@ -1,7 +1,9 @@
 //! One pair's tracker: the state machine from "unknown" through a global registration to "tracked",
 //! and back when the evidence fails. The track predicts `target_from_source` at constant velocity
-//! from its last two verified estimates: `T(t) = T₂ · exp(ξ (t − t₂))` with the body twist
-//! `ξ = log(T₁⁻¹ T₂) / (t₂ − t₁)` (`fastreg_fusion::lie`), the relative motion of two vehicles.
+//! from the two agents' own lidar odometry since its last verified frame ([`crate::odometry`]), or,
+//! without odometry, at constant velocity from its last two verified estimates:
+//! `T(t) = T₂ · exp(ξ (t − t₂))` with the body twist `ξ = log(T₁⁻¹ T₂) / (t₂ − t₁)`
+//! (`fastreg_fusion::lie`), the relative motion of two vehicles.
 
 use fastreg_fusion::lie::{exp, log};
 use fastreg_registration::{Pose, RegistrationResult};
@@ -9,6 +11,7 @@ use fastreg_registration::{Pose, RegistrationResult};
 use crate::Result;
 use crate::cloud::TrackCloud;
 use crate::confidence::{ConfidenceModel, Evidence, Kind};
+use crate::odometry::Odometry;
 use crate::refine::{RefineConfig, refine};
 
 /// What an estimate is, as published.
@@ -39,7 +42,10 @@ pub enum Abstain {
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct PairConfig {
+    /// Refinement of a global estimate, and of a constant-velocity prediction.
     pub refine: RefineConfig,
+    /// Refinement of a prediction from the agents' odometry (off by its drift only).
+    pub refine_odometry: RefineConfig,
     /// Global estimates with fewer RANSAC inliers are not verified.
     pub min_inliers: u32,
     /// Estimates farther than this are out of range (m): the paper's pairs are up to 30 m apart,
@@ -58,6 +64,7 @@ impl Default for PairConfig {
     fn default() -> Self {
         Self {
             refine: RefineConfig::default(),
+            refine_odometry: RefineConfig::stages(&[(1.5, 6), (0.5, 6)]),
             min_inliers: 6,
             max_range_m: 50.0,
             agree_m: 1.0,
@@ -96,11 +103,26 @@ impl Outcome {
     }
 }
 
+/// One frame of a pair: when, which frames, the two clouds, and the agents' odometry if any.
+#[derive(Clone, Copy, Debug)]
+pub struct PairFrame<'a> {
+    /// Sensor time (s).
+    pub t: f64,
+    /// (source seq, target seq).
+    pub frames: (u64, u64),
+    pub source: &'a TrackCloud,
+    pub target: &'a TrackCloud,
+    /// (source, target) odometry, holding both frames and the track's last verified ones.
+    pub motion: Option<(&'a Odometry, &'a Odometry)>,
+}
+
 #[derive(Clone, Debug)]
 pub struct PairTracker {
     cfg: PairConfig,
     /// The last two verified estimates (sensor time, pose), oldest first; empty without a track.
     history: Vec<(f64, Pose)>,
+    /// (source seq, target seq) of the newest verified estimate.
+    anchor: Option<(u64, u64)>,
     misses: u32,
     /// Sensor time of the last global check that agreed with the track (or started it).
     last_global: Option<f64>,
@@ -116,6 +138,7 @@ impl PairTracker {
         Self {
             cfg,
             history: Vec::new(),
+            anchor: None,
             misses: 0,
             last_global: None,
             last_attempt: None,
@@ -158,7 +181,25 @@ impl PairTracker {
         Some(p2 * exp(&(xi * (t - t2))))
     }
 
-    fn accept(&mut self, t: f64, pose: &Pose) {
+    /// The prediction at a frame: composed from the agents' odometry since the last verified frame
+    /// when both hold it, else at constant velocity.
+    pub fn predict_with(&self, f: &PairFrame) -> Option<Pose> {
+        self.prediction(f).map(|p| p.0)
+    }
+
+    /// The prediction, and whether it came from odometry.
+    fn prediction(&self, f: &PairFrame) -> Option<(Pose, bool)> {
+        let &(_, last) = self.history.last()?;
+        if let (Some((os, ot)), Some((ks, kt))) = (f.motion, self.anchor)
+            && let (Some(ds), Some(dt)) = (os.between(ks, f.frames.0), ot.between(kt, f.frames.1))
+        {
+            return Some((dt.inverse() * last * ds, true));
+        }
+        self.predict(f.t).map(|p| (p, false))
+    }
+
+    fn accept(&mut self, t: f64, frames: (u64, u64), pose: &Pose) {
+        self.anchor = Some(frames);
         if self.history.last().is_some_and(|(l, _)| (t - l).abs() < 1e-6) {
             self.history.pop();
         }
@@ -169,9 +210,9 @@ impl PairTracker {
         self.misses = 0;
     }
 
-    fn start(&mut self, t: f64, pose: &Pose) {
+    fn start(&mut self, t: f64, frames: (u64, u64), pose: &Pose) {
         self.history.clear();
-        self.accept(t, pose);
+        self.accept(t, frames, pose);
         self.last_global = Some(t);
     }
 
@@ -193,22 +234,17 @@ impl PairTracker {
     }
 
     /// A frame with a track: refine from the prediction and verify.
-    pub fn track(
-        &mut self,
-        t: f64,
-        source: &TrackCloud,
-        target: &TrackCloud,
-        model: &ConfidenceModel,
-    ) -> Result<Outcome> {
-        let Some(prediction) = self.predict(t) else {
+    pub fn track(&mut self, f: &PairFrame, model: &ConfidenceModel) -> Result<Outcome> {
+        let Some((prediction, odometry)) = self.prediction(f) else {
             return Ok(Outcome::unknown());
         };
-        let r = refine(source, target, &prediction, &self.cfg.refine)?;
+        let cfg = if odometry { &self.cfg.refine_odometry } else { &self.cfg.refine };
+        let r = refine(f.source, f.target, &prediction, cfg)?;
         let e = Evidence::of(Kind::Tracked, 0, &r);
         let distance_m = e.distance_m;
         let c = model.confidence(&e);
         if c >= model.threshold && distance_m <= self.cfg.max_range_m {
-            self.accept(t, &r.target_from_source);
+            self.accept(f.t, f.frames, &r.target_from_source);
             return Ok(Outcome {
                 status: Status::Tracked,
                 target_from_source: Some(r.target_from_source),
@@ -224,6 +260,7 @@ impl PairTracker {
         out.candidate = Some(r.target_from_source);
         if self.misses >= self.cfg.lost_after {
             self.history.clear();
+            self.anchor = None;
             self.last_global = None;
             out.status = Status::Unknown;
             out.target_from_source = None;
@@ -231,18 +268,12 @@ impl PairTracker {
         Ok(out)
     }
 
-    /// A frame with a global registration (`ransac` on the pair's features at sensor time `t`):
-    /// verify it; start, confirm or replace the track.
-    pub fn global(
-        &mut self,
-        t: f64,
-        ransac: &RegistrationResult,
-        source: &TrackCloud,
-        target: &TrackCloud,
-        model: &ConfidenceModel,
-    ) -> Result<Outcome> {
+    /// A frame with a global registration (`ransac` on the pair's features of the frame): verify it;
+    /// start, confirm or replace the track.
+    pub fn global(&mut self, f: &PairFrame, ransac: &RegistrationResult, model: &ConfidenceModel) -> Result<Outcome> {
+        let t = f.t;
         self.last_attempt = Some(t);
-        let prediction = self.predict(t);
+        let prediction = self.predict_with(f);
         let fail = |s: &mut Self, o: Outcome| {
             if !s.is_tracking() {
                 s.failed_attempts += 1;
@@ -253,7 +284,7 @@ impl PairTracker {
             let o = self.abstain(prediction, Abstain::TooFewInliers, None, 0.0);
             return Ok(fail(self, o));
         }
-        let r = refine(source, target, &ransac.target_from_source, &self.cfg.refine)?;
+        let r = refine(f.source, f.target, &ransac.target_from_source, &self.cfg.refine)?;
         let e = Evidence::of(Kind::Global, ransac.inliers as u32, &r);
         let distance_m = e.distance_m;
         let c = model.confidence(&e);
@@ -268,10 +299,14 @@ impl PairTracker {
             });
             if agrees {
                 if self.is_tracking() {
-                    self.accept(t, &r.target_from_source);
+                    // a check of an older frame (the track moved on while it ran) confirms the track
+                    // and leaves its history as it is
+                    if self.history.last().is_none_or(|&(l, _)| t >= l - 1e-6) {
+                        self.accept(t, f.frames, &r.target_from_source);
+                    }
                     self.last_global = Some(t);
                 } else {
-                    self.start(t, &r.target_from_source);
+                    self.start(t, f.frames, &r.target_from_source);
                 }
             } else {
                 // A confident global estimate against the track: either the track slid into a wrong
@@ -281,7 +316,7 @@ impl PairTracker {
                 if self.disagreements < 2 {
                     return Ok(self.abstain(prediction, Abstain::DisagreesWithTrack, Some(e), c));
                 }
-                self.start(t, &r.target_from_source);
+                self.start(t, f.frames, &r.target_from_source);
             }
             self.disagreements = 0;
             self.failed_attempts = 0;
@@ -296,5 +331,175 @@ impl PairTracker {
         };
         o.candidate = Some(r.target_from_source);
         Ok(if o.status == Status::Registered { o } else { fail(self, o) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::cloud::CloudConfig;
+    use crate::odometry::OdometryConfig;
+    use crate::replay::{Scene, scene};
+    use crate::schedule::{Schedule, Want};
+    use fastreg_registration::metrics::is_success;
+
+    fn ransac(pose: Pose, inliers: usize) -> RegistrationResult {
+        RegistrationResult {
+            target_from_source: pose,
+            inliers,
+            fitness: 0.5,
+            rmse: 0.1,
+            iterations: 1,
+            converged: true,
+        }
+    }
+
+    /// Agents 0 and 1 of a validation drive, three frames, with their odometry.
+    struct Drive {
+        sc: Scene,
+        clouds: Vec<[Arc<TrackCloud>; 2]>,
+        odometry: [Odometry; 2],
+    }
+
+    fn drive() -> Drive {
+        let sc = scene(17, 1, 2, 3, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        let mut odometry = [Odometry::new(OdometryConfig::default()), Odometry::new(OdometryConfig::default())];
+        let mut clouds = Vec::new();
+        for (f, frame) in sc.clouds.iter().enumerate() {
+            let c = [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud")));
+            for a in 0..2 {
+                odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry");
+            }
+            clouds.push(c);
+        }
+        Drive { sc, clouds, odometry }
+    }
+
+    impl Drive {
+        fn frame(&self, f: usize) -> PairFrame<'_> {
+            PairFrame {
+                t: f as f64 / 5.0,
+                frames: (f as u64, f as u64),
+                source: &self.clouds[f][1],
+                target: &self.clouds[f][0],
+                motion: Some((&self.odometry[1], &self.odometry[0])),
+            }
+        }
+    }
+
+    fn right(o: &Outcome, gt: &Pose) -> bool {
+        o.target_from_source.is_some_and(|p| {
+            let d = gt.inverse() * p;
+            is_success(d.translation.vector.norm(), d.rotation.angle().to_degrees())
+        })
+    }
+
+    /// unknown → registered (a verified global) → tracked from the odometry prediction; a global
+    /// check that agrees confirms the track; a track that stops agreeing is predicted, then lost.
+    #[test]
+    fn the_tracker_registers_tracks_and_loses_a_pair() {
+        let d = drive();
+        let model = ConfidenceModel::shipped();
+        let mut p = PairTracker::new(PairConfig::default());
+        assert!(!p.is_tracking() && p.predict(0.0).is_none());
+        // a RANSAC estimate off by half a metre, as the network gives: verified and refined
+        let gt0 = d.sc.gt(0, 1, 0);
+        let est = nalgebra::Isometry3::translation(0.4, -0.3, 0.0) * gt0;
+        let o = p.global(&d.frame(0), &ransac(est, 40), &model).expect("global");
+        assert_eq!((o.status, o.reason), (Status::Registered, None), "{o:?}");
+        assert!(right(&o, &gt0) && o.confidence >= model.threshold && p.is_tracking());
+        let o = p.track(&d.frame(1), &model).expect("track");
+        assert_eq!(o.status, Status::Tracked, "{o:?}");
+        assert!(right(&o, &d.sc.gt(1, 1, 0)), "{o:?}");
+        // the check of an older frame agrees: confirmed, the history is untouched
+        let o = p.global(&d.frame(0), &ransac(gt0, 40), &model).expect("check");
+        assert_eq!(o.status, Status::Registered);
+        assert_eq!(p.global_age(0.2), Some(0.2));
+        let o = p.track(&d.frame(2), &model).expect("track");
+        assert!(o.status == Status::Tracked && right(&o, &d.sc.gt(2, 1, 0)), "{o:?}");
+        // the target's cloud replaced by one from another town: nothing agrees
+        let elsewhere = scene(19, 3, 1, 1, 5.0, 0.3).expect("scene");
+        let other = TrackCloud::new(&elsewhere.clouds[0][0], &CloudConfig::default()).expect("cloud");
+        let mut f = d.frame(2);
+        f.target = &other;
+        let o = p.track(&f, &model).expect("track");
+        assert_eq!((o.status, o.reason), (Status::Predicted, Some(Abstain::LowConfidence)), "{o:?}");
+        assert!(o.target_from_source.is_some() && p.misses() == 1);
+        let o = p.track(&f, &model).expect("track");
+        assert_eq!(o.status, Status::Unknown, "lost after two misses: {o:?}");
+        assert!(!p.is_tracking() && o.target_from_source.is_none());
+    }
+
+    /// A confident global that contradicts a confident track is held back once; a second replaces
+    /// the track. RANSAC with too few inliers is not verified at all.
+    #[test]
+    fn contradictions_and_thin_ransac_results_are_not_published() {
+        let d = drive();
+        let model = ConfidenceModel::shipped();
+        let mut p = PairTracker::new(PairConfig::default());
+        let o = p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 3), &model).expect("global");
+        assert_eq!((o.status, o.reason), (Status::Unknown, Some(Abstain::TooFewInliers)));
+        assert_eq!(p.attempts(), (Some(0.0), 1));
+        // a right track, then contradicted by confident estimates against a target cloud shifted by
+        // 6 m (as if the track had slid into a wrong basin)
+        let o = p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
+        assert_eq!(o.status, Status::Registered);
+        assert_eq!(p.attempts(), (Some(0.0), 0), "a success resets the backoff");
+        let shift = nalgebra::Isometry3::translation(6.0, 0.0, 0.0);
+        let shifted = {
+            let mut pts = d.sc.clouds[1][0].clone();
+            for q in &mut pts.points {
+                q.x += 6.0;
+            }
+            TrackCloud::new(&pts, &CloudConfig::default()).expect("cloud")
+        };
+        // in the shifted target's frame the truth is 6 m away from the track's prediction
+        let mut f = d.frame(1);
+        f.target = &shifted;
+        f.motion = None;
+        let truth = shift * d.sc.gt(1, 1, 0);
+        let o = p.global(&f, &ransac(truth, 40), &model).expect("global");
+        assert_eq!((o.status, o.reason), (Status::Predicted, Some(Abstain::DisagreesWithTrack)), "{o:?}");
+        let o = p.global(&f, &ransac(truth, 40), &model).expect("global");
+        assert_eq!(o.status, Status::Registered, "a second contradiction replaces the track");
+        assert!(right(&o, &truth));
+    }
+
+    /// Pairs without a track come first, then failing tracks, then the oldest checks, within the
+    /// budget; failed acquisitions back off exponentially.
+    #[test]
+    fn the_schedule_orders_by_value_and_backs_off() {
+        let d = drive();
+        let model = ConfidenceModel::shipped();
+        let s = Schedule { globals_per_frame: 3, recheck_s: 0.3, ..Default::default() };
+        let fresh = PairTracker::new(PairConfig::default());
+        let mut healthy = PairTracker::new(PairConfig::default());
+        healthy.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
+        let mut failing = healthy.clone();
+        let elsewhere = scene(19, 3, 1, 1, 5.0, 0.3).expect("scene");
+        let other = TrackCloud::new(&elsewhere.clouds[0][0], &CloudConfig::default()).expect("cloud");
+        let mut f = d.frame(1);
+        f.target = &other;
+        failing.track(&f, &model).expect("track");
+        assert_eq!(failing.misses(), 1);
+        let all = [("healthy", &healthy), ("failing", &failing), ("fresh", &fresh)];
+        assert_eq!(s.want(0.2, &healthy), None, "checked 0.2 s ago");
+        let picked = s.pick(0.4, all.iter().map(|(k, p)| (*k, *p)));
+        assert_eq!(picked, vec![("fresh", Want::Acquire), ("failing", Want::Rescue), ("healthy", Want::Recheck)]);
+        let one = Schedule { globals_per_frame: 1, ..s.clone() };
+        assert_eq!(one.pick(0.4, all.iter().map(|(k, p)| (*k, *p))), vec![("fresh", Want::Acquire)]);
+        // failed acquisitions at t = 0 and 0.2: the next is due 0.4 s after the last
+        let mut p = PairTracker::new(PairConfig::default());
+        p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 2), &model).expect("global");
+        assert_eq!(s.want(0.1, &p), None);
+        assert_eq!(s.want(0.2, &p), Some(Want::Acquire));
+        let mut f = d.frame(1);
+        f.t = 0.2;
+        p.global(&f, &ransac(d.sc.gt(1, 1, 0), 2), &model).expect("global");
+        assert_eq!(s.want(0.5, &p), None);
+        assert_eq!(s.want(0.6, &p), Some(Want::Acquire));
     }
 }

@@ -14,11 +14,22 @@ pub struct RefineConfig {
     pub stages: Vec<(f64, usize)>,
     /// A structure point agrees when a target point is this close (m).
     pub agree_distance: f32,
+    /// Stages wider than `coarse_above_m` align every `coarse_every`-th sample point: they only
+    /// have to bring the estimate into the fine stages' basin.
+    pub coarse_every: usize,
+    pub coarse_above_m: f64,
+}
+
+impl RefineConfig {
+    /// Stages `(radius m, iterations)`, widest first, with the default agreement and coarse rule.
+    pub fn stages(stages: &[(f64, usize)]) -> Self {
+        Self { stages: stages.to_vec(), ..Self::default() }
+    }
 }
 
 impl Default for RefineConfig {
     fn default() -> Self {
-        Self { stages: vec![(3.0, 10), (1.0, 8), (0.5, 8)], agree_distance: 0.4 }
+        Self { stages: vec![(3.0, 10), (1.0, 8), (0.5, 8)], agree_distance: 0.4, coarse_every: 3, coarse_above_m: 1.0 }
     }
 }
 
@@ -39,20 +50,26 @@ pub struct Refined {
 
 /// Refines `init` (`target_from_source`).
 pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &RefineConfig) -> Result<Refined> {
-    let index = target.index();
     let mut pose = *init;
     let (mut fitness, mut rmse, mut iterations) = (0.0, 0.0, 0);
+    let coarse: Vec<[f32; 3]> = if cfg.stages.iter().any(|s| s.0 > cfg.coarse_above_m) {
+        source.sample.iter().step_by(cfg.coarse_every.max(1)).copied().collect()
+    } else {
+        Vec::new()
+    };
     for &(radius, max_iterations) in &cfg.stages {
+        let points = if radius > cfg.coarse_above_m && coarse.len() >= 3 { &coarse } else { &source.sample };
         let r = icp(
-            &source.sample,
-            index,
+            points,
+            &target.search(radius),
             &pose,
             &IcpConfig {
                 method: IcpMethod::PointToPoint,
                 max_correspondence_distance: radius,
                 max_iterations,
-                relative_fitness: 1e-6,
-                relative_rmse: 1e-4,
+                // a stage has converged when a step changes the fit by less than 0.01 % / 1 mm
+                relative_fitness: 1e-4,
+                relative_rmse: 1e-3,
                 normal_neighbours: 0,
             },
         )?;
@@ -60,7 +77,12 @@ pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &Refin
         (fitness, rmse) = (r.fitness, r.rmse);
         iterations += r.iterations;
     }
-    let agreement = overlap_ratio_indexed(&source.structure, index, &pose, cfg.agree_distance);
+    let agreement = overlap_ratio_indexed(
+        &source.structure,
+        &target.search(f64::from(cfg.agree_distance)),
+        &pose,
+        cfg.agree_distance,
+    );
     let d = init.inverse() * pose;
     Ok(Refined {
         target_from_source: pose,
@@ -71,6 +93,32 @@ pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &Refin
         moved_m: d.translation.vector.norm(),
         moved_deg: d.rotation.angle().to_degrees(),
     })
+}
+
+/// The best of a fan of yaw hypotheses about `init` (`init · Rz(δ)`, δ within ±`max_deg` in
+/// `step_deg` steps): the one under which most of the source's structure lands within `gamma` of the
+/// target. A prior whose yaw is off by more than ICP's basin (a vehicle entering a turn between two
+/// frames) is put back within it for [`refine`]. Every third structure point is scored: the fan only
+/// has to rank hypotheses.
+pub fn yaw_search(
+    source: &TrackCloud,
+    target: &TrackCloud,
+    init: &Pose,
+    max_deg: f64,
+    step_deg: f64,
+    gamma: f32,
+) -> Pose {
+    let index = &target.search(f64::from(gamma));
+    let probe: Vec<[f32; 3]> = source.structure.iter().step_by(3).copied().collect();
+    let steps = (max_deg / step_deg.max(1e-3)).round() as i32;
+    (-steps..=steps)
+        .map(|k| {
+            let yaw = (f64::from(k) * step_deg).to_radians();
+            let p = init * nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), yaw);
+            (overlap_ratio_indexed(&probe, index, &p, gamma), -k.abs(), p)
+        })
+        .max_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+        .map_or(*init, |h| h.2)
 }
 
 #[cfg(test)]
@@ -89,6 +137,9 @@ mod tests {
         let prior =
             nalgebra::Isometry3::new(nalgebra::Vector3::new(0.8, -0.6, 0.1), nalgebra::Vector3::new(0.0, 0.0, 0.04))
                 * gt;
+        let t0 = std::time::Instant::now();
+        let _ = t.index();
+        eprintln!("index {:.1} ms", t0.elapsed().as_secs_f64() * 1e3);
         let t0 = std::time::Instant::now();
         let r = refine(&s, &t, &prior, &RefineConfig::default()).expect("refine");
         eprintln!(

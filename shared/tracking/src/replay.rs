@@ -16,7 +16,8 @@ use fastreg_registration::{Point, PointCloud, Pose};
 
 use crate::cloud::{CloudConfig, TrackCloud};
 use crate::confidence::{ConfidenceModel, Evidence, Kind};
-use crate::pair::{Abstain, PairConfig, PairTracker, Status};
+use crate::odometry::{Odometry, OdometryConfig};
+use crate::pair::{Abstain, PairConfig, PairFrame, PairTracker, Status};
 use crate::refine::refine;
 use crate::schedule::{Schedule, Want};
 use crate::{Error, Result};
@@ -103,6 +104,8 @@ pub struct ReplayConfig {
     pub pair: PairConfig,
     pub schedule: Schedule,
     pub cloud: CloudConfig,
+    /// Per-agent lidar odometry for the tracks' predictions (`None`: constant velocity).
+    pub odometry: Option<OdometryConfig>,
 }
 
 impl Default for ReplayConfig {
@@ -113,6 +116,7 @@ impl Default for ReplayConfig {
             pair: PairConfig::default(),
             schedule: Schedule::default(),
             cloud: CloudConfig::default(),
+            odometry: Some(OdometryConfig::default()),
         }
     }
 }
@@ -157,10 +161,25 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
     let pairs = cfg.policy.pairs(agents);
     let mut trackers: BTreeMap<(usize, usize), PairTracker> =
         pairs.iter().map(|&p| (p, PairTracker::new(cfg.pair.clone()))).collect();
+    let mut odometry: Option<Vec<Odometry>> = cfg
+        .odometry
+        .as_ref()
+        .filter(|_| cfg.mode == Mode::Track)
+        .map(|o| (0..agents).map(|_| Odometry::new(o.clone())).collect());
     let mut out = Vec::new();
     for (f, clouds) in scene.clouds.iter().enumerate() {
         let t = f as f64 / scene.rate_hz;
-        let tc: Vec<TrackCloud> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud)).collect::<Result<_>>()?;
+        let tc: Vec<std::sync::Arc<TrackCloud>> =
+            clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud).map(std::sync::Arc::new)).collect::<Result<_>>()?;
+        // each agent's odometry step, charged to the first pair of the frame that uses it
+        let mut odometry_ms: Vec<f64> = vec![0.0; agents];
+        if let Some(odo) = odometry.as_mut() {
+            for (a, o) in odo.iter_mut().enumerate() {
+                let t0 = Instant::now();
+                o.update(f as u64, t, tc[a].clone())?;
+                odometry_ms[a] = t0.elapsed().as_secs_f64() * 1e3;
+            }
+        }
         let mut encoded: BTreeMap<usize, EncodedCloud> = BTreeMap::new();
         let picked: Vec<((usize, usize), Want)> = match cfg.mode {
             Mode::Track => cfg.schedule.pick(t, trackers.iter().map(|(k, p)| (*k, p))),
@@ -170,6 +189,14 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
             let gt = scene.gt(f, s, g);
             let p = trackers.get_mut(&(s, g)).ok_or_else(|| Error::Invalid("pair without a tracker".into()))?;
             let t0 = Instant::now();
+            let charged: f64 = [s, g].iter().map(|&a| std::mem::take(&mut odometry_ms[a])).sum();
+            let pf = PairFrame {
+                t,
+                frames: (f as u64, f as u64),
+                source: &tc[s],
+                target: &tc[g],
+                motion: odometry.as_ref().map(|o| (&o[s], &o[g])),
+            };
             let global = picked.iter().any(|(k, _)| *k == (s, g));
             let mut kind = None;
             let o = if global {
@@ -182,20 +209,20 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
                     .register_encoded(&encoded[&s], &encoded[&g])
                     .map_err(|x| Error::Invalid(format!("register: {x}")))?;
                 kind = Some(Kind::Global);
-                let mut o = p.global(t, &r.ransac, &tc[s], &tc[g], model)?;
+                let mut o = p.global(&pf, &r.ransac, model)?;
                 // a global check of a healthy track that agreed is the track's frame as well
                 if o.status != Status::Registered && p.is_tracking() && cfg.mode == Mode::Track {
-                    o = p.track(t, &tc[s], &tc[g], model)?;
+                    o = p.track(&pf, model)?;
                     kind = Some(Kind::Tracked);
                 }
                 o
             } else if p.is_tracking() {
                 kind = Some(Kind::Tracked);
-                p.track(t, &tc[s], &tc[g], model)?
+                p.track(&pf, model)?
             } else {
                 crate::Outcome::unknown()
             };
-            let cost_ms = t0.elapsed().as_secs_f64() * 1e3;
+            let cost_ms = t0.elapsed().as_secs_f64() * 1e3 + charged;
             out.push(PairRecord {
                 frame: f,
                 source: s,
@@ -217,9 +244,10 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
 pub type Sample = (Evidence, bool);
 
 /// Calibration samples from a scene: a global registration of every pair at every `every`-th frame,
-/// and refinements from the true pose perturbed as a track's prediction can be off between frames
-/// (up to 3 m and 6°, uniform per axis at four levels), so that the tracked model sees failures as
-/// well as successes.
+/// and refinements from the true pose perturbed as a track's prediction can be off between frames,
+/// so that the tracked model sees failures as well as successes: a constant-velocity prediction
+/// (up to 3 m and 6°, uniform per axis at four levels, the full refinement) and an odometry
+/// prediction (its drift: up to 0.6 m and 1.2°, three levels, the short refinement).
 pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, every: usize) -> Result<Vec<Sample>> {
     let agents = scene.clouds.first().map_or(0, Vec::len);
     let pairs = cfg.policy.pairs(agents);
@@ -239,17 +267,20 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
             }
             let r = fr.register_encoded(&enc[s], &enc[g]).map_err(|x| Error::Invalid(format!("register: {x}")))?;
             let mut p = PairTracker::new(cfg.pair.clone());
-            let o = p.global(0.0, &r.ransac, &tc[s], &tc[g], &null)?;
+            let pf = PairFrame { t: 0.0, frames: (0, 0), source: &tc[s], target: &tc[g], motion: None };
+            let o = p.global(&pf, &r.ransac, &null)?;
             if let (Some(e), Some(c)) = (o.evidence, o.candidate) {
                 let (te, re) = err(&c, &gt);
                 out.push((e, is_success(te, re)));
             }
-            for level in [0.3, 0.8, 1.5, 3.0] {
+            let levels = [0.3, 0.8, 1.5, 3.0].map(|l| (l, &cfg.pair.refine));
+            let drift = [0.1, 0.3, 0.6].map(|l| (l, &cfg.pair.refine_odometry));
+            for (level, refine_cfg) in levels.into_iter().chain(drift) {
                 let mut u = || 2.0 * rng.unit() - 1.0;
                 let dt = nalgebra::Vector3::new(u(), u(), 0.2 * u()) * level;
                 let dr = nalgebra::Vector3::new(0.05 * u(), 0.05 * u(), u()) * (level * 2.0).to_radians();
                 let prior = nalgebra::Isometry3::new(dt, dr) * gt;
-                let rf = refine(&tc[s], &tc[g], &prior, &cfg.pair.refine)?;
+                let rf = refine(&tc[s], &tc[g], &prior, refine_cfg)?;
                 let e = Evidence::of(Kind::Tracked, 0, &rf);
                 let (te, re) = err(&rf.target_from_source, &gt);
                 out.push((e, is_success(te, re)));

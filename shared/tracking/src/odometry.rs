@@ -1,0 +1,232 @@
+//! One agent's lidar odometry: each new cloud is registered against the agent's previous cloud from
+//! a constant-velocity prior (kiss-icp's motion model), which chains `odom_from_sensor` per frame.
+//! Consecutive scans of one lidar overlap almost entirely, so this ICP is easy and computed once per
+//! agent and frame, for every pair the agent is in. A pair's track then predicts across frames from
+//! the two agents' own motions (`PairTracker::predict_with`):
+//! `target(n)_from_source(n) = Δₜ⁻¹ · target(k)_from_source(k) · Δₛ`, `Δ = sensor(k)_from_sensor(n)`.
+//!
+//! A step that does not verify (the clouds disagree, or ICP moved far from the prior) breaks the
+//! chain: motions are only composed within one chain.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use fastreg_fusion::lie::{exp, log};
+use fastreg_registration::Pose;
+
+use crate::Result;
+use crate::cloud::TrackCloud;
+use crate::refine::{RefineConfig, refine, yaw_search};
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct OdometryConfig {
+    /// ICP from a constant-velocity prior.
+    pub refine: RefineConfig,
+    /// ICP without a velocity (the first step, or after a gap): wide enough for a vehicle's travel
+    /// in one frame.
+    pub acquire: RefineConfig,
+    /// A step whose structure agreement is below this breaks the chain.
+    pub min_agreement: f64,
+    /// A step that moved a constant-velocity prior further than this breaks the chain (m, degrees).
+    pub max_correction_m: f64,
+    pub max_correction_deg: f64,
+    /// A step whose agreement falls below this share of the agent's recent agreement (or below
+    /// `min_agreement`) searches its yaw: it may have missed a turn. Agreement between consecutive
+    /// scans depends on the surroundings (0.5-0.8), a missed turn drops it by half.
+    pub search_drop: f64,
+    /// When a step does not verify, the yaw hypotheses tried about its prior: ±this (degrees) in
+    /// `yaw_step_deg` steps (a vehicle turns up to ~25° between two frames at 5 Hz).
+    pub yaw_search_deg: f64,
+    pub yaw_step_deg: f64,
+    /// Frames kept (a pair's last verified frame must still be here to be predicted from).
+    pub keep: usize,
+    /// A gap longer than this (s) gives no velocity: the prior is the identity.
+    pub max_gap_s: f64,
+}
+
+impl Default for OdometryConfig {
+    fn default() -> Self {
+        Self {
+            refine: RefineConfig::stages(&[(1.5, 6), (0.6, 6)]),
+            acquire: RefineConfig::stages(&[(5.0, 10), (1.5, 6), (0.6, 6)]),
+            min_agreement: 0.42,
+            max_correction_m: 2.0,
+            max_correction_deg: 10.0,
+            search_drop: 0.85,
+            yaw_search_deg: 36.0,
+            yaw_step_deg: 3.0,
+            keep: 32,
+            max_gap_s: 1.0,
+        }
+    }
+}
+
+/// What one update did.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Step {
+    /// The first frame of a chain (no previous cloud, a reordered frame, or a broken step).
+    Started,
+    /// Registered against the previous frame: `previous_from_current` and its agreement.
+    Moved { previous_from_current: Pose, agreement: f64 },
+    /// The step did not verify; a new chain starts at this frame.
+    Broken { agreement: f64 },
+}
+
+#[derive(Debug)]
+pub struct Odometry {
+    cfg: OdometryConfig,
+    /// The previous frame: (seq, sensor time, cloud).
+    last: Option<(u64, f64, Arc<TrackCloud>)>,
+    /// The last step's motion and its duration, for the next prior.
+    velocity: Option<(Pose, f64)>,
+    /// (seq, chain, `odom_from_sensor`), oldest first.
+    poses: VecDeque<(u64, u32, Pose)>,
+    chain: u32,
+    /// Moving average of the accepted steps' agreement.
+    recent_agreement: Option<f64>,
+}
+
+impl Odometry {
+    pub fn new(cfg: OdometryConfig) -> Self {
+        Self { cfg, last: None, velocity: None, poses: VecDeque::new(), chain: 0, recent_agreement: None }
+    }
+
+    fn restart(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>) {
+        self.chain += 1;
+        self.push(seq, Pose::identity());
+        self.last = Some((seq, t, cloud));
+    }
+
+    fn push(&mut self, seq: u64, pose: Pose) {
+        self.poses.push_back((seq, self.chain, pose));
+        while self.poses.len() > self.cfg.keep {
+            self.poses.pop_front();
+        }
+    }
+
+    /// Adds the agent's cloud of frame `seq` taken at sensor time `t` (s).
+    pub fn update(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>) -> Result<Step> {
+        let Some((last_seq, last_t, last_cloud)) = self.last.clone() else {
+            self.restart(seq, t, cloud);
+            return Ok(Step::Started);
+        };
+        if seq <= last_seq {
+            // a restarted source or a reordered frame: nothing to chain onto
+            self.poses.clear();
+            self.velocity = None;
+            self.restart(seq, t, cloud);
+            return Ok(Step::Started);
+        }
+        let dt = t - last_t;
+        // constant velocity: the last step's twist over this step's duration
+        let prior = match self.velocity {
+            Some((d, d_dt)) if d_dt > 1e-6 && dt <= self.cfg.max_gap_s => Some(exp(&(log(&d) * (dt / d_dt)))),
+            _ => None,
+        };
+        let mut r = match &prior {
+            Some(p) => refine(&cloud, &last_cloud, p, &self.cfg.refine)?,
+            None => refine(&cloud, &last_cloud, &Pose::identity(), &self.cfg.acquire)?,
+        };
+        let slid = |r: &crate::Refined| {
+            prior.is_some() && (r.moved_m > self.cfg.max_correction_m || r.moved_deg > self.cfg.max_correction_deg)
+        };
+        let mut slid = slid(&r);
+        let expected = self.recent_agreement.map_or(self.cfg.min_agreement, |a| a * self.cfg.search_drop);
+        let search_below = expected.max(self.cfg.min_agreement);
+        if r.agreement < search_below || slid {
+            // a turn the prior did not foresee: the best yaw about the prior (and about standing
+            // still), refined widely
+            for base in prior.iter().copied().chain([Pose::identity()]) {
+                let init = yaw_search(&cloud, &last_cloud, &base, self.cfg.yaw_search_deg, self.cfg.yaw_step_deg, 1.0);
+                let y = refine(&cloud, &last_cloud, &init, &self.cfg.acquire)?;
+                if slid || y.agreement > r.agreement {
+                    // found by search, far from the prior on purpose
+                    (r, slid) = (y, false);
+                }
+                if r.agreement >= search_below {
+                    break;
+                }
+            }
+        }
+        if r.agreement < self.cfg.min_agreement || slid {
+            // the chain breaks; the velocity stays the best guess for the next step
+            self.restart(seq, t, cloud);
+            return Ok(Step::Broken { agreement: r.agreement });
+        }
+        let odom_from_previous = self.poses.back().map_or_else(Pose::identity, |p| p.2);
+        self.push(seq, odom_from_previous * r.target_from_source);
+        self.velocity = Some((r.target_from_source, dt));
+        self.recent_agreement = Some(self.recent_agreement.map_or(r.agreement, |a| 0.7 * a + 0.3 * r.agreement));
+        self.last = Some((seq, t, cloud));
+        Ok(Step::Moved { previous_from_current: r.target_from_source, agreement: r.agreement })
+    }
+
+    /// `sensor(from)_from_sensor(to)`, when both frames are kept and on one chain.
+    pub fn between(&self, from: u64, to: u64) -> Option<Pose> {
+        let find = |s: u64| self.poses.iter().find(|p| p.0 == s);
+        let (a, b) = (find(from)?, find(to)?);
+        (a.1 == b.1).then(|| a.2.inverse() * b.2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cloud::CloudConfig;
+    use crate::replay::scene;
+    use fastreg_registration::metrics::{rotation_error_deg, translation_error};
+
+    /// A simulated drive: the chained motion between frames matches the true motion, a reordered
+    /// frame starts a new chain, and frames on different chains are not composed.
+    #[test]
+    fn odometry_follows_the_true_motion_and_breaks_on_reordering() {
+        let sc = scene(17, 1, 2, 6, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        let mut odo = Odometry::new(OdometryConfig::default());
+        for f in 0..6 {
+            let c = Arc::new(TrackCloud::new(&sc.clouds[f][0], &cfg).expect("cloud"));
+            let step = odo.update(f as u64, f as f64 / 5.0, c).expect("update");
+            assert!(f == 0 || matches!(step, Step::Moved { .. }), "frame {f}: {step:?}");
+        }
+        for (k, n) in [(0, 1), (1, 3), (0, 5), (5, 2)] {
+            let est = odo.between(k, n).expect("on one chain");
+            let gt = sc.world_from_sensor[k as usize][0].inverse() * sc.world_from_sensor[n as usize][0];
+            let (te, re) = (translation_error(&est, &gt), rotation_error_deg(&est, &gt));
+            // the steps' errors add up: a few centimetres per frame of about 2 m
+            let steps = k.abs_diff(n) as f64;
+            assert!(te < 0.06 * steps && re < 0.3 + 0.1 * steps, "{k} → {n}: TE {te:.3} m, RE {re:.3}°");
+        }
+        let c = Arc::new(TrackCloud::new(&sc.clouds[2][0], &cfg).expect("cloud"));
+        assert_eq!(odo.update(2, 0.4, c).expect("update"), Step::Started);
+        assert!(odo.between(0, 2).is_none() && odo.between(3, 2).is_none());
+        assert!(odo.between(2, 2).is_some_and(|p| p.translation.vector.norm() < 1e-9));
+    }
+
+    /// Agent 2 of this drive turns 23° between frames 1 and 2, where the constant-velocity prior
+    /// expects none: the yaw search puts the step back in ICP's basin and the chain holds.
+    #[test]
+    fn odometry_follows_a_turn_the_prior_did_not_foresee() {
+        let sc = scene(18, 2, 4, 25, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        let mut odo = Odometry::new(OdometryConfig::default());
+        for f in 0..7 {
+            let c = Arc::new(TrackCloud::new(&sc.clouds[f][2], &cfg).expect("cloud"));
+            let step = odo.update(f as u64, f as f64 / 5.0, c).expect("update");
+            if f == 0 {
+                continue;
+            }
+            let gt = sc.world_from_sensor[f - 1][2].inverse() * sc.world_from_sensor[f][2];
+            let Step::Moved { previous_from_current: p, .. } = step else { panic!("frame {f}: {step:?}") };
+            let (te, re) = (translation_error(&p, &gt), rotation_error_deg(&p, &gt));
+            assert!(
+                te < 0.4 && re < 1.0,
+                "frame {f}: TE {te:.3} m, RE {re:.3}° (true yaw {:.1}°)",
+                gt.rotation.angle().to_degrees()
+            );
+        }
+        let gt = sc.world_from_sensor[0][2].inverse() * sc.world_from_sensor[6][2];
+        let est = odo.between(0, 6).expect("one chain");
+        assert!(gt.rotation.angle().to_degrees() > 60.0, "the drive turns");
+        assert!(rotation_error_deg(&est, &gt) < 3.0, "{:.2}°", rotation_error_deg(&est, &gt));
+    }
+}
