@@ -8,6 +8,8 @@
 //! and counted.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -19,7 +21,10 @@ use fastreg_messages::{
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use fastreg_tracking::cloud::CloudConfig;
-use fastreg_tracking::{Abstain, ConfidenceModel, Outcome, PairConfig, PairTracker, Schedule, TrackCloud};
+use fastreg_tracking::{
+    Abstain, ConfidenceModel, Odometry, OdometryConfig, Outcome, PairConfig, PairFrame, PairTracker, Schedule,
+    TrackCloud,
+};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -59,6 +64,9 @@ pub struct Args {
     /// sources replayed faster than real time).
     #[arg(long, default_value_t = 600)]
     pub global_deadline_ms: u64,
+    /// Scheduling niceness of the global registrations' threads (tracking keeps the default).
+    #[arg(long, default_value_t = 10)]
+    pub global_nice: i32,
     /// Global registrations started per ego frame at most.
     #[arg(long, default_value_t = 1)]
     pub globals_per_frame: usize,
@@ -80,7 +88,9 @@ struct CloudPorts {
     listener: Listener<Svc>,
     last_seen: Instant,
     /// The newest clouds, oldest first (a global registration verifies on the clouds of its frame).
-    recent: Vec<(Header, std::sync::Arc<TrackCloud>)>,
+    recent: Vec<(Header, Arc<TrackCloud>)>,
+    /// The agent's lidar odometry over its clouds: every pair's track predicts from it.
+    odometry: Odometry,
 }
 
 struct FeaturePorts {
@@ -89,11 +99,71 @@ struct FeaturePorts {
     _events: EventService,
     listener: Listener<Svc>,
     last_seen: Instant,
-    latest: Option<(Header, EncodedCloud)>,
+    latest: Option<(Header, Arc<EncodedCloud>)>,
 }
 
-/// Clouds kept per agent.
-const RECENT: usize = 4;
+/// (source, target) agents.
+type Pair = (u32, u32);
+/// (source seq, target seq).
+type Frames = (u64, u64);
+
+/// Clouds kept per agent: a global registration finishes a few frames after its clouds were taken,
+/// verifies on them, and tracks forward through the newer ones.
+const RECENT: usize = 8;
+
+/// A global registration for the worker thread: the pair's features at one frame each.
+struct Job {
+    pair: (u32, u32),
+    hs: Header,
+    ht: Header,
+    es: Arc<EncodedCloud>,
+    et: Arc<EncodedCloud>,
+}
+
+/// A finished global registration.
+struct Done {
+    job: Job,
+    ransac: std::result::Result<fastreg_registration::RegistrationResult, String>,
+    ms: f64,
+}
+
+/// The worker that runs global registrations (cross attention, matching, RANSAC: hundreds of
+/// milliseconds on two cores) while the matcher loop keeps tracking every pair at frame rate. Its
+/// parallel loops run on a pool of their own at lower priority (`nice`), so that tracking, on the
+/// global pool, never queues behind them.
+fn spawn_worker(fr: FastReg, nice: i32) -> Result<(mpsc::Sender<Job>, mpsc::Receiver<Done>)> {
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let (done_tx, done_rx) = mpsc::channel::<Done>();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(rayon::current_num_threads())
+        .thread_name(|i| format!("global-{i}"))
+        .start_handler(move |_| {
+            // SAFETY: nice(2) changes the calling thread's scheduling priority only (Linux threads
+            // are scheduled one by one).
+            unsafe {
+                libc::nice(nice);
+            }
+        })
+        .build()
+        .context("building the global registration pool")?;
+    std::thread::Builder::new()
+        .name("global".into())
+        .spawn(move || {
+            for job in job_rx {
+                let t0 = Instant::now();
+                let ransac = pool
+                    .install(|| fr.register_encoded(&job.es, &job.et))
+                    .map(|r| r.ransac)
+                    .map_err(|e| format!("{e:#}"));
+                let ms = t0.elapsed().as_secs_f64() * 1e3;
+                if done_tx.send(Done { job, ransac, ms }).is_err() {
+                    break;
+                }
+            }
+        })
+        .context("starting the global registration thread")?;
+    Ok((job_tx, done_rx))
+}
 
 fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
     let svc = ipc::cloud_service(node, agent)?;
@@ -101,7 +171,15 @@ fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
         svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: cloud subscriber: {e:?}"))?;
     let events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
     let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: listener: {e:?}"))?;
-    Ok(CloudPorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), recent: Vec::new() })
+    Ok(CloudPorts {
+        _svc: svc,
+        subscriber,
+        _events: events,
+        listener,
+        last_seen: Instant::now(),
+        recent: Vec::new(),
+        odometry: Odometry::new(OdometryConfig::default()),
+    })
 }
 
 fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts> {
@@ -196,6 +274,8 @@ struct Counts {
     globals: u64,
     stale: u64,
     expired: u64,
+    /// Frames tracked right after a global registration, from its frame up to the newest.
+    caught_up: u64,
 }
 
 pub fn run(a: &Args) -> Result<()> {
@@ -203,13 +283,28 @@ pub fn run(a: &Args) -> Result<()> {
     tracing::info!(%simd, "kernels run at this SIMD level");
     let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
     let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display()))?;
-    let fr = FastReg::new(net, FastRegConfig::default());
+    let (jobs, done) = spawn_worker(FastReg::new(net, FastRegConfig::default()), a.global_nice)?;
     let model = match &a.confidence {
         Some(p) => ConfidenceModel::from_json(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
         )?,
         None => ConfidenceModel::shipped(),
     };
+    // Tracking's parallel loops are short (a few thousand nearest queries, well under a
+    // millisecond): they run inline on the matcher's own thread, a pool of one, where a hop into a
+    // shared pool and back would cost more than the loop.
+    let serial = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(|_| "matcher".into())
+        .build()
+        .context("building the matcher's thread")?;
+    serial.install(move || serve(a, &jobs, &done, &model))
+}
+
+/// The matcher loop: clouds and features in, odometry and tracking every frame, globals on the
+/// worker, estimates out.
+fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model: &ConfidenceModel) -> Result<()> {
+    let mut in_flight: Option<(u32, u32)> = None;
     let schedule = Schedule { globals_per_frame: a.globals_per_frame, recheck_s: a.recheck_s, ..Default::default() };
     let cloud_cfg = CloudConfig::default();
     let config = ipc::config()?;
@@ -262,7 +357,9 @@ pub fn run(a: &Args) -> Result<()> {
         }
         let listeners: Vec<&Listener<Svc>> =
             clouds.values().map(|p| &p.listener).chain(features.values().map(|p| &p.listener)).collect();
-        if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(50))? {
+        // with a global in flight, wake often enough to pick its result up promptly
+        let wait = Duration::from_millis(if in_flight.is_some() { 5 } else { 50 });
+        if !ipc::wait_any(&waitset, &listeners, wait)? {
             tracing::info!(?n, "termination requested");
             return Ok(());
         }
@@ -282,7 +379,19 @@ pub fn run(a: &Args) -> Result<()> {
                 drop(s);
                 match TrackCloud::new(&pc, &cloud_cfg) {
                     Ok(tc) => {
-                        p.recent.push((h, std::sync::Arc::new(tc)));
+                        let tc = Arc::new(tc);
+                        let t0 = Instant::now();
+                        match p.odometry.update(h.seq, sensor_s(&h), tc.clone()) {
+                            Ok(step) => tracing::debug!(
+                                agent = id,
+                                seq = h.seq,
+                                ms = t0.elapsed().as_secs_f64() * 1e3,
+                                ?step,
+                                "odometry"
+                            ),
+                            Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
+                        }
+                        p.recent.push((h, tc));
                         if p.recent.len() > RECENT {
                             p.recent.remove(0);
                         }
@@ -318,7 +427,7 @@ pub fn run(a: &Args) -> Result<()> {
                 encoder_times: Default::default(),
             };
             debug_assert_eq!(enc.features.len(), rows.len() * FEATURE_DIM);
-            p.latest = Some((h, enc));
+            p.latest = Some((h, Arc::new(enc)));
         }
         let mut present: Vec<u32> = clouds
             .iter()
@@ -331,12 +440,16 @@ pub fn run(a: &Args) -> Result<()> {
         let Some(ego) = a.ego.or_else(|| present.first().copied()) else { continue };
         let wanted_pairs = pairs_of(a.policy, ego, &present);
         pairs.retain(|k, _| wanted_pairs.contains(k));
+        let mut joined = false;
         for k in &wanted_pairs {
-            pairs.entry(*k).or_insert_with(|| PairState {
-                tracker: PairTracker::new(PairConfig::default()),
-                tracked: None,
-                globaled: None,
-                wanted: None,
+            pairs.entry(*k).or_insert_with(|| {
+                joined = true;
+                PairState {
+                    tracker: PairTracker::new(PairConfig::default()),
+                    tracked: None,
+                    globaled: None,
+                    wanted: None,
+                }
             });
         }
         let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
@@ -366,7 +479,9 @@ pub fn run(a: &Args) -> Result<()> {
             }
             let _span = tracing::debug_span!("track", source = s, target = t, seq = ht.seq).entered();
             let t0 = Instant::now();
-            match st.tracker.track(newer, &cs, &ct, &model) {
+            let motion = clouds.get(&s).zip(clouds.get(&t)).map(|(a, b)| (&a.odometry, &b.odometry));
+            let f = PairFrame { t: newer, frames: key, source: &cs, target: &ct, motion };
+            match st.tracker.track(&f, model) {
                 Ok(o) => {
                     n.tracked += 1;
                     let mut m = pair_msg(s, t, &hs, &ht, &o, 0, 0.0);
@@ -376,12 +491,13 @@ pub fn run(a: &Args) -> Result<()> {
                 Err(e) => tracing::warn!(source = s, target = t, "tracking failed: {e}"),
             }
         }
-        // 2. the schedule: at each new ego frame, which pairs get a global registration
+        // 2. the schedule: at each new ego frame, and when a pair appears, which pairs get a global
+        // registration
         let ego_now = newest_cloud(ego)
             .map(|(h, _)| h)
             .or_else(|| features.get(&ego).and_then(|p| p.latest.as_ref().map(|l| l.0)));
         if let Some(h) = ego_now
-            && ego_seq != Some(h.seq)
+            && (ego_seq != Some(h.seq) || joined)
         {
             ego_seq = Some(h.seq);
             let t_now = sensor_s(&h);
@@ -390,8 +506,10 @@ pub fn run(a: &Args) -> Result<()> {
             let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
             let untrackable = |&(s, t): &(u32, u32)| a.no_tracking || !has_cloud(s) || !has_cloud(t);
             let mut picked: Vec<(u32, u32)> = pairs.keys().copied().filter(untrackable).collect();
-            let ready =
-                pairs.iter().filter(|(k, st)| st.wanted.is_none() && !untrackable(k)).map(|(k, st)| (*k, &st.tracker));
+            let ready = pairs
+                .iter()
+                .filter(|(k, st)| st.wanted.is_none() && in_flight != Some(**k) && !untrackable(k))
+                .map(|(k, st)| (*k, &st.tracker));
             picked.extend(schedule.pick(t_now, ready).into_iter().map(|(k, _)| k));
             for k in picked {
                 if let Some(st) = pairs.get_mut(&k) {
@@ -429,57 +547,80 @@ pub fn run(a: &Args) -> Result<()> {
             }
             last_demand = (demand, Some(Instant::now()));
         }
-        // 4. global registrations whose features have arrived
-        for (&(s, t), st) in pairs.iter_mut() {
-            if st.wanted.is_none() {
-                continue;
-            }
-            let (Some((hs, es)), Some((ht, et))) =
-                (features.get(&s).and_then(|p| p.latest.as_ref()), features.get(&t).and_then(|p| p.latest.as_ref()))
-            else {
-                continue;
-            };
-            let key = (hs.seq, ht.seq);
-            if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1)
-                || (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 > a.max_skew_ms
-            {
-                continue;
-            }
-            let newer = sensor_s(hs).max(sensor_s(ht));
-            if a.global_deadline_ms > 0 && now_ns() as f64 * 1e-9 - newer > a.global_deadline_ms as f64 * 1e-3 {
-                continue;
-            }
-            // verify on the clouds of the same frames; an agent known only by its features (over the
-            // link) is verified on its keypoints
-            let cloud_at = |id: u32, h: &Header, e: &EncodedCloud| -> Option<std::sync::Arc<TrackCloud>> {
-                if let Some(c) = clouds.get(&id).and_then(|p| p.recent.iter().find(|(x, _)| x.seq == h.seq)) {
-                    return Some(c.1.clone());
+        // 4. the next global registration whose features have arrived, the longest-waiting first
+        if in_flight.is_none() {
+            // (asked at, pair, frames)
+            let mut ready: Vec<(Instant, Pair, Frames)> = Vec::new();
+            for (&(s, t), st) in &pairs {
+                let Some(w) = st.wanted else { continue };
+                let (Some((hs, _)), Some((ht, _))) = (
+                    features.get(&s).and_then(|p| p.latest.as_ref()),
+                    features.get(&t).and_then(|p| p.latest.as_ref()),
+                ) else {
+                    continue;
+                };
+                let key = (hs.seq, ht.seq);
+                if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1)
+                    || (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 > a.max_skew_ms
+                {
+                    continue;
                 }
-                let pc = PointCloud::new(e.keypoints.iter().map(|p| Point::new(p[0], p[1], p[2], 0.0)).collect());
-                TrackCloud::new(&pc, &CloudConfig { sample_voxel: 0.3, ..cloud_cfg.clone() })
-                    .ok()
-                    .map(std::sync::Arc::new)
-            };
-            let (Some(cs), Some(ct)) = (cloud_at(s, hs, es), cloud_at(t, ht, et)) else { continue };
-            st.globaled = Some(key);
-            st.wanted = None;
-            let untrackable = a.no_tracking
-                || clouds.get(&s).is_none_or(|p| p.recent.is_empty())
-                || clouds.get(&t).is_none_or(|p| p.recent.is_empty());
-            let was_tracking = st.tracker.is_tracking() && !untrackable;
-            let _span = tracing::debug_span!("global", source = s, target = t, seq = ht.seq).entered();
-            let t0 = Instant::now();
-            let r = match fr.register_encoded(es, et) {
+                let newer = sensor_s(hs).max(sensor_s(ht));
+                if a.global_deadline_ms > 0 && now_ns() as f64 * 1e-9 - newer > a.global_deadline_ms as f64 * 1e-3 {
+                    continue;
+                }
+                ready.push((w, (s, t), key));
+            }
+            ready.sort_by_key(|r| r.0);
+            if let Some(&(_, (s, t), key)) = ready.first()
+                && let (Some((hs, es)), Some((ht, et))) = (features[&s].latest.as_ref(), features[&t].latest.as_ref())
+            {
+                let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
+                if let Some(st) = pairs.get_mut(&(s, t)) {
+                    st.globaled = Some(key);
+                    st.wanted = None;
+                }
+                jobs.send(job).map_err(|_| anyhow::anyhow!("the global registration thread stopped"))?;
+                in_flight = Some((s, t));
+            }
+        }
+        // 5. a finished global registration: verify it on the clouds of its frames, then track
+        // forward through the newer clouds, so the track is current (and has a velocity) at once
+        while let Ok(d) = done.try_recv() {
+            in_flight = None;
+            let Job { pair: (s, t), hs, ht, es, et } = d.job;
+            let Some(st) = pairs.get_mut(&(s, t)) else { continue };
+            let ransac = match d.ransac {
                 Ok(r) => r,
                 Err(e) => {
                     tracing::warn!(source = s, target = t, "registration failed: {e}");
                     continue;
                 }
             };
+            // an agent known only by its features (over the link) is verified on its keypoints
+            let cloud_at = |id: u32, h: &Header, e: &EncodedCloud| -> Option<Arc<TrackCloud>> {
+                if let Some(c) = clouds.get(&id).and_then(|p| p.recent.iter().find(|(x, _)| x.seq == h.seq)) {
+                    return Some(c.1.clone());
+                }
+                let pc = PointCloud::new(e.keypoints.iter().map(|p| Point::new(p[0], p[1], p[2], 0.0)).collect());
+                TrackCloud::new(&pc, &CloudConfig { sample_voxel: 0.3, ..cloud_cfg.clone() }).ok().map(Arc::new)
+            };
+            let (Some(cs), Some(ct)) = (cloud_at(s, &hs, &es), cloud_at(t, &ht, &et)) else {
+                tracing::warn!(source = s, target = t, "no cloud to verify a global registration on");
+                continue;
+            };
+            let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
+            let untrackable = a.no_tracking || !has_cloud(s) || !has_cloud(t);
+            let was_tracking = st.tracker.is_tracking() && !untrackable;
             if untrackable {
                 st.tracker = PairTracker::new(PairConfig::default());
             }
-            let o = match st.tracker.global(newer, &r.ransac, &cs, &ct, &model) {
+            let newer = sensor_s(&hs).max(sensor_s(&ht));
+            let t0 = Instant::now();
+            let motion =
+                clouds.get(&s).zip(clouds.get(&t)).filter(|_| !untrackable).map(|(a, b)| (&a.odometry, &b.odometry));
+            let f = PairFrame { t: newer, frames: (hs.seq, ht.seq), source: &cs, target: &ct, motion };
+            let o = match st.tracker.global(&f, &ransac, model) {
                 Ok(o) => o,
                 Err(e) => {
                     tracing::warn!(source = s, target = t, "verification failed: {e}");
@@ -487,14 +628,57 @@ pub fn run(a: &Args) -> Result<()> {
                 }
             };
             n.globals += 1;
+            let verify_ms = t0.elapsed().as_secs_f64() * 1e3;
             // a check that did not change a healthy track's frame says nothing new downstream
             if was_tracking && o.status != fastreg_tracking::Status::Registered {
                 tracing::debug!(source = s, target = t, reason = ?o.reason, "global check did not confirm the track");
                 continue;
             }
-            let mut m = pair_msg(s, t, hs, ht, &o, r.ransac.inliers as u32, r.ransac.fitness);
-            m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
+            let registered = o.status == fastreg_tracking::Status::Registered;
+            let mut m = pair_msg(s, t, &hs, &ht, &o, ransac.inliers as u32, ransac.fitness);
+            m.match_ms = d.ms + verify_ms;
             send(m, &mut n);
+            if !registered || untrackable {
+                continue;
+            }
+            let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) else { continue };
+            for (hs2, cs2) in ps.recent.iter().filter(|(h, _)| h.seq > hs.seq) {
+                let Some((ht2, ct2)) = pt
+                    .recent
+                    .iter()
+                    .filter(|(h, _)| h.seq >= ht.seq && (sensor_s(h) - sensor_s(hs2)).abs() * 1e3 <= a.max_skew_ms)
+                    .min_by(|x, y| {
+                        (sensor_s(&x.0) - sensor_s(hs2)).abs().total_cmp(&(sensor_s(&y.0) - sensor_s(hs2)).abs())
+                    })
+                else {
+                    continue;
+                };
+                let t0 = Instant::now();
+                let f = PairFrame {
+                    t: sensor_s(hs2).max(sensor_s(ht2)),
+                    frames: (hs2.seq, ht2.seq),
+                    source: cs2,
+                    target: ct2,
+                    motion: Some((&ps.odometry, &pt.odometry)),
+                };
+                match st.tracker.track(&f, model) {
+                    Ok(o) => {
+                        n.tracked += 1;
+                        n.caught_up += 1;
+                        let mut m = pair_msg(s, t, hs2, ht2, &o, 0, 0.0);
+                        m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
+                        send(m, &mut n);
+                        st.tracked = Some((hs2.seq, ht2.seq));
+                        if !st.tracker.is_tracking() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        tracing::warn!(source = s, target = t, "tracking failed: {e}");
+                        break;
+                    }
+                }
+            }
         }
         if a.idle_exit_s > 0.0 && last_input.elapsed().as_secs_f64() > a.idle_exit_s {
             tracing::info!(?n, "idle; exiting");
