@@ -5,38 +5,79 @@ mod common;
 
 use common::run;
 
-/// The demo as shipped (5 Hz, the default density), shortened: agent 3 joins at frame 5.
+/// The demo as shipped (5 Hz, the default density), shortened: agent 3 joins at frame 5, agent 2
+/// leaves at frame 14.
 fn demo(extra: &[&str]) -> String {
-    let base = ["demo", "--pairs", "--frames", "20", "--late-frame", "5", "--drain-s", "3"];
+    let base = ["demo", "--pairs", "--frames", "20", "--late-frame", "5", "--leave-frame", "14", "--drain-s", "3"];
     let out = run("fastreg", &[&base[..], extra].concat());
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
     text
 }
 
-/// Rows of the demo's pair table: (frame, source, target, ok), every status included.
-fn pairs(text: &str) -> Vec<(u64, u32, u32, bool)> {
+/// One row of the demo's pair table.
+#[derive(Debug)]
+struct Row {
+    frame: u64,
+    source: u32,
+    target: u32,
+    distance_m: f64,
+    status: String,
+    ok: bool,
+}
+
+impl Row {
+    fn reported(&self) -> bool {
+        self.status == "registered" || self.status == "tracked"
+    }
+}
+
+/// Rows of the demo's pair table, every status included.
+fn pairs(text: &str) -> Vec<Row> {
     text.lines()
         .filter_map(|l| {
             let f: Vec<&str> = l.split_whitespace().collect();
             let (s, t) = f.get(1)?.split_once('→')?;
-            Some((f[0].parse().ok()?, s.parse().ok()?, t.parse().ok()?, f.get(7)? == &"yes"))
+            Some(Row {
+                frame: f[0].parse().ok()?,
+                source: s.parse().ok()?,
+                target: t.parse().ok()?,
+                distance_m: f.get(2)?.parse().ok()?,
+                status: f.get(3)?.to_string(),
+                ok: f.get(7)? == &"yes",
+            })
         })
         .collect()
 }
 
-/// The demo fleet registers agents against simulator ground truth, a late agent joins within two
-/// frames, and every stage's latency is reported.
+/// The demo fleet against simulator ground truth: agent 1 (near the ego) is registered, then
+/// tracked; pairs beyond any overlap are published as "no registration", never as a pose; no
+/// reported pose is wrong; a late agent joins within two frames and a leaving one is paired no more;
+/// every stage's latency is reported.
 #[test]
 fn demo_registers_pairs_and_a_late_agent_joins() {
     let text = demo(&[]);
     let p = pairs(&text);
     assert!(!p.is_empty(), "{text}");
-    assert!(p.iter().all(|&(_, _, t, _)| t == 0), "ego policy: every pair targets agent 0\n{text}");
-    assert!(p.iter().any(|&(_, s, _, ok)| s == 1 && ok), "agent 1 (near the ego) is registered\n{text}");
-    let first3 = p.iter().filter(|r| r.1 == 3).map(|r| r.0).min();
+    assert!(p.iter().all(|r| r.target == 0), "ego policy: every pair targets agent 0\n{text}");
+    let registered = p.iter().filter(|r| r.source == 1 && r.status == "registered" && r.ok).map(|r| r.frame).min();
+    let registered = registered.unwrap_or_else(|| panic!("agent 1 is registered\n{text}"));
+    assert!(
+        p.iter().any(|r| r.source == 1 && r.status == "tracked" && r.ok && r.frame > registered),
+        "agent 1's registered pair becomes tracked\n{text}"
+    );
+    assert!(
+        !p.iter().any(|r| r.distance_m > 60.0 && r.reported()),
+        "a pair 60 m apart has no overlap: never published as a pose\n{text}"
+    );
+    assert!(!p.iter().any(|r| r.reported() && !r.ok), "every reported pose is right\n{text}");
+    let first3 = p.iter().filter(|r| r.source == 3).map(|r| r.frame).min();
     assert!(first3.is_some_and(|f| (5..=8).contains(&f)), "agent 3 joins at frame 5: first pair {first3:?}\n{text}");
-    assert!(!p.iter().any(|r| r.1 == 3 && r.0 < 5), "agent 3 is not paired before it joins\n{text}");
+    assert!(!p.iter().any(|r| r.source == 3 && r.frame < 5), "agent 3 is not paired before it joins\n{text}");
+    assert!(
+        !p.iter().any(|r| r.source == 2 && r.frame >= 14),
+        "agent 2 left at frame 14 and is not paired after it\n{text}"
+    );
     for stage in ["encode + self attention", "match (cross att. + RANSAC)", "sensor → fused pose"] {
         let row = text.lines().find(|l| l.starts_with(stage)).unwrap_or_else(|| panic!("no `{stage}` row\n{text}"));
         let n: usize = row[30..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("count");
@@ -52,7 +93,7 @@ fn killed_encoder_is_restarted_and_the_fleet_recovers() {
     let restarted: Vec<&str> = text.lines().filter(|l| l.starts_with("restarted:")).collect();
     assert_eq!(restarted, vec!["restarted: encoder ×1"], "{text}");
     let p = pairs(&text);
-    let last = p.iter().map(|r| r.0).max().expect("pairs");
+    let last = p.iter().map(|r| r.frame).max().expect("pairs");
     assert!(last >= 15, "pairs continue after the restart (last frame {last})\n{text}");
 }
 

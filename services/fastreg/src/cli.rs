@@ -222,6 +222,9 @@ pub struct ReplayArgs {
     /// same frames.
     #[arg(long)]
     pub compare_global: bool,
+    /// Predict tracks at constant velocity of the pair, without the agents' lidar odometry.
+    #[arg(long)]
+    pub no_odometry: bool,
     /// A confidence model (default: the shipped `models/confidence.json`).
     #[arg(long)]
     pub confidence: Option<PathBuf>,
@@ -287,9 +290,12 @@ pub struct DemoArgs {
     /// Sensor rate (Hz).
     #[arg(long, default_value_t = 5.0)]
     pub rate_hz: f64,
-    /// The frame at which agent 3 joins.
+    /// The frame at which the last agent joins.
     #[arg(long, default_value_t = 10)]
     pub late_frame: usize,
+    /// The frame at which agent 2 leaves (0: no agent leaves; with at least 4 agents).
+    #[arg(long, default_value_t = 35)]
+    pub leave_frame: usize,
     /// Simulated town (21-24: the test towns).
     #[arg(long, default_value_t = 21)]
     pub map: u32,
@@ -307,7 +313,7 @@ pub struct DemoArgs {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 120.0)]
     pub timeout_s: f64,
-    /// Agents in the scene (the last one joins late).
+    /// Agents in the scene (the last one joins late, agent 2 leaves).
     #[arg(long, default_value_t = 4)]
     pub agents: u32,
     /// Matcher policy: `ego` (every agent against agent 0) or `all` (every pair; fusion then has

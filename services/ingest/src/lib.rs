@@ -61,6 +61,10 @@ pub struct Args {
     /// (runtime membership).
     #[arg(long, value_delimiter = ',')]
     pub late: Vec<String>,
+    /// Agents that leave, as `AGENT:FRAME`: the agent's publisher is dropped at that frame and the
+    /// agent publishes nothing more (runtime membership).
+    #[arg(long, value_delimiter = ',')]
+    pub leave: Vec<String>,
     /// A sensor clock shared by vehicles: sweeps are taken at ticks `EPOCH + n / rate` (Unix seconds,
     /// CLOCK_REALTIME) and tick n shows frame `n mod frames` of the source, so vehicles given one
     /// epoch replay one consistent, looping world in step without talking to each other (the
@@ -201,14 +205,7 @@ pub fn run(a: &Args) -> Result<()> {
     let config = ipc::config()?;
     let node = ipc::node(&format!("ingest_{}", a.agents.first().copied().unwrap_or(0)), &config)?;
     let largest = src.clouds.iter().flatten().map(PointCloud::len).max().unwrap_or(1).clamp(1, MAX_CLOUD_POINTS);
-    let mut late = std::collections::BTreeMap::new();
-    for l in &a.late {
-        let (ag, fr) = l.split_once(':').with_context(|| format!("--late {l}: expected AGENT:FRAME"))?;
-        late.insert(
-            ag.parse::<u32>().with_context(|| format!("--late {l}"))?,
-            fr.parse::<usize>().with_context(|| format!("--late {l}"))?,
-        );
-    }
+    let (late, leave) = (agent_frames("late", &a.late)?, agent_frames("leave", &a.leave)?);
     let open = |agent: u32| -> Result<Ports> {
         let svc = ipc::cloud_service(&node, agent)?;
         // Static: every cloud is loaded up front, so `largest` bounds every voxelised cloud, and a
@@ -264,9 +261,14 @@ pub fn run(a: &Args) -> Result<()> {
         let seq = if epoch_ns.is_some() { tick as u64 } else { (a.first_frame + step) as u64 };
         let _span = tracing::debug_span!("ingest", frame = a.first_frame + k).entered();
         for (i, &agent) in a.agents.iter().enumerate() {
-            if ports[i].is_none() && late.get(&agent).is_some_and(|&f| step >= f) {
+            let gone = leave.get(&agent).is_some_and(|&f| step >= f);
+            if ports[i].is_none() && !gone && late.get(&agent).is_some_and(|&f| step >= f) {
                 ports[i] = Some(open(agent)?);
                 tracing::info!(agent, frame = k, "agent joins");
+            }
+            if ports[i].is_some() && gone {
+                ports[i] = None;
+                tracing::info!(agent, frame = k, "agent leaves");
             }
         }
         for (port, (cloud, pose)) in ports.iter().zip(clouds.iter().zip(poses)) {
@@ -309,4 +311,18 @@ pub fn run(a: &Args) -> Result<()> {
     // keep the publishers a moment so late subscribers can take the last frame from history
     std::thread::sleep(Duration::from_millis(500));
     Ok(())
+}
+
+/// `AGENT:FRAME` pairs of `--{flag}`.
+fn agent_frames(flag: &str, v: &[String]) -> Result<std::collections::BTreeMap<u32, usize>> {
+    v.iter()
+        .filter(|l| !l.is_empty())
+        .map(|l| {
+            let (ag, fr) = l.split_once(':').with_context(|| format!("--{flag} {l}: expected AGENT:FRAME"))?;
+            Ok((
+                ag.parse::<u32>().with_context(|| format!("--{flag} {l}: agent"))?,
+                fr.parse::<usize>().with_context(|| format!("--{flag} {l}: frame"))?,
+            ))
+        })
+        .collect()
 }

@@ -65,6 +65,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
     let last_agent = a.agents - 1;
     let late = format!("{last_agent}:{}", a.late_frame);
+    // agent 2 leaves (not the ego, not the late joiner)
+    let leaving = (a.agents >= 4 && a.leave_frame > 0).then_some(2u32);
+    let leave = leaving.map_or(String::new(), |ag| format!("{ag}:{}", a.leave_frame));
     let agent_list = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
     let vehicles = a.agents.to_string();
     let rate = format!("{}", a.rate_hz);
@@ -114,6 +117,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
                     &vehicles,
                     "--late",
                     &late,
+                    "--leave",
+                    &leave,
                     "--frames",
                     &frames,
                     "--rate-hz",
@@ -153,10 +158,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let log_dir = std::env::temp_dir().join(format!("fastreg-demo-{}", std::process::id()));
     catch_signals();
     println!(
-        "fastreg demo: {} agents on simulated town {} (agent {last_agent} joins at frame {}), {} frames at {} Hz, weights {}",
+        "fastreg demo: {} agents on simulated town {} (agent {last_agent} joins at frame {}{}), {} frames at {} Hz, weights {}",
         a.agents,
         a.map,
         a.late_frame,
+        leaving.map_or(String::new(), |ag| format!(", agent {ag} leaves at frame {}", a.leave_frame)),
         a.frames,
         a.rate_hz,
         weights.display()

@@ -76,6 +76,9 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         None => ConfidenceModel::shipped(),
     };
     let mut cfg = ReplayConfig { policy: policy(&a.scene.policy)?, ..Default::default() };
+    if a.no_odometry {
+        cfg.odometry = None;
+    }
     let mut tracked = Vec::new();
     let mut global = Vec::new();
     for sc in scenes(&a.scene) {
