@@ -3,9 +3,9 @@
 //! over which agreement is scored — the ground plane agrees with almost any yaw, so it says little.
 //!
 //! The target is searched on a uniform grid of [`GRID_CELL`] cells for radii up to
-//! [`GRID_MAX_RADIUS`] and on a k-d tree beyond. On a voxelised drive (`fastreg-tracking`'s
-//! `nn_bench`, AMD EPYC AVX2) a nearest query within 0.5 m costs 114 ns on the grid against 862 ns
-//! on the tree, 301 against 843 ns within 1.5 m, and about the same within 3 m.
+//! [`GRID_MAX_RADIUS`] and on a k-d tree beyond: the grid is several times faster within half a
+//! metre and the tree wins beyond a cell, where the grid scans many full cells
+//! (`cargo bench -p fastreg-benches --bench tracking`, figures in `docs/RESULTS.md`).
 
 use std::sync::OnceLock;
 
@@ -46,7 +46,7 @@ pub struct TrackCloud {
 /// The grid's cell (m).
 pub const GRID_CELL: f32 = 1.5;
 /// Radii up to this are searched on the grid (m).
-pub const GRID_MAX_RADIUS: f64 = 3.0;
+pub const GRID_MAX_RADIUS: f64 = 1.5;
 
 /// The search of a tracking target: the grid or the tree (any of equally near points answers).
 #[derive(Clone, Copy, Debug)]
