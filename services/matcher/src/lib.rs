@@ -276,6 +276,8 @@ struct Counts {
     expired: u64,
     /// Frames tracked right after a global registration, from its frame up to the newest.
     caught_up: u64,
+    /// Frames carried forward after their deadline (they advance the track, are not published).
+    late: u64,
 }
 
 pub fn run(a: &Args) -> Result<()> {
@@ -565,8 +567,18 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 {
                     continue;
                 }
-                let newer = sensor_s(hs).max(sensor_s(ht));
-                if a.global_deadline_ms > 0 && now_ns() as f64 * 1e-9 - newer > a.global_deadline_ms as f64 * 1e-3 {
+                // A pair that can be tracked is registered while its frame's clouds are still held
+                // (the result is verified on them and carried forward through the newer ones,
+                // however long the encoder took); one known only by its features, within the
+                // global deadline.
+                let held = |id: u32, seq: u64| clouds.get(&id).is_some_and(|p| p.recent.iter().any(|c| c.0.seq == seq));
+                let in_time = if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
+                    true
+                } else {
+                    let newer = sensor_s(hs).max(sensor_s(ht));
+                    a.global_deadline_ms == 0 || now_ns() as f64 * 1e-9 - newer <= a.global_deadline_ms as f64 * 1e-3
+                };
+                if !in_time {
                     continue;
                 }
                 ready.push((w, (s, t), key));
@@ -635,12 +647,18 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 continue;
             }
             let registered = o.status == fastreg_tracking::Status::Registered;
+            // the global's own frame goes out (late, by its stamps); of the frames it is carried
+            // through, only those still within the tracking deadline (0: all, for sources replayed
+            // faster than real time)
             let mut m = pair_msg(s, t, &hs, &ht, &o, ransac.inliers as u32, ransac.fitness);
             m.match_ms = d.ms + verify_ms;
             send(m, &mut n);
             if !registered || untrackable {
                 continue;
             }
+            let late = |h: &Header| {
+                a.global_deadline_ms > 0 && now_ns() as f64 * 1e-9 - sensor_s(h) > a.deadline_ms as f64 * 1e-3
+            };
             let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) else { continue };
             for (hs2, cs2) in ps.recent.iter().filter(|(h, _)| h.seq > hs.seq) {
                 let Some((ht2, ct2)) = pt
@@ -665,10 +683,14 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                     Ok(o) => {
                         n.tracked += 1;
                         n.caught_up += 1;
-                        let mut m = pair_msg(s, t, hs2, ht2, &o, 0, 0.0);
-                        m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
-                        send(m, &mut n);
-                        st.tracked = Some((hs2.seq, ht2.seq));
+                        if late(if sensor_s(hs2) >= sensor_s(ht2) { hs2 } else { ht2 }) {
+                            n.late += 1;
+                        } else {
+                            let mut m = pair_msg(s, t, hs2, ht2, &o, 0, 0.0);
+                            m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
+                            send(m, &mut n);
+                        }
+                        st.tracked = st.tracked.max(Some((hs2.seq, ht2.seq)));
                         if !st.tracker.is_tracking() {
                             break;
                         }

@@ -302,6 +302,22 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let mut stamps: Vec<[u64; STAGES]> = got_poses.iter().filter(|p| reported(p.status)).map(|p| p.stamps_ns).collect();
     stamps.extend(got_pairs.iter().filter(|p| reported(p.status)).map(|p| p.stamps_ns));
     println!("latency per stage (registered and tracked estimates and poses):\n{}", latency_table(&stamps));
+    // a tracked pose is the real-time stream; a registered one waited for its global registration
+    for status in [Status::Tracked, Status::Registered] {
+        let mut v: Vec<f64> = got_poses
+            .iter()
+            .filter(|p| p.status == status as u32)
+            .filter_map(|p| {
+                let (s, f) = (p.stamps_ns[Stage::Sensor as usize], p.stamps_ns[Stage::FusionOut as usize]);
+                (s > 0 && f >= s).then(|| (f - s) as f64 * 1e-6)
+            })
+            .collect();
+        let n = v.len();
+        let (p50, p95, p99) = (pct(&mut v, 0.5), pct(&mut v, 0.95), pct(&mut v, 0.99));
+        let name = format!("sensor → fused pose, {}", status.name());
+        println!("{name:<30} {n:>6} {p50:>8.1} {p95:>8.1} {p99:>8.1} {:>8.1}", v.last().copied().unwrap_or(f64::NAN));
+    }
+    println!();
     let registrable = gt.values().filter(|g| g.translation.vector.norm() <= PAIR_RANGE_M).count();
     let answered = latest_poses(&got_poses)
         .values()
