@@ -18,10 +18,14 @@ fn demo(extra: &[&str]) -> String {
 /// One row of the demo's pair table.
 #[derive(Debug)]
 struct Row {
+    /// The target's (ego's) frame, and the source's (the same unless the estimate pairs two frames).
     frame: u64,
+    source_frame: u64,
     source: u32,
     target: u32,
     distance_m: f64,
+    /// Under ground truth (`None` when the demo no longer held both clouds).
+    overlap: Option<f64>,
     status: String,
     ok: bool,
 }
@@ -38,13 +42,19 @@ fn pairs(text: &str) -> Vec<Row> {
         .filter_map(|l| {
             let f: Vec<&str> = l.split_whitespace().collect();
             let (s, t) = f.get(1)?.split_once('→')?;
+            let (frame, source_frame) = match f[0].split_once(':') {
+                Some((t, s)) => (t.parse().ok()?, s.parse().ok()?),
+                None => (f[0].parse().ok()?, f[0].parse().ok()?),
+            };
             Some(Row {
-                frame: f[0].parse().ok()?,
+                frame,
+                source_frame,
                 source: s.parse().ok()?,
                 target: t.parse().ok()?,
                 distance_m: f.get(2)?.parse().ok()?,
-                status: f.get(3)?.to_string(),
-                ok: f.get(7)? == &"yes",
+                overlap: f.get(3)?.parse().ok(),
+                status: f.get(4)?.to_string(),
+                ok: f.get(8)? == &"yes",
             })
         })
         .collect()
@@ -64,15 +74,16 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
     let tracked = p.iter().filter(|r| r.source == 1 && r.status == "tracked" && r.ok).count();
     assert!(tracked >= 5, "agent 1's pair is registered, then tracked ({tracked} frames)\n{text}");
     assert!(
-        !p.iter().any(|r| r.distance_m > 60.0 && r.reported()),
-        "a pair 60 m apart has no overlap: never published as a pose\n{text}"
+        !p.iter().any(|r| (r.distance_m > 60.0 || r.overlap == Some(0.0)) && r.reported()),
+        "a pair without overlap is never published as a pose\n{text}"
     );
+    assert!(p.iter().any(|r| r.overlap.is_some_and(|o| o > 0.1)), "agent 1 overlaps the ego\n{text}");
     assert!(!p.iter().any(|r| r.reported() && !r.ok), "every reported pose is right\n{text}");
-    let first3 = p.iter().filter(|r| r.source == 3).map(|r| r.frame).min();
+    let first3 = p.iter().filter(|r| r.source == 3).map(|r| r.source_frame).min();
     assert!(first3.is_some_and(|f| (5..=8).contains(&f)), "agent 3 joins at frame 5: first pair {first3:?}\n{text}");
-    assert!(!p.iter().any(|r| r.source == 3 && r.frame < 5), "agent 3 is not paired before it joins\n{text}");
+    assert!(!p.iter().any(|r| r.source == 3 && r.source_frame < 5), "agent 3 is not paired before it joins\n{text}");
     assert!(
-        !p.iter().any(|r| r.source == 2 && r.frame >= 14),
+        !p.iter().any(|r| r.source == 2 && r.source_frame >= 14),
         "agent 2 left at frame 14 and is not paired after it\n{text}"
     );
     for stage in ["encode + self attention", "match (cross att. + RANSAC)", "sensor → fused pose"] {

@@ -111,6 +111,10 @@ type Frames = (u64, u64);
 /// verifies on them, and tracks forward through the newer ones.
 const RECENT: usize = 8;
 
+/// A global registration of a trackable pair may pair features this far apart in sensor time (s):
+/// the agents' odometry bridges the gap.
+const MAX_ODOMETRY_SKEW_S: f64 = 1.0;
+
 /// A global registration for the worker thread: the pair's features at one frame each.
 struct Job {
     pair: (u32, u32),
@@ -562,21 +566,22 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                     continue;
                 };
                 let key = (hs.seq, ht.seq);
-                if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1)
-                    || (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 > a.max_skew_ms
-                {
+                if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1) {
                     continue;
                 }
-                // A pair that can be tracked is registered while its frame's clouds are still held
-                // (the result is verified on them and carried forward through the newer ones,
-                // however long the encoder took); one known only by its features, within the
-                // global deadline.
+                // A pair that can be tracked is registered while the clouds of its features' frames
+                // are still held, whatever the frames: the result is verified on those clouds and
+                // carried forward through the newer ones by each agent's odometry, however long the
+                // encoder took (a loaded encoder finishes the two agents' features at different
+                // frames). One known only by its features needs one instant and the global deadline.
                 let held = |id: u32, seq: u64| clouds.get(&id).is_some_and(|p| p.recent.iter().any(|c| c.0.seq == seq));
                 let in_time = if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
-                    true
+                    (sensor_s(hs) - sensor_s(ht)).abs() <= MAX_ODOMETRY_SKEW_S
                 } else {
                     let newer = sensor_s(hs).max(sensor_s(ht));
-                    a.global_deadline_ms == 0 || now_ns() as f64 * 1e-9 - newer <= a.global_deadline_ms as f64 * 1e-3
+                    (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 <= a.max_skew_ms
+                        && (a.global_deadline_ms == 0
+                            || now_ns() as f64 * 1e-9 - newer <= a.global_deadline_ms as f64 * 1e-3)
                 };
                 if !in_time {
                     continue;

@@ -15,7 +15,10 @@ fn pose_of(r: &Rows) -> Pose {
     fastreg_messages::pose_of(r).unwrap_or_else(Pose::identity)
 }
 use fastreg_registration::Pose;
-use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
+use fastreg_registration::metrics::{
+    OVERLAP_GAMMA, is_success, overlap_ratio_indexed, rotation_error_deg, translation_error,
+};
+use fastreg_registration::search::BallGrid;
 
 use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
 use crate::cli::DemoArgs;
@@ -145,9 +148,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
     let poses_svc = ipc::poses_service(&node)?;
     let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
-    // the agents' clouds, kept (copied) for the merged cloud
+    // the agents' clouds, kept (copied) for the pairs' ground-truth overlap and the merged cloud
     let mut cloud_subs = Vec::new();
-    if a.merged_cloud.is_some() {
+    if a.merged_cloud.is_some() || a.pairs {
         for id in 0..a.agents {
             let svc = ipc::cloud_service(&node, id)?;
             let sub = svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("cloud subscriber: {e:?}"))?;
@@ -184,8 +187,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let started = Instant::now();
     if a.pairs {
         println!(
-            "{:>5} {:>6} {:>7} {:>10} {:>6} {:>8} {:>8} {:>4} {:>8}  reason",
-            "frame", "pair", "dist m", "status", "conf", "TE m", "RE °", "ok", "e2e ms"
+            "{:>5} {:>6} {:>7} {:>7} {:>10} {:>6} {:>8} {:>8} {:>4} {:>8}  reason",
+            "frame", "pair", "dist m", "overlap", "status", "conf", "TE m", "RE °", "ok", "e2e ms"
         );
     }
     while !stop_requested() {
@@ -202,26 +205,23 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             killed = true;
             println!("demo: killed {name} (pid {pid}) with SIGKILL");
         }
+        for (id, _, sub) in &cloud_subs {
+            while let Ok(Some(s)) = sub.receive() {
+                let seq = s.user_header().seq;
+                clouds.insert((*id, seq), s.payload().iter().map(|p| [p.x, p.y, p.z, p.intensity]).collect());
+                // the last eight frames only (a global's estimate arrives a few frames late)
+                clouds.retain(|&(_, s), _| s + 8 > seq);
+            }
+        }
         while let Ok(Some(s)) = pairs.receive() {
             let m = *s;
             if a.pairs {
-                println!("{}", pair_line(&m));
+                println!("{}", pair_line(&m, gt_overlap(&m, &clouds)));
             }
             got_pairs.push(m);
         }
         while let Ok(Some(s)) = poses.receive() {
             got_poses.push(*s);
-        }
-        for (id, _, sub) in &cloud_subs {
-            while let Ok(Some(s)) = sub.receive() {
-                let seq = s.user_header().seq;
-                clouds.insert((*id, seq), s.payload().iter().map(|p| [p.x, p.y, p.z, p.intensity]).collect());
-                // keep the last few frames only
-                while clouds.len() > 4 * a.agents as usize {
-                    let Some(k) = clouds.keys().next().copied() else { break };
-                    clouds.remove(&k);
-                }
-            }
         }
         if done_at.is_none() && sup.finished("ingest") {
             done_at = Some(Instant::now());
@@ -345,8 +345,21 @@ fn reason_name(code: u32) -> &'static str {
     Reason::try_from(code).map_or("?", Reason::name)
 }
 
+/// The pair's overlap under ground truth: the share of the source's voxels with a target voxel
+/// within the voxel size (`metrics::overlap_ratio`), when both clouds are still held.
+fn gt_overlap(m: &PairMsg, clouds: &BTreeMap<(u32, u64), Vec<[f32; 4]>>) -> Option<f64> {
+    if m.has_gt != 1 {
+        return None;
+    }
+    let xyz = |c: &Vec<[f32; 4]>| -> Vec<[f32; 3]> { c.iter().map(|p| [p[0], p[1], p[2]]).collect() };
+    let (s, t) = (clouds.get(&(m.source, m.source_seq))?, clouds.get(&(m.target, m.target_seq))?);
+    let target = xyz(t);
+    let grid = BallGrid::new(&target, 1.0)?;
+    Some(overlap_ratio_indexed(&xyz(s), &grid, &pose_of(&m.gt_target_from_source), OVERLAP_GAMMA))
+}
+
 /// One pair estimate against ground truth.
-fn pair_line(m: &PairMsg) -> String {
+fn pair_line(m: &PairMsg, overlap: Option<f64>) -> String {
     let (est, gt) = (pose_of(&m.target_from_source), pose_of(&m.gt_target_from_source));
     let has_pose = Status::try_from(m.status).is_ok_and(|s| s != Status::Unknown);
     let (te, re) = (translation_error(&est, &gt), rotation_error_deg(&est, &gt));
@@ -364,9 +377,15 @@ fn pair_line(m: &PairMsg) -> String {
     } else {
         ("?".into(), format!("{:>8} {:>8}", "?", "?"), "?")
     };
+    let overlap = overlap.map_or("?".to_string(), |o| format!("{o:.2}"));
+    // the ego's frame, and the source's when the estimate pairs different frames
+    let frame = if m.source_seq == m.target_seq {
+        m.target_seq.to_string()
+    } else {
+        format!("{}:{}", m.target_seq, m.source_seq)
+    };
     format!(
-        "{:>5} {:>6} {dist:>7} {:>10} {:>6.3} {err} {ok:>4} {e2e:>8.1}  {}",
-        m.source_seq.max(m.target_seq),
+        "{frame:>5} {:>6} {dist:>7} {overlap:>7} {:>10} {:>6.3} {err} {ok:>4} {e2e:>8.1}  {}",
         format!("{}→{}", m.source, m.target),
         status_name(m.status),
         m.confidence,
