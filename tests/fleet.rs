@@ -86,6 +86,9 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
         !p.iter().any(|r| r.source == 2 && r.source_frame >= 14),
         "agent 2 left at frame 14 and is not paired after it\n{text}"
     );
+    let map = text.lines().find_map(|l| l.strip_prefix("true and fused trajectories with the merged cloud of frame "));
+    let map = map.and_then(|l| l.split_once(": ")).map(|(_, p)| std::path::PathBuf::from(p));
+    assert!(map.as_ref().is_some_and(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 10_000)), "the map PNG\n{text}");
     for stage in ["encode + self attention", "match (cross att. + RANSAC)", "sensor → fused pose"] {
         let row = text.lines().find(|l| l.starts_with(stage)).unwrap_or_else(|| panic!("no `{stage}` row\n{text}"));
         let n: usize = row[30..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("count");

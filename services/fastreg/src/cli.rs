@@ -293,6 +293,10 @@ pub struct DemoArgs {
     /// The frame at which the last agent joins.
     #[arg(long, default_value_t = 10)]
     pub late_frame: usize,
+    /// Write the bird's-eye map of true and fused trajectories here (default: `trajectories.png` in
+    /// the demo's log folder).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     /// The frame at which agent 2 leaves (0: no agent leaves; with at least 4 agents).
     #[arg(long, default_value_t = 35)]
     pub leave_frame: usize,

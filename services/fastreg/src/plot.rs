@@ -262,6 +262,94 @@ pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u
     Ok(())
 }
 
+/// One trajectory of a [`MapPanel`]: a line, or dots.
+pub struct Trajectory {
+    /// An unnamed trajectory is not drawn (it keeps its place in the colour order).
+    pub name: String,
+    pub line: bool,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// A bird's-eye map: a grey cloud under trajectories, the k-th pair of them in the k-th colour.
+pub struct MapPanel {
+    pub title: String,
+    pub cloud: Vec<[f32; 3]>,
+    pub series: Vec<Trajectory>,
+}
+
+/// Draws a [`MapPanel`] into a `size × size` PNG; equal axes span the trajectories and the cloud.
+pub fn map_png(path: &Path, p: &MapPanel, size: u32) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (size, size)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let pts = p
+        .series
+        .iter()
+        .flat_map(|s| s.points.iter().copied())
+        .chain(p.cloud.iter().map(|q| (f64::from(q[0]), f64::from(q[1]))))
+        .filter(|(x, y)| x.is_finite() && y.is_finite());
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for (x, y) in pts {
+        (lo[0], hi[0]) = (lo[0].min(x), hi[0].max(x));
+        (lo[1], hi[1]) = (lo[1].min(y), hi[1].max(y));
+    }
+    if !lo[0].is_finite() {
+        (lo, hi) = ([-1.0, -1.0], [1.0, 1.0]);
+    }
+    let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0).max(1.0) * 1.02;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(&p.title, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d((c[0] - half)..(c[0] + half), (c[1] - half)..(c[1] + half))
+        .map_err(|e| anyhow!("{e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("x m")
+        .y_desc("y m")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    let step = (p.cloud.len() / 40_000).max(1);
+    chart
+        .draw_series(
+            p.cloud.iter().step_by(step).map(|q| Pixel::new((f64::from(q[0]), f64::from(q[1])), BLACK.mix(0.25))),
+        )
+        .map_err(|e| anyhow!("{e}"))?;
+    for (k, t) in p.series.iter().enumerate() {
+        let (col, name) = (COLOURS[(k / 2) % COLOURS.len()], &t.name);
+        let v: Vec<(f64, f64)> = t.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+        if name.is_empty() {
+            continue;
+        }
+        if t.line {
+            chart
+                .draw_series(LineSeries::new(v, col.stroke_width(2)))
+                .map_err(|e| anyhow!("{e}"))?
+                .label(name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], col.stroke_width(2)));
+        } else {
+            chart
+                .draw_series(v.into_iter().map(|q| Circle::new(q, 3, col.filled())))
+                .map_err(|e| anyhow!("{e}"))?
+                .label(name.clone())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 3, col.filled()));
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

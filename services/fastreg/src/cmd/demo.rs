@@ -22,6 +22,7 @@ use fastreg_registration::search::BallGrid;
 
 use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
 use crate::cli::DemoArgs;
+use crate::plot::{MapPanel, Trajectory};
 use fastreg_fusion::filter::TrackStatus;
 use fastreg_fusion::fleet::{AgentState, merge_clouds};
 
@@ -148,9 +149,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
     let poses_svc = ipc::poses_service(&node)?;
     let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
-    // the agents' clouds, kept (copied) for the pairs' ground-truth overlap and the merged cloud
+    // the agents' clouds, kept (copied) for the pairs' ground-truth overlap, the merged cloud and the
+    // map; their headers' true poses for the map
     let mut cloud_subs = Vec::new();
-    if a.merged_cloud.is_some() || a.pairs {
+    let mut world: BTreeMap<(u32, u64), Pose> = BTreeMap::new();
+    {
         for id in 0..a.agents {
             let svc = ipc::cloud_service(&node, id)?;
             let sub = svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("cloud subscriber: {e:?}"))?;
@@ -208,6 +211,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         for (id, _, sub) in &cloud_subs {
             while let Ok(Some(s)) = sub.receive() {
                 let seq = s.user_header().seq;
+                if s.user_header().has_gt == 1
+                    && let Some(p) = fastreg_messages::pose_of(&s.user_header().gt_world_from_sensor)
+                {
+                    world.insert((*id, seq), p);
+                }
                 clouds.insert((*id, seq), s.payload().iter().map(|p| [p.x, p.y, p.z, p.intensity]).collect());
                 // the last eight frames only (a global's estimate arrives a few frames late)
                 clouds.retain(|&(_, s), _| s + 8 > seq);
@@ -249,7 +257,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             println!("  {}", pose_line(p, gt.get(&(p.agent, p.seq))));
         }
     }
-    if let (Some(path), Some(last)) = (&a.merged_cloud, got_poses.iter().map(|p| p.seq).max()) {
+    if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
         let states: Vec<AgentState> = latest_poses(&got_poses)
             .values()
             .filter(|p| p.seq == last && Status::try_from(p.status).is_ok_and(Status::is_reported))
@@ -271,16 +279,23 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         let frame: Vec<(u32, Vec<[f32; 4]>)> =
             clouds.iter().filter(|((_, seq), _)| *seq == last).map(|((id, _), c)| (*id, c.clone())).collect();
         let merged = merge_clouds(&frame, &states);
-        let cloud = fastreg_registration::PointCloud::new(
-            merged.iter().map(|p| fastreg_registration::Point::new(p[0], p[1], p[2], p[3])).collect(),
-        );
-        fastreg_registration::io::write_by_extension(path, &cloud)?;
-        println!(
-            "merged cloud of frame {last} ({} agents with a pose, {} points) written to {}",
-            states.len(),
-            cloud.len(),
-            path.display()
-        );
+        if let Some(path) = &a.merged_cloud {
+            let cloud = fastreg_registration::PointCloud::new(
+                merged.iter().map(|p| fastreg_registration::Point::new(p[0], p[1], p[2], p[3])).collect(),
+            );
+            fastreg_registration::io::write_by_extension(path, &cloud)?;
+            println!(
+                "merged cloud of frame {last} ({} agents with a pose, {} points) written to {}",
+                states.len(),
+                cloud.len(),
+                path.display()
+            );
+        }
+        let path = a.plot.clone().unwrap_or_else(|| log_dir.join("trajectories.png"));
+        match trajectory_map(&path, &got_poses, &world, &merged, last, a.agents) {
+            Ok(()) => println!("true and fused trajectories with the merged cloud of frame {last}: {}", path.display()),
+            Err(e) => eprintln!("demo: the trajectory map was not written: {e:#}"),
+        }
     }
     let fused = summary_of(&got_poses, &gt);
     let direct = summary_of(&direct_poses(&got_pairs), &gt);
@@ -343,6 +358,49 @@ fn status_name(code: u32) -> &'static str {
 
 fn reason_name(code: u32) -> &'static str {
     Reason::try_from(code).map_or("?", Reason::name)
+}
+
+/// The bird's-eye map in the world frame: each agent's true trajectory (line) and its fused
+/// positions (dots, placed through the ego's true pose), over the merged cloud of frame `last`.
+fn trajectory_map(
+    path: &std::path::Path,
+    poses: &[PoseMsg],
+    world: &BTreeMap<(u32, u64), Pose>,
+    merged: &[[f32; 4]],
+    last: u64,
+    agents: u32,
+) -> Result<()> {
+    let xy = |p: &Pose| (p.translation.x, p.translation.y);
+    let fused = latest_poses(poses);
+    let mut series = Vec::new();
+    for agent in 0..agents {
+        series.push(Trajectory {
+            name: format!("agent {agent} true"),
+            line: true,
+            points: world.range((agent, 0)..=(agent, u64::MAX)).map(|(_, p)| xy(p)).collect(),
+        });
+        if agent == 0 {
+            // the ego is the frame the others are fused in
+            series.push(Trajectory { name: String::new(), line: false, points: Vec::new() });
+            continue;
+        }
+        let dots = fused
+            .values()
+            .filter(|p| p.agent == agent && Status::try_from(p.status).is_ok_and(Status::is_reported))
+            .filter_map(|p| world.get(&(0, p.seq)).map(|w| xy(&(w * pose_of(&p.ego_from_agent)))))
+            .collect();
+        series.push(Trajectory { name: format!("agent {agent} fused"), line: false, points: dots });
+    }
+    let ego = world.get(&(0, last)).copied().unwrap_or_else(Pose::identity);
+    let cloud = merged
+        .iter()
+        .map(|q| {
+            let w = ego * nalgebra::Point3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2]));
+            [w.x as f32, w.y as f32, w.z as f32]
+        })
+        .collect();
+    let title = format!("true (lines) and fused (dots) trajectories, merged cloud of frame {last}");
+    crate::plot::map_png(path, &MapPanel { title, cloud, series }, 1000)
 }
 
 /// The pair's overlap under ground truth: the share of the source's voxels with a target voxel
