@@ -181,6 +181,10 @@ pub fn run(a: &Args) -> Result<()> {
                 last_cloud = Instant::now();
             }
         }
+        // Take every agent's newest cloud first, then encode them: the clouds of one round are of
+        // one moment, so a pair's two features come from the same frame however long each encoding
+        // takes (taking each after the one before had been encoded paired frames 200 ms apart).
+        let mut batch: Vec<(u32, Header, u64, PointCloud)> = Vec::new();
         for id in order {
             let Some(p) = agents.get_mut(&id) else { continue };
             // the newest cloud only
@@ -205,11 +209,14 @@ pub fn run(a: &Args) -> Result<()> {
                 tracing::warn!(agent = id, dropped, "dropped a malformed cloud: {why}");
                 continue;
             }
-            let _span =
-                tracing::debug_span!("encode", agent = id, seq = h.seq, points = sample.payload().len()).entered();
             let cloud =
                 PointCloud::new(sample.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
             drop(sample);
+            batch.push((id, h, received, cloud));
+        }
+        for (id, h, received, cloud) in batch {
+            let Some(p) = agents.get_mut(&id) else { continue };
+            let _span = tracing::debug_span!("encode", agent = id, seq = h.seq, points = cloud.len()).entered();
             let enc = match fr.encode(&cloud) {
                 Ok(e) => e,
                 Err(e) => {

@@ -282,6 +282,8 @@ struct Counts {
     caught_up: u64,
     /// Frames carried forward after their deadline (they advance the track, are not published).
     late: u64,
+    /// Global registrations on features of two instants (they seed the track, are not published).
+    two_instants: u64,
 }
 
 pub fn run(a: &Args) -> Result<()> {
@@ -652,12 +654,17 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 continue;
             }
             let registered = o.status == fastreg_tracking::Status::Registered;
-            // the global's own frame goes out (late, by its stamps); of the frames it is carried
-            // through, only those still within the tracking deadline (0: all, for sources replayed
-            // faster than real time)
-            let mut m = pair_msg(s, t, &hs, &ht, &o, ransac.inliers as u32, ransac.fitness);
-            m.match_ms = d.ms + verify_ms;
-            send(m, &mut n);
+            // The global's own frame goes out (late, by its stamps), unless it pairs two instants:
+            // that estimate is no pose of one instant (fusion would take it for one), so it only
+            // seeds the track. Of the frames it is carried through, only those still within the
+            // tracking deadline go out (0: all, for sources replayed faster than real time).
+            if (sensor_s(&hs) - sensor_s(&ht)).abs() * 1e3 > a.max_skew_ms {
+                n.two_instants += 1;
+            } else {
+                let mut m = pair_msg(s, t, &hs, &ht, &o, ransac.inliers as u32, ransac.fitness);
+                m.match_ms = d.ms + verify_ms;
+                send(m, &mut n);
+            }
             if !registered || untrackable {
                 continue;
             }

@@ -314,9 +314,13 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         println!("trace written to {}", path.display());
     }
     let reported = |s: u32| Status::try_from(s).is_ok_and(Status::is_reported);
-    let mut stamps: Vec<[u64; STAGES]> = got_poses.iter().filter(|p| reported(p.status)).map(|p| p.stamps_ns).collect();
-    stamps.extend(got_pairs.iter().filter(|p| reported(p.status)).map(|p| p.stamps_ns));
-    println!("latency per stage (registered and tracked estimates and poses):\n{}", latency_table(&stamps));
+    // every estimate that was computed (not the "no track yet" announcements): the global
+    // registrations that abstained passed the encoder too
+    let computed = |status: u32, reason: u32| reported(status) || reason != Reason::NoTrack as u32;
+    let mut stamps: Vec<[u64; STAGES]> =
+        got_poses.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns).collect();
+    stamps.extend(got_pairs.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns));
+    println!("latency per stage (every computed estimate and pose):\n{}", latency_table(&stamps));
     // a tracked pose is the real-time stream; a registered one waited for its global registration
     for status in [Status::Tracked, Status::Registered] {
         let mut v: Vec<f64> = got_poses
