@@ -86,6 +86,12 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
         !p.iter().any(|r| r.source == 2 && r.source_frame >= 14),
         "agent 2 left at frame 14 and is not paired after it\n{text}"
     );
+    // CPU and peak memory per process
+    for name in ["encoder", "fusion", "ingest", "matcher"] {
+        let row = text.lines().find(|l| l.split_whitespace().next() == Some(name) && l.split_whitespace().count() == 4);
+        let rss: Option<f64> = row.and_then(|r| r.split_whitespace().nth(3)).and_then(|v| v.parse().ok());
+        assert!(rss.is_some_and(|m| m > 1.0), "{name}: peak RSS in the processes table\n{text}");
+    }
     let map = text.lines().find_map(|l| l.strip_prefix("true and fused trajectories with the merged cloud of frame "));
     let map = map.and_then(|l| l.split_once(": ")).map(|(_, p)| std::path::PathBuf::from(p));
     assert!(map.as_ref().is_some_and(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 10_000)), "the map PNG\n{text}");

@@ -184,6 +184,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     };
     let mut killed = false;
     let mut sup = Supervisor::start(&fleet, Some(&log_dir))?;
+    let mut usage = super::usage::Usage::new();
+    let mut sampled: Option<Instant> = None;
     let mut got_pairs: Vec<PairMsg> = Vec::new();
     let mut got_poses: Vec<PoseMsg> = Vec::new();
     let mut done_at: Option<Instant> = None;
@@ -231,6 +233,14 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         while let Ok(Some(s)) = poses.receive() {
             got_poses.push(*s);
         }
+        if sampled.is_none_or(|t| t.elapsed() > Duration::from_millis(250)) {
+            sampled = Some(Instant::now());
+            for name in ["ingest", "encoder", "matcher", "fusion"] {
+                if let Some(pid) = sup.pid(name) {
+                    usage.sample(name, pid);
+                }
+            }
+        }
         if done_at.is_none() && sup.finished("ingest") {
             done_at = Some(Instant::now());
         }
@@ -242,6 +252,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             break;
         }
         std::thread::sleep(Duration::from_millis(20));
+    }
+    for name in ["ingest", "encoder", "matcher", "fusion"] {
+        if let Some(pid) = sup.pid(name) {
+            usage.sample(name, pid);
+        }
     }
     sup.stop(Duration::from_secs(3));
     let restarts: Vec<_> = sup.restarts().into_iter().filter(|r| r.1 > 0).collect();
@@ -321,6 +336,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         got_poses.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns).collect();
     stamps.extend(got_pairs.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns));
     println!("latency per stage (every computed estimate and pose):\n{}", latency_table(&stamps));
+    println!("processes (CPU as a share of one core over the run; 2 cores are 200 %):\n{}", usage.table());
     // a tracked pose is the real-time stream; a registered one waited for its global registration
     for status in [Status::Tracked, Status::Registered] {
         let mut v: Vec<f64> = got_poses

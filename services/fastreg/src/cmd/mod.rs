@@ -19,6 +19,7 @@ mod replay;
 mod simulate;
 mod stats;
 mod train;
+mod usage;
 
 pub fn run(cli: Cli) -> Result<()> {
     // a misspelt FASTREG_SIMD is refused before any work, not silently run at the detected level
