@@ -74,14 +74,7 @@ pub fn ecdf_png(path: &Path, panels: &[EcdfPanel], width: u32, height: u32) -> R
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .position(SeriesLabelPosition::LowerRight)
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+        draw_legend(&mut chart, 14, SeriesLabelPosition::LowerRight)?;
     }
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
@@ -143,16 +136,26 @@ pub fn line_png(path: &Path, panels: &[LinePanel], width: u32, height: u32) -> R
                 chart.draw_series(v.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(|e| anyhow!("{e}"))?;
             }
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .position(legend_corner(&pts, (x0, x1), (y0 - pad, y1 + pad)).position())
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+        draw_legend(&mut chart, 14, legend_corner(&pts, (x0, x1), (y0 - pad, y1 + pad)).position())?;
     }
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    Ok(())
+}
+
+/// The legend box every chart here uses, at `at`.
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    font: u32,
+    at: SeriesLabelPosition,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", font))
+        .position(at)
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
 
@@ -249,14 +252,7 @@ pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u
                 .label(name.clone())
                 .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 12, y + 4)], col.filled()));
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 13))
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+        draw_legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
     }
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
@@ -338,14 +334,7 @@ pub fn map_png(path: &Path, p: &MapPanel, size: u32) -> Result<()> {
                 .legend(move |(x, y)| Circle::new((x + 10, y), 3, col.filled()));
         }
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
+    draw_legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
 }
