@@ -2,7 +2,7 @@
 //! a constant-velocity prior (kiss-icp's motion model), which chains `odom_from_sensor` per frame.
 //! Consecutive scans of one lidar overlap almost entirely, so this ICP is easy and computed once per
 //! agent and frame, for every pair the agent is in. A pair's track then predicts across frames from
-//! the two agents' own motions (`PairTracker::predict_with`):
+//! the two agents' own motions (`PairTracker::prediction`):
 //! `target(n)_from_source(n) = Δₜ⁻¹ · target(k)_from_source(k) · Δₛ`, `Δ = sensor(k)_from_sensor(n)`.
 //!
 //! A step that does not verify (the clouds disagree, or ICP moved far from the prior) breaks the

@@ -181,14 +181,9 @@ impl PairTracker {
         Some(p2 * exp(&(xi * (t - t2))))
     }
 
-    /// The prediction at a frame: composed from the agents' odometry since the last verified frame
-    /// when both hold it, else at constant velocity.
-    pub fn predict_with(&self, f: &PairFrame) -> Option<Pose> {
-        self.prediction(f).map(|p| p.0)
-    }
-
-    /// The prediction, and whether it came from odometry.
-    fn prediction(&self, f: &PairFrame) -> Option<(Pose, bool)> {
+    /// The prediction at a frame, and whether it came from odometry: composed from the agents'
+    /// odometry since the last verified frame when both hold it, else at constant velocity.
+    pub fn prediction(&self, f: &PairFrame) -> Option<(Pose, bool)> {
         let &(_, last) = self.history.last()?;
         if let (Some((os, ot)), Some((ks, kt))) = (f.motion, self.anchor)
             && let (Some(ds), Some(dt)) = (os.between(ks, f.frames.0), ot.between(kt, f.frames.1))
@@ -273,7 +268,7 @@ impl PairTracker {
     pub fn global(&mut self, f: &PairFrame, ransac: &RegistrationResult, model: &ConfidenceModel) -> Result<Outcome> {
         let t = f.t;
         self.last_attempt = Some(t);
-        let prediction = self.predict_with(f);
+        let prediction = self.prediction(f).map(|p| p.0);
         let fail = |s: &mut Self, o: Outcome| {
             if !s.is_tracking() {
                 s.failed_attempts += 1;
