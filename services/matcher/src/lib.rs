@@ -668,49 +668,15 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             if !registered || untrackable {
                 continue;
             }
-            let late = |h: &Header| {
-                a.global_deadline_ms > 0 && now_ns() as f64 * 1e-9 - sensor_s(h) > a.deadline_ms as f64 * 1e-3
-            };
             let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) else { continue };
-            for (hs2, cs2) in ps.recent.iter().filter(|(h, _)| h.seq > hs.seq) {
-                let Some((ht2, ct2)) = pt
-                    .recent
-                    .iter()
-                    .filter(|(h, _)| h.seq >= ht.seq && (sensor_s(h) - sensor_s(hs2)).abs() * 1e3 <= a.max_skew_ms)
-                    .min_by(|x, y| {
-                        (sensor_s(&x.0) - sensor_s(hs2)).abs().total_cmp(&(sensor_s(&y.0) - sensor_s(hs2)).abs())
-                    })
-                else {
-                    continue;
-                };
-                let t0 = Instant::now();
-                let f = PairFrame {
-                    t: sensor_s(hs2).max(sensor_s(ht2)),
-                    frames: (hs2.seq, ht2.seq),
-                    source: cs2,
-                    target: ct2,
-                    motion: Some((&ps.odometry, &pt.odometry)),
-                };
-                match st.tracker.track(&f, model) {
-                    Ok(o) => {
-                        n.tracked += 1;
-                        n.caught_up += 1;
-                        if late(if sensor_s(hs2) >= sensor_s(ht2) { hs2 } else { ht2 }) {
-                            n.late += 1;
-                        } else {
-                            let mut m = pair_msg(s, t, hs2, ht2, &o, 0, 0.0);
-                            m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
-                            send(m, &mut n);
-                        }
-                        st.tracked = st.tracked.max(Some((hs2.seq, ht2.seq)));
-                        if !st.tracker.is_tracking() {
-                            break;
-                        }
-                    }
-                    Err(e) => {
-                        tracing::warn!(source = s, target = t, "tracking failed: {e}");
-                        break;
-                    }
+            for m in carry_forward(st, (s, t), (&hs, &ht), (ps, pt), model, a.max_skew_ms) {
+                n.tracked += 1;
+                n.caught_up += 1;
+                let age_s = now_ns().saturating_sub(m.stamps_ns[Stage::Sensor as usize]) as f64 * 1e-9;
+                if a.global_deadline_ms > 0 && age_s > a.deadline_ms as f64 * 1e-3 {
+                    n.late += 1;
+                } else {
+                    send(m, &mut n);
                 }
             }
         }
@@ -719,6 +685,56 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             return Ok(());
         }
     }
+}
+
+/// Tracks a freshly registered pair forward from its frames `(hs, ht)` through the newer clouds both
+/// agents hold, each source cloud with the target cloud nearest in time, so that the track is
+/// current (and has its motion) at once. Returns the carried frames' messages, oldest first; it
+/// stops where the track is lost.
+fn carry_forward(
+    st: &mut PairState,
+    (s, t): Pair,
+    (hs, ht): (&Header, &Header),
+    (ps, pt): (&CloudPorts, &CloudPorts),
+    model: &ConfidenceModel,
+    max_skew_ms: f64,
+) -> Vec<PairMsg> {
+    let mut out = Vec::new();
+    for (hs2, cs2) in ps.recent.iter().filter(|(h, _)| h.seq > hs.seq) {
+        let gap = |h: &Header| (sensor_s(h) - sensor_s(hs2)).abs();
+        let Some((ht2, ct2)) = pt
+            .recent
+            .iter()
+            .filter(|(h, _)| h.seq >= ht.seq && gap(h) * 1e3 <= max_skew_ms)
+            .min_by(|x, y| gap(&x.0).total_cmp(&gap(&y.0)))
+        else {
+            continue;
+        };
+        let t0 = Instant::now();
+        let f = PairFrame {
+            t: sensor_s(hs2).max(sensor_s(ht2)),
+            frames: (hs2.seq, ht2.seq),
+            source: cs2,
+            target: ct2,
+            motion: Some((&ps.odometry, &pt.odometry)),
+        };
+        match st.tracker.track(&f, model) {
+            Ok(o) => {
+                let mut m = pair_msg(s, t, hs2, ht2, &o, 0, 0.0);
+                m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
+                out.push(m);
+                st.tracked = st.tracked.max(Some((hs2.seq, ht2.seq)));
+                if !st.tracker.is_tracking() {
+                    break;
+                }
+            }
+            Err(e) => {
+                tracing::warn!(source = s, target = t, "tracking failed: {e}");
+                break;
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]
