@@ -123,30 +123,30 @@ pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
         .map_err(fail(format!("opening {}", crate::POSES_SERVICE)))
 }
 
-/// The matcher's demand: the newest one in history for a restarted encoder.
-pub fn demand_service(node: &Node<Svc>) -> Result<DemandService> {
-    node.service_builder(&name(crate::DEMAND_SERVICE)?)
-        .publish_subscribe::<DemandMsg>()
+/// A one-publisher service whose newest message stays in history for a late subscriber.
+fn newest_value_service<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<Svc>,
+    service: &str,
+) -> Result<publish_subscribe::PortFactory<Svc, T, ()>> {
+    node.service_builder(&name(service)?)
+        .publish_subscribe::<T>()
         .max_publishers(1)
         .max_subscribers(4)
         .subscriber_max_buffer_size(4)
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(fail(format!("opening {}", crate::DEMAND_SERVICE)))
+        .map_err(fail(format!("opening {service}")))
+}
+
+/// The matcher's demand: the newest one in history for a restarted encoder.
+pub fn demand_service(node: &Node<Svc>) -> Result<DemandService> {
+    newest_value_service(node, crate::DEMAND_SERVICE)
 }
 
 /// The link's status: the newest one in history for a late `fastreg stats`.
 pub fn link_service(node: &Node<Svc>) -> Result<LinkService> {
-    node.service_builder(&name(crate::LINK_SERVICE)?)
-        .publish_subscribe::<LinkStatusMsg>()
-        .max_publishers(1)
-        .max_subscribers(4)
-        .subscriber_max_buffer_size(4)
-        .history_size(1)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(fail(format!("opening {}", crate::LINK_SERVICE)))
+    newest_value_service(node, crate::LINK_SERVICE)
 }
 
 /// The event twin of a service (same name, event pattern): data and publisher-lifecycle events.
