@@ -1,6 +1,7 @@
 //! A procedural multi-vehicle lidar simulator faithful to how CODD was made (semantics §9).
 
 pub mod bvh;
+pub mod cache;
 pub mod lidar;
 pub mod mesh;
 pub mod snippet;

@@ -2,6 +2,8 @@
 //! on lanes within 50 m of one random waypoint, driving along the roads; Binomial(8, 0.5) + 1
 //! pedestrians on the sidewalks; every vehicle carries CODD's lidar at CODD's mount height.
 
+use std::borrow::Borrow;
+
 use nalgebra::Isometry3;
 
 use fastreg_registration::rng::SplitMix;
@@ -135,116 +137,159 @@ fn ground_pose(town: &Town, x: f64, y: f64, yaw: f64) -> [f64; 6] {
     [x, y, z, along.atan().to_degrees(), yaw.to_degrees(), (-left).atan().to_degrees()]
 }
 
-/// Simulates one snippet in `town`.
-pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sync)) -> Snippet {
-    let mut r = SplitMix::new(cfg.seed ^ 0x5111_u64);
-    let mut adj = vec![Vec::new(); town.nodes.len()];
-    for (e, &(u, v)) in town.edges.iter().enumerate() {
-        adj[u].push(e);
-        adj[v].push(e);
+/// A planned drive: every agent's trajectory through the town, with each vehicle's sweep cast on
+/// demand ([`Drive::sweep`]), so a long drive can be streamed frame by frame in bounded memory.
+pub struct Drive<T: Borrow<Town> = Town> {
+    town: T,
+    bvh: Bvh,
+    cfg: SnippetConfig,
+    vehicles: Vec<Agent>,
+    peds: Vec<Agent>,
+    /// `[frame][vehicle]`: (x, y, heading yaw).
+    vtraj: Vec<Vec<(f64, f64, f64)>>,
+    ptraj: Vec<Vec<(f64, f64, f64)>>,
+}
+
+/// One vehicle's sweep of one frame.
+#[derive(Clone, Debug)]
+pub struct Sweep {
+    /// Points in the lidar frame.
+    pub points: Vec<fastreg_registration::Point>,
+    /// The lidar's pose, CODD's `[x, y, z, pitch, yaw, roll]` (degrees).
+    pub lidar_pose: [f32; 6],
+    /// The vehicle's box: centre, yaw, pitch, size (CODD's `vehicle_bbox` row).
+    pub bbox: [f32; 8],
+}
+
+impl<T: Borrow<Town>> std::fmt::Debug for Drive<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Drive").field("frames", &self.frames()).field("vehicles", &self.vehicles()).finish()
     }
-    let g = Graph { town, adj };
-    // Spawn points every 5 m on every lane, within the spawn radius of one random waypoint.
-    let mut lanes = Vec::new();
-    for e in 0..town.edges.len() {
-        for forward in [true, false] {
-            let mut s = 2.5;
-            while s < g.len(e) - 2.5 {
-                lanes.push(Agent { edge: e, forward, s, speed: 0.0, half: V3::zeros(), offset: town.lane_offset });
-                s += 5.0;
+}
+
+impl<T: Borrow<Town>> Drive<T> {
+    /// Plans `cfg.frames` frames of traffic in `town` (the random draws of [`simulate`]).
+    pub fn plan(owner: T, cfg: &SnippetConfig) -> Self {
+        let town: &Town = owner.borrow();
+        let mut r = SplitMix::new(cfg.seed ^ 0x5111_u64);
+        let mut adj = vec![Vec::new(); town.nodes.len()];
+        for (e, &(u, v)) in town.edges.iter().enumerate() {
+            adj[u].push(e);
+            adj[v].push(e);
+        }
+        let g = Graph { town, adj };
+        // Spawn points every 5 m on every lane, within the spawn radius of one random waypoint.
+        let mut lanes = Vec::new();
+        for e in 0..town.edges.len() {
+            for forward in [true, false] {
+                let mut s = 2.5;
+                while s < g.len(e) - 2.5 {
+                    lanes.push(Agent { edge: e, forward, s, speed: 0.0, half: V3::zeros(), offset: town.lane_offset });
+                    s += 5.0;
+                }
             }
         }
-    }
-    let anchor = g.place(&lanes[r.below(lanes.len())]);
-    let mut cands: Vec<Agent> = lanes
-        .into_iter()
-        .filter(|a| {
-            let p = g.place(a);
-            ((p.0 - anchor.0).powi(2) + (p.1 - anchor.1).powi(2)).sqrt() <= cfg.spawn_radius
-        })
-        .collect();
-    let want = cfg.vehicles.unwrap_or_else(|| binomial(&mut r, 20, 0.444) + 1);
-    let mut vehicles: Vec<Agent> = Vec::new();
-    while vehicles.len() < want && !cands.is_empty() {
-        let mut a = cands.swap_remove(r.below(cands.len()));
-        let p = g.place(&a);
-        // CODD spawns on waypoints 5 m apart: keep bodies from overlapping (same lane: 6 m bumper
-        // room; other lanes, side by side, are fine).
-        if vehicles.iter().any(|v| {
-            let q = g.place(v);
-            let (dx, dy) = (p.0 - q.0, p.1 - q.1);
-            let d = (dx * dx + dy * dy).sqrt();
-            let lateral = (-dx * q.2.sin() + dy * q.2.cos()).abs();
-            d < 3.0 || (d < 6.0 && lateral < 2.5)
-        }) {
-            continue;
-        }
-        // car, SUV, van, truck (half extents)
-        let kinds =
-            [V3::new(2.2, 0.95, 0.75), V3::new(2.4, 1.0, 0.9), V3::new(2.6, 1.05, 1.1), V3::new(3.6, 1.25, 1.6)];
-        a.half = kinds[[0, 0, 0, 1, 1, 2, 3][r.below(7)]];
-        a.speed = town.speed.0 + r.unit() * (town.speed.1 - town.speed.0);
-        vehicles.push(a);
-    }
-    let npeds = cfg.pedestrians.unwrap_or_else(|| binomial(&mut r, 8, 0.5) + 1);
-    let mut peds: Vec<Agent> = (0..npeds)
-        .map(|_| {
-            let e = r.below(town.edges.len());
-            Agent {
-                edge: e,
-                forward: r.unit() < 0.5,
-                s: r.unit() * g.len(e),
-                speed: 1.1 + r.unit() * 0.5,
-                half: V3::new(0.25, 0.25, 0.9),
-                offset: town.road_half + 1.5,
-            }
-        })
-        .collect();
-    let bvh = Bvh::new(&town.mesh);
-    let dt = 1.0 / cfg.fps;
-    // the trajectories first (the random draws exactly as before), then the sweeps
-    let mut vtraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
-    let mut ptraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
-    for _ in 0..cfg.frames {
-        let vplace: Vec<(f64, f64, f64)> = vehicles.iter().map(|a| g.place(a)).collect();
-        ptraj.push(peds.iter().map(|a| g.place(a)).collect());
-        // Move: keep a gap to the vehicle ahead on the same lane, else drive at the desired speed.
-        let steps: Vec<f64> = (0..vehicles.len())
-            .map(|i| {
-                let (x, y, yaw) = vplace[i];
-                let (s, c) = yaw.sin_cos();
-                let gap = vplace
-                    .iter()
-                    .enumerate()
-                    .filter(|&(j, _)| j != i)
-                    .filter_map(|(_, q)| {
-                        let (dx, dy) = (q.0 - x, q.1 - y);
-                        let ahead = dx * c + dy * s;
-                        let side = (-dx * s + dy * c).abs();
-                        (ahead > 0.0 && side < 2.0).then_some(ahead)
-                    })
-                    .fold(f64::INFINITY, f64::min);
-                vehicles[i].speed * dt * ((gap - 6.0) / 10.0).clamp(0.0, 1.0)
+        let anchor = g.place(&lanes[r.below(lanes.len())]);
+        let mut cands: Vec<Agent> = lanes
+            .into_iter()
+            .filter(|a| {
+                let p = g.place(a);
+                ((p.0 - anchor.0).powi(2) + (p.1 - anchor.1).powi(2)).sqrt() <= cfg.spawn_radius
             })
             .collect();
-        vtraj.push(vplace);
-        for (a, d) in vehicles.iter_mut().zip(steps) {
-            g.advance(a, d, &mut r);
+        let want = cfg.vehicles.unwrap_or_else(|| binomial(&mut r, 20, 0.444) + 1);
+        let mut vehicles: Vec<Agent> = Vec::new();
+        while vehicles.len() < want && !cands.is_empty() {
+            let mut a = cands.swap_remove(r.below(cands.len()));
+            let p = g.place(&a);
+            // CODD spawns on waypoints 5 m apart: keep bodies from overlapping (same lane: 6 m bumper
+            // room; other lanes, side by side, are fine).
+            if vehicles.iter().any(|v| {
+                let q = g.place(v);
+                let (dx, dy) = (p.0 - q.0, p.1 - q.1);
+                let d = (dx * dx + dy * dy).sqrt();
+                let lateral = (-dx * q.2.sin() + dy * q.2.cos()).abs();
+                d < 3.0 || (d < 6.0 && lateral < 2.5)
+            }) {
+                continue;
+            }
+            // car, SUV, van, truck (half extents)
+            let kinds =
+                [V3::new(2.2, 0.95, 0.75), V3::new(2.4, 1.0, 0.9), V3::new(2.6, 1.05, 1.1), V3::new(3.6, 1.25, 1.6)];
+            a.half = kinds[[0, 0, 0, 1, 1, 2, 3][r.below(7)]];
+            a.speed = town.speed.0 + r.unit() * (town.speed.1 - town.speed.0);
+            vehicles.push(a);
         }
-        for a in &mut peds {
-            let d = a.speed * dt;
-            g.advance(a, d, &mut r);
+        let npeds = cfg.pedestrians.unwrap_or_else(|| binomial(&mut r, 8, 0.5) + 1);
+        let mut peds: Vec<Agent> = (0..npeds)
+            .map(|_| {
+                let e = r.below(town.edges.len());
+                Agent {
+                    edge: e,
+                    forward: r.unit() < 0.5,
+                    s: r.unit() * g.len(e),
+                    speed: 1.1 + r.unit() * 0.5,
+                    half: V3::new(0.25, 0.25, 0.9),
+                    offset: town.road_half + 1.5,
+                }
+            })
+            .collect();
+        let dt = 1.0 / cfg.fps;
+        let mut vtraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
+        let mut ptraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
+        for _ in 0..cfg.frames {
+            let vplace: Vec<(f64, f64, f64)> = vehicles.iter().map(|a| g.place(a)).collect();
+            ptraj.push(peds.iter().map(|a| g.place(a)).collect());
+            // Move: keep a gap to the vehicle ahead on the same lane, else drive at the desired speed.
+            let steps: Vec<f64> = (0..vehicles.len())
+                .map(|i| {
+                    let (x, y, yaw) = vplace[i];
+                    let (s, c) = yaw.sin_cos();
+                    let gap = vplace
+                        .iter()
+                        .enumerate()
+                        .filter(|&(j, _)| j != i)
+                        .filter_map(|(_, q)| {
+                            let (dx, dy) = (q.0 - x, q.1 - y);
+                            let ahead = dx * c + dy * s;
+                            let side = (-dx * s + dy * c).abs();
+                            (ahead > 0.0 && side < 2.0).then_some(ahead)
+                        })
+                        .fold(f64::INFINITY, f64::min);
+                    vehicles[i].speed * dt * ((gap - 6.0) / 10.0).clamp(0.0, 1.0)
+                })
+                .collect();
+            vtraj.push(vplace);
+            for (a, d) in vehicles.iter_mut().zip(steps) {
+                g.advance(a, d, &mut r);
+            }
+            for a in &mut peds {
+                let d = a.speed * dt;
+                g.advance(a, d, &mut r);
+            }
         }
+        if let Some(tau) = cfg.turn_smoothing_s {
+            smooth_headings(&mut vtraj, (tau * cfg.fps).round() as usize);
+        }
+        let bvh = Bvh::new(&town.mesh);
+        Self { town: owner, bvh, cfg: cfg.clone(), vehicles, peds, vtraj, ptraj }
     }
-    if let Some(tau) = cfg.turn_smoothing_s {
-        smooth_headings(&mut vtraj, (tau * cfg.fps).round() as usize);
+
+    pub fn frames(&self) -> usize {
+        self.vtraj.len()
     }
-    let mut snip = Snippet::default();
-    for frame in 0..cfg.frames {
-        let vplace = &vtraj[frame];
-        let mut movers: Vec<Obb> = vehicles
+
+    pub fn vehicles(&self) -> usize {
+        self.vehicles.len()
+    }
+
+    /// Every vehicle and pedestrian of `frame` as a box the lidar sees.
+    fn movers(&self, frame: usize) -> Vec<Obb> {
+        let town = self.town.borrow();
+        let mut movers: Vec<Obb> = self
+            .vehicles
             .iter()
-            .zip(vplace)
+            .zip(&self.vtraj[frame])
             .enumerate()
             .map(|(i, (a, p))| Obb {
                 id: i,
@@ -254,46 +299,66 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
                 label: Label::Vehicle,
             })
             .collect();
-        let mut pbox = Vec::new();
-        for (k, (a, p)) in peds.iter().zip(&ptraj[frame]).enumerate() {
+        for (k, (a, p)) in self.peds.iter().zip(&self.ptraj[frame]).enumerate() {
             let z = town.height(p.0, p.1);
             movers.push(Obb { id: 10_000 + k, c: V3::new(p.0, p.1, z), h: a.half, yaw: p.2, label: Label::Pedestrian });
-            pbox.push([p.0 as f32, p.1 as f32, z as f32, p.2.to_degrees() as f32, 0.0, 0.5, 0.5, 1.8]);
         }
-        let mut clouds = Vec::with_capacity(vehicles.len());
-        let mut poses = Vec::with_capacity(vehicles.len());
-        let mut vbox = Vec::with_capacity(vehicles.len());
-        for (i, (a, p)) in vehicles.iter().zip(vplace).enumerate() {
-            let gp = ground_pose(town, p.0, p.1, p.2);
-            let vehicle = get_transform(&gp.map(|v| v as f32)).unwrap_or_else(|_| Isometry3::identity());
-            // CODD mount: z = 2·ext.z + max(ext.x, ext.y)·tan 25° above the vehicle origin
-            let mount = 2.0 * a.half.z + a.half.x.max(a.half.y) * 25f64.to_radians().tan();
-            let lp = vehicle * nalgebra::Point3::new(0.0, 0.0, mount);
-            let pose = [lp.x as f32, lp.y as f32, lp.z as f32, gp[3] as f32, gp[4] as f32, gp[5] as f32];
-            let world_from_lidar = get_transform(&pose).unwrap_or_else(|_| Isometry3::identity());
-            let seed = cfg.seed.wrapping_mul(1_000_003).wrapping_add((frame * 64 + i) as u64);
-            let cast = cfg.scan_frames.as_ref().is_none_or(|f| f.contains(&frame));
-            clouds.push(if cast {
-                cfg.lidar.scan(&bvh, &movers, &world_from_lidar, Some(i), seed)
-            } else {
-                Vec::new()
-            });
-            poses.push(pose);
-            vbox.push([
-                gp[0] as f32,
-                gp[1] as f32,
-                (gp[2] + a.half.z) as f32,
-                gp[4] as f32,
-                gp[3] as f32,
-                (2.0 * a.half.x) as f32,
-                (2.0 * a.half.y) as f32,
-                (2.0 * a.half.z) as f32,
-            ]);
-        }
-        snip.clouds.push(clouds);
-        snip.lidar_pose.push(poses);
-        snip.vehicle_bbox.push(vbox);
-        snip.pedestrian_bbox.push(pbox);
+        movers
+    }
+
+    /// The pedestrians' boxes of `frame` (CODD's `pedestrian_bbox` rows).
+    pub fn pedestrian_boxes(&self, frame: usize) -> Vec<[f32; 8]> {
+        self.ptraj[frame]
+            .iter()
+            .map(|p| {
+                let z = self.town.borrow().height(p.0, p.1);
+                [p.0 as f32, p.1 as f32, z as f32, p.2.to_degrees() as f32, 0.0, 0.5, 0.5, 1.8]
+            })
+            .collect()
+    }
+
+    /// Vehicle `vehicle`'s sweep at `frame`; `cast: false` gives the pose and box with no points.
+    pub fn sweep(&self, frame: usize, vehicle: usize, cast: bool) -> Sweep {
+        let (a, p) = (&self.vehicles[vehicle], self.vtraj[frame][vehicle]);
+        let gp = ground_pose(self.town.borrow(), p.0, p.1, p.2);
+        let body = get_transform(&gp.map(|v| v as f32)).unwrap_or_else(|_| Isometry3::identity());
+        // CODD mount: z = 2·ext.z + max(ext.x, ext.y)·tan 25° above the vehicle origin
+        let mount = 2.0 * a.half.z + a.half.x.max(a.half.y) * 25f64.to_radians().tan();
+        let lp = body * nalgebra::Point3::new(0.0, 0.0, mount);
+        let lidar_pose = [lp.x as f32, lp.y as f32, lp.z as f32, gp[3] as f32, gp[4] as f32, gp[5] as f32];
+        let world_from_lidar = get_transform(&lidar_pose).unwrap_or_else(|_| Isometry3::identity());
+        let seed = self.cfg.seed.wrapping_mul(1_000_003).wrapping_add((frame * 64 + vehicle) as u64);
+        let points = if cast {
+            self.cfg.lidar.scan(&self.bvh, &self.movers(frame), &world_from_lidar, Some(vehicle), seed)
+        } else {
+            Vec::new()
+        };
+        let bbox = [
+            gp[0] as f32,
+            gp[1] as f32,
+            (gp[2] + a.half.z) as f32,
+            gp[4] as f32,
+            gp[3] as f32,
+            (2.0 * a.half.x) as f32,
+            (2.0 * a.half.y) as f32,
+            (2.0 * a.half.z) as f32,
+        ];
+        Sweep { points, lidar_pose, bbox }
+    }
+}
+
+/// Simulates one snippet in `town`: the whole [`Drive`], every frame's sweeps cast (or those of
+/// `cfg.scan_frames`).
+pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sync)) -> Snippet {
+    let drive = Drive::plan(town, cfg);
+    let mut snip = Snippet::default();
+    for frame in 0..drive.frames() {
+        let cast = cfg.scan_frames.as_ref().is_none_or(|f| f.contains(&frame));
+        let sweeps: Vec<Sweep> = (0..drive.vehicles()).map(|i| drive.sweep(frame, i, cast)).collect();
+        snip.lidar_pose.push(sweeps.iter().map(|s| s.lidar_pose).collect());
+        snip.vehicle_bbox.push(sweeps.iter().map(|s| s.bbox).collect());
+        snip.clouds.push(sweeps.into_iter().map(|s| s.points).collect());
+        snip.pedestrian_bbox.push(drive.pedestrian_boxes(frame));
         progress(frame);
     }
     snip
