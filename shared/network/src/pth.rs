@@ -44,6 +44,53 @@ struct Vm<'a> {
     pos: usize,
     stack: Vec<Val>,
     memo: HashMap<u32, Val>,
+    /// Values built so far, counted by node ([`Val::nodes_upto`]): copies out of and into the memo
+    /// count whole, so a pickle that re-reads its own memo cannot grow without bound.
+    nodes: usize,
+}
+
+/// Limits of the pickle VM: far above a state dict's needs (a few thousand values), far below
+/// what would exhaust memory.
+const MAX_NODES: usize = 4_000_000;
+const MAX_STACK: usize = 100_000;
+const MAX_MEMO: usize = 100_000;
+/// The largest zip entry read (a checkpoint's tensors are a few MB; this is 1 GiB).
+const MAX_ENTRY: u64 = 1 << 30;
+
+impl Val {
+    /// The value's node count, or `None` once it passes `limit` (so counting costs at most `limit`).
+    fn nodes_upto(&self, limit: usize) -> Option<usize> {
+        // a string also counts its bytes, per 64 (copies of a long one add up)
+        let mut n = 1 + match self {
+            Val::Str(t) | Val::Global(t) => t.len() / 64,
+            Val::Storage { dtype, key } => (dtype.len() + key.len()) / 64,
+            _ => 0,
+        };
+        if n > limit {
+            return None;
+        }
+        let children: Box<dyn Iterator<Item = &Val>> = match self {
+            Val::Tuple(v) | Val::List(v) => Box::new(v.iter()),
+            Val::Dict(d) => Box::new(d.iter().flat_map(|(k, v)| [k, v])),
+            _ => Box::new(std::iter::empty()),
+        };
+        for c in children {
+            n += c.nodes_upto(limit.checked_sub(n)?)?;
+            if n > limit {
+                return None;
+            }
+        }
+        Some(n)
+    }
+}
+
+/// A value for an error message: its debug form, cut to a line.
+fn brief(v: &impl std::fmt::Debug) -> String {
+    let s = format!("{v:?}");
+    match s.char_indices().nth(120) {
+        Some((i, _)) => format!("{}… ({} bytes)", &s[..i], s.len()),
+        None => s,
+    }
 }
 
 impl<'a> Vm<'a> {
@@ -80,9 +127,34 @@ impl<'a> Vm<'a> {
     fn top(&mut self) -> std::result::Result<&mut Val, String> {
         self.stack.last_mut().ok_or_else(|| "pickle stack underflow".to_string())
     }
+    /// Counts a copy of `v` against [`MAX_NODES`].
+    fn charge(&mut self, v: &Val) -> std::result::Result<(), String> {
+        let left = MAX_NODES.saturating_sub(self.nodes);
+        let n = v.nodes_upto(left).ok_or_else(|| {
+            format!("pickle builds more than {MAX_NODES} values (at byte {}): not a state dict", self.pos)
+        })?;
+        self.nodes += n;
+        Ok(())
+    }
+    fn memo_put(&mut self, k: u32) -> std::result::Result<(), String> {
+        if self.memo.len() >= MAX_MEMO && !self.memo.contains_key(&k) {
+            return Err(format!("pickle memo holds more than {MAX_MEMO} entries"));
+        }
+        let v = self.top()?.clone();
+        self.charge(&v)?;
+        self.memo.insert(k, v);
+        Ok(())
+    }
 
     fn run(&mut self) -> std::result::Result<Val, String> {
         loop {
+            if self.stack.len() > MAX_STACK {
+                return Err(format!("pickle stack deeper than {MAX_STACK}"));
+            }
+            self.nodes += 1;
+            if self.nodes > MAX_NODES {
+                return Err(format!("pickle builds more than {MAX_NODES} values: not a state dict"));
+            }
             let op = self.u8()?;
             match op {
                 0x80 => {
@@ -150,22 +222,20 @@ impl<'a> Vm<'a> {
                 }
                 b'q' => {
                     let k = self.u8()?.into();
-                    let v = self.top()?.clone();
-                    self.memo.insert(k, v);
+                    self.memo_put(k)?;
                 }
                 b'r' => {
                     let k = self.u32()?;
-                    let v = self.top()?.clone();
-                    self.memo.insert(k, v);
+                    self.memo_put(k)?;
                 }
                 0x94 => {
                     let k = self.memo.len() as u32;
-                    let v = self.top()?.clone();
-                    self.memo.insert(k, v);
+                    self.memo_put(k)?;
                 }
                 b'h' | b'j' => {
                     let k = if op == b'h' { self.u8()?.into() } else { self.u32()? };
                     let v = self.memo.get(&k).cloned().ok_or_else(|| format!("pickle memo {k} unset"))?;
+                    self.charge(&v)?;
                     self.stack.push(v)
                 }
                 b't' => {
@@ -242,7 +312,7 @@ fn persistent(pid: Val) -> std::result::Result<Val, String> {
         [Val::Str(kind), Val::Global(cls), Val::Str(key), _location, ..] if kind == "storage" => {
             Ok(Val::Storage { dtype: cls.rsplit('.').next().unwrap_or_default().to_string(), key: key.clone() })
         }
-        _ => Err(format!("unsupported persistent id {t:?}")),
+        _ => Err(format!("unsupported persistent id {}", brief(&t))),
     }
 }
 
@@ -252,16 +322,16 @@ fn ints(v: &Val) -> std::result::Result<Vec<usize>, String> {
             .iter()
             .map(|x| match x {
                 Val::Int(i) if *i >= 0 => Ok(*i as usize),
-                _ => Err(format!("expected a non-negative integer, got {x:?}")),
+                _ => Err(format!("expected a non-negative integer, got {}", brief(x))),
             })
             .collect(),
-        _ => Err(format!("expected a tuple of integers, got {v:?}")),
+        _ => Err(format!("expected a tuple of integers, got {}", brief(v))),
     }
 }
 
 fn reduce(f: Val, args: Val) -> std::result::Result<Val, String> {
     let Val::Global(name) = f else {
-        return Err(format!("REDUCE on a non-callable {f:?}"));
+        return Err(format!("REDUCE on a non-callable {}", brief(&f)));
     };
     let Val::Tuple(a) = args else {
         return Err(format!("REDUCE arguments for {name} are not a tuple"));
@@ -270,7 +340,7 @@ fn reduce(f: Val, args: Val) -> std::result::Result<Val, String> {
         "collections.OrderedDict" => Ok(Val::Dict(Vec::new())),
         "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => {
             let [Val::Storage { dtype, key }, Val::Int(offset), size, stride, ..] = a.as_slice() else {
-                return Err(format!("unexpected _rebuild_tensor_v2 arguments {a:?}"));
+                return Err(format!("unexpected _rebuild_tensor_v2 arguments {}", brief(&a)));
             };
             Ok(Val::Tensor(TensorRef {
                 dtype: dtype.clone(),
@@ -298,13 +368,22 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
         .ok_or_else(|| bad("no data.pkl inside: not a torch.save checkpoint".into()))?;
     let prefix = pkl.trim_end_matches("data.pkl").to_string();
     let mut read_entry = |name: &str| -> Result<Vec<u8>> {
-        let mut e = zip.by_name(name).map_err(|err| bad(format!("entry `{name}`: {err}")))?;
-        let mut v = Vec::with_capacity(e.size() as usize);
-        e.read_to_end(&mut v).map_err(|err| bad(format!("entry `{name}`: {err}")))?;
+        let e = zip.by_name(name).map_err(|err| bad(format!("entry `{name}`: {err}")))?;
+        // the declared size is the archive's word, not a fact: allocate for at most what a
+        // checkpoint holds, and read no more than that
+        let declared = e.size();
+        if declared > MAX_ENTRY {
+            return Err(bad(format!("entry `{name}` declares {declared} bytes, more than {MAX_ENTRY}")));
+        }
+        let mut v = Vec::with_capacity((declared as usize).min(1 << 26));
+        e.take(MAX_ENTRY + 1).read_to_end(&mut v).map_err(|err| bad(format!("entry `{name}`: {err}")))?;
+        if v.len() as u64 > MAX_ENTRY {
+            return Err(bad(format!("entry `{name}` holds more than {MAX_ENTRY} bytes")));
+        }
         Ok(v)
     };
     let pickle = read_entry(&pkl)?;
-    let mut vm = Vm { b: &pickle, pos: 0, stack: Vec::new(), memo: HashMap::new() };
+    let mut vm = Vm { b: &pickle, pos: 0, stack: Vec::new(), memo: HashMap::new(), nodes: 0 };
     let root = vm.run().map_err(|e| bad(format!("data.pkl: {e}")))?;
     let dict = match root {
         Val::Dict(d) => {
@@ -314,7 +393,7 @@ pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
             });
             nested.unwrap_or(d)
         }
-        other => return Err(bad(format!("checkpoint root is not a dict but {other:?}"))),
+        other => return Err(bad(format!("checkpoint root is not a dict but {}", brief(&other)))),
     };
     let mut out = Vec::with_capacity(dict.len());
     for (k, v) in dict {
@@ -406,5 +485,38 @@ mod tests {
         assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));
         assert_eq!(f16_to_f32(0x7bff), 65504.0);
         assert!(f16_to_f32(0x7e00).is_nan());
+    }
+
+    fn vm_run(pickle: &[u8]) -> std::result::Result<Val, String> {
+        Vm { b: pickle, pos: 0, stack: Vec::new(), memo: HashMap::new(), nodes: 0 }.run()
+    }
+
+    /// A pickle that appends a copy of its own memo to itself, doubling at each step (a few hundred
+    /// bytes for 2⁶⁰ values), stops at the VM's limit with a short error instead of exhausting memory.
+    #[test]
+    fn memo_bomb_stops_at_the_limit_with_a_short_error() {
+        let mut p = vec![0x80, 2, b']', b'q', 0];
+        for _ in 0..60 {
+            p.extend_from_slice(&[b'h', 0, b'a', b'q', 0]);
+        }
+        p.push(b'.');
+        let t = std::time::Instant::now();
+        let e = vm_run(&p).err().unwrap_or_default();
+        assert!(e.contains("more than"), "{e}");
+        assert!(e.len() < 200, "a short error: {} bytes", e.len());
+        assert!(t.elapsed() < std::time::Duration::from_secs(5), "{:?}", t.elapsed());
+        // a deep stack and an overfull memo are refused too
+        let mut deep = vec![0x80, 2];
+        deep.extend(std::iter::repeat_n(b'N', MAX_STACK + 2));
+        assert!(vm_run(&deep).is_err_and(|e| e.contains("stack deeper")));
+        let mut memo = vec![0x80, 2, b'N'];
+        for k in 0..=MAX_MEMO as u32 {
+            memo.push(b'r');
+            memo.extend_from_slice(&k.to_le_bytes());
+        }
+        assert!(vm_run(&memo).is_err_and(|e| e.contains("memo holds")));
+        // an ordinary nested value still reads
+        let ok = [0x80, 2, b'}', b'q', 0, b'X', 1, 0, 0, 0, b'a', b'K', 7, b's', b'.'];
+        assert!(vm_run(&ok).is_ok_and(|v| matches!(v, Val::Dict(d) if d.len() == 1)));
     }
 }

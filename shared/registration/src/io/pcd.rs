@@ -118,20 +118,40 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
         )));
     }
     let mut fields = Vec::with_capacity(names.len());
-    let mut rec = 0;
+    // every size below is checked against overflow, and the data's length bounds every allocation
+    let too_big = || bad("PCD header: the sizes it declares overflow".into());
+    let mut rec = 0usize;
     for (k, name) in names.iter().enumerate() {
         let s = scalar(&types[k], sizes[k])
             .ok_or_else(|| bad(format!("PCD header: field `{name}` has TYPE {} SIZE {}", types[k], sizes[k])))?;
+        if counts[k] == 0 {
+            return Err(bad(format!("PCD header: field `{name}` has COUNT 0")));
+        }
         fields.push(Field { name: name.clone(), scalar: s, count: counts[k], offset: rec });
-        rec += s.size() * counts[k];
+        rec = s.size().checked_mul(counts[k]).and_then(|b| rec.checked_add(b)).ok_or_else(too_big)?;
     }
     let width = width.ok_or_else(|| bad("PCD header: no WIDTH line".into()))?;
-    let n = points.unwrap_or(width * height);
-    if n != width * height {
+    let cells = width.checked_mul(height).ok_or_else(too_big)?;
+    let n = points.unwrap_or(cells);
+    if n != cells {
         return Err(bad(format!("PCD header: POINTS {n} ≠ WIDTH {width} × HEIGHT {height}")));
     }
     let map = FieldMap::find(path, &names)?;
     let data = &bytes[pos..];
+    let data_bytes = n.checked_mul(rec).ok_or_else(too_big)?;
+    // an ascii point takes at least two bytes per value (a digit and a separator)
+    let least = match encoding {
+        PcdEncoding::Ascii => n.saturating_mul(2),
+        PcdEncoding::Binary => data_bytes,
+        // LZF expands at most 264 bytes per 3-byte back reference
+        PcdEncoding::BinaryCompressed => data_bytes.div_ceil(88),
+    };
+    if data.len() < least {
+        return Err(bad(format!(
+            "truncated: the header declares {n} points of {rec} bytes, the file holds {} bytes of {encoding} data",
+            data.len()
+        )));
+    }
     let mut out = Vec::with_capacity(n);
     // `value(k)` decodes the first element of field k for the current point.
     let point_from = |value: &dyn Fn(usize) -> f64| {
@@ -170,13 +190,6 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             }
         }
         PcdEncoding::Binary => {
-            if data.len() < n * rec {
-                return Err(bad(format!(
-                    "truncated: PCD binary data is {} bytes, {n} points of {rec} bytes need {}",
-                    data.len(),
-                    n * rec
-                )));
-            }
             for i in 0..n {
                 let r = &data[i * rec..(i + 1) * rec];
                 out.push(point_from(&|k| fields[k].scalar.decode(&r[fields[k].offset..], true)));
@@ -190,13 +203,13 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
                 Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
             };
             let (csize, usize_) = (word(0)?, word(4)?);
-            if usize_ != n * rec {
+            if usize_ != data_bytes {
                 return Err(bad(format!(
                     "PCD binary_compressed: uncompressed size {usize_} ≠ {n} points × {rec} bytes"
                 )));
             }
             let comp = data
-                .get(8..8 + csize)
+                .get(8..8usize.saturating_add(csize))
                 .ok_or_else(|| bad(format!("truncated: PCD compressed block of {csize} bytes is cut short")))?;
             let raw = lzf::decompress(comp, usize_).map_err(|e| bad(format!("PCD binary_compressed: {e}")))?;
             // Fields are stored one after another: field k occupies n * size * count bytes.
@@ -204,6 +217,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
             let mut s = 0;
             for f in &fields {
                 starts.push(s);
+                // within `data_bytes`, checked above
                 s += n * f.scalar.size() * f.count;
             }
             for i in 0..n {

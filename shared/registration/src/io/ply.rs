@@ -125,13 +125,40 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
         .collect();
     let map = FieldMap::find(path, &names)?;
     let nv = elements[vi].count;
-    let mut out = Vec::with_capacity(nv.min(1 << 26));
     let data = &bytes[pos..];
+    // the declared counts against the bytes present, before any allocation: a binary record takes
+    // at least its scalars and list counts, an ascii one a token and a separator per property
+    let least = elements.iter().take(vi + 1).try_fold(0usize, |acc, e| {
+        let rec: usize = e
+            .props
+            .iter()
+            .map(|p| match (p, encoding) {
+                (_, PlyEncoding::Ascii) => 2,
+                (Prop::Scalar(_, s), _) => s.size(),
+                (Prop::List(_, c, _), _) => c.size(),
+            })
+            .sum();
+        e.count.checked_mul(rec).and_then(|b| acc.checked_add(b))
+    });
+    let slack = usize::from(encoding == PlyEncoding::Ascii);
+    match least {
+        Some(b) if b <= data.len() + slack => {}
+        _ => {
+            return Err(bad(format!(
+                "truncated: the header declares {nv} vertices (and the elements before them), the body holds {} bytes",
+                data.len()
+            )));
+        }
+    }
+    if elements[vi].props.is_empty() {
+        return Err(bad("PLY `vertex` element has no properties".into()));
+    }
+    let mut out = Vec::with_capacity(nv);
     match encoding {
         PlyEncoding::Ascii => {
             let text = std::str::from_utf8(data).map_err(|_| bad("PLY ascii body is not text".into()))?;
             let mut toks = text.split_whitespace();
-            for (ei, e) in elements.iter().enumerate().take(vi + 1) {
+            for (ei, e) in elements.iter().enumerate().take(vi + 1).filter(|(_, e)| !e.props.is_empty()) {
                 for i in 0..e.count {
                     let mut vals = vec![0f64; e.props.len()];
                     for (k, p) in e.props.iter().enumerate() {
@@ -161,7 +188,7 @@ pub(super) fn parse(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)>
         PlyEncoding::BinaryLittleEndian | PlyEncoding::BinaryBigEndian => {
             let little = encoding == PlyEncoding::BinaryLittleEndian;
             let mut off = 0usize;
-            for (ei, e) in elements.iter().enumerate().take(vi + 1) {
+            for (ei, e) in elements.iter().enumerate().take(vi + 1).filter(|(_, e)| !e.props.is_empty()) {
                 let mut vals = vec![0f64; e.props.len()];
                 for i in 0..e.count {
                     for (k, p) in e.props.iter().enumerate() {

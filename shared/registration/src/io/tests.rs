@@ -132,3 +132,39 @@ fn pcd_with_mixed_types_and_counts() {
     let (c, _) = read(&p).expect("read");
     assert_eq!(c.points[2], Point::new(2.0, 1.5, -2.0, 20.0));
 }
+
+/// Headers that declare more than the file holds are refused before anything is allocated for
+/// them, and sizes that overflow are errors, not wrapped counts.
+#[test]
+fn declared_sizes_are_checked_against_the_bytes_present() {
+    let head = |fields: &str, size: &str, ty: &str, count: &str, w: &str, h: &str, data: &str| {
+        format!(
+            "VERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {ty}\nCOUNT {count}\nWIDTH {w}\nHEIGHT {h}\nDATA {data}\n"
+        )
+    };
+    let pad = vec![0u8; 16_000];
+    for data in ["binary", "ascii", "binary_compressed"] {
+        let mut f = head("x y z", "4 4 4", "F F F", "1 1 1", "4000000000", "1", data).into_bytes();
+        f.extend_from_slice(&pad);
+        expect_err(&format!("huge-{data}.pcd"), &f, "truncated");
+    }
+    // a huge COUNT on one field: the record size overflows
+    let f = head("x y z", "4 4 4", "F F F", "1 1 4611686018427387904", "1048576", "1", "binary");
+    expect_err("count.pcd", f.as_bytes(), "overflow");
+    let f = head("x y z", "4 4 4", "F F F", "1 1 1", "4294967296", "4294967296", "binary");
+    expect_err("wrap.pcd", f.as_bytes(), "overflow");
+    let f = head("x y z", "4 4 4", "F F F", "0 1 1", "1", "1", "ascii") + "1 2\n";
+    expect_err("count0.pcd", f.as_bytes(), "COUNT 0");
+    let ply = "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
+    let mut f = ply.as_bytes().to_vec();
+    f.extend_from_slice(&pad);
+    expect_err("huge.ply", &f, "truncated");
+    let ply = "ply\nformat ascii 1.0\nelement face 4000000000\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n";
+    assert!(read(tmp_write("noprops.ply", ply.as_bytes())).is_ok_and(|(c, _)| c.len() == 1));
+}
+
+fn tmp_write(name: &str, bytes: &[u8]) -> std::path::PathBuf {
+    let p = tmp(name);
+    std::fs::write(&p, bytes).expect("write fixture");
+    p
+}
