@@ -80,15 +80,25 @@ impl NearestSearch for BruteForce {
     }
 }
 
-/// A k-d tree over a fixed point set.
+/// A k-d tree over a fixed point set. The tree holds each distinct position once, with the
+/// indices of the points there in ascending order, so that a cloud with many identical points (a
+/// sensor's zero returns, a cluster at one location) costs no more to search than distinct points
+/// do: a query visits positions, and takes from a position only the members it needs.
 pub struct KdIndex {
     pts: Vec<[f32; 3]>,
+    /// Distinct positions; position `u` holds the points `members[starts[u]..starts[u + 1]]`.
+    uniq: Vec<[f32; 3]>,
+    starts: Vec<u32>,
+    members: Vec<u32>,
     tree: Option<ImmutableKdTree<f32, u32, 3, 32>>,
+    /// Positions and members looked at by queries (tests count work with it, not time).
+    #[cfg(test)]
+    visited: std::sync::atomic::AtomicUsize,
 }
 
 impl std::fmt::Debug for KdIndex {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("KdIndex").field("points", &self.pts.len()).finish()
+        f.debug_struct("KdIndex").field("points", &self.pts.len()).field("positions", &self.uniq.len()).finish()
     }
 }
 
@@ -100,8 +110,50 @@ fn inflate(d2: f32) -> f32 {
 
 impl KdIndex {
     pub fn new(points: &[[f32; 3]]) -> Self {
-        let tree = (!points.is_empty()).then(|| ImmutableKdTree::new_from_slice(points));
-        Self { pts: points.to_vec(), tree }
+        // group identical positions (bitwise), members in ascending index order
+        let key = |p: &[f32; 3]| p.map(f32::to_bits);
+        let mut order: Vec<u32> = (0..points.len() as u32).collect();
+        order.sort_unstable_by_key(|&i| (key(&points[i as usize]), i));
+        let (mut uniq, mut starts) = (Vec::new(), Vec::new());
+        for (k, &i) in order.iter().enumerate() {
+            if k == 0 || key(&points[order[k - 1] as usize]) != key(&points[i as usize]) {
+                uniq.push(points[i as usize]);
+                starts.push(k as u32);
+            }
+        }
+        starts.push(order.len() as u32);
+        let tree = (!uniq.is_empty()).then(|| ImmutableKdTree::new_from_slice(&uniq));
+        Self {
+            pts: points.to_vec(),
+            uniq,
+            starts,
+            members: order,
+            tree,
+            #[cfg(test)]
+            visited: std::sync::atomic::AtomicUsize::new(0),
+        }
+    }
+
+    /// The points at position `u`, in ascending index order.
+    fn at(&self, u: u32) -> &[u32] {
+        &self.members[self.starts[u as usize] as usize..self.starts[u as usize + 1] as usize]
+    }
+
+    /// The positions within `d2` (inflated) of `q`, with their golden distances.
+    fn positions_within(&self, t: &ImmutableKdTree<f32, u32, 3, 32>, q: [f32; 3], d2: f32) -> Vec<(u32, f32)> {
+        let found: Vec<(u32, f32)> = t
+            .within_unsorted::<SquaredEuclidean>(&q, inflate(d2))
+            .into_iter()
+            .map(|c| (c.item, dist2(q, self.uniq[c.item as usize])))
+            .collect();
+        self.count(found.len());
+        found
+    }
+
+    #[inline]
+    fn count(&self, _n: usize) {
+        #[cfg(test)]
+        self.visited.fetch_add(_n, std::sync::atomic::Ordering::Relaxed);
     }
 }
 
@@ -111,38 +163,43 @@ impl NearestSearch for KdIndex {
     }
     fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
         let t = self.tree.as_ref()?;
-        // The two nearest: when the second is clearly farther, the first is the answer whatever the
-        // tree's rounding; otherwise (a tie or a near tie) resolve among everything at that distance.
+        // The two nearest positions: when the second is clearly farther, the first's lowest index
+        // is the answer whatever the tree's rounding; otherwise (a tie or a near tie) resolve among
+        // every position at that distance.
         let two = t.nearest_n::<SquaredEuclidean>(&q, NonZeroUsize::MIN.saturating_add(1));
+        self.count(two.len());
         let n = two.first()?;
         if n.distance > inflate(max_d2) {
             return None;
         }
-        let i = n.item as usize;
-        let d = dist2(q, self.pts[i]);
+        let d = dist2(q, self.uniq[n.item as usize]);
+        let lowest = |u: u32| self.at(u)[0] as usize;
         if two.get(1).is_none_or(|m| m.distance > inflate(n.distance.max(d))) {
-            return (d < max_d2).then_some((i, d));
+            return (d < max_d2).then_some((lowest(n.item), d));
         }
-        let best = t
-            .within_unsorted::<SquaredEuclidean>(&q, inflate(d))
+        let best = self
+            .positions_within(t, q, d)
             .into_iter()
-            .map(|c| (c.item as usize, dist2(q, self.pts[c.item as usize])))
+            .map(|(u, d)| (lowest(u), d))
             .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))
-            .unwrap_or((i, d));
+            .unwrap_or((lowest(n.item), d));
         (best.1 < max_d2).then_some(best)
     }
     fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
-        let (Some(t), Some(kk)) = (self.tree.as_ref(), NonZeroUsize::new(k.min(self.pts.len()))) else {
+        let (Some(t), Some(kk)) = (self.tree.as_ref(), NonZeroUsize::new(k.min(self.uniq.len()))) else {
             return Vec::new();
         };
+        // the k nearest positions hold at least k points, so the k-th point is no farther than the
+        // k-th position; everything up to there, so that ties resolve to the lower index
         let cand = t.nearest_n::<SquaredEuclidean>(&q, kk);
+        self.count(cand.len());
         let kth = cand.last().map(|c| c.distance).unwrap_or(0.0);
-        // Everything up to the k-th distance, so that ties at the boundary resolve to the lower index.
-        let mut all: Vec<(usize, f32)> = t
-            .within_unsorted::<SquaredEuclidean>(&q, inflate(kth))
-            .into_iter()
-            .map(|c| (c.item as usize, dist2(q, self.pts[c.item as usize])))
-            .collect();
+        let mut all: Vec<(usize, f32)> = Vec::new();
+        for (u, d) in self.positions_within(t, q, kth) {
+            let take = &self.at(u)[..self.at(u).len().min(k)];
+            self.count(take.len());
+            all.extend(take.iter().map(|&i| (i as usize, d)));
+        }
         all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         all.truncate(k);
         all
@@ -152,13 +209,11 @@ impl NearestSearch for KdIndex {
             return Vec::new();
         };
         let r2 = r * r;
-        let mut out: Vec<(usize, f32)> = t
-            .within_unsorted::<SquaredEuclidean>(&q, inflate(r2))
+        let mut out: Vec<(usize, f32)> = self
+            .positions_within(t, q, r2)
             .into_iter()
-            .filter_map(|c| {
-                let d = dist2(q, self.pts[c.item as usize]);
-                (d < r2).then_some((c.item as usize, d))
-            })
+            .filter(|&(_, d)| d < r2)
+            .flat_map(|(u, d)| self.at(u).iter().map(move |&i| (i as usize, d)))
             .collect();
         out.sort_unstable_by_key(|c| c.0);
         out
@@ -177,9 +232,8 @@ impl NearestSearch for AnyNearest<'_> {
     }
     fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
         let n = self.0.tree.as_ref()?.nearest_one::<SquaredEuclidean>(&q);
-        let i = n.item as usize;
-        let d = dist2(q, *self.0.pts.get(i)?);
-        (d < max_d2).then_some((i, d))
+        let d = dist2(q, *self.0.uniq.get(n.item as usize)?);
+        (d < max_d2).then_some((self.0.at(n.item)[0] as usize, d))
     }
     fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
         self.0.knn(q, k)
@@ -247,6 +301,36 @@ impl BallQuery {
 mod tests {
     use super::*;
     use crate::rng::SplitMix;
+
+    /// 30 000 identical points beside 2 000 distinct ones: every query visits a bounded number of
+    /// positions and members (counted, not timed), where a search that collects every tie visits
+    /// all 30 000 per query; and the answers are still the brute-force ones, ties to the lowest index.
+    #[test]
+    fn duplicates_cost_no_more_than_distinct_points() {
+        use std::sync::atomic::Ordering;
+        let mut pts = cloud(2_000, 11);
+        pts.splice(500..500, std::iter::repeat_n([0.25f32, 0.5, -0.75], 30_000));
+        let kd = KdIndex::new(&pts);
+        let bf = BruteForce::new(&pts);
+        let queries: Vec<[f32; 3]> =
+            cloud(200, 12).into_iter().chain(std::iter::repeat_n([0.25, 0.5, -0.75], 50)).collect();
+        kd.visited.store(0, Ordering::Relaxed);
+        for q in &queries {
+            assert_eq!(kd.nearest_within(*q, 4.0), bf.nearest_within(*q, 4.0), "{q:?}");
+        }
+        let per_query = kd.visited.load(Ordering::Relaxed) as f64 / queries.len() as f64;
+        assert!(per_query < 50.0, "nearest visits {per_query} positions per query");
+        kd.visited.store(0, Ordering::Relaxed);
+        for q in &queries {
+            assert_eq!(kd.knn(*q, 8), bf.knn(*q, 8), "{q:?}");
+        }
+        let per_query = kd.visited.load(Ordering::Relaxed) as f64 / queries.len() as f64;
+        assert!(per_query < 200.0, "knn visits {per_query} positions and members per query");
+        // a radius query returns every member: its work is its output
+        let hits = kd.radius([0.25, 0.5, -0.75], 0.1);
+        assert_eq!(hits.len(), 30_000);
+        assert_eq!(hits.first().map(|h| h.0), Some(500));
+    }
 
     fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
         let mut r = SplitMix::new(seed);
