@@ -151,6 +151,38 @@ fn bad_arguments_are_clear_errors() {
     let out = run("fastreg", &["icp", "a.bin", "b.bin", "--init", "1 2 3"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("12 or 16 numbers"));
+    for (flag, v) in [("--voxel", "-1"), ("--voxel", "nan"), ("--max-distance", "0"), ("--max-distance", "inf")] {
+        let out = run("fastreg", &["icp", "a.bin", "b.bin", &format!("{flag}={v}")]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(flag), "{flag}={v}: {err}");
+    }
+}
+
+/// Clouds that cannot determine a transform are errors that say why, never "converged" estimates:
+/// one point, one voxel of identical points, coordinates near 1e30.
+#[test]
+fn degenerate_clouds_are_reported_not_registered() {
+    let Some(dir) = reference() else { return };
+    let scan = dir.join("data/real/kitti-ppp/000000.bin");
+    let d = temp_dir("cli-degenerate");
+    let bin = |name: &str, pts: &[[f32; 4]]| {
+        let p = d.join(name);
+        std::fs::write(&p, pts.iter().flatten().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()).expect("write");
+        p
+    };
+    let one = bin("one.bin", &[[1.0, 2.0, 3.0, 0.5]]);
+    let same = bin("same.bin", &[[1.0, 2.0, 3.0, 0.5]; 5000]);
+    let far: Vec<[f32; 4]> = (0..400).map(|i| [1e30 + (i % 20) as f32 * 1e24, (i / 20) as f32, 0.0, 0.0]).collect();
+    let far = bin("far.bin", &far);
+    for (cloud, needle) in [(&one, "at least"), (&same, "at least")] {
+        let out = run("fastreg", &["register", arg(cloud), arg(&scan)]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(needle), "{}: {err}", cloud.display());
+    }
+    let out = run("fastreg", &["icp", arg(&far), arg(&far)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("local frame") && err.contains("far.bin"), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 /// A path as a command-line argument.
@@ -166,6 +198,12 @@ fn convert_register_and_features_with_official_weights() {
     let out = run("fastreg", &["convert", arg(&dir.join("checkpoints/fastreg-kitti-checkpoint.pth")), arg(&st)]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("417248 trainable"));
+    // a write never replaces its own input, by whatever path it is named
+    let before = std::fs::read(&st).expect("converted");
+    let same = d.join(".").join("kitti.safetensors");
+    let out = run("fastreg", &["convert", arg(&st), arg(&same)]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("also an input"));
+    assert_eq!(std::fs::read(&st).expect("still there"), before, "the input is untouched");
     let real = dir.join("data/real/kitti-ppp");
     let gt = real.join("target_from_source_000005_to_000000.txt");
     let out = run(

@@ -11,6 +11,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{FEATURE_DIM, FeatureRow, Header, MAX_KEYPOINTS, Stage, now_ns};
 use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
@@ -111,19 +112,20 @@ fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
 }
 
 pub fn run(a: &Args) -> Result<()> {
-    let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV)?;
+    let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV).or_config()?;
     tracing::info!(%simd, "kernels run at this SIMD level");
-    let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
+    let weights = fastreg_network::weights::resolve(a.weights.as_deref()).or_config()?;
     let net = Network::load(&weights)
         .and_then(|n| n.with_density(a.keypoints))
-        .with_context(|| format!("loading {}", weights.display()))?;
+        .with_context(|| format!("loading {}", weights.display()))
+        .or_config()?;
     let fr = FastReg::new(net, FastRegConfig::default());
     if a.nice != 0 {
         // SAFETY: nice(2) only changes this process's scheduling priority.
         let r = unsafe { libc::nice(a.nice) };
         tracing::info!(nice = r, "scheduling priority lowered");
     }
-    let config = ipc::config()?;
+    let config = ipc::config().or_config()?;
     let node = ipc::node("encoder", &config)?;
     let demand_svc = ipc::demand_service(&node)?;
     let demand_sub =
@@ -212,6 +214,12 @@ pub fn run(a: &Args) -> Result<()> {
             let cloud =
                 PointCloud::new(sample.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
             drop(sample);
+            // too few voxels, a line, or coordinates beyond the search's range: not registrable
+            if let Err(why) = cloud.check_registrable(fastreg_network::pipeline::MIN_VOXELS) {
+                dropped += 1;
+                tracing::warn!(agent = id, seq = h.seq, dropped, "dropped a cloud: {why}");
+                continue;
+            }
             batch.push((id, h, received, cloud));
         }
         for (id, h, received, cloud) in batch {

@@ -189,6 +189,38 @@ pub enum FleetCommand {
     Replay(ReplayArgs),
     /// Fit the confidence model on validation towns and print its precision–recall table.
     Calibrate(CalibrateArgs),
+    /// The fleet's processes on the simulated test towns, N agents at R Hz for S seconds each: one
+    /// table of frames, estimates by status, right and wrong by distance, latency, CPU and memory.
+    Bench(FleetBenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FleetBenchArgs {
+    #[arg(long, default_value_t = 8)]
+    pub agents: u32,
+    #[arg(long, default_value_t = 5.0)]
+    pub rate_hz: f64,
+    /// Seconds of sensor time per town.
+    #[arg(long, default_value_t = 60.0)]
+    pub seconds: f64,
+    /// Simulated towns, one run each (21-24: the test towns).
+    #[arg(long, value_delimiter = ',', default_value = "21,22,23,24")]
+    pub towns: Vec<u32>,
+    #[arg(long, default_value_t = 3)]
+    pub seed: u64,
+    /// `ego` or `all`.
+    #[arg(long, default_value = "ego")]
+    pub policy: String,
+    /// Register every pair globally at every frame (the fleet without tracking), for comparison.
+    #[arg(long)]
+    pub no_tracking: bool,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
+    /// Folder of cast sweeps, reused between runs (default: `fastreg-sweeps` in the temp folder).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -461,10 +493,10 @@ pub struct IcpArgs {
     #[arg(long, value_enum, default_value_t = IcpMethodArg::PointToPoint)]
     pub method: IcpMethodArg,
     /// Voxel size (m) applied to both clouds first; 0 disables.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = 0.3, value_parser = non_negative_metres)]
     pub voxel: f64,
     /// Correspondence distance (m).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = positive_metres)]
     pub max_distance: f64,
     /// Iteration cap. The standalone verb runs to convergence: Open3D's thresholds (changes of 1e-6)
     /// under a cap of 100, since Open3D's cap of 30 stops point-to-point ICP on the real KITTI pair
@@ -489,4 +521,22 @@ pub struct IcpArgs {
 pub enum IcpMethodArg {
     PointToPoint,
     PointToPlane,
+}
+
+/// A length that may be 0 (a voxel size: 0 switches voxelising off), never negative or NaN.
+fn non_negative_metres(v: &str) -> Result<f64, String> {
+    match v.parse::<f64>() {
+        Ok(x) if x.is_finite() && x >= 0.0 => Ok(x),
+        Ok(x) => Err(format!("{x} m: a size must be a finite number ≥ 0")),
+        Err(e) => Err(format!("`{v}`: {e}")),
+    }
+}
+
+/// A distance: finite and > 0.
+fn positive_metres(v: &str) -> Result<f64, String> {
+    match non_negative_metres(v) {
+        Ok(x) if x > 0.0 => Ok(x),
+        Ok(x) => Err(format!("{x} m: a distance must be > 0")),
+        Err(e) => Err(e),
+    }
 }

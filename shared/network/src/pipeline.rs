@@ -88,6 +88,9 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// The fewest distinct voxels a cloud may have for registration (a lidar sweep has thousands).
+pub const MIN_VOXELS: usize = 100;
+
 impl FastReg {
     pub fn new(net: Network, cfg: FastRegConfig) -> Self {
         Self { net, cfg }
@@ -97,13 +100,17 @@ impl FastReg {
     /// becomes one voxel at the origin (semantics §10.5); dropping it is the documented deviation.
     pub fn prepare(&self, cloud: &PointCloud) -> Result<PointCloud> {
         // copy only when something must go (a raw scan is megabytes)
-        if cloud.points.iter().all(|p| p.is_finite() && *p != fastreg_registration::Point::default()) {
-            return Ok(voxel_downsample(cloud, self.cfg.voxel)?);
-        }
-        let mut c = cloud.clone();
-        c.strip_zero_padding();
-        c.retain_finite();
-        Ok(voxel_downsample(&c, self.cfg.voxel)?)
+        let v = if cloud.points.iter().all(|p| p.is_finite() && *p != fastreg_registration::Point::default()) {
+            voxel_downsample(cloud, self.cfg.voxel)?
+        } else {
+            let mut c = cloud.clone();
+            c.strip_zero_padding();
+            c.retain_finite();
+            voxel_downsample(&c, self.cfg.voxel)?
+        };
+        // a handful of voxels would be sampled over and over into "keypoints" that match themselves
+        v.check_registrable(MIN_VOXELS)?;
+        Ok(v)
     }
 
     /// Encoder + self attention of one voxelised cloud.

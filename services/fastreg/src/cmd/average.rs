@@ -8,6 +8,7 @@ use fastreg_network::Weights;
 use fastreg_network::train::config::TrainConfig;
 
 pub fn run(inputs: &[PathBuf], out: &Path, recalibrate: Option<&Path>, bn_batches: usize) -> Result<()> {
+    super::not_an_input(out, &inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
     let mut sets = Vec::with_capacity(inputs.len());
     let mut sources = Vec::with_capacity(inputs.len());
     for p in inputs {

@@ -1,6 +1,6 @@
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use fastreg_registration::icp::{IcpConfig, IcpMethod, icp};
 use fastreg_registration::metrics::{rotation_error_deg, translation_error};
 use fastreg_registration::voxel::voxel_downsample;
@@ -15,10 +15,16 @@ pub fn run(a: &IcpArgs) -> Result<()> {
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
+    // within the search's range before anything else (voxel keys of 1e30 are meaningless)
+    src.check_registrable(1).with_context(|| format!("source {}", a.source.display()))?;
+    tgt.check_registrable(1).with_context(|| format!("target {}", a.target.display()))?;
     let t0 = Instant::now();
     let (src, tgt) =
         if a.voxel > 0.0 { (voxel_downsample(&src, a.voxel)?, voxel_downsample(&tgt, a.voxel)?) } else { (src, tgt) };
     let voxel_ms = t0.elapsed().as_secs_f64() * 1e3;
+    // ICP needs a handful of points that span more than a line, within the search's range
+    src.check_registrable(10).with_context(|| format!("source {}", a.source.display()))?;
+    tgt.check_registrable(10).with_context(|| format!("target {}", a.target.display()))?;
     let cfg = IcpConfig {
         method: match a.method {
             IcpMethodArg::PointToPoint => IcpMethod::PointToPoint,

@@ -13,6 +13,7 @@ use super::{parse_pose, pose_json, weights_path};
 use crate::cli::RegisterArgs;
 
 pub fn convert(src: &Path, dst: &Path) -> Result<()> {
+    super::not_an_input(dst, &[src])?;
     let mut w = Weights::load(src)?;
     w.validate().with_context(|| format!("{} is not a FastReg checkpoint", src.display()))?;
     w.metadata.insert("source".into(), src.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default());
@@ -94,6 +95,7 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
 }
 
 pub fn features(cloud: &Path, weights: Option<&Path>, keypoints: Centres, out: &Path) -> Result<()> {
+    super::not_an_input(out, &[cloud, &weights_path(weights)?])?;
     let fr = load(weights, keypoints)?;
     let (c, _) = io::read(cloud)?;
     let v = fr.prepare(&c)?;
