@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use fastreg_fusion::graph::{Edge, EdgeVerdict, PoseGraph, SolveConfig};
+use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, EV_DATA, Svc};
 use fastreg_messages::{LAYOUT_VERSION, PairMsg, PoseMsg, Reason, Stage, Status, now_ns, pose_of, rows_of};
 use fastreg_registration::Pose;
@@ -181,7 +182,7 @@ impl Frame {
 }
 
 pub fn run(a: &Args) -> Result<()> {
-    let config = ipc::config()?;
+    let config = ipc::config().or_config()?;
     let node = ipc::node("fusion", &config)?;
     let pairs = ipc::pairs_service(&node)?;
     let subscriber = pairs.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;

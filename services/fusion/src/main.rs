@@ -8,7 +8,7 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("fastreg-fusion: {e:#}");
-            std::process::ExitCode::FAILURE
+            std::process::ExitCode::from(fastreg_messages::exit_status(e.as_ref()))
         }
     }
 }

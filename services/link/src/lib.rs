@@ -21,6 +21,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
     FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, LINK_REJECT_KINDS, LinkPeer, LinkReject, LinkStatusMsg, Stage,
@@ -407,7 +408,7 @@ fn check_local(h: &Header, rows: &[FeatureRow], agent: u32) -> Option<String> {
 }
 
 pub fn run(a: &Args) -> Result<()> {
-    let cfg = LinkConfig::load(&a.config)?;
+    let cfg = LinkConfig::load(&a.config).or_config()?;
     let session = open_session(&cfg)?;
     let v = cfg.vehicle.clone();
     let pub_opts = |k: String| {
@@ -426,7 +427,7 @@ pub fn run(a: &Args) -> Result<()> {
         .with(zenoh::handlers::RingChannel::new(64))
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring the subscriber: {e}"))?;
-    let config = ipc::config()?;
+    let config = ipc::config().or_config()?;
     let node = ipc::node("link", &config)?;
     let status_svc = ipc::link_service(&node)?;
     let status_pub = status_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("link status: {e:?}"))?;

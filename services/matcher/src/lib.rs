@@ -13,6 +13,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
     DemandMsg, FEATURE_DIM, FeatureRow, Header, MAX_DEMAND, PairMsg, Reason, Stage, Status, WirePoint, now_ns, pose_of,
@@ -287,15 +288,16 @@ struct Counts {
 }
 
 pub fn run(a: &Args) -> Result<()> {
-    let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV)?;
+    let simd = fastreg_network::simd::check_env().context(fastreg_network::simd::ENV).or_config()?;
     tracing::info!(%simd, "kernels run at this SIMD level");
-    let weights = fastreg_network::weights::resolve(a.weights.as_deref())?;
-    let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display()))?;
+    let weights = fastreg_network::weights::resolve(a.weights.as_deref()).or_config()?;
+    let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display())).or_config()?;
     let (jobs, done) = spawn_worker(FastReg::new(net, FastRegConfig::default()), a.global_nice)?;
     let model = match &a.confidence {
-        Some(p) => ConfidenceModel::from_json(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )?,
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("reading {}", p.display()))
+            .and_then(|t| Ok(ConfidenceModel::from_json(&t)?))
+            .or_config()?,
         None => ConfidenceModel::shipped(),
     };
     // Tracking's parallel loops are short (a few thousand nearest queries, well under a
@@ -315,7 +317,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     let mut in_flight: Option<(u32, u32)> = None;
     let schedule = Schedule { globals_per_frame: a.globals_per_frame, recheck_s: a.recheck_s, ..Default::default() };
     let cloud_cfg = CloudConfig::default();
-    let config = ipc::config()?;
+    let config = ipc::config().or_config()?;
     let node = ipc::node("matcher", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
     let publisher = pairs_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("pairs publisher: {e:?}"))?;

@@ -3,6 +3,7 @@
 
 use core::time::Duration;
 
+pub use iceoryx2::port::subscriber::SubscriberCreateError;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
@@ -63,6 +64,20 @@ pub fn node(name: &str, config: &Config) -> Result<Node<Svc>> {
         .config(config)
         .create::<Svc>()
         .map_err(fail(format!("creating node `{name}`")))
+}
+
+/// How many live processes hold a node of the deployment of `config` (a `fastreg stats` of a
+/// prefix with none is watching no fleet).
+pub fn alive_nodes(config: &Config) -> Result<usize> {
+    let mut n = 0;
+    Node::<Svc>::list(config, |state| {
+        if matches!(state, NodeState::Alive(_)) {
+            n += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(fail("listing the deployment's nodes"))?;
+    Ok(n)
 }
 
 fn name(s: &str) -> Result<ServiceName> {

@@ -92,6 +92,34 @@ pub fn command(name: &str) -> Command {
     }
 }
 
+/// The child gets SIGTERM when this process dies, however it dies (`PR_SET_PDEATHSIG`, Linux), so
+/// a `kill -9` of the supervisor leaves no fleet behind. The signal follows the thread that spawned
+/// the child: the supervisor spawns from the thread that runs it for its lifetime.
+fn die_with_parent(c: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: getpid(2) is async-signal-safe.
+        let parent = unsafe { libc::getpid() };
+        // SAFETY: the hook runs in the child between fork and exec and only calls the
+        // async-signal-safe prctl(2) and getppid(2).
+        unsafe {
+            c.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // the parent died before the signal was armed
+                if libc::getppid() != parent {
+                    return Err(std::io::Error::other("the supervisor exited while starting it"));
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = c;
+}
+
 static STOP: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_signal(_: libc::c_int) {
@@ -117,6 +145,27 @@ struct Running {
     restarts: u32,
     /// Exited cleanly and is not restarted.
     done: bool,
+    /// Exited with a failure and is not restarted (its status).
+    failed: Option<String>,
+    started: Instant,
+    /// Failures in a row, each within [`STABLE`] of its start (the backoff's exponent).
+    failures: u32,
+    /// When a failed process is started again.
+    restart_at: Option<Instant>,
+}
+
+/// A process that ran this long before failing is restarted at once (its backoff starts over).
+const STABLE: Duration = Duration::from_secs(10);
+/// The first restart delay after a quick failure, doubled at each further one, up to [`MAX_BACKOFF`].
+const FIRST_BACKOFF: Duration = Duration::from_millis(250);
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
+
+/// The restart delay after `failures` quick failures in a row.
+pub fn backoff(failures: u32) -> Duration {
+    if failures == 0 {
+        return Duration::ZERO;
+    }
+    FIRST_BACKOFF.saturating_mul(1u32 << (failures - 1).min(16)).min(MAX_BACKOFF)
 }
 
 /// Running processes of one fleet.
@@ -139,7 +188,16 @@ impl Supervisor {
         }
         for spec in &f.processes {
             let child = s.spawn(spec)?;
-            s.procs.push(Running { spec: spec.clone(), child: Some(child), restarts: 0, done: false });
+            s.procs.push(Running {
+                spec: spec.clone(),
+                child: Some(child),
+                restarts: 0,
+                done: false,
+                failed: None,
+                started: Instant::now(),
+                failures: 0,
+                restart_at: None,
+            });
             std::thread::sleep(Duration::from_secs_f64(spec.start_delay_s.max(0.0)));
         }
         Ok(s)
@@ -153,39 +211,68 @@ impl Supervisor {
                 std::fs::OpenOptions::new().create(true).append(true).open(d.join(format!("{}.log", spec.name)))?;
             c.stderr(log.try_clone()?).stdout(log);
         }
+        die_with_parent(&mut c);
         c.spawn().with_context(|| format!("starting {} ({})", spec.name, spec.binary))
     }
 
-    /// Reaps exited children and restarts them by policy; returns the names restarted.
+    /// Reaps exited children and restarts them by policy, a quick failure after an exponential
+    /// backoff; returns the names restarted. A process that exits with a configuration error
+    /// ([`fastreg_messages::EXIT_CONFIG`]) is not restarted: that is an error of the whole fleet.
     pub fn poll(&mut self) -> Result<Vec<String>> {
         let mut restarted = Vec::new();
         for i in 0..self.procs.len() {
+            if let Some(at) = self.procs[i].restart_at
+                && Instant::now() >= at
+                && !stop_requested()
+            {
+                let spec = self.procs[i].spec.clone();
+                let child = self.spawn(&spec).with_context(|| format!("{} cannot be restarted", spec.name))?;
+                let p = &mut self.procs[i];
+                (p.child, p.restart_at, p.started) = (Some(child), None, Instant::now());
+                p.restarts += 1;
+                restarted.push(spec.name);
+                continue;
+            }
             let status = match self.procs[i].child.as_mut().map(Child::try_wait) {
                 Some(Ok(Some(st))) => st,
                 _ => continue,
             };
             self.procs[i].child = None;
-            let p = &self.procs[i];
+            let p = &mut self.procs[i];
+            if status.code() == Some(i32::from(fastreg_messages::EXIT_CONFIG)) {
+                p.failed = Some(status.to_string());
+                bail!(
+                    "{} stopped on a configuration error ({status}); its log says why{}",
+                    p.spec.name,
+                    self.log_dir
+                        .as_ref()
+                        .map_or(String::new(), |d| format!(": {}", d.join(format!("{}.log", p.spec.name)).display()))
+                );
+            }
             let again = match p.spec.restart {
                 Restart::Always => true,
                 Restart::OnFailure => !status.success(),
                 Restart::Never => false,
             };
             if again && !stop_requested() {
-                eprintln!("fleet: {} exited ({status}); restarting", p.spec.name);
-                let child = self.spawn(&p.spec.clone())?;
-                let p = &mut self.procs[i];
-                p.child = Some(child);
-                p.restarts += 1;
-                restarted.push(p.spec.name.clone());
+                p.failures = if p.started.elapsed() >= STABLE { 1 } else { p.failures + 1 };
+                let wait = if status.success() { Duration::ZERO } else { backoff(p.failures) };
+                eprintln!("fleet: {} exited ({status}); restarting in {:.2} s", p.spec.name, wait.as_secs_f64());
+                p.restart_at = Some(Instant::now() + wait);
             } else {
-                self.procs[i].done = status.success();
+                p.done = status.success();
                 if !status.success() {
-                    eprintln!("fleet: {} exited ({status}); not restarted", self.procs[i].spec.name);
+                    p.failed = Some(status.to_string());
+                    eprintln!("fleet: {} exited ({status}); not restarted", p.spec.name);
                 }
             }
         }
         Ok(restarted)
+    }
+
+    /// The named process's failure, when it exited with one and is not restarted.
+    pub fn failed(&self, name: &str) -> Option<&str> {
+        self.procs.iter().find(|p| p.spec.name == name).and_then(|p| p.failed.as_deref())
     }
 
     /// Whether the named process has exited cleanly (and is not restarted).
@@ -238,26 +325,47 @@ pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
     catch_signals();
     let mut sup = Supervisor::start(&f, log_dir)?;
     eprintln!("fleet: {} processes up (prefix {}); Ctrl-C stops them", f.processes.len(), f.prefix);
+    let mut outcome = Ok(());
     while !stop_requested() {
-        sup.poll()?;
-        if f.processes.iter().all(|p| sup.finished(&p.name)) {
+        if let Err(e) = sup.poll() {
+            outcome = Err(e);
+            break;
+        }
+        if f.processes.iter().all(|p| sup.finished(&p.name) || sup.failed(&p.name).is_some()) {
             break;
         }
         std::thread::sleep(Duration::from_millis(100));
     }
     sup.stop(Duration::from_secs(3));
+    let failed: Vec<String> =
+        f.processes.iter().filter_map(|p| sup.failed(&p.name).map(|s| format!("{} ({s})", p.name))).collect();
+    if outcome.is_ok() && !failed.is_empty() {
+        outcome = Err(anyhow::anyhow!("not restarted after a failure: {}", failed.join(", ")));
+    }
     for (name, n) in sup.restarts() {
         if n > 0 {
             eprintln!("fleet: {name} was restarted {n} times");
         }
     }
-    Ok(())
+    outcome
 }
 
 #[cfg(test)]
 mod tests {
-    use super::FleetFile;
+    use super::{FleetFile, MAX_BACKOFF, backoff};
     use std::path::Path;
+    use std::time::Duration;
+
+    /// Quick failures wait 0.25, 0.5, 1, … s, never more than the cap.
+    #[test]
+    fn restart_backoff_doubles_up_to_its_cap() {
+        assert_eq!(backoff(0), Duration::ZERO);
+        assert_eq!(backoff(1), Duration::from_millis(250));
+        assert_eq!(backoff(2), Duration::from_millis(500));
+        assert_eq!(backoff(4), Duration::from_secs(2));
+        assert_eq!(backoff(8), MAX_BACKOFF);
+        assert_eq!(backoff(u32::MAX), MAX_BACKOFF);
+    }
 
     fn deploy() -> std::path::PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy")

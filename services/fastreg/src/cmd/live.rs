@@ -98,6 +98,12 @@ pub fn run(a: &StatsArgs) -> Result<()> {
         Some(p) => ipc::config_with_prefix(p)?,
         None => ipc::config()?,
     };
+    if ipc::alive_nodes(&config)? == 0 {
+        anyhow::bail!(
+            "no fleet is running under the iceoryx2 prefix `{}` (start one with `fastreg fleet up` or `fastreg demo --prefix`)",
+            config.global.prefix
+        );
+    }
     let node = ipc::node("stats", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
     let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;

@@ -11,6 +11,8 @@ mod data;
 mod demo;
 mod eval;
 mod fleet;
+mod fleet_bench;
+mod fleet_run;
 mod icp;
 mod info;
 mod live;
@@ -44,6 +46,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => fleet::up(&file, logs.as_deref()),
         Command::Fleet { command: crate::cli::FleetCommand::Replay(a) } => replay::replay(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Calibrate(a) } => replay::calibrate(&a),
+        Command::Fleet { command: crate::cli::FleetCommand::Bench(a) } => fleet_bench::run(&a),
         Command::Ingest(a) => service(|| fastreg_ingest::run(&a)),
         Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),
         Command::Matcher(a) => service(|| fastreg_matcher::run(&a)),
@@ -63,7 +66,12 @@ pub fn run(cli: Cli) -> Result<()> {
 /// are not installed beside `fastreg`).
 fn service(f: impl FnOnce() -> Result<()>) -> Result<()> {
     fastreg_messages::log::init();
-    f()
+    if let Err(e) = f() {
+        // the exit status tells the supervisor whether a restart can help (`EX_CONFIG`: no)
+        eprintln!("fastreg: error: {e:#}");
+        std::process::exit(i32::from(fastreg_messages::exit_status(e.as_ref())));
+    }
+    Ok(())
 }
 
 /// A transform given on the command line: a file path, or the numbers themselves.
@@ -78,6 +86,17 @@ pub fn parse_pose(arg: &str) -> Result<Pose> {
 
 pub fn pose_json(p: &Pose) -> serde_json::Value {
     serde_json::json!(transform::to_rows(p))
+}
+
+/// Refuses to write `out` when it is one of the command's inputs (the same file, by any path).
+pub fn not_an_input(out: &Path, inputs: &[&Path]) -> Result<()> {
+    let Ok(o) = std::fs::canonicalize(out) else { return Ok(()) }; // not there yet: not an input
+    for i in inputs {
+        if std::fs::canonicalize(i).is_ok_and(|i| i == o) {
+            anyhow::bail!("{} is also an input: refusing to write over it", out.display());
+        }
+    }
+    Ok(())
 }
 
 /// The weights to use: the flag, else `FASTREG_WEIGHTS`, else the shipped model.
