@@ -88,8 +88,8 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
     );
     // CPU and peak memory per process
     for name in ["encoder", "fusion", "ingest", "matcher"] {
-        let row = text.lines().find(|l| l.split_whitespace().next() == Some(name) && l.split_whitespace().count() == 4);
-        let rss: Option<f64> = row.and_then(|r| r.split_whitespace().nth(3)).and_then(|v| v.parse().ok());
+        let row = text.lines().find(|l| l.split_whitespace().next() == Some(name) && l.split_whitespace().count() == 6);
+        let rss: Option<f64> = row.and_then(|r| r.split_whitespace().nth(5)).and_then(|v| v.parse().ok());
         assert!(rss.is_some_and(|m| m > 1.0), "{name}: peak RSS in the processes table\n{text}");
     }
     let map = text.lines().find_map(|l| l.strip_prefix("true and fused trajectories with the merged cloud of frame "));
@@ -100,6 +100,51 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
         let n: usize = row[30..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("count");
         assert!(n > 0, "{row}");
     }
+}
+
+/// `fleet bench`, shortened: the sweeps are cast into the cache, the run streams them, and the
+/// table has every section, with figures that add up.
+#[test]
+fn fleet_bench_prints_one_table_from_cast_sweeps() {
+    let cache = common::temp_dir("bench-sweeps");
+    let cache_s = cache.display().to_string();
+    let args = ["fleet", "bench", "--agents", "3", "--seconds", "4", "--towns", "21", "--cache", &cache_s];
+    let out = run("fastreg", &args);
+    let (text, err) = (String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{text}\n{err}");
+    let num = |line: &str, key: &str| -> Option<f64> {
+        let rest = &line[line.find(key)? + key.len()..];
+        rest.split_whitespace().next()?.trim_matches(|c: char| c == ',' || c == '(').parse().ok()
+    };
+    let frames = text.lines().find(|l| l.contains("agent frames published")).unwrap_or_else(|| panic!("{text}"));
+    // 3 agents × 20 frames
+    assert_eq!(num(frames, "published"), Some(60.0), "{frames}");
+    assert!(num(frames, "encoded").is_some_and(|e| e > 0.0 && e <= 60.0), "{frames}");
+    let pr = text.lines().find(|l| l.contains("precision of reported poses")).unwrap_or_else(|| panic!("{text}"));
+    let precision = num(pr, "poses").unwrap_or(0.0);
+    assert!(precision >= 0.99, "{pr}");
+    for b in ["0-10 m", "10-20 m", "20-30 m", "> 30 m"] {
+        assert!(text.lines().any(|l| l.trim_start().starts_with(b)), "bucket {b}\n{text}");
+    }
+    for stage in ["encode + self attention", "sensor → fused pose, tracked"] {
+        assert!(text.lines().any(|l| l.starts_with(stage)), "{stage}\n{text}");
+    }
+    for name in ["encoder", "fusion", "ingest", "matcher"] {
+        let row = text.lines().find(|l| l.split_whitespace().next() == Some(name) && l.split_whitespace().count() == 6);
+        assert!(row.is_some(), "{name} in the processes table\n{text}");
+    }
+    let swept = std::fs::read_dir(&cache).map(|d| d.flatten().count()).unwrap_or(0);
+    assert_eq!(swept, 1, "one drive in the cache");
+    let files = |c: &std::path::Path| -> usize {
+        std::fs::read_dir(c)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|d| std::fs::read_dir(d.path()).map(|f| f.count()).unwrap_or(0))
+            .sum()
+    };
+    assert_eq!(files(&cache), 60, "a sweep per agent and frame");
+    let _ = std::fs::remove_dir_all(&cache);
 }
 
 /// `kill -9` of the encoder: the supervisor restarts it and pairs keep coming; nothing else restarts.
@@ -306,4 +351,62 @@ restart = "never"
 unsafe extern "C" {
     #[link_name = "kill"]
     fn libc_kill(pid: i32, sig: i32) -> i32;
+}
+
+/// Weights that fail to load are a configuration error: the encoder and matcher exit with
+/// `EX_CONFIG`, are not restarted, and `fleet up` stops at once with a non-zero status that names
+/// the process and the file.
+#[test]
+fn fleet_up_stops_on_weights_that_fail_to_load() {
+    use std::time::{Duration, Instant};
+
+    let d = common::temp_dir("fleet-badweights");
+    let weights = d.join("cut.safetensors");
+    std::fs::write(&weights, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").expect("weights");
+    let prefix = format!("badw{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
+    let fleet = format!(
+        r#"prefix = "{prefix}"
+weights = "{}"
+
+[[process]]
+name = "encoder"
+binary = "fastreg-encoder"
+
+[[process]]
+name = "matcher"
+binary = "fastreg-matcher"
+"#,
+        weights.display()
+    );
+    let file = d.join("fleet.toml");
+    std::fs::write(&file, fleet).expect("fleet file");
+    let t = Instant::now();
+    let out = std::process::Command::new(common::bin("fastreg"))
+        .args(["fleet", "up"])
+        .arg(&file)
+        .arg("--logs")
+        .arg(d.join("logs"))
+        .output()
+        .expect("fleet up");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(t.elapsed() < Duration::from_secs(30), "stops at once, {:?}\n{err}", t.elapsed());
+    assert!(err.contains("configuration error") && !err.contains("restarting"), "{err}");
+    // the process that stopped the fleet was started once, and its log names the file
+    let name = if err.contains("matcher stopped") { "matcher" } else { "encoder" };
+    let log = std::fs::read_to_string(d.join(format!("logs/{name}.log"))).unwrap_or_default();
+    assert!(log.contains("cut.safetensors"), "the log names the file\n{log}");
+    assert_eq!(log.matches("configuration").count(), 1, "started once\n{log}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `demo --kill ingest:…`: ingest is never restarted, so the demo stops with a non-zero status that
+/// says so, instead of waiting for its timeout.
+#[test]
+fn demo_fails_when_ingest_is_killed() {
+    let out = run("fastreg", &["demo", "--frames", "40", "--kill", "ingest:4", "--timeout-s", "60"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("ingest") && err.contains("not restarted"), "{err}");
 }

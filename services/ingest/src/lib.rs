@@ -3,7 +3,8 @@
 //!
 //! Sources:
 //! - `sim`: the built-in simulator (a town of the test split, vehicles driving its roads, one CODD
-//!   lidar each; the sweeps are cast at start-up, then streamed);
+//!   lidar each; sweeps are cast on a reader thread, `--buffer` frames ahead, or read from a
+//!   `--cache` folder);
 //! - `codd:PATH`: a CODD-layout snippet; agents are its vehicle indices;
 //! - `kitti:ROOT:SEQ`: a KITTI odometry sequence; agent a is the car `a × --agent-offset` frames
 //!   ahead in time (the usual way to make multi-agent pairs from one drive), with ground truth;
@@ -14,10 +15,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use fastreg_datasets::codd::{CoddFile, get_transform};
-use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
+use std::sync::mpsc::{Receiver, sync_channel};
+
+use fastreg_datasets::sim::cache::SweepCache;
+use fastreg_datasets::sim::snippet::{Drive, SnippetConfig};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style};
 use fastreg_messages::ipc::{self, EV_DATA};
+use fastreg_messages::{ConfigError, OrConfig};
 use fastreg_messages::{Header, MAX_CLOUD_POINTS, Stage, WirePoint, now_ns};
 use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{PointCloud, Pose};
@@ -74,37 +79,99 @@ pub struct Args {
     /// Publish the source's frames this many times over (a looping scene; 0: forever).
     #[arg(long, default_value_t = 1)]
     pub repeat: usize,
+    /// Frames read (or cast) ahead of publishing; publishing starts when they are ready, so a
+    /// source slower than real time (the simulator casting many agents) can be buffered whole.
+    #[arg(long, default_value_t = 4)]
+    pub buffer: usize,
+    /// Simulator: a folder of cast sweeps (`fastreg_datasets::sim::cache`), read when present and
+    /// written when cast, so that a long drive is cast once.
+    #[arg(long)]
+    pub cache: Option<std::path::PathBuf>,
 }
 
-/// Frames of every published agent: clouds and ground-truth poses.
-struct Source {
-    /// `[frame][agent index in Args::agents]`.
-    clouds: Vec<Vec<PointCloud>>,
-    poses: Vec<Vec<Option<Pose>>>,
+/// One source frame of every published agent: raw clouds (sensor frame) and ground-truth poses,
+/// indexed like `Args::agents`.
+struct Frame {
+    k: usize,
+    clouds: Vec<PointCloud>,
+    poses: Vec<Option<Pose>>,
 }
 
-fn load(a: &Args) -> Result<Source> {
-    let need = a.agents.iter().copied().max().map_or(0, |m| m as usize + 1);
-    if a.source == "sim" {
-        let town = Town::generate(map_style(a.map), u64::from(a.map), TOWN_HALF);
-        let cfg = SnippetConfig {
-            frames: a.first_frame + a.frames,
-            fps: if a.rate_hz > 0.0 { a.rate_hz } else { 5.0 },
-            vehicles: Some(a.vehicles.unwrap_or(need).max(need).max(2)),
-            pedestrians: Some(4),
-            seed: a.seed,
-            // the live scene turns smoothly (the data sets keep CODD-like snapped headings)
-            turn_smoothing_s: Some(1.0),
-            ..Default::default()
-        };
-        let s = simulate(&town, &cfg, &|_| {});
-        let mut clouds = Vec::new();
-        let mut poses = Vec::new();
-        for f in a.first_frame..a.first_frame + a.frames {
-            clouds.push(a.agents.iter().map(|&v| PointCloud::new(s.clouds[f][v as usize].clone())).collect());
-            poses.push(a.agents.iter().map(|&v| get_transform(&s.lidar_pose[f][v as usize]).ok()).collect());
+/// A source, opened on the reader thread: frames are read (or cast) one at a time, on demand.
+enum Opened {
+    Sim { drive: Box<Drive>, vehicles: Vec<usize>, first: usize, cache: Option<SweepCache> },
+    Kitti { seq: Box<fastreg_datasets::kitti::Sequence>, first: usize, len: usize },
+    Folder { files: Vec<Vec<std::path::PathBuf>>, first: usize, len: usize },
+    Codd { file: Box<CoddFile>, vehicles: Vec<usize>, first: usize, len: usize },
+}
+
+/// The simulated drive of `a` (every frame of it, also those before `--first-frame`).
+fn sim_config(a: &Args, need: usize) -> SnippetConfig {
+    SnippetConfig {
+        frames: a.first_frame + a.frames,
+        fps: if a.rate_hz > 0.0 { a.rate_hz } else { 5.0 },
+        vehicles: Some(a.vehicles.unwrap_or(need).max(need).max(2)),
+        pedestrians: Some(4),
+        seed: a.seed,
+        // the live scene turns smoothly (the data sets keep CODD-like snapped headings)
+        turn_smoothing_s: Some(1.0),
+        ..Default::default()
+    }
+}
+
+/// The cache key of a simulated drive: everything its sweeps depend on.
+pub fn sim_cache_key(map: u32, cfg: &SnippetConfig) -> String {
+    format!("town{map}-seed{}-vehicles{}-frames{}-fps{}", cfg.seed, cfg.vehicles.unwrap_or(0), cfg.frames, cfg.fps)
+}
+
+/// Casts (or reads from the cache) vehicle `v`'s sweep of frame `f`, caching what it cast.
+fn sim_sweep(drive: &Drive, cache: Option<&SweepCache>, f: usize, v: usize) -> Result<(PointCloud, Option<Pose>)> {
+    let s = drive.sweep(f, v, false);
+    let pose = get_transform(&s.lidar_pose).ok();
+    if let Some(c) = cache {
+        match c.read(f, v) {
+            Ok(Some(points)) => return Ok((PointCloud::new(points), pose)),
+            Ok(None) => {}
+            Err(e) => tracing::warn!("{e}; casting the sweep again"),
         }
-        return Ok(Source { clouds, poses });
+    }
+    let points = drive.sweep(f, v, true).points;
+    if let Some(c) = cache {
+        c.write(f, v, &points)?;
+    }
+    Ok((PointCloud::new(points), pose))
+}
+
+/// Casts every sweep of the drive of `a` into its cache folder under `root` (in parallel), so a
+/// later run streams them at sensor rate. Returns the folder.
+pub fn precast(a: &Args, root: &std::path::Path) -> Result<std::path::PathBuf> {
+    use rayon::prelude::*;
+    let need = a.agents.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let cfg = sim_config(a, need);
+    let town = Town::generate(map_style(a.map), u64::from(a.map), TOWN_HALF);
+    let drive = Drive::plan(&town, &cfg);
+    let cache = SweepCache::new(root, &sim_cache_key(a.map, &cfg));
+    let jobs: Vec<(usize, usize)> = (a.first_frame..a.first_frame + a.frames)
+        .flat_map(|f| a.agents.iter().map(move |&v| (f, v as usize)))
+        .collect();
+    jobs.par_iter().try_for_each(|&(f, v)| -> Result<()> {
+        if cache.read(f, v).ok().flatten().is_none() {
+            cache.write(f, v, &drive.sweep(f, v, true).points)?;
+        }
+        Ok(())
+    })?;
+    Ok(cache.dir().to_path_buf())
+}
+
+fn open_source(a: &Args) -> Result<Opened> {
+    let need = a.agents.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let vehicles: Vec<usize> = a.agents.iter().map(|&v| v as usize).collect();
+    if a.source == "sim" {
+        let cfg = sim_config(a, need);
+        let town = Town::generate(map_style(a.map), u64::from(a.map), TOWN_HALF);
+        let cache = a.cache.as_deref().map(|root| SweepCache::new(root, &sim_cache_key(a.map, &cfg)));
+        let drive = Box::new(Drive::plan(town, &cfg));
+        return Ok(Opened::Sim { drive, vehicles, first: a.first_frame, cache });
     }
     if let Some(rest) = a.source.strip_prefix("kitti:") {
         let (root, seq) = rest.rsplit_once(':').context("kitti:ROOT:SEQ")?;
@@ -112,23 +179,17 @@ fn load(a: &Args) -> Result<Source> {
             std::path::Path::new(root),
             seq.parse().context("sequence number")?,
         )?;
-        let mut clouds = Vec::new();
-        let mut poses = Vec::new();
-        for k in 0..a.frames {
-            let mut cs = Vec::new();
-            let mut ps = Vec::new();
-            for &ag in &a.agents {
-                let f = a.first_frame + k + ag as usize * a.agent_offset;
-                if f >= s.poses.len() {
-                    bail!("kitti sequence {seq} has {} frames; agent {ag} needs frame {f}", s.poses.len());
-                }
-                cs.push(s.scan(f)?);
-                ps.push(Some(s.poses[f] * s.velo_to_cam));
-            }
-            clouds.push(cs);
-            poses.push(ps);
+        let last = a.first_frame + a.frames.saturating_sub(1) + need.saturating_sub(1) * a.agent_offset;
+        if last >= s.poses.len() {
+            bail!(
+                "kitti sequence {seq} has {} frames; {} frames from {} for agents up to {} need frame {last}",
+                s.poses.len(),
+                a.frames,
+                a.first_frame,
+                need.saturating_sub(1)
+            );
         }
-        return Ok(Source { clouds, poses });
+        return Ok(Opened::Kitti { seq: Box::new(s), first: a.first_frame, len: a.frames });
     }
     if let Some(dir) = a.source.strip_prefix("folder:") {
         let list = |d: &std::path::Path| -> Result<Vec<std::path::PathBuf>> {
@@ -141,7 +202,7 @@ fn load(a: &Args) -> Result<Source> {
             Ok(v)
         };
         let root = std::path::Path::new(dir);
-        let per_agent: Vec<Vec<std::path::PathBuf>> = a
+        let files: Vec<Vec<std::path::PathBuf>> = a
             .agents
             .iter()
             .map(|ag| {
@@ -149,21 +210,11 @@ fn load(a: &Args) -> Result<Source> {
                 if sub.is_dir() { list(&sub) } else { list(root) }
             })
             .collect::<Result<_>>()?;
-        let n = per_agent.iter().map(Vec::len).min().unwrap_or(0).saturating_sub(a.first_frame).min(a.frames);
-        if n == 0 {
+        let len = files.iter().map(Vec::len).min().unwrap_or(0).saturating_sub(a.first_frame).min(a.frames);
+        if len == 0 {
             bail!("{dir}: no .bin/.pcd/.ply files");
         }
-        let mut clouds = Vec::new();
-        for k in 0..n {
-            clouds.push(
-                per_agent
-                    .iter()
-                    .map(|files| Ok(fastreg_registration::io::read(&files[a.first_frame + k])?.0))
-                    .collect::<Result<Vec<_>>>()?,
-            );
-        }
-        let poses = vec![vec![None; a.agents.len()]; n];
-        return Ok(Source { clouds, poses });
+        return Ok(Opened::Folder { files, first: a.first_frame, len });
     }
     let Some(path) = a.source.strip_prefix("codd:") else {
         bail!("unknown source `{}`: use sim, codd:PATH, kitti:ROOT:SEQ or folder:DIR", a.source);
@@ -172,14 +223,94 @@ fn load(a: &Args) -> Result<Source> {
     if need > f.vehicles {
         bail!("{path} has {} vehicles; agent {} asked for", f.vehicles, need - 1);
     }
-    let mut clouds = Vec::new();
-    let mut poses = Vec::new();
-    for fr in a.first_frame..(a.first_frame + a.frames).min(f.frames) {
-        let all = f.read_frame(fr)?;
-        clouds.push(a.agents.iter().map(|&v| all[v as usize].clone()).collect());
-        poses.push(a.agents.iter().map(|&v| get_transform(&f.lidar_pose(fr, v as usize)).ok()).collect());
+    let len = f.frames.saturating_sub(a.first_frame).min(a.frames);
+    Ok(Opened::Codd { file: Box::new(f), vehicles, first: a.first_frame, len })
+}
+
+impl Opened {
+    fn len(&self) -> usize {
+        match self {
+            Opened::Sim { drive, first, .. } => drive.frames().saturating_sub(*first),
+            Opened::Kitti { len, .. } | Opened::Folder { len, .. } | Opened::Codd { len, .. } => *len,
+        }
     }
-    Ok(Source { clouds, poses })
+
+    /// Frame `k` of the source (counted from `--first-frame`).
+    fn frame(&self, k: usize, a: &Args) -> Result<Frame> {
+        let (clouds, poses) = match self {
+            Opened::Sim { drive, vehicles, first, cache } => vehicles
+                .iter()
+                .map(|&v| sim_sweep(drive, cache.as_ref(), first + k, v))
+                .collect::<Result<Vec<_>>>()?
+                .into_iter()
+                .unzip(),
+            Opened::Kitti { seq, first, .. } => a
+                .agents
+                .iter()
+                .map(|&ag| {
+                    let f = first + k + ag as usize * a.agent_offset;
+                    Ok((seq.scan(f)?, Some(seq.poses[f] * seq.velo_to_cam)))
+                })
+                .collect::<Result<Vec<_>>>()?
+                .into_iter()
+                .unzip(),
+            Opened::Folder { files, first, .. } => {
+                let clouds = files
+                    .iter()
+                    .map(|f| Ok(fastreg_registration::io::read(&f[first + k])?.0))
+                    .collect::<Result<Vec<_>>>()?;
+                let n = clouds.len();
+                (clouds, vec![None; n])
+            }
+            Opened::Codd { file, vehicles, first, .. } => {
+                let all = file.read_frame(first + k)?;
+                let clouds = vehicles.iter().map(|&v| all[v].clone()).collect();
+                let poses = vehicles.iter().map(|&v| get_transform(&file.lidar_pose(first + k, v)).ok()).collect();
+                (clouds, poses)
+            }
+        };
+        Ok(Frame { k, clouds, poses })
+    }
+}
+
+/// What the reader thread sends: the source's length once, then frames in publishing order.
+enum Read {
+    Opened(usize),
+    Frame(Box<Frame>),
+    Failed(usize, String),
+}
+
+/// Starts the reader thread: it opens the source and reads frames `start, start + 1, …` (mod the
+/// source's length; `--repeat` times over), at most `--buffer` frames ahead of the publisher.
+fn spawn_reader(a: &Args, start: usize) -> Result<Receiver<Read>> {
+    let (tx, rx) = sync_channel::<Read>(a.buffer.max(1));
+    let a = a.clone();
+    std::thread::Builder::new().name("ingest-reader".into()).spawn(move || {
+        let src = match open_source(&a) {
+            Ok(s) => s,
+            Err(e) => {
+                let _ = tx.send(Read::Failed(usize::MAX, format!("{e:#}")));
+                return;
+            }
+        };
+        let n = src.len();
+        if tx.send(Read::Opened(n)).is_err() || n == 0 {
+            return;
+        }
+        let steps = if a.repeat == 0 { usize::MAX } else { n.saturating_mul(a.repeat) };
+        let mut k = start % n;
+        for _ in 0..steps {
+            let msg = match src.frame(k, &a) {
+                Ok(f) => Read::Frame(Box::new(f)),
+                Err(e) => Read::Failed(k, format!("{e:#}")),
+            };
+            if tx.send(msg).is_err() {
+                return; // the publisher is gone
+            }
+            k = (k + 1) % n;
+        }
+    })?;
+    Ok(rx)
 }
 
 type Ports = (
@@ -192,29 +323,61 @@ type Ports = (
 
 pub fn run(a: &Args) -> Result<()> {
     let t0 = Instant::now();
-    let src = load(a).context("loading the source")?;
-    if src.clouds.is_empty() {
-        bail!("the source has no frames from frame {}", a.first_frame);
+    let period = if a.rate_hz > 0.0 { 1.0 / a.rate_hz } else { 0.0 };
+    let epoch_ns = a.epoch_unix_s.filter(|_| period > 0.0).map(|e| (e * 1e9) as i64);
+    let period_ns = (period * 1e9) as i64;
+    // the sensor tick at which publishing starts (a shared clock), else step 0
+    let tick_at = move |delay_s: f64| -> usize {
+        epoch_ns.map_or(0, |e| {
+            let now = fastreg_messages::realtime_ns() + (delay_s * 1e9) as i64;
+            ((now - e).max(0) / period_ns.max(1) + 1) as usize
+        })
+    };
+    let delay = a.start_delay_s.max(0.0);
+    let rx = spawn_reader(a, tick_at(delay))?;
+    let n_frames = match rx.recv() {
+        Ok(Read::Opened(n)) if n > 0 => n,
+        Ok(Read::Opened(_)) => {
+            return Err(ConfigError(format!("the source has no frames from frame {}", a.first_frame)).into());
+        }
+        Ok(Read::Failed(_, e)) => return Err(ConfigError(format!("loading the source: {e}")).into()),
+        _ => bail!("loading the source: the reader stopped"),
+    };
+    // read ahead: the first `--buffer` frames are ready before the first is published
+    let mut ahead: std::collections::VecDeque<Read> = std::collections::VecDeque::new();
+    let steps = if a.repeat == 0 { usize::MAX } else { n_frames.saturating_mul(a.repeat) };
+    while ahead.len() < a.buffer.max(1).min(steps) {
+        match rx.recv() {
+            Ok(r) => ahead.push_back(r),
+            Err(_) => break,
+        }
     }
+    let largest = ahead
+        .iter()
+        .filter_map(|r| if let Read::Frame(f) = r { f.clouds.iter().map(PointCloud::len).max() } else { None })
+        .max()
+        .unwrap_or(1);
     tracing::info!(
         agents = ?a.agents,
-        frames = src.clouds.len(),
+        frames = n_frames,
+        read_ahead = ahead.len(),
         secs = t0.elapsed().as_secs_f64(),
         "source ready"
     );
-    let config = ipc::config()?;
+    let config = ipc::config().or_config()?;
     let node = ipc::node(&format!("ingest_{}", a.agents.first().copied().unwrap_or(0)), &config)?;
-    let largest = src.clouds.iter().flatten().map(PointCloud::len).max().unwrap_or(1).clamp(1, MAX_CLOUD_POINTS);
-    let (late, leave) = (agent_frames("late", &a.late)?, agent_frames("leave", &a.leave)?);
+    // a voxelised cloud has at most the raw cloud's points: twice the largest raw cloud read so far
+    // bounds the frames to come (a larger one is skipped and counted)
+    let slice_len = largest.saturating_mul(2).clamp(1, MAX_CLOUD_POINTS);
+    let (late, leave) = (agent_frames("late", &a.late).or_config()?, agent_frames("leave", &a.leave).or_config()?);
     let open = |agent: u32| -> Result<Ports> {
         let svc = ipc::cloud_service(&node, agent)?;
-        // Static: every cloud is loaded up front, so `largest` bounds every voxelised cloud, and a
-        // subscriber maps the segment when it connects. A growing (PowerOfTwo) segment is mapped at
-        // the first receive, and is lost if this process has exited by then (iceoryx2 "Lost chunk";
-        // seen when a busy encoder reached the last cloud after ingest's 500 ms linger).
+        // Static: a subscriber maps the segment when it connects. A growing (PowerOfTwo) segment is
+        // mapped at the first receive, and is lost if this process has exited by then (iceoryx2
+        // "Lost chunk"; seen when a busy encoder reached the last cloud after ingest's linger).
         let publisher = svc
             .publisher_builder()
-            .initial_max_slice_len(largest)
+            .initial_max_slice_len(slice_len)
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(1)
             .create()
@@ -227,25 +390,38 @@ pub fn run(a: &Args) -> Result<()> {
     for &agent in &a.agents {
         ports.push(if late.contains_key(&agent) { None } else { Some(open(agent)?) });
     }
-    std::thread::sleep(Duration::from_secs_f64(a.start_delay_s.max(0.0)));
+    let remaining = delay - t0.elapsed().as_secs_f64();
+    std::thread::sleep(Duration::from_secs_f64(remaining.max(0.0)));
     let start = Instant::now();
     let start_ns = now_ns();
-    let period = if a.rate_hz > 0.0 { 1.0 / a.rate_hz } else { 0.0 };
-    let epoch_ns = a.epoch_unix_s.filter(|_| period > 0.0).map(|e| (e * 1e9) as i64);
-    let n_frames = src.clouds.len().max(1);
-    let first_tick = epoch_ns.map_or(0, |e| {
-        let p = (period * 1e9) as i64;
-        (fastreg_messages::realtime_ns() - e).max(0) / p + 1
-    });
-    let steps = if a.repeat == 0 { usize::MAX } else { n_frames.saturating_mul(a.repeat) };
+    let first_tick = tick_at(0.0);
+    let (mut skipped, mut unreadable, mut published) = (0u64, 0u64, 0u64);
+    let mut next = move || ahead.pop_front().or_else(|| rx.recv().ok());
     for step in 0..steps {
-        let tick = first_tick as usize + step;
+        let tick = first_tick + step;
         let k = if epoch_ns.is_some() { tick % n_frames } else { step % n_frames };
-        let (clouds, poses) = (&src.clouds[k], &src.poses[k]);
+        // the reader's next frame in order (with a shared clock, frames whose tick passed are skipped)
+        let frame = loop {
+            match next() {
+                Some(Read::Frame(f)) if f.k == k => break Some(f),
+                Some(Read::Frame(_)) => {}
+                Some(Read::Failed(fk, e)) => {
+                    tracing::warn!(frame = fk, "{e}; frame skipped");
+                    unreadable += 1;
+                    if fk == k {
+                        break None;
+                    }
+                }
+                Some(Read::Opened(_)) => {}
+                None => bail!("the source reader stopped at frame {k}"),
+            }
+        };
+        let Some(frame) = frame else { continue };
         let sensor_ns = if let Some(e) = epoch_ns {
-            let due = e + (period * 1e9 * tick as f64) as i64;
+            let due = e + period_ns * tick as i64;
             let wait = due - fastreg_messages::realtime_ns();
             if wait < 0 {
+                skipped += 1;
                 continue; // this sweep's time has passed
             }
             std::thread::sleep(Duration::from_nanos(wait as u64));
@@ -271,12 +447,12 @@ pub fn run(a: &Args) -> Result<()> {
                 tracing::info!(agent, frame = k, "agent leaves");
             }
         }
-        for (port, (cloud, pose)) in ports.iter().zip(clouds.iter().zip(poses)) {
+        for (port, (cloud, pose)) in ports.iter().zip(frame.clouds.iter().zip(&frame.poses)) {
             let Some((agent, _, publisher, _, notifier)) = port else { continue };
             let mut c = cloud.clone();
             c.retain_finite();
             let v = match voxel_downsample(&c, a.voxel) {
-                Ok(v) if !v.is_empty() && v.len() <= MAX_CLOUD_POINTS => v,
+                Ok(v) if !v.is_empty() && v.len() <= slice_len => v,
                 Ok(v) => {
                     tracing::warn!(agent, frame = k, points = v.len(), "cloud empty or too large; not published");
                     continue;
@@ -304,10 +480,11 @@ pub fn run(a: &Args) -> Result<()> {
             sample.user_header_mut().stamps_ns[Stage::Ingest as usize] = now_ns();
             sample.send().map_err(|e| anyhow::anyhow!("sending agent {agent}'s cloud: {e:?}"))?;
             let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+            published += 1;
         }
         tracing::debug!(frame = k, "published");
     }
-    tracing::info!(frames = src.clouds.len(), "done");
+    tracing::info!(frames = n_frames, published, skipped, unreadable, "done");
     // keep the publishers a moment so late subscribers can take the last frame from history
     std::thread::sleep(Duration::from_millis(500));
     Ok(())

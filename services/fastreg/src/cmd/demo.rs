@@ -3,30 +3,28 @@
 //! each pair's estimate against ground truth, the fused poses and the latency of every stage.
 
 use std::collections::BTreeMap;
-use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
-use fastreg_messages::ipc;
 use fastreg_messages::{PairMsg, PoseMsg, Reason, Rows, STAGES, Stage, Status};
-use fastreg_tracking::replay::{PAIR_RANGE_M, PairRecord, Summary, summarise};
-
-/// Wire rows as a pose (identity for rows that are not a rigid transform; printed as a failure).
-fn pose_of(r: &Rows) -> Pose {
-    fastreg_messages::pose_of(r).unwrap_or_else(Pose::identity)
-}
 use fastreg_registration::Pose;
 use fastreg_registration::metrics::{
     OVERLAP_GAMMA, is_success, overlap_ratio_indexed, rotation_error_deg, translation_error,
 };
 use fastreg_registration::search::BallGrid;
+use fastreg_tracking::replay::{PAIR_RANGE_M, PairRecord, Summary, summarise};
 
-use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
+use super::fleet_run::{Outcome, Scenario};
 use crate::cli::DemoArgs;
 use crate::plot::{MapPanel, Trajectory};
 use fastreg_fusion::filter::TrackStatus;
 use fastreg_fusion::fleet::{AgentState, merge_clouds};
 
-fn pct(v: &mut [f64], q: f64) -> f64 {
+/// Wire rows as a pose (identity for rows that are not a rigid transform; printed as a failure).
+fn pose_of(r: &Rows) -> Pose {
+    fastreg_messages::pose_of(r).unwrap_or_else(Pose::identity)
+}
+
+pub fn pct(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -64,105 +62,42 @@ pub fn latency_table(stamps: &[[u64; STAGES]]) -> String {
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
-    let weights = super::weights_path(a.weights.as_deref())?;
-    let prefix = a.prefix.clone().unwrap_or_else(|| format!("demo{}_", std::process::id()));
     anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
     let last_agent = a.agents - 1;
-    let late = format!("{last_agent}:{}", a.late_frame);
     // agent 2 leaves (not the ego, not the late joiner)
     let leaving = (a.agents >= 4 && a.leave_frame > 0).then_some(2u32);
-    let leave = leaving.map_or(String::new(), |ag| format!("{ag}:{}", a.leave_frame));
-    let agent_list = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
-    let vehicles = a.agents.to_string();
-    let rate = format!("{}", a.rate_hz);
-    let frames = format!("{}", a.frames);
-    let map = format!("{}", a.map);
-    let seed = format!("{}", a.seed);
-    let keypoints = a.keypoints.to_string();
-    let spec = |name: &str, binary: &str, args: &[&str], delay: f64| ProcessSpec {
-        name: name.into(),
-        binary: binary.into(),
-        args: args.iter().map(|s| s.to_string()).collect(),
-        restart: if name == "ingest" { Restart::Never } else { Restart::OnFailure },
-        start_delay_s: delay,
-    };
-    let fleet = FleetFile {
-        prefix: prefix.clone(),
-        weights: Some(weights.clone()),
-        processes: vec![
-            spec("fusion", "fastreg-fusion", &["--ego", "0"], 0.0),
-            spec(
-                "matcher",
-                "fastreg-matcher",
-                &if a.no_tracking {
-                    vec!["--ego", "0", "--policy", &a.policy, "--no-tracking"]
-                } else {
-                    vec!["--ego", "0", "--policy", &a.policy]
-                },
-                0.0,
-            ),
-            spec(
-                "encoder",
-                "fastreg-encoder",
-                &if a.no_tracking {
-                    vec!["--keypoints", &keypoints, "--encode", "all"]
-                } else {
-                    vec!["--keypoints", &keypoints, "--nice", "5"]
-                },
-                0.3,
-            ),
-            spec(
-                "ingest",
-                "fastreg-ingest",
-                &[
-                    "--agents",
-                    &agent_list,
-                    "--vehicles",
-                    &vehicles,
-                    "--late",
-                    &late,
-                    "--leave",
-                    &leave,
-                    "--frames",
-                    &frames,
-                    "--rate-hz",
-                    &rate,
-                    "--map",
-                    &map,
-                    "--seed",
-                    &seed,
-                    "--start-delay-s",
-                    "1.5",
-                ],
-                0.0,
-            ),
-        ],
-    };
-    // this process's own node joins the demo's deployment (read by `ipc::config`)
-    // SAFETY: set before any other thread exists; nothing else reads the environment concurrently.
-    unsafe {
-        std::env::set_var(ipc::PREFIX_ENV, &prefix);
-    }
-    let config = ipc::config()?;
-    let node = ipc::node("demo", &config)?;
-    let pairs_svc = ipc::pairs_service(&node)?;
-    let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
-    let poses_svc = ipc::poses_service(&node)?;
-    let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
-    // the agents' clouds, kept (copied) for the pairs' ground-truth overlap, the merged cloud and the
-    // map; their headers' true poses for the map
-    let mut cloud_subs = Vec::new();
-    let mut world: BTreeMap<(u32, u64), Pose> = BTreeMap::new();
-    {
-        for id in 0..a.agents {
-            let svc = ipc::cloud_service(&node, id)?;
-            let sub = svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("cloud subscriber: {e:?}"))?;
-            cloud_subs.push((id, svc, sub));
+    let kill = match &a.kill {
+        Some(k) => {
+            let (name, secs) =
+                k.split_once(':').ok_or_else(|| anyhow::anyhow!("--kill {k}: expected PROCESS:SECONDS"))?;
+            Some((name.to_string(), secs.parse::<f64>().map_err(|e| anyhow::anyhow!("--kill {k}: {e}"))?))
         }
-    }
-    let mut clouds: BTreeMap<(u32, u64), Vec<[f32; 4]>> = BTreeMap::new();
+        None => None,
+    };
     let log_dir = std::env::temp_dir().join(format!("fastreg-demo-{}", std::process::id()));
-    catch_signals();
+    let scenario = Scenario {
+        weights: super::weights_path(a.weights.as_deref())?,
+        prefix: a.prefix.clone().unwrap_or_else(|| format!("demo{}_", std::process::id())),
+        agents: a.agents,
+        frames: a.frames,
+        rate_hz: a.rate_hz,
+        map: a.map,
+        seed: a.seed,
+        late: Some((last_agent, a.late_frame)),
+        leave: leaving.map(|ag| (ag, a.leave_frame)),
+        keypoints: a.keypoints,
+        policy: a.policy.clone(),
+        no_tracking: a.no_tracking,
+        kill,
+        timeout_s: a.timeout_s,
+        drain_s: a.drain_s,
+        // the scene is short: every sweep is cast before the first is published
+        buffer: a.frames,
+        cache: None,
+        keep_clouds: true,
+        log_dir: log_dir.clone(),
+        warm_up_s: 5.0,
+    };
     println!(
         "fastreg demo: {} agents on simulated town {} (agent {last_agent} joins at frame {}{}), {} frames at {} Hz, weights {}",
         a.agents,
@@ -171,109 +106,37 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         leaving.map_or(String::new(), |ag| format!(", agent {ag} leaves at frame {}", a.leave_frame)),
         a.frames,
         a.rate_hz,
-        weights.display()
+        scenario.weights.display()
     );
-    let kill = match &a.kill {
-        Some(k) => {
-            let (name, secs) =
-                k.split_once(':').ok_or_else(|| anyhow::anyhow!("--kill {k}: expected PROCESS:SECONDS"))?;
-            anyhow::ensure!(fleet.processes.iter().any(|p| p.name == name), "--kill {k}: no process `{name}`");
-            Some((name.to_string(), secs.parse::<f64>().map_err(|e| anyhow::anyhow!("--kill {k}: {e}"))?))
-        }
-        None => None,
-    };
-    let mut killed = false;
-    let mut sup = Supervisor::start(&fleet, Some(&log_dir))?;
-    let mut usage = super::usage::Usage::new();
-    let mut sampled: Option<Instant> = None;
-    let mut got_pairs: Vec<PairMsg> = Vec::new();
-    let mut got_poses: Vec<PoseMsg> = Vec::new();
-    let mut done_at: Option<Instant> = None;
-    let started = Instant::now();
     if a.pairs {
         println!(
             "{:>5} {:>6} {:>7} {:>7} {:>10} {:>6} {:>8} {:>8} {:>4} {:>8}  reason",
             "frame", "pair", "dist m", "overlap", "status", "conf", "TE m", "RE °", "ok", "e2e ms"
         );
     }
-    while !stop_requested() {
-        sup.poll()?;
-        if let Some((name, at)) = &kill
-            && !killed
-            && started.elapsed().as_secs_f64() >= *at
-            && let Some(pid) = sup.pid(name)
-        {
-            // SAFETY: kill(2) on a child of ours.
-            unsafe {
-                libc::kill(pid as libc::pid_t, libc::SIGKILL);
-            }
-            killed = true;
-            println!("demo: killed {name} (pid {pid}) with SIGKILL");
+    let mut on_pair = |m: &PairMsg, o: &Outcome| {
+        if a.pairs {
+            println!("{}", pair_line(m, gt_overlap(m, &o.clouds)));
         }
-        for (id, _, sub) in &cloud_subs {
-            while let Ok(Some(s)) = sub.receive() {
-                let seq = s.user_header().seq;
-                if s.user_header().has_gt == 1
-                    && let Some(p) = fastreg_messages::pose_of(&s.user_header().gt_world_from_sensor)
-                {
-                    world.insert((*id, seq), p);
-                }
-                clouds.insert((*id, seq), s.payload().iter().map(|p| [p.x, p.y, p.z, p.intensity]).collect());
-                // the last eight frames only (a global's estimate arrives a few frames late)
-                clouds.retain(|&(_, s), _| s + 8 > seq);
-            }
-        }
-        while let Ok(Some(s)) = pairs.receive() {
-            let m = *s;
-            if a.pairs {
-                println!("{}", pair_line(&m, gt_overlap(&m, &clouds)));
-            }
-            got_pairs.push(m);
-        }
-        while let Ok(Some(s)) = poses.receive() {
-            got_poses.push(*s);
-        }
-        if sampled.is_none_or(|t| t.elapsed() > Duration::from_millis(250)) {
-            sampled = Some(Instant::now());
-            for name in ["ingest", "encoder", "matcher", "fusion"] {
-                if let Some(pid) = sup.pid(name) {
-                    usage.sample(name, pid);
-                }
-            }
-        }
-        if done_at.is_none() && sup.finished("ingest") {
-            done_at = Some(Instant::now());
-        }
-        if done_at.is_some_and(|t| t.elapsed() > Duration::from_secs_f64(a.drain_s)) {
-            break;
-        }
-        if started.elapsed() > Duration::from_secs_f64(a.timeout_s) {
-            eprintln!("demo: timed out after {} s", a.timeout_s);
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(20));
+    };
+    let out = scenario.run(&mut on_pair)?;
+    if let Some(k) = &out.killed {
+        println!("demo: killed {k} with SIGKILL");
     }
-    for name in ["ingest", "encoder", "matcher", "fusion"] {
-        if let Some(pid) = sup.pid(name) {
-            usage.sample(name, pid);
-        }
+    if out.timed_out {
+        eprintln!("demo: timed out after {} s", a.timeout_s);
     }
-    sup.stop(Duration::from_secs(3));
-    let restarts: Vec<_> = sup.restarts().into_iter().filter(|r| r.1 > 0).collect();
-    drop(sup);
-    drop(cloud_subs);
-    drop((pairs, poses, pairs_svc, poses_svc, node));
-    ipc::remove_leftovers(&prefix);
-    let gt = ground_truth(&got_pairs);
+    let (got_pairs, got_poses, world, clouds) = (&out.pairs, &out.poses, &out.world, &out.clouds);
+    let gt = ground_truth(got_pairs);
     // fused poses of the last frame
     if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
         println!("\nfused poses in agent 0's frame at frame {last}:");
-        for p in latest_poses(&got_poses).values().filter(|p| p.seq == last) {
+        for p in latest_poses(got_poses).values().filter(|p| p.seq == last) {
             println!("  {}", pose_line(p, gt.get(&(p.agent, p.seq))));
         }
     }
     if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
-        let states: Vec<AgentState> = latest_poses(&got_poses)
+        let states: Vec<AgentState> = latest_poses(got_poses)
             .values()
             .filter(|p| p.seq == last && Status::try_from(p.status).is_ok_and(Status::is_reported))
             .map(|p| AgentState {
@@ -307,22 +170,22 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             );
         }
         let path = a.plot.clone().unwrap_or_else(|| log_dir.join("trajectories.png"));
-        match trajectory_map(&path, &got_poses, &world, &merged, last, a.agents) {
+        match trajectory_map(&path, got_poses, world, &merged, last, a.agents) {
             Ok(()) => println!("true and fused trajectories with the merged cloud of frame {last}: {}", path.display()),
             Err(e) => eprintln!("demo: the trajectory map was not written: {e:#}"),
         }
     }
-    let fused = summary_of(&got_poses, &gt);
-    let direct = summary_of(&direct_poses(&got_pairs), &gt);
+    let fused = summary_of(got_poses, &gt);
+    let direct = summary_of(&direct_poses(got_pairs), &gt);
     println!("\n{}", super::replay::summary_table("fused poses (what the fleet publishes)", &fused));
     println!("{}", super::replay::summary_table("direct agent → ego estimates of the same frames", &direct));
     if a.fusion_table {
-        println!("{}", fusion_table(&got_poses, &got_pairs, &gt));
+        println!("{}", fusion_table(got_poses, got_pairs, &gt));
     }
     if let Some(path) = &a.trace {
         let t0 = got_pairs.iter().map(|p| p.stamps_ns[Stage::Sensor as usize]).filter(|&v| v > 0).min().unwrap_or(0);
         let mut ev = Vec::new();
-        for p in &got_pairs {
+        for p in got_pairs {
             super::live::trace_events(&mut ev, p.source, &format!("pair {}→{}", p.source, p.target), &p.stamps_ns, t0);
         }
         std::fs::write(path, format!("{{\"traceEvents\":[\n{}\n]}}\n", ev.join(",\n")))?;
@@ -336,7 +199,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         got_poses.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns).collect();
     stamps.extend(got_pairs.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns));
     println!("latency per stage (every computed estimate and pose):\n{}", latency_table(&stamps));
-    println!("processes (CPU as a share of one core over the run; 2 cores are 200 %):\n{}", usage.table());
+    println!(
+        "processes (CPU as a share of one core over the run; 2 cores are 200 %):\n{}",
+        out.usage.as_ref().map_or(String::new(), super::usage::Usage::table)
+    );
     // a tracked pose is the real-time stream; a registered one waited for its global registration
     for status in [Status::Tracked, Status::Registered] {
         let mut v: Vec<f64> = got_poses
@@ -354,7 +220,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     }
     println!();
     let registrable = gt.values().filter(|g| g.translation.vector.norm() <= PAIR_RANGE_M).count();
-    let answered = latest_poses(&got_poses)
+    let answered = latest_poses(got_poses)
         .values()
         .filter(|p| gt.get(&(p.agent, p.seq)).is_some_and(|g| g.translation.vector.norm() <= PAIR_RANGE_M))
         .count();
@@ -362,12 +228,22 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         "registrable agent frames without any fused pose (dropped or late): {} of {registrable}",
         registrable.saturating_sub(answered)
     );
-    for (name, n) in &restarts {
+    for (name, n) in &out.restarts {
         println!("restarted: {name} ×{n}");
     }
     println!("process logs: {}", log_dir.display());
     if got_pairs.is_empty() {
         bail!("no pair estimate arrived (see the process logs in {})", log_dir.display());
+    }
+    if let Some(f) = &out.failed {
+        bail!("{f} exited and is not restarted (see the process logs in {})", log_dir.display());
+    }
+    if out.timed_out {
+        bail!(
+            "timed out after {} s before ingest finished (see the process logs in {})",
+            a.timeout_s,
+            log_dir.display()
+        );
     }
     Ok(())
 }
@@ -487,7 +363,7 @@ fn pose_line(p: &PoseMsg, gt: Option<&Pose>) -> String {
 }
 
 /// Ground truth `ego_from_agent` per (agent, frame), from the pair messages against agent 0.
-fn ground_truth(pairs: &[PairMsg]) -> BTreeMap<(u32, u64), Pose> {
+pub fn ground_truth(pairs: &[PairMsg]) -> BTreeMap<(u32, u64), Pose> {
     pairs
         .iter()
         .filter(|p| p.target == 0 && p.has_gt == 1 && p.source_seq == p.target_seq)
@@ -505,7 +381,7 @@ fn rank(code: u32) -> u8 {
 }
 
 /// The best pose published per (agent, frame) (fusion upgrades a frame's pose as estimates arrive).
-fn latest_poses(poses: &[PoseMsg]) -> BTreeMap<(u32, u64), PoseMsg> {
+pub fn latest_poses(poses: &[PoseMsg]) -> BTreeMap<(u32, u64), PoseMsg> {
     let mut out: BTreeMap<(u32, u64), PoseMsg> = BTreeMap::new();
     for p in poses.iter().filter(|p| p.agent != 0) {
         let e = out.entry((p.agent, p.seq)).or_insert(*p);
@@ -517,7 +393,7 @@ fn latest_poses(poses: &[PoseMsg]) -> BTreeMap<(u32, u64), PoseMsg> {
 }
 
 /// The direct agent → ego estimates as poses (the best per agent and frame).
-fn direct_poses(pairs: &[PairMsg]) -> Vec<PoseMsg> {
+pub fn direct_poses(pairs: &[PairMsg]) -> Vec<PoseMsg> {
     pairs
         .iter()
         .filter(|p| p.target == 0 && p.source_seq == p.target_seq)
@@ -536,9 +412,13 @@ fn direct_poses(pairs: &[PairMsg]) -> Vec<PoseMsg> {
 
 /// Fused (or direct) poses against ground truth, in the replay's terms.
 fn summary_of(poses: &[PoseMsg], gt: &BTreeMap<(u32, u64), Pose>) -> Summary {
+    summarise(&records_of(poses, gt))
+}
+
+/// One record per agent frame with ground truth: the best pose published for it, and its error.
+pub fn records_of(poses: &[PoseMsg], gt: &BTreeMap<(u32, u64), Pose>) -> Vec<PairRecord> {
     let best = latest_poses(poses);
-    let records: Vec<PairRecord> = gt
-        .iter()
+    gt.iter()
         .map(|(&(agent, seq), g)| {
             let p = best.get(&(agent, seq));
             let status = match p.map(|p| Status::try_from(p.status)) {
@@ -564,8 +444,7 @@ fn summary_of(poses: &[PoseMsg], gt: &BTreeMap<(u32, u64), Pose>) -> Summary {
                 cost_ms: 0.0,
             }
         })
-        .collect();
-    summarise(&records)
+        .collect()
 }
 
 /// Every fused pose against the direct estimate of the same agent and frame.

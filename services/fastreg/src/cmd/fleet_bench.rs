@@ -1,0 +1,231 @@
+//! `fastreg fleet bench`: the fleet processes on the simulated test towns, N agents at R Hz for S
+//! seconds of sensor time per town, reported as one table: frames, pair estimates by status, right
+//! and wrong reported poses by distance, precision and recall, latency per stage, CPU and memory per
+//! process. The sweeps are cast once into a cache folder first, so the run measures the fleet, not
+//! the simulator.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use fastreg_messages::{PairMsg, Reason, STAGES, Stage, Status};
+use fastreg_tracking::replay::{BUCKETS, PAIR_RANGE_M, PairRecord, summarise};
+
+use super::demo::{direct_poses, ground_truth, latency_table, latest_poses, pct, records_of};
+use super::fleet_run::{Outcome, Scenario};
+use crate::cli::FleetBenchArgs;
+
+/// Per town: its outcome's figures that the table adds up.
+struct TownRun {
+    map: u32,
+    records: Vec<PairRecord>,
+    direct: Vec<PairRecord>,
+    out: Outcome,
+    wall_s: f64,
+}
+
+pub fn run(a: &FleetBenchArgs) -> Result<()> {
+    anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
+    anyhow::ensure!(a.rate_hz > 0.0 && a.seconds > 0.0, "--rate-hz and --seconds must be positive");
+    let frames = (a.seconds * a.rate_hz).round().max(1.0) as usize;
+    let weights = super::weights_path(a.weights.as_deref())?;
+    let cache = a.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("fastreg-sweeps"));
+    println!(
+        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}",
+        a.agents,
+        a.rate_hz,
+        a.seconds,
+        a.towns,
+        a.policy,
+        if a.no_tracking { " without tracking" } else { "" },
+        a.keypoints
+    );
+    println!("{}", super::info::runtime_line());
+    let mut runs = Vec::new();
+    for &map in &a.towns {
+        let agents = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
+        let ingest = fastreg_ingest::Args::try_parse_from([
+            "ingest",
+            "--agents",
+            &agents,
+            "--frames",
+            &frames.to_string(),
+            "--rate-hz",
+            &a.rate_hz.to_string(),
+            "--map",
+            &map.to_string(),
+            "--seed",
+            &a.seed.to_string(),
+            "--vehicles",
+            &a.agents.to_string(),
+        ])?;
+        let t = Instant::now();
+        let dir = fastreg_ingest::precast(&ingest, &cache).with_context(|| format!("casting town {map}"))?;
+        eprintln!("town {map}: sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
+        let log_dir = std::env::temp_dir().join(format!("fastreg-bench-{}-town{map}", std::process::id()));
+        let scenario = Scenario {
+            weights: weights.clone(),
+            prefix: format!("bench{}_{map}_", std::process::id()),
+            agents: a.agents,
+            frames,
+            rate_hz: a.rate_hz,
+            map,
+            seed: a.seed,
+            late: None,
+            leave: None,
+            keypoints: a.keypoints,
+            policy: a.policy.clone(),
+            no_tracking: a.no_tracking,
+            kill: None,
+            timeout_s: a.seconds + 120.0,
+            drain_s: 2.0,
+            buffer: 8,
+            cache: Some(cache.clone()),
+            keep_clouds: false,
+            log_dir: log_dir.clone(),
+            warm_up_s: (a.seconds / 4.0).min(30.0),
+        };
+        let t = Instant::now();
+        let out = scenario.run(&mut |_, _| {})?;
+        let wall_s = t.elapsed().as_secs_f64();
+        anyhow::ensure!(!out.timed_out, "town {map}: timed out (process logs in {})", log_dir.display());
+        if let Some(f) = &out.failed {
+            anyhow::bail!("town {map}: {f} exited and is not restarted (process logs in {})", log_dir.display());
+        }
+        let gt = ground_truth(&out.pairs);
+        let records = records_of(&out.poses, &gt);
+        let direct = records_of(&direct_poses(&out.pairs), &gt);
+        let s = summarise(&records);
+        eprintln!(
+            "town {map}: {} registrable agent frames, {} right ({:.3}), precision {:.4}; logs {}",
+            s.registrable,
+            s.registrable_right,
+            s.recall(),
+            s.precision(),
+            log_dir.display()
+        );
+        runs.push(TownRun { map, records, direct, out, wall_s });
+    }
+    print!("{}", table(a, &runs));
+    Ok(())
+}
+
+fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
+    let mut o = String::new();
+    let records: Vec<PairRecord> = runs.iter().flat_map(|r| r.records.iter().cloned()).collect();
+    let direct: Vec<PairRecord> = runs.iter().flat_map(|r| r.direct.iter().cloned()).collect();
+    let (s, d) = (summarise(&records), summarise(&direct));
+    let towns = runs.iter().map(|r| r.map.to_string()).collect::<Vec<_>>().join(",");
+    o += &format!("\nfleet bench, towns {towns}: {} agents at {} Hz, {} s each\n", a.agents, a.rate_hz, a.seconds);
+    // frames
+    let published: usize = runs.iter().map(|r| r.out.published.len()).sum();
+    let encoded: usize = runs.iter().map(|r| r.out.encoded.len()).sum();
+    let unanswered: usize = runs
+        .iter()
+        .map(|r| {
+            let best = latest_poses(&r.out.poses);
+            r.records
+                .iter()
+                .filter(|x| x.registrable() && !best.contains_key(&(x.source as u32, x.frame as u64)))
+                .count()
+        })
+        .sum();
+    o += "frames\n";
+    o += &format!(
+        "  agent frames published {published}, encoded {encoded} (features are computed for global registrations; tracking aligns the clouds)\n"
+    );
+    o += &format!(
+        "  dropped: registrable agent frames with no fused pose (stale or late) {unanswered} of {}\n",
+        s.registrable
+    );
+    // pair estimates
+    let mut by_status: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut waiting = 0;
+    for p in runs.iter().flat_map(|r| &r.out.pairs) {
+        if p.reason == Reason::NoTrack as u32 && p.status == Status::Unknown as u32 {
+            waiting += 1;
+            continue;
+        }
+        *by_status.entry(Status::try_from(p.status).map_or("?", Status::name)).or_default() += 1;
+    }
+    o += "pair estimates by status (every pair the matcher published)\n";
+    o += &format!(
+        "  {}, and {waiting} \"no track yet\" announcements\n",
+        by_status.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+    );
+    // accuracy
+    o += "fused agent → ego poses against ground truth\n";
+    o += "  distance    agent frames   reported right   reported wrong   right among registrable\n";
+    for (b, (lo, hi)) in BUCKETS.iter().enumerate() {
+        let (r, w, n) = s.by_distance[b];
+        let name = if hi.is_finite() { format!("{lo:.0}-{hi:.0} m") } else { format!("> {lo:.0} m") };
+        let in_bucket = |x: &&PairRecord| x.gt_distance_m >= *lo && x.gt_distance_m < *hi && x.registrable();
+        let reg = records.iter().filter(in_bucket).count();
+        let right = records.iter().filter(in_bucket).filter(|x| x.right()).count();
+        let share = if reg > 0 { format!("{right}/{reg}") } else { "-".into() };
+        o += &format!("  {name:<10} {n:>14} {r:>16} {w:>16} {share:>25}\n");
+    }
+    o += &format!(
+        "  precision of reported poses {:.4} ({}/{})   recall among registrable (≤ {PAIR_RANGE_M} m) {:.3} ({}/{})\n",
+        s.precision(),
+        s.reported_right,
+        s.reported,
+        s.recall(),
+        s.registrable_right,
+        s.registrable
+    );
+    o += &format!(
+        "  direct estimates of the same frames: precision {:.4} ({}/{}), recall {:.3} ({}/{})\n",
+        d.precision(),
+        d.reported_right,
+        d.reported,
+        d.recall(),
+        d.registrable_right,
+        d.registrable
+    );
+    o += &format!(
+        "  fused poses by status: unknown {}, registered {}, tracked {}, predicted {}\n",
+        s.by_status[0], s.by_status[1], s.by_status[2], s.by_status[3]
+    );
+    // latency
+    let computed = |p: &PairMsg| p.status != Status::Unknown as u32 || p.reason != Reason::NoTrack as u32;
+    let mut stamps: Vec<[u64; STAGES]> =
+        runs.iter().flat_map(|r| &r.out.pairs).filter(|p| computed(p)).map(|p| p.stamps_ns).collect();
+    stamps.extend(
+        runs.iter()
+            .flat_map(|r| &r.out.poses)
+            .filter(|p| p.status != Status::Unknown as u32 || p.reason != Reason::NoTrack as u32)
+            .map(|p| p.stamps_ns),
+    );
+    o += "latency per stage (every computed estimate and pose)\n";
+    o += &latency_table(&stamps);
+    for status in [Status::Tracked, Status::Registered] {
+        let mut v: Vec<f64> = runs
+            .iter()
+            .flat_map(|r| &r.out.poses)
+            .filter(|p| p.status == status as u32)
+            .filter_map(|p| {
+                let (a, b) = (p.stamps_ns[Stage::Sensor as usize], p.stamps_ns[Stage::FusionOut as usize]);
+                (a > 0 && b >= a).then(|| (b - a) as f64 * 1e-6)
+            })
+            .collect();
+        let n = v.len();
+        let (p50, p95, p99) = (pct(&mut v, 0.5), pct(&mut v, 0.95), pct(&mut v, 0.99));
+        let max = v.last().copied().unwrap_or(f64::NAN);
+        o += &format!(
+            "{:<30} {n:>6} {p50:>8.1} {p95:>8.1} {p99:>8.1} {max:>8.1}\n",
+            format!("sensor → fused pose, {}", status.name())
+        );
+    }
+    // processes
+    o += "processes, per town (CPU as a share of one core over the run; 2 cores are 200 %)\n";
+    for r in runs {
+        o += &format!("town {} ({:.0} s wall)\n", r.map, r.wall_s);
+        o += &r.out.usage.as_ref().map_or(String::new(), super::usage::Usage::table);
+        if !r.out.restarts.is_empty() {
+            o += &format!("restarts: {:?}\n", r.out.restarts);
+        }
+    }
+    o
+}

@@ -1,0 +1,249 @@
+//! One run of the fleet on a simulated scene, watched from outside: the processes of the demo and
+//! of `fleet bench` (ingest, encoder, matcher, fusion over iceoryx2), started and supervised here,
+//! with every cloud, feature, pair estimate and fused pose they publish collected for the report.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use fastreg_messages::ipc;
+use fastreg_messages::{PairMsg, PoseMsg};
+use fastreg_registration::Pose;
+
+use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
+use super::usage::Usage;
+
+/// The fleet's processes, as the supervisor names them.
+pub const PROCESSES: [&str; 4] = ["ingest", "encoder", "matcher", "fusion"];
+
+/// A simulated fleet run.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    pub weights: PathBuf,
+    pub prefix: String,
+    pub agents: u32,
+    pub frames: usize,
+    pub rate_hz: f64,
+    pub map: u32,
+    pub seed: u64,
+    /// `(agent, frame)` at which one agent joins, and one leaves.
+    pub late: Option<(u32, usize)>,
+    pub leave: Option<(u32, usize)>,
+    pub keypoints: fastreg_network::Centres,
+    pub policy: String,
+    pub no_tracking: bool,
+    /// Fault injection: kill this process with SIGKILL so many seconds in.
+    pub kill: Option<(String, f64)>,
+    pub timeout_s: f64,
+    /// Seconds to keep collecting after ingest finished.
+    pub drain_s: f64,
+    /// Frames ingest reads ahead (all of a short scene: its sweeps are cast before the run).
+    pub buffer: usize,
+    /// A folder of cast sweeps for ingest (`--cache`).
+    pub cache: Option<PathBuf>,
+    /// Keep the agents' clouds of the last frames (ground-truth overlap, merged cloud, map).
+    pub keep_clouds: bool,
+    pub log_dir: PathBuf,
+    /// Seconds after the start at which the processes' warm resident set is read.
+    pub warm_up_s: f64,
+}
+
+/// What the run published, and what it cost.
+#[derive(Debug, Default)]
+pub struct Outcome {
+    pub pairs: Vec<PairMsg>,
+    pub poses: Vec<PoseMsg>,
+    /// True `world_from_sensor` per (agent, frame), from the clouds' headers.
+    pub world: BTreeMap<(u32, u64), Pose>,
+    /// The last eight frames' clouds per (agent, frame), when kept.
+    pub clouds: BTreeMap<(u32, u64), Vec<[f32; 4]>>,
+    /// Agent frames published by ingest, and those the encoder encoded.
+    pub published: BTreeSet<(u32, u64)>,
+    pub encoded: BTreeSet<(u32, u64)>,
+    pub usage: Option<Usage>,
+    pub restarts: Vec<(String, u32)>,
+    pub timed_out: bool,
+    pub killed: Option<String>,
+    /// A process that failed and is not restarted (ingest, which is never restarted).
+    pub failed: Option<String>,
+}
+
+impl Scenario {
+    fn fleet(&self) -> FleetFile {
+        let spec = |name: &str, binary: &str, args: Vec<String>, delay: f64| ProcessSpec {
+            name: name.into(),
+            binary: binary.into(),
+            args,
+            restart: if name == "ingest" { Restart::Never } else { Restart::OnFailure },
+            start_delay_s: delay,
+        };
+        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        let mut matcher = s(&["--ego", "0", "--policy", &self.policy]);
+        let keypoints = self.keypoints.to_string();
+        let mut encoder = s(&["--keypoints", &keypoints]);
+        if self.no_tracking {
+            matcher.push("--no-tracking".into());
+            encoder.extend(s(&["--encode", "all"]));
+        } else {
+            encoder.extend(s(&["--nice", "5"]));
+        }
+        let agent_list = (0..self.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
+        let at = |v: Option<(u32, usize)>| v.map_or(String::new(), |(a, f)| format!("{a}:{f}"));
+        let mut ingest = s(&[
+            "--agents",
+            &agent_list,
+            "--vehicles",
+            &self.agents.to_string(),
+            "--late",
+            &at(self.late),
+            "--leave",
+            &at(self.leave),
+            "--frames",
+            &self.frames.to_string(),
+            "--rate-hz",
+            &self.rate_hz.to_string(),
+            "--map",
+            &self.map.to_string(),
+            "--seed",
+            &self.seed.to_string(),
+            "--start-delay-s",
+            "1.5",
+            "--buffer",
+            &self.buffer.to_string(),
+        ]);
+        if let Some(c) = &self.cache {
+            ingest.extend(["--cache".to_string(), c.display().to_string()]);
+        }
+        FleetFile {
+            prefix: self.prefix.clone(),
+            weights: Some(self.weights.clone()),
+            processes: vec![
+                spec("fusion", "fastreg-fusion", s(&["--ego", "0"]), 0.0),
+                spec("matcher", "fastreg-matcher", matcher, 0.0),
+                spec("encoder", "fastreg-encoder", encoder, 0.3),
+                spec("ingest", "fastreg-ingest", ingest, 0.0),
+            ],
+        }
+    }
+
+    /// Runs the fleet until ingest has published every frame (and `drain_s` more), calling
+    /// `on_pair` for every pair estimate as it arrives.
+    pub fn run(&self, on_pair: &mut dyn FnMut(&PairMsg, &Outcome)) -> Result<Outcome> {
+        let fleet = self.fleet();
+        if let Some((name, _)) = &self.kill {
+            anyhow::ensure!(fleet.processes.iter().any(|p| &p.name == name), "--kill: no process `{name}`");
+        }
+        // this process's own node joins the run's deployment (read by `ipc::config`)
+        // SAFETY: set before this process starts threads of its own; nothing reads it concurrently.
+        unsafe {
+            std::env::set_var(ipc::PREFIX_ENV, &self.prefix);
+        }
+        let config = ipc::config()?;
+        let node = ipc::node("demo", &config)?;
+        let err = |what: &'static str| {
+            move |e: fastreg_messages::ipc::SubscriberCreateError| anyhow::anyhow!("{what} subscriber: {e:?}")
+        };
+        let pairs_svc = ipc::pairs_service(&node)?;
+        let pairs = pairs_svc.subscriber_builder().create().map_err(err("pairs"))?;
+        let poses_svc = ipc::poses_service(&node)?;
+        let poses = poses_svc.subscriber_builder().create().map_err(err("poses"))?;
+        let mut cloud_subs = Vec::new();
+        let mut feature_subs = Vec::new();
+        for id in 0..self.agents {
+            let svc = ipc::cloud_service(&node, id)?;
+            let sub = svc.subscriber_builder().create().map_err(err("cloud"))?;
+            cloud_subs.push((id, svc, sub));
+            let svc = ipc::features_service(&node, id)?;
+            let sub = svc.subscriber_builder().create().map_err(err("features"))?;
+            feature_subs.push((id, svc, sub));
+        }
+        catch_signals();
+        let mut out = Outcome::default();
+        let mut sup = Supervisor::start(&fleet, Some(&self.log_dir))?;
+        let mut usage = Usage::new(self.warm_up_s);
+        let mut sampled: Option<Instant> = None;
+        let mut done_at: Option<Instant> = None;
+        let started = Instant::now();
+        while !stop_requested() {
+            sup.poll()?;
+            if let Some((name, at)) = &self.kill
+                && out.killed.is_none()
+                && started.elapsed().as_secs_f64() >= *at
+                && let Some(pid) = sup.pid(name)
+            {
+                // SAFETY: kill(2) on a child of ours.
+                unsafe {
+                    libc::kill(pid as libc::pid_t, libc::SIGKILL);
+                }
+                out.killed = Some(format!("{name} (pid {pid})"));
+            }
+            for (id, _, sub) in &cloud_subs {
+                while let Ok(Some(s)) = sub.receive() {
+                    let seq = s.user_header().seq;
+                    out.published.insert((*id, seq));
+                    if s.user_header().has_gt == 1
+                        && let Some(p) = fastreg_messages::pose_of(&s.user_header().gt_world_from_sensor)
+                    {
+                        out.world.insert((*id, seq), p);
+                    }
+                    if self.keep_clouds {
+                        out.clouds
+                            .insert((*id, seq), s.payload().iter().map(|p| [p.x, p.y, p.z, p.intensity]).collect());
+                        // the last eight frames only (a global's estimate arrives a few frames late)
+                        out.clouds.retain(|&(_, s), _| s + 8 > seq);
+                    }
+                }
+            }
+            for (id, _, sub) in &feature_subs {
+                while let Ok(Some(s)) = sub.receive() {
+                    out.encoded.insert((*id, s.user_header().seq));
+                }
+            }
+            while let Ok(Some(s)) = pairs.receive() {
+                let m = *s;
+                on_pair(&m, &out);
+                out.pairs.push(m);
+            }
+            while let Ok(Some(s)) = poses.receive() {
+                out.poses.push(*s);
+            }
+            if sampled.is_none_or(|t| t.elapsed() > Duration::from_millis(250)) {
+                sampled = Some(Instant::now());
+                for name in PROCESSES {
+                    if let Some(pid) = sup.pid(name) {
+                        usage.sample(name, pid);
+                    }
+                }
+            }
+            if let Some(name) = PROCESSES.iter().find(|n| sup.failed(n).is_some()) {
+                out.failed = Some(format!("{name} ({})", sup.failed(name).unwrap_or("?")));
+                break;
+            }
+            if done_at.is_none() && sup.finished("ingest") {
+                done_at = Some(Instant::now());
+            }
+            if done_at.is_some_and(|t| t.elapsed() > Duration::from_secs_f64(self.drain_s)) {
+                break;
+            }
+            if started.elapsed() > Duration::from_secs_f64(self.timeout_s) {
+                out.timed_out = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        for name in PROCESSES {
+            if let Some(pid) = sup.pid(name) {
+                usage.sample(name, pid);
+            }
+        }
+        sup.stop(Duration::from_secs(3));
+        out.restarts = sup.restarts().into_iter().filter(|r| r.1 > 0).collect();
+        out.usage = Some(usage);
+        drop(sup);
+        drop((cloud_subs, feature_subs));
+        drop((pairs, poses, pairs_svc, poses_svc, node));
+        ipc::remove_leftovers(&self.prefix);
+        Ok(out)
+    }
+}
