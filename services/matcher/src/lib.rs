@@ -92,6 +92,39 @@ struct CloudPorts {
     recent: Vec<(Header, Arc<TrackCloud>)>,
     /// The agent's lidar odometry over its clouds: every pair's track predicts from it.
     odometry: Odometry,
+    /// Clouds received but not yet prepared for tracking nor stepped through the odometry: an
+    /// agent's clouds are settled when a tracked pair of it needs them, so that the agents without
+    /// a track (most of a large fleet's pairs are out of range) do not delay the tracked poses.
+    pending: Vec<(Header, PointCloud)>,
+}
+
+impl CloudPorts {
+    /// Prepares the pending clouds for tracking and steps the odometry through them, in order.
+    fn settle(&mut self, id: u32, cfg: &CloudConfig) {
+        for (h, pc) in std::mem::take(&mut self.pending) {
+            match TrackCloud::new(&pc, cfg) {
+                Ok(tc) => {
+                    let tc = Arc::new(tc);
+                    let t0 = Instant::now();
+                    match self.odometry.update(h.seq, sensor_s(&h), tc.clone()) {
+                        Ok(step) => tracing::debug!(
+                            agent = id,
+                            seq = h.seq,
+                            ms = t0.elapsed().as_secs_f64() * 1e3,
+                            ?step,
+                            "odometry"
+                        ),
+                        Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
+                    }
+                    self.recent.push((h, tc));
+                    if self.recent.len() > RECENT {
+                        self.recent.remove(0);
+                    }
+                }
+                Err(e) => tracing::warn!(agent = id, seq = h.seq, "cloud not usable for tracking: {e}"),
+            }
+        }
+    }
 }
 
 struct FeaturePorts {
@@ -184,6 +217,7 @@ fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
         last_seen: Instant::now(),
         recent: Vec::new(),
         odometry: Odometry::new(OdometryConfig::default()),
+        pending: Vec::new(),
     })
 }
 
@@ -387,26 +421,12 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 h.stamps_ns[Stage::MatcherIn as usize] = now_ns();
                 let pc = PointCloud::new(s.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
                 drop(s);
-                match TrackCloud::new(&pc, &cloud_cfg) {
-                    Ok(tc) => {
-                        let tc = Arc::new(tc);
-                        let t0 = Instant::now();
-                        match p.odometry.update(h.seq, sensor_s(&h), tc.clone()) {
-                            Ok(step) => tracing::debug!(
-                                agent = id,
-                                seq = h.seq,
-                                ms = t0.elapsed().as_secs_f64() * 1e3,
-                                ?step,
-                                "odometry"
-                            ),
-                            Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
-                        }
-                        p.recent.push((h, tc));
-                        if p.recent.len() > RECENT {
-                            p.recent.remove(0);
-                        }
-                    }
-                    Err(e) => tracing::warn!(agent = id, seq = h.seq, "cloud not usable for tracking: {e}"),
+                p.pending.push((h, pc));
+                // a backlog is settled at once (only the newest cloud is worth waiting for)
+                if p.pending.len() > 1 {
+                    let newest = p.pending.pop();
+                    p.settle(id, &cloud_cfg);
+                    p.pending.extend(newest);
                 }
             }
         }
@@ -441,7 +461,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         }
         let mut present: Vec<u32> = clouds
             .iter()
-            .filter(|(_, p)| !p.recent.is_empty())
+            .filter(|(_, p)| !p.recent.is_empty() || !p.pending.is_empty())
             .map(|(id, _)| *id)
             .chain(features.iter().filter(|(_, p)| p.latest.is_some()).map(|(id, _)| *id))
             .collect();
@@ -462,9 +482,26 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 }
             });
         }
-        let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
-        // 1. tracking: every pair whose clouds are new since its last frame
-        for (&(s, t), st) in pairs.iter_mut() {
+        // 1. tracking: every pair whose clouds are new since its last frame; the tracked pairs first,
+        // settling only their agents' clouds, then every other agent's, then the other pairs
+        let mut order: Vec<(bool, (u32, u32))> =
+            pairs.iter().map(|(k, st)| (!st.tracker.is_tracking() || a.no_tracking, *k)).collect();
+        order.sort_unstable();
+        let mut settled_all = false;
+        for (untracked, (s, t)) in order {
+            if untracked && !settled_all {
+                for (&id, p) in clouds.iter_mut() {
+                    p.settle(id, &cloud_cfg);
+                }
+                settled_all = true;
+            }
+            for id in [s, t] {
+                if let Some(p) = clouds.get_mut(&id) {
+                    p.settle(id, &cloud_cfg);
+                }
+            }
+            let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
+            let Some(st) = pairs.get_mut(&(s, t)) else { continue };
             let (Some((hs, cs)), Some((ht, ct))) = (newest_cloud(s), newest_cloud(t)) else { continue };
             let key = (hs.seq, ht.seq);
             if st.tracked.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1)
@@ -501,6 +538,10 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 Err(e) => tracing::warn!(source = s, target = t, "tracking failed: {e}"),
             }
         }
+        for (&id, p) in clouds.iter_mut() {
+            p.settle(id, &cloud_cfg);
+        }
+        let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
         // 2. the schedule: at each new ego frame, and when a pair appears, which pairs get a global
         // registration
         let ego_now = newest_cloud(ego)
