@@ -236,6 +236,18 @@ fn encoder_drops_malformed_and_oversized_clouds() {
     }
 }
 
+/// `fastreg stats` with no fleet to watch says so and fails, instead of printing a table of nothing.
+#[test]
+fn stats_says_when_no_fleet_runs() {
+    let prefix = format!("nofleet{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
+    let out = run("fastreg", &["stats", "--prefix", &prefix, "--duration-s", "1.5", "--interval-s", "0.5"]);
+    let (text, err) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(!out.status.success(), "{text}");
+    assert!(err.contains("no fleet is running") && text.contains("no fleet is running"), "{text}\n{err}");
+    assert!(!text.contains("NaN"), "{text}");
+}
+
 /// `fastreg stats` watching a running demo reports every stage's latency and writes a valid trace.
 #[test]
 fn stats_watches_a_running_fleet_and_writes_a_trace() {
@@ -390,7 +402,7 @@ binary = "fastreg-matcher"
         .output()
         .expect("fleet up");
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{err}");
+    assert_eq!(out.status.code(), Some(i32::from(fastreg_messages::EXIT_CONFIG)), "{err}");
     assert!(t.elapsed() < Duration::from_secs(30), "stops at once, {:?}\n{err}", t.elapsed());
     assert!(err.contains("configuration error") && !err.contains("restarting"), "{err}");
     // the process that stopped the fleet was started once, and its log names the file
@@ -409,4 +421,29 @@ fn demo_fails_when_ingest_is_killed() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("ingest") && err.contains("not restarted"), "{err}");
+}
+
+/// `fleet soak`, one minute: a process killed every 15 s is restarted, fused poses of new frames
+/// flow again within seconds, no agent is lost, and the deployment leaves nothing behind.
+#[test]
+fn soak_survives_a_kill_every_15_s() {
+    let cache = common::temp_dir("soak-sweeps");
+    let cache_s = cache.display().to_string();
+    let args = ["fleet", "soak", "--agents", "4", "--seconds", "60", "--kill-every-s", "15", "--cache", &cache_s];
+    let out = run("fastreg", &args);
+    let (text, err) = (String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{text}\n{err}");
+    let kills: Vec<&str> = text.lines().filter(|l| l.contains("(pid ")).collect();
+    assert_eq!(kills.len(), 3, "a kill at 15, 30 and 45 s\n{text}");
+    for k in &kills {
+        let f: Vec<&str> = k.split_whitespace().collect();
+        // name (pid N) at restart recovery dropped
+        let restart: Option<f64> = f.get(4).and_then(|v| v.parse().ok());
+        let recovery: Option<f64> = f.get(5).and_then(|v| v.parse().ok());
+        assert!(restart.is_some_and(|r| r < 5.0), "restarted: {k}\n{text}");
+        assert!(recovery.is_some_and(|r| r < 10.0), "recovered: {k}\n{text}");
+    }
+    assert!(text.contains("agents lost (no pose in the last 10 s): 0"), "{text}");
+    assert!(text.contains("left in /dev/shm and /tmp/iceoryx2 after the stop: 0"), "{text}");
+    let _ = std::fs::remove_dir_all(&cache);
 }

@@ -192,6 +192,36 @@ pub enum FleetCommand {
     /// The fleet's processes on the simulated test towns, N agents at R Hz for S seconds each: one
     /// table of frames, estimates by status, right and wrong by distance, latency, CPU and memory.
     Bench(FleetBenchArgs),
+    /// The fleet on a long simulated drive while a random process (encoder, matcher, fusion or
+    /// ingest) is killed with SIGKILL at an interval: restarts, recovery, agents lost, memory, and
+    /// what the deployment leaves behind.
+    Soak(FleetSoakArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FleetSoakArgs {
+    #[arg(long, default_value_t = 8)]
+    pub agents: u32,
+    #[arg(long, default_value_t = 5.0)]
+    pub rate_hz: f64,
+    /// Seconds the fleet runs.
+    #[arg(long, default_value_t = 600.0)]
+    pub seconds: f64,
+    /// Seconds between kills.
+    #[arg(long, default_value_t = 30.0)]
+    pub kill_every_s: f64,
+    /// Simulated town (21-24: the test towns).
+    #[arg(long, default_value_t = 21)]
+    pub town: u32,
+    #[arg(long, default_value_t = 3)]
+    pub seed: u64,
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
+    pub keypoints: fastreg_network::Centres,
+    /// Folder of cast sweeps, reused between runs (default: `fastreg-sweeps` in the temp folder).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -66,13 +66,13 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let last_agent = a.agents - 1;
     // agent 2 leaves (not the ego, not the late joiner)
     let leaving = (a.agents >= 4 && a.leave_frame > 0).then_some(2u32);
-    let kill = match &a.kill {
+    let kills = match &a.kill {
         Some(k) => {
             let (name, secs) =
                 k.split_once(':').ok_or_else(|| anyhow::anyhow!("--kill {k}: expected PROCESS:SECONDS"))?;
-            Some((name.to_string(), secs.parse::<f64>().map_err(|e| anyhow::anyhow!("--kill {k}: {e}"))?))
+            vec![(name.to_string(), secs.parse::<f64>().map_err(|e| anyhow::anyhow!("--kill {k}: {e}"))?)]
         }
-        None => None,
+        None => Vec::new(),
     };
     let log_dir = std::env::temp_dir().join(format!("fastreg-demo-{}", std::process::id()));
     let scenario = Scenario {
@@ -88,7 +88,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         keypoints: a.keypoints,
         policy: a.policy.clone(),
         no_tracking: a.no_tracking,
-        kill,
+        kills,
+        soak: false,
         timeout_s: a.timeout_s,
         drain_s: a.drain_s,
         // the scene is short: every sweep is cast before the first is published
@@ -120,7 +121,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         }
     };
     let out = scenario.run(&mut on_pair)?;
-    if let Some(k) = &out.killed {
+    for (k, _) in &out.killed {
         println!("demo: killed {k} with SIGKILL");
     }
     if out.timed_out {

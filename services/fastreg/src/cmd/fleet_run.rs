@@ -33,8 +33,11 @@ pub struct Scenario {
     pub keypoints: fastreg_network::Centres,
     pub policy: String,
     pub no_tracking: bool,
-    /// Fault injection: kill this process with SIGKILL so many seconds in.
-    pub kill: Option<(String, f64)>,
+    /// Fault injection: kill these processes with SIGKILL, each so many seconds in.
+    pub kills: Vec<(String, f64)>,
+    /// Soak mode: ingest follows a shared sensor clock and is restarted like the others (a
+    /// restarted ingest resumes at the current tick), and the run ends after `timeout_s`.
+    pub soak: bool,
     pub timeout_s: f64,
     /// Seconds to keep collecting after ingest finished.
     pub drain_s: f64,
@@ -58,13 +61,18 @@ pub struct Outcome {
     pub world: BTreeMap<(u32, u64), Pose>,
     /// The last eight frames' clouds per (agent, frame), when kept.
     pub clouds: BTreeMap<(u32, u64), Vec<[f32; 4]>>,
-    /// Agent frames published by ingest, and those the encoder encoded.
-    pub published: BTreeSet<(u32, u64)>,
+    /// Agent frames published by ingest (with their sensor stamps), and those the encoder encoded.
+    pub published: BTreeMap<(u32, u64), u64>,
     pub encoded: BTreeSet<(u32, u64)>,
     pub usage: Option<Usage>,
     pub restarts: Vec<(String, u32)>,
     pub timed_out: bool,
-    pub killed: Option<String>,
+    /// Each kill: the process (with its pid) and the seconds since the start it was sent at.
+    pub killed: Vec<(String, f64)>,
+    /// Each restart: the process and the seconds since the start.
+    pub restarted: Vec<(String, f64)>,
+    /// When the run started (stage stamps are on the same monotonic clock).
+    pub started_ns: u64,
     /// A process that failed and is not restarted (ingest, which is never restarted).
     pub failed: Option<String>,
 }
@@ -75,7 +83,7 @@ impl Scenario {
             name: name.into(),
             binary: binary.into(),
             args,
-            restart: if name == "ingest" { Restart::Never } else { Restart::OnFailure },
+            restart: if name == "ingest" && !self.soak { Restart::Never } else { Restart::OnFailure },
             start_delay_s: delay,
         };
         let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
@@ -115,6 +123,12 @@ impl Scenario {
         if let Some(c) = &self.cache {
             ingest.extend(["--cache".to_string(), c.display().to_string()]);
         }
+        if self.soak {
+            // a shared clock from a moment ahead of the start: tick n is frame n of the drive, also
+            // for an ingest restarted in the middle
+            let epoch = fastreg_messages::realtime_ns() as f64 * 1e-9 + 2.0;
+            ingest.extend(["--epoch-unix-s".to_string(), format!("{epoch:.3}"), "--repeat".into(), "0".into()]);
+        }
         FleetFile {
             prefix: self.prefix.clone(),
             weights: Some(self.weights.clone()),
@@ -131,7 +145,7 @@ impl Scenario {
     /// `on_pair` for every pair estimate as it arrives.
     pub fn run(&self, on_pair: &mut dyn FnMut(&PairMsg, &Outcome)) -> Result<Outcome> {
         let fleet = self.fleet();
-        if let Some((name, _)) = &self.kill {
+        for (name, _) in &self.kills {
             anyhow::ensure!(fleet.processes.iter().any(|p| &p.name == name), "--kill: no process `{name}`");
         }
         // this process's own node joins the run's deployment (read by `ipc::config`)
@@ -165,23 +179,32 @@ impl Scenario {
         let mut sampled: Option<Instant> = None;
         let mut done_at: Option<Instant> = None;
         let started = Instant::now();
+        out.started_ns = fastreg_messages::now_ns();
+        let mut kills = self.kills.clone();
+        kills.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let mut kills = kills.into_iter().peekable();
         while !stop_requested() {
-            sup.poll()?;
-            if let Some((name, at)) = &self.kill
-                && out.killed.is_none()
-                && started.elapsed().as_secs_f64() >= *at
-                && let Some(pid) = sup.pid(name)
+            let now_s = started.elapsed().as_secs_f64();
+            for name in sup.poll()? {
+                out.restarted.push((name, now_s));
+            }
+            if let Some((name, at)) = kills.peek()
+                && now_s >= *at
             {
-                // SAFETY: kill(2) on a child of ours.
-                unsafe {
-                    libc::kill(pid as libc::pid_t, libc::SIGKILL);
+                if let Some(pid) = sup.pid(name) {
+                    // SAFETY: kill(2) on a child of ours.
+                    unsafe {
+                        libc::kill(pid as libc::pid_t, libc::SIGKILL);
+                    }
+                    out.killed.push((format!("{name} (pid {pid})"), now_s));
                 }
-                out.killed = Some(format!("{name} (pid {pid})"));
+                kills.next();
             }
             for (id, _, sub) in &cloud_subs {
                 while let Ok(Some(s)) = sub.receive() {
                     let seq = s.user_header().seq;
-                    out.published.insert((*id, seq));
+                    out.published
+                        .insert((*id, seq), s.user_header().stamps_ns[fastreg_messages::Stage::Sensor as usize]);
                     if s.user_header().has_gt == 1
                         && let Some(p) = fastreg_messages::pose_of(&s.user_header().gt_world_from_sensor)
                     {
@@ -227,7 +250,7 @@ impl Scenario {
                 break;
             }
             if started.elapsed() > Duration::from_secs_f64(self.timeout_s) {
-                out.timed_out = true;
+                out.timed_out = !self.soak;
                 break;
             }
             std::thread::sleep(Duration::from_millis(20));

@@ -13,6 +13,7 @@ mod eval;
 mod fleet;
 mod fleet_bench;
 mod fleet_run;
+mod fleet_soak;
 mod icp;
 mod info;
 mod live;
@@ -47,6 +48,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Fleet { command: crate::cli::FleetCommand::Replay(a) } => replay::replay(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Calibrate(a) } => replay::calibrate(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Bench(a) } => fleet_bench::run(&a),
+        Command::Fleet { command: crate::cli::FleetCommand::Soak(a) } => fleet_soak::run(&a),
         Command::Ingest(a) => service(|| fastreg_ingest::run(&a)),
         Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),
         Command::Matcher(a) => service(|| fastreg_matcher::run(&a)),
