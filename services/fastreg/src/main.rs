@@ -12,7 +12,8 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("fastreg: error: {e:#}");
-            std::process::ExitCode::FAILURE
+            // EX_CONFIG when a configuration error stopped it (a fleet's service manager reads it)
+            std::process::ExitCode::from(fastreg_messages::exit_status(e.as_ref()))
         }
     }
 }

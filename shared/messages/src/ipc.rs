@@ -59,11 +59,26 @@ pub fn config_with_prefix(prefix: &str) -> Result<Config> {
 }
 
 pub fn node(name: &str, config: &Config) -> Result<Node<Svc>> {
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&NodeName::new(name).map_err(fail(format!("node name `{name}`")))?)
         .config(config)
         .create::<Svc>()
-        .map_err(fail(format!("creating node `{name}`")))
+        .map_err(fail(format!("creating node `{name}`")))?;
+    owner_only(&config.global.prefix.to_string());
+    Ok(node)
+}
+
+/// iceoryx2 creates the deployment's `global_mgmt` segment writable by every user (0666); the
+/// fleet runs as one user, so it is made the owner's alone (0600).
+fn owner_only(prefix: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        let name = e.file_name();
+        if name.to_string_lossy().starts_with(prefix) && e.metadata().is_ok_and(|m| m.permissions().mode() & 0o077 != 0)
+        {
+            let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+        }
+    }
 }
 
 /// How many live processes hold a node of the deployment of `config` (a `fastreg stats` of a

@@ -64,6 +64,8 @@ impl FleetFile {
         {
             f.weights = Some(path.parent().unwrap_or(Path::new(".")).join(w));
         }
+        fastreg_messages::ipc::config_with_prefix(&f.prefix)
+            .with_context(|| format!("{}: prefix `{}`", path.display(), f.prefix))?;
         let mut names = std::collections::BTreeSet::new();
         for p in &f.processes {
             if !names.insert(&p.name) {
@@ -241,13 +243,16 @@ impl Supervisor {
             let p = &mut self.procs[i];
             if status.code() == Some(i32::from(fastreg_messages::EXIT_CONFIG)) {
                 p.failed = Some(status.to_string());
-                bail!(
-                    "{} stopped on a configuration error ({status}); its log says why{}",
-                    p.spec.name,
-                    self.log_dir
-                        .as_ref()
-                        .map_or(String::new(), |d| format!(": {}", d.join(format!("{}.log", p.spec.name)).display()))
-                );
+                let log = self
+                    .log_dir
+                    .as_ref()
+                    .map_or(String::new(), |d| format!(": {}", d.join(format!("{}.log", p.spec.name)).display()));
+                // the fleet's own exit status says the same, so that its service manager does not restart it
+                return Err(fastreg_messages::ConfigError(format!(
+                    "{} stopped on a configuration error ({status}); its log says why{log}",
+                    p.spec.name
+                ))
+                .into());
             }
             let again = match p.spec.restart {
                 Restart::Always => true,
@@ -321,7 +326,7 @@ impl Drop for Supervisor {
 
 /// `fastreg fleet up FILE`: runs until Ctrl-C (or until every process has finished).
 pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
-    let f = FleetFile::load(file)?;
+    let f = FleetFile::load(file).map_err(|e| fastreg_messages::ConfigError(format!("{e:#}")))?;
     catch_signals();
     let mut sup = Supervisor::start(&f, log_dir)?;
     eprintln!("fleet: {} processes up (prefix {}); Ctrl-C stops them", f.processes.len(), f.prefix);
@@ -346,6 +351,14 @@ pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
         if n > 0 {
             eprintln!("fleet: {name} was restarted {n} times");
         }
+    }
+    drop(sup);
+    // the deployment's last files, once no process of it is left
+    if fastreg_messages::ipc::config_with_prefix(&f.prefix)
+        .and_then(|c| fastreg_messages::ipc::alive_nodes(&c))
+        .is_ok_and(|n| n == 0)
+    {
+        fastreg_messages::ipc::remove_leftovers(&f.prefix);
     }
     outcome
 }

@@ -98,11 +98,12 @@ pub fn run(a: &StatsArgs) -> Result<()> {
         Some(p) => ipc::config_with_prefix(p)?,
         None => ipc::config()?,
     };
+    let prefix = config.global.prefix.to_string();
+    let no_fleet = format!(
+        "no fleet is running under the iceoryx2 prefix `{prefix}` (start one with `fastreg fleet up` or `fastreg demo --prefix`)"
+    );
     if ipc::alive_nodes(&config)? == 0 {
-        anyhow::bail!(
-            "no fleet is running under the iceoryx2 prefix `{}` (start one with `fastreg fleet up` or `fastreg demo --prefix`)",
-            config.global.prefix
-        );
+        eprintln!("stats: {no_fleet}; waiting for one");
     }
     let node = ipc::node("stats", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
@@ -139,7 +140,12 @@ pub fn run(a: &StatsArgs) -> Result<()> {
         }
         if last_print.elapsed().as_secs_f64() >= a.interval_s {
             last_print = Instant::now();
-            if !a.quiet {
+            // this reader's own node is the only one: nothing to watch
+            if all.is_empty() && ipc::alive_nodes(&config).is_ok_and(|n| n <= 1) {
+                if !a.quiet {
+                    println!("--- {:.0} s: {no_fleet}", start.elapsed().as_secs_f64());
+                }
+            } else if !a.quiet {
                 println!(
                     "--- {:.0} s, {} messages\n{}\nsensor → pair estimate, per source agent:\n{}",
                     start.elapsed().as_secs_f64(),
@@ -153,6 +159,13 @@ pub fn run(a: &StatsArgs) -> Result<()> {
             }
         }
         std::thread::sleep(Duration::from_millis(20));
+    }
+    if all.is_empty() {
+        drop((pairs, poses, link, pairs_svc, poses_svc, link_svc, node));
+        if ipc::alive_nodes(&config).is_ok_and(|n| n == 0) {
+            ipc::remove_leftovers(&prefix);
+        }
+        anyhow::bail!("{no_fleet}: no message arrived in {:.0} s", start.elapsed().as_secs_f64());
     }
     println!("{}\nsensor → pair estimate, per source agent:\n{}", latency_table(&all), per_agent(&e2e));
     if let Some(l) = &link_status {
@@ -168,6 +181,11 @@ pub fn run(a: &StatsArgs) -> Result<()> {
         std::fs::write(p, format!("{{\"traceEvents\":[\n{body}\n]}}\n"))
             .with_context(|| format!("writing {}", p.display()))?;
         println!("trace written to {}", p.display());
+    }
+    // a stats reader that outlived the fleet leaves nothing behind
+    drop((pairs, poses, link, pairs_svc, poses_svc, link_svc, node));
+    if ipc::alive_nodes(&config).is_ok_and(|n| n == 0) {
+        ipc::remove_leftovers(&prefix);
     }
     Ok(())
 }
