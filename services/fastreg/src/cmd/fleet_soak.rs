@@ -39,7 +39,8 @@ pub fn leftovers(prefix: &str) -> Vec<String> {
 
 pub fn run(a: &FleetSoakArgs) -> Result<()> {
     anyhow::ensure!(a.agents >= 2 && a.seconds > 0.0 && a.kill_every_s > 0.0, "--agents ≥ 2, positive times");
-    let frames = (a.seconds * a.rate_hz).ceil() as usize + 50;
+    // the length of `fleet bench --seconds` at the same rate, so both share one cast drive
+    let frames = (a.seconds * a.rate_hz).round().max(1.0) as usize;
     let cache = a.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("fastreg-sweeps"));
     let agents = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
     let ingest = fastreg_ingest::Args::try_parse_from([
