@@ -128,7 +128,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         eprintln!("demo: timed out after {} s", a.timeout_s);
     }
     let (got_pairs, got_poses, world, clouds) = (&out.pairs, &out.poses, &out.world, &out.clouds);
-    let gt = ground_truth(got_pairs);
+    let gt = ground_truth(world);
     // fused poses of the last frame
     if let Some(last) = got_poses.iter().map(|p| p.seq).max() {
         println!("\nfused poses in agent 0's frame at frame {last}:");
@@ -363,12 +363,13 @@ fn pose_line(p: &PoseMsg, gt: Option<&Pose>) -> String {
     }
 }
 
-/// Ground truth `ego_from_agent` per (agent, frame), from the pair messages against agent 0.
-pub fn ground_truth(pairs: &[PairMsg]) -> BTreeMap<(u32, u64), Pose> {
-    pairs
+/// Ground truth `ego_from_agent` per (agent, frame) for every frame that the agent and agent 0 both
+/// published, from the clouds' true `world_from_sensor` (so a frame the fleet dropped counts too).
+pub fn ground_truth(world: &BTreeMap<(u32, u64), Pose>) -> BTreeMap<(u32, u64), Pose> {
+    world
         .iter()
-        .filter(|p| p.target == 0 && p.has_gt == 1 && p.source_seq == p.target_seq)
-        .map(|p| ((p.source, p.target_seq), pose_of(&p.gt_target_from_source)))
+        .filter(|((agent, _), _)| *agent != 0)
+        .filter_map(|(&(agent, seq), w)| world.get(&(0, seq)).map(|ego| ((agent, seq), ego.inverse() * w)))
         .collect()
 }
 

@@ -94,7 +94,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
         if let Some(f) = &out.failed {
             anyhow::bail!("town {map}: {f} exited and is not restarted (process logs in {})", log_dir.display());
         }
-        let gt = ground_truth(&out.pairs);
+        let gt = ground_truth(&out.world);
         let records = records_of(&out.poses, &gt);
         let direct = records_of(&direct_poses(&out.pairs), &gt);
         let s = summarise(&records);
