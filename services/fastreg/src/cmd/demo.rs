@@ -61,6 +61,28 @@ pub fn latency_table(stamps: &[[u64; STAGES]]) -> String {
     s
 }
 
+/// Sensor → fused pose of the tracked and of the registered poses, one row each in the columns of
+/// [`latency_table`].
+pub fn latency_by_status<'a>(poses: impl Iterator<Item = &'a PoseMsg> + Clone) -> String {
+    let mut s = String::new();
+    for status in [Status::Tracked, Status::Registered] {
+        let mut v: Vec<f64> = poses
+            .clone()
+            .filter(|p| p.status == status as u32)
+            .filter_map(|p| {
+                let (a, b) = (p.stamps_ns[Stage::Sensor as usize], p.stamps_ns[Stage::FusionOut as usize]);
+                (a > 0 && b >= a).then(|| (b - a) as f64 * 1e-6)
+            })
+            .collect();
+        let n = v.len();
+        let (p50, p95, p99) = (pct(&mut v, 0.5), pct(&mut v, 0.95), pct(&mut v, 0.99));
+        let max = v.last().copied().unwrap_or(f64::NAN);
+        let name = format!("sensor → fused pose, {}", status.name());
+        s += &format!("{name:<30} {n:>6} {p50:>8.1} {p95:>8.1} {p99:>8.1} {max:>8.1}\n");
+    }
+    s
+}
+
 pub fn run(a: &DemoArgs) -> Result<()> {
     anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
     let last_agent = a.agents - 1;
@@ -205,20 +227,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         out.usage.as_ref().map_or(String::new(), super::usage::Usage::table)
     );
     // a tracked pose is the real-time stream; a registered one waited for its global registration
-    for status in [Status::Tracked, Status::Registered] {
-        let mut v: Vec<f64> = got_poses
-            .iter()
-            .filter(|p| p.status == status as u32)
-            .filter_map(|p| {
-                let (s, f) = (p.stamps_ns[Stage::Sensor as usize], p.stamps_ns[Stage::FusionOut as usize]);
-                (s > 0 && f >= s).then(|| (f - s) as f64 * 1e-6)
-            })
-            .collect();
-        let n = v.len();
-        let (p50, p95, p99) = (pct(&mut v, 0.5), pct(&mut v, 0.95), pct(&mut v, 0.99));
-        let name = format!("sensor → fused pose, {}", status.name());
-        println!("{name:<30} {n:>6} {p50:>8.1} {p95:>8.1} {p99:>8.1} {:>8.1}", v.last().copied().unwrap_or(f64::NAN));
-    }
+    print!("{}", latency_by_status(got_poses.iter()));
     println!();
     let registrable = gt.values().filter(|g| g.translation.vector.norm() <= PAIR_RANGE_M).count();
     let answered = latest_poses(got_poses)

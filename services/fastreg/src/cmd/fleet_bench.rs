@@ -7,12 +7,11 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
-use clap::Parser;
-use fastreg_messages::{PairMsg, Reason, STAGES, Stage, Status};
+use anyhow::Result;
+use fastreg_messages::{PairMsg, Reason, STAGES, Status};
 use fastreg_tracking::replay::{BUCKETS, PAIR_RANGE_M, PairRecord, summarise};
 
-use super::demo::{direct_poses, ground_truth, latency_table, latest_poses, pct, records_of};
+use super::demo::{direct_poses, ground_truth, latency_by_status, latency_table, latest_poses, records_of};
 use super::fleet_run::{Outcome, Scenario};
 use crate::cli::FleetBenchArgs;
 
@@ -44,24 +43,8 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
     println!("{}", super::info::runtime_line());
     let mut runs = Vec::new();
     for &map in &a.towns {
-        let agents = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
-        let ingest = fastreg_ingest::Args::try_parse_from([
-            "ingest",
-            "--agents",
-            &agents,
-            "--frames",
-            &frames.to_string(),
-            "--rate-hz",
-            &a.rate_hz.to_string(),
-            "--map",
-            &map.to_string(),
-            "--seed",
-            &a.seed.to_string(),
-            "--vehicles",
-            &a.agents.to_string(),
-        ])?;
         let t = Instant::now();
-        let dir = fastreg_ingest::precast(&ingest, &cache).with_context(|| format!("casting town {map}"))?;
+        let dir = super::fleet_run::cast_drive(a.agents, frames, a.rate_hz, map, a.seed, &cache)?;
         eprintln!("town {map}: sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
         let log_dir = std::env::temp_dir().join(format!("fastreg-bench-{}-town{map}", std::process::id()));
         let scenario = Scenario {
@@ -201,24 +184,7 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
     );
     o += "latency per stage (every computed estimate and pose)\n";
     o += &latency_table(&stamps);
-    for status in [Status::Tracked, Status::Registered] {
-        let mut v: Vec<f64> = runs
-            .iter()
-            .flat_map(|r| &r.out.poses)
-            .filter(|p| p.status == status as u32)
-            .filter_map(|p| {
-                let (a, b) = (p.stamps_ns[Stage::Sensor as usize], p.stamps_ns[Stage::FusionOut as usize]);
-                (a > 0 && b >= a).then(|| (b - a) as f64 * 1e-6)
-            })
-            .collect();
-        let n = v.len();
-        let (p50, p95, p99) = (pct(&mut v, 0.5), pct(&mut v, 0.95), pct(&mut v, 0.99));
-        let max = v.last().copied().unwrap_or(f64::NAN);
-        o += &format!(
-            "{:<30} {n:>6} {p50:>8.1} {p95:>8.1} {p99:>8.1} {max:>8.1}\n",
-            format!("sensor → fused pose, {}", status.name())
-        );
-    }
+    o += &latency_by_status(runs.iter().flat_map(|r| &r.out.poses));
     // processes
     o += "processes, per town (CPU as a share of one core over the run; 2 cores are 200 %)\n";
     for r in runs {

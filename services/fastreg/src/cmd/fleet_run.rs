@@ -270,3 +270,33 @@ impl Scenario {
         Ok(out)
     }
 }
+
+/// Casts (once) every sweep of the simulated drive that a run of `agents` agents at `rate_hz` for
+/// `frames` frames in town `map` streams, into its folder under `cache`; returns the folder.
+pub fn cast_drive(
+    agents: u32,
+    frames: usize,
+    rate_hz: f64,
+    map: u32,
+    seed: u64,
+    cache: &std::path::Path,
+) -> Result<PathBuf> {
+    use clap::Parser;
+    let list = (0..agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
+    let ingest = fastreg_ingest::Args::try_parse_from([
+        "ingest",
+        "--agents",
+        &list,
+        "--frames",
+        &frames.to_string(),
+        "--rate-hz",
+        &rate_hz.to_string(),
+        "--map",
+        &map.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--vehicles",
+        &agents.to_string(),
+    ])?;
+    fastreg_ingest::precast(&ingest, cache).map_err(|e| e.context(format!("casting town {map}")))
+}

@@ -6,8 +6,7 @@
 
 use std::time::Instant;
 
-use anyhow::{Context, Result};
-use clap::Parser;
+use anyhow::Result;
 use fastreg_messages::Stage;
 use fastreg_registration::rng::SplitMix;
 
@@ -42,24 +41,8 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
     // the length of `fleet bench --seconds` at the same rate, so both share one cast drive
     let frames = (a.seconds * a.rate_hz).round().max(1.0) as usize;
     let cache = a.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("fastreg-sweeps"));
-    let agents = (0..a.agents).map(|i| i.to_string()).collect::<Vec<_>>().join(",");
-    let ingest = fastreg_ingest::Args::try_parse_from([
-        "ingest",
-        "--agents",
-        &agents,
-        "--frames",
-        &frames.to_string(),
-        "--rate-hz",
-        &a.rate_hz.to_string(),
-        "--map",
-        &a.town.to_string(),
-        "--seed",
-        &a.seed.to_string(),
-        "--vehicles",
-        &a.agents.to_string(),
-    ])?;
     let t = Instant::now();
-    let dir = fastreg_ingest::precast(&ingest, &cache).with_context(|| format!("casting town {}", a.town))?;
+    let dir = super::fleet_run::cast_drive(a.agents, frames, a.rate_hz, a.town, a.seed, &cache)?;
     eprintln!("sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
     // kills at every interval after the first, the victim drawn at random (seeded)
     let mut rng = SplitMix::new(a.seed ^ 0x50a4);
