@@ -200,10 +200,8 @@ pub enum FleetCommand {
 
 #[derive(Debug, clap::Args)]
 pub struct FleetSoakArgs {
-    #[arg(long, default_value_t = 8)]
-    pub agents: u32,
-    #[arg(long, default_value_t = 5.0)]
-    pub rate_hz: f64,
+    #[command(flatten)]
+    pub fleet: SimFleetArgs,
     /// Seconds the fleet runs.
     #[arg(long, default_value_t = 600.0)]
     pub seconds: f64,
@@ -213,6 +211,15 @@ pub struct FleetSoakArgs {
     /// Simulated town (21-24: the test towns).
     #[arg(long, default_value_t = 21)]
     pub town: u32,
+}
+
+/// The simulated fleet of `fleet bench` and `fleet soak`.
+#[derive(Debug, clap::Args)]
+pub struct SimFleetArgs {
+    #[arg(long, default_value_t = 8)]
+    pub agents: u32,
+    #[arg(long, default_value_t = 5.0)]
+    pub rate_hz: f64,
     #[arg(long, default_value_t = 3)]
     pub seed: u64,
     #[arg(long)]
@@ -224,33 +231,29 @@ pub struct FleetSoakArgs {
     pub cache: Option<PathBuf>,
 }
 
+impl SimFleetArgs {
+    /// The folder of cast sweeps.
+    pub fn cache_dir(&self) -> PathBuf {
+        self.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("fastreg-sweeps"))
+    }
+}
+
 #[derive(Debug, clap::Args)]
 pub struct FleetBenchArgs {
-    #[arg(long, default_value_t = 8)]
-    pub agents: u32,
-    #[arg(long, default_value_t = 5.0)]
-    pub rate_hz: f64,
+    #[command(flatten)]
+    pub fleet: SimFleetArgs,
     /// Seconds of sensor time per town.
     #[arg(long, default_value_t = 60.0)]
     pub seconds: f64,
     /// Simulated towns, one run each (21-24: the test towns).
     #[arg(long, value_delimiter = ',', default_value = "21,22,23,24")]
     pub towns: Vec<u32>,
-    #[arg(long, default_value_t = 3)]
-    pub seed: u64,
     /// `ego` or `all`.
     #[arg(long, default_value = "ego")]
     pub policy: String,
     /// Register every pair globally at every frame (the fleet without tracking), for comparison.
     #[arg(long)]
     pub no_tracking: bool,
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
-    pub keypoints: fastreg_network::Centres,
-    /// Folder of cast sweeps, reused between runs (default: `fastreg-sweeps` in the temp folder).
-    #[arg(long)]
-    pub cache: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]

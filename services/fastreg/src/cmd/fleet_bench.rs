@@ -25,39 +25,39 @@ struct TownRun {
 }
 
 pub fn run(a: &FleetBenchArgs) -> Result<()> {
-    anyhow::ensure!(a.agents >= 2, "--agents {}: at least 2", a.agents);
-    anyhow::ensure!(a.rate_hz > 0.0 && a.seconds > 0.0, "--rate-hz and --seconds must be positive");
-    let frames = (a.seconds * a.rate_hz).round().max(1.0) as usize;
-    let weights = super::weights_path(a.weights.as_deref())?;
-    let cache = a.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("fastreg-sweeps"));
+    anyhow::ensure!(a.fleet.agents >= 2, "--agents {}: at least 2", a.fleet.agents);
+    anyhow::ensure!(a.fleet.rate_hz > 0.0 && a.seconds > 0.0, "--rate-hz and --seconds must be positive");
+    let frames = (a.seconds * a.fleet.rate_hz).round().max(1.0) as usize;
+    let weights = super::weights_path(a.fleet.weights.as_deref())?;
+    let cache = a.fleet.cache_dir();
     println!(
         "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}",
-        a.agents,
-        a.rate_hz,
+        a.fleet.agents,
+        a.fleet.rate_hz,
         a.seconds,
         a.towns,
         a.policy,
         if a.no_tracking { " without tracking" } else { "" },
-        a.keypoints
+        a.fleet.keypoints
     );
     println!("{}", super::info::runtime_line());
     let mut runs = Vec::new();
     for &map in &a.towns {
         let t = Instant::now();
-        let dir = super::fleet_run::cast_drive(a.agents, frames, a.rate_hz, map, a.seed, &cache)?;
+        let dir = super::fleet_run::cast_drive(a.fleet.agents, frames, a.fleet.rate_hz, map, a.fleet.seed, &cache)?;
         eprintln!("town {map}: sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
         let log_dir = std::env::temp_dir().join(format!("fastreg-bench-{}-town{map}", std::process::id()));
         let scenario = Scenario {
             weights: weights.clone(),
             prefix: format!("bench{}_{map}_", std::process::id()),
-            agents: a.agents,
+            agents: a.fleet.agents,
             frames,
-            rate_hz: a.rate_hz,
+            rate_hz: a.fleet.rate_hz,
             map,
-            seed: a.seed,
+            seed: a.fleet.seed,
             late: None,
             leave: None,
-            keypoints: a.keypoints,
+            keypoints: a.fleet.keypoints,
             policy: a.policy.clone(),
             no_tracking: a.no_tracking,
             kills: Vec::new(),
@@ -101,7 +101,10 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
     let direct: Vec<PairRecord> = runs.iter().flat_map(|r| r.direct.iter().cloned()).collect();
     let (s, d) = (summarise(&records), summarise(&direct));
     let towns = runs.iter().map(|r| r.map.to_string()).collect::<Vec<_>>().join(",");
-    o += &format!("\nfleet bench, towns {towns}: {} agents at {} Hz, {} s each\n", a.agents, a.rate_hz, a.seconds);
+    o += &format!(
+        "\nfleet bench, towns {towns}: {} agents at {} Hz, {} s each\n",
+        a.fleet.agents, a.fleet.rate_hz, a.seconds
+    );
     // frames
     let published: usize = runs.iter().map(|r| r.out.published.len()).sum();
     let encoded: usize = runs.iter().map(|r| r.out.encoded.len()).sum();

@@ -37,15 +37,15 @@ pub fn leftovers(prefix: &str) -> Vec<String> {
 }
 
 pub fn run(a: &FleetSoakArgs) -> Result<()> {
-    anyhow::ensure!(a.agents >= 2 && a.seconds > 0.0 && a.kill_every_s > 0.0, "--agents ≥ 2, positive times");
+    anyhow::ensure!(a.fleet.agents >= 2 && a.seconds > 0.0 && a.kill_every_s > 0.0, "--agents ≥ 2, positive times");
     // the length of `fleet bench --seconds` at the same rate, so both share one cast drive
-    let frames = (a.seconds * a.rate_hz).round().max(1.0) as usize;
-    let cache = a.cache.clone().unwrap_or_else(|| std::env::temp_dir().join("fastreg-sweeps"));
+    let frames = (a.seconds * a.fleet.rate_hz).round().max(1.0) as usize;
+    let cache = a.fleet.cache_dir();
     let t = Instant::now();
-    let dir = super::fleet_run::cast_drive(a.agents, frames, a.rate_hz, a.town, a.seed, &cache)?;
+    let dir = super::fleet_run::cast_drive(a.fleet.agents, frames, a.fleet.rate_hz, a.town, a.fleet.seed, &cache)?;
     eprintln!("sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
     // kills at every interval after the first, the victim drawn at random (seeded)
-    let mut rng = SplitMix::new(a.seed ^ 0x50a4);
+    let mut rng = SplitMix::new(a.fleet.seed ^ 0x50a4);
     let kills: Vec<(String, f64)> = (1..)
         .map(|k| k as f64 * a.kill_every_s)
         .take_while(|&t| t < a.seconds - 5.0)
@@ -54,16 +54,16 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
     let prefix = format!("soak{}_", std::process::id());
     let log_dir = std::env::temp_dir().join(format!("fastreg-soak-{}", std::process::id()));
     let scenario = Scenario {
-        weights: super::weights_path(a.weights.as_deref())?,
+        weights: super::weights_path(a.fleet.weights.as_deref())?,
         prefix: prefix.clone(),
-        agents: a.agents,
+        agents: a.fleet.agents,
         frames,
-        rate_hz: a.rate_hz,
+        rate_hz: a.fleet.rate_hz,
         map: a.town,
-        seed: a.seed,
+        seed: a.fleet.seed,
         late: None,
         leave: None,
-        keypoints: a.keypoints,
+        keypoints: a.fleet.keypoints,
         policy: "ego".into(),
         no_tracking: false,
         kills,
@@ -78,7 +78,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
     };
     println!(
         "fastreg fleet soak: {} agents at {} Hz for {} s on town {}, a SIGKILL every {} s",
-        a.agents, a.rate_hz, a.seconds, a.town, a.kill_every_s
+        a.fleet.agents, a.fleet.rate_hz, a.seconds, a.town, a.kill_every_s
     );
     println!("{}", super::info::runtime_line());
     let out = scenario.run(&mut |_, _| {})?;
@@ -116,7 +116,8 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         );
     }
     let end = a.seconds;
-    let lost: Vec<u32> = (1..a.agents).filter(|ag| !poses.iter().any(|p| p.0 == *ag && p.2 > end - 10.0)).collect();
+    let lost: Vec<u32> =
+        (1..a.fleet.agents).filter(|ag| !poses.iter().any(|p| p.0 == *ag && p.2 > end - 10.0)).collect();
     println!(
         "\nagents lost (no pose in the last 10 s): {}",
         if lost.is_empty() { "0".to_string() } else { format!("{lost:?}") }
