@@ -9,6 +9,7 @@ mod dense;
 pub mod encoder;
 pub mod error;
 pub mod fastmath;
+pub mod fine;
 mod gemm;
 pub mod matching;
 pub mod model;

@@ -201,3 +201,67 @@ fn keypoints_per_cloud_are_a_setting_of_the_same_weights() {
     assert!(p.matches.iter().all(|&j| (j as usize) < 512));
     assert!(p.target_from_source.to_homogeneous().iter().all(|v| v.is_finite()));
 }
+
+#[test]
+fn pair_matching_parses_and_refuses_by_name() {
+    use fastreg_network::pipeline::{DEFAULT_MATCHING, PairMatching};
+    assert_eq!(PairMatching::parse("dense"), Ok(PairMatching::Dense));
+    assert_eq!(
+        PairMatching::parse("c2f:512:5:4"),
+        Ok(PairMatching::CoarseToFine { coarse: 512, radius: 5.0, attention: 4.0 })
+    );
+    assert_eq!(PairMatching::parse(&DEFAULT_MATCHING.to_string()), Ok(DEFAULT_MATCHING), "the default round-trips");
+    for bad in ["c2f:512:5", "c2f:511:5:4", "c2f:4096:5:4", "c2f:512:0:4", "c2f:512:5:nan", "sparse", "c2f:512:5:4:1"] {
+        let e = PairMatching::parse(bad).expect_err(bad);
+        assert!(e.contains(bad), "{bad}: {e}");
+    }
+}
+
+/// The shipped weights at the default density: coarse to fine and dense both register the real
+/// pairs; coarse to fine keeps more inliers than dense matching (its correspondences are gated by
+/// position) and marks keypoints with no target near them.
+#[test]
+fn coarse_to_fine_registers_the_real_pairs() {
+    use fastreg_network::pipeline::{NO_MATCH, PairMatching};
+    let Some(dir) = reference() else { return };
+    let weights = fastreg_network::weights::resolve(None).expect("shipped weights");
+    let net =
+        Network::load(&weights).expect("weights").with_density(fastreg_network::DEFAULT_CENTRES).expect("density");
+    let c2f = FastReg::new(net.clone(), FastRegConfig::default());
+    assert!(matches!(c2f.cfg.matching, PairMatching::CoarseToFine { .. }), "coarse to fine is the default");
+    let dense = FastReg::new(net, FastRegConfig { matching: PairMatching::Dense, ..Default::default() });
+    let cases = [
+        (
+            "data/real/kitti-ppp/000005.bin",
+            "data/real/kitti-ppp/000000.bin",
+            "data/real/kitti-ppp/target_from_source_000005_to_000000.txt",
+        ),
+        ("data/real/hdl32/source.ply", "data/real/hdl32/target.ply", "data/real/hdl32/T_target_source.txt"),
+    ];
+    for (s, t, g) in cases {
+        let (src, _) = io::read(dir.join(s)).expect("source");
+        let (tgt, _) = io::read(dir.join(t)).expect("target");
+        let gt = transform::read(&dir.join(g)).expect("gt");
+        let (es, et) = (
+            c2f.encode(&c2f.prepare(&src).expect("prepare")).expect("encode"),
+            c2f.encode(&c2f.prepare(&tgt).expect("prepare")).expect("encode"),
+        );
+        let mut dense_inliers = 0;
+        for (name, fr) in [("dense", &dense), ("c2f", &c2f)] {
+            let r = fr.register_encoded(&es, &et).expect("registers");
+            let (te, re) =
+                (translation_error(&r.target_from_source, &gt), rotation_error_deg(&r.target_from_source, &gt));
+            eprintln!("{s} {name}: TE {te:.3} m RE {re:.3}° inliers {} fell back {}", r.ransac.inliers, r.fell_back);
+            assert!(is_success(te, re), "{s} {name}: TE {te} RE {re}");
+            assert_eq!(r.matches.len(), 2048);
+            assert!(r.matches.iter().all(|&j| j == NO_MATCH || (j as usize) < 2048));
+            if name == "c2f" {
+                assert!(!r.fell_back, "{s}: the fine step has support on a real pair");
+                assert!(r.ransac.inliers > dense_inliers, "{s}: {} fine inliers", r.ransac.inliers);
+            } else {
+                assert!(r.matches.iter().all(|&j| j != NO_MATCH), "dense matches every keypoint");
+                dense_inliers = r.ransac.inliers;
+            }
+        }
+    }
+}
