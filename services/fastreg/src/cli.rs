@@ -159,6 +159,10 @@ pub struct RegisterArgs {
     /// in the official network.
     #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
     pub keypoints: fastreg_network::Centres,
+    /// Pair matching: `c2f:COARSE:RADIUS:ATTENTION` (coarse to fine, the default) or `dense` (the
+    /// official, K² work).
+    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
+    pub matching: fastreg_network::pipeline::PairMatching,
     /// Refine with point-to-point ICP on the voxelised clouds ("FastReg + ICP").
     #[arg(long)]
     pub icp: bool,
@@ -254,6 +258,9 @@ pub struct FleetBenchArgs {
     /// Register every pair globally at every frame (the fleet without tracking), for comparison.
     #[arg(long)]
     pub no_tracking: bool,
+    /// The matcher's pair matching: `c2f:COARSE:RADIUS:ATTENTION` (the default) or `dense`.
+    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
+    pub matching: fastreg_network::pipeline::PairMatching,
 }
 
 #[derive(Debug, clap::Args)]
@@ -419,6 +426,10 @@ pub struct EvalArgs {
     /// in the official network.
     #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
     pub keypoints: fastreg_network::Centres,
+    /// Pair matching: `c2f:COARSE:RADIUS:ATTENTION` (coarse to fine, the default) or `dense` (the
+    /// official, K² work).
+    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
+    pub matching: fastreg_network::pipeline::PairMatching,
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
     pub weights_no_att: Option<PathBuf>,
@@ -426,6 +437,10 @@ pub struct EvalArgs {
     /// vehicle link's float16 wire format before matching (a remote agent against the local ego).
     #[arg(long)]
     pub link_f16: bool,
+    /// Also evaluate these pair matchings on the same encoded clouds, each as a method
+    /// `fastreg@MATCHING` (`dense`, `c2f:COARSE:RADIUS`; comma-separated).
+    #[arg(long, value_delimiter = ',', value_parser = parse_matching)]
+    pub also_matching: Vec<fastreg_network::pipeline::PairMatching>,
     /// Evaluate this many pairs, evenly spread over the split (0: all).
     #[arg(long, default_value_t = 0)]
     pub max_pairs: usize,
@@ -509,6 +524,10 @@ pub struct BenchArgs {
     /// in the official network.
     #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
     pub keypoints: fastreg_network::Centres,
+    /// Pair matching: `c2f:COARSE:RADIUS:ATTENTION` (coarse to fine, the default) or `dense` (the
+    /// official, K² work).
+    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
+    pub matching: fastreg_network::pipeline::PairMatching,
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iterations: usize,
@@ -572,4 +591,9 @@ fn positive_metres(v: &str) -> Result<f64, String> {
         Ok(x) => Err(format!("{x} m: a distance must be > 0")),
         Err(e) => Err(e),
     }
+}
+
+/// A `--matching` value: `dense` or `c2f:COARSE:RADIUS`.
+pub fn parse_matching(s: &str) -> Result<fastreg_network::pipeline::PairMatching, String> {
+    fastreg_network::pipeline::PairMatching::parse(s)
 }

@@ -77,6 +77,10 @@ pub struct Args {
     /// Register every pair globally at every frame (no tracking): the fleet before tracking.
     #[arg(long)]
     pub no_tracking: bool,
+    /// Pair matching of global registrations: `c2f:COARSE:RADIUS:ATTENTION` (coarse to fine, the
+    /// default) or `dense` (the official).
+    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = fastreg_network::pipeline::PairMatching::parse)]
+    pub matching: fastreg_network::pipeline::PairMatching,
     /// A confidence model (default: the shipped `models/confidence.json`).
     #[arg(long)]
     pub confidence: Option<std::path::PathBuf>,
@@ -326,7 +330,8 @@ pub fn run(a: &Args) -> Result<()> {
     tracing::info!(%simd, "kernels run at this SIMD level");
     let weights = fastreg_network::weights::resolve(a.weights.as_deref()).or_config()?;
     let net = Network::load(&weights).with_context(|| format!("loading {}", weights.display())).or_config()?;
-    let (jobs, done) = spawn_worker(FastReg::new(net, FastRegConfig::default()), a.global_nice)?;
+    let cfg = FastRegConfig { matching: a.matching, ..Default::default() };
+    let (jobs, done) = spawn_worker(FastReg::new(net, cfg), a.global_nice)?;
     let model = match &a.confidence {
         Some(p) => std::fs::read_to_string(p)
             .with_context(|| format!("reading {}", p.display()))

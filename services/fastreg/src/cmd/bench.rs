@@ -14,7 +14,8 @@ fn summary(v: &mut [f64]) -> (f64, f64, f64) {
 }
 
 pub fn run(a: &BenchArgs) -> Result<()> {
-    let fr = load(a.weights.as_deref(), a.keypoints)?;
+    let mut fr = load(a.weights.as_deref(), a.keypoints)?;
+    fr.cfg.matching = a.matching;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
     let n = a.iterations.max(1);
@@ -87,12 +88,16 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"iterations": n, "threads": rayon_threads(), "runtime": super::info::runtime(), "stages": v, "encoder_levels": enc})
+                &json!({"iterations": n, "threads": rayon_threads(), "matching": a.matching.to_string(), "runtime": super::info::runtime(), "stages": v, "encoder_levels": enc})
             )?
         );
     } else {
         println!("{}", super::info::runtime_line());
-        println!("{n} iterations, {} threads (per cloud for voxel/encode/self attention)", rayon_threads());
+        println!(
+            "{n} iterations, {} threads (per cloud for voxel/encode/self attention), matching {}",
+            rayon_threads(),
+            a.matching
+        );
         println!("{:<16} {:>9} {:>9} {:>9}", "stage", "mean ms", "p50 ms", "min ms");
         for (k, (mean, p50, min)) in rows {
             println!("{k:<16} {mean:>9.2} {p50:>9.2} {min:>9.2}");

@@ -110,6 +110,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         keypoints: a.keypoints,
         policy: a.policy.clone(),
         no_tracking: a.no_tracking,
+        matching: fastreg_network::pipeline::DEFAULT_MATCHING,
         kills,
         soak: false,
         timeout_s: a.timeout_s,

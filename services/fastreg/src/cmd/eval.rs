@@ -238,7 +238,8 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let dir = a.data.join(&a.split);
     let split = Split::load(&dir)?;
     let weights = super::weights_path(a.weights.as_deref())?;
-    let main = pipeline(&weights, a.keypoints, a.seed)?;
+    let mut main = pipeline(&weights, a.keypoints, a.seed)?;
+    main.cfg.matching = a.matching;
     let no_att = a.weights_no_att.as_deref().map(|p| pipeline(p, a.keypoints, a.seed)).transpose()?;
     let mut methods = vec!["fastreg".to_string(), "fastreg+icp".to_string()];
     if no_att.is_some() {
@@ -247,6 +248,16 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     if a.link_f16 {
         methods.push("fastreg-f16link".into());
     }
+    let variants: Vec<(String, FastReg)> = a
+        .also_matching
+        .iter()
+        .map(|m| {
+            let mut fr = main.clone();
+            fr.cfg.matching = *m;
+            (format!("fastreg@{m}"), fr)
+        })
+        .collect();
+    methods.extend(variants.iter().map(|(n, _)| n.clone()));
     if !a.no_icp_baseline {
         methods.push("icp".into());
     }
@@ -328,6 +339,11 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             let t0 = Instant::now();
             let e = main.register_encoded(&remote, &et)?.target_from_source;
             records.push(rec("fastreg-f16link", &e, enc, ms(t0), 0.0));
+        }
+        for (name, fr) in &variants {
+            let t0 = Instant::now();
+            let e = fr.register_encoded(&es, &et)?.target_from_source;
+            records.push(rec(name, &e, enc, ms(t0), 0.0));
         }
         let t0 = Instant::now();
         let refined = icp(&sx, &index, &est, &icp_cfg)?;

@@ -31,14 +31,15 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
     let weights = super::weights_path(a.fleet.weights.as_deref())?;
     let cache = a.fleet.cache_dir();
     println!(
-        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}",
+        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}, matching {}",
         a.fleet.agents,
         a.fleet.rate_hz,
         a.seconds,
         a.towns,
         a.policy,
         if a.no_tracking { " without tracking" } else { "" },
-        a.fleet.keypoints
+        a.fleet.keypoints,
+        a.matching
     );
     println!("{}", super::info::runtime_line());
     let mut runs = Vec::new();
@@ -60,6 +61,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
             keypoints: a.fleet.keypoints,
             policy: a.policy.clone(),
             no_tracking: a.no_tracking,
+            matching: a.matching,
             kills: Vec::new(),
             soak: false,
             timeout_s: a.seconds + 120.0,

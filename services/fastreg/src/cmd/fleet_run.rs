@@ -33,6 +33,8 @@ pub struct Scenario {
     pub keypoints: fastreg_network::Centres,
     pub policy: String,
     pub no_tracking: bool,
+    /// The matcher's pair matching (`--matching`).
+    pub matching: fastreg_network::pipeline::PairMatching,
     /// Fault injection: kill these processes with SIGKILL, each so many seconds in.
     pub kills: Vec<(String, f64)>,
     /// Soak mode: ingest follows a shared sensor clock and is restarted like the others (a
@@ -87,7 +89,8 @@ impl Scenario {
             start_delay_s: delay,
         };
         let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
-        let mut matcher = s(&["--ego", "0", "--policy", &self.policy]);
+        let matching = self.matching.to_string();
+        let mut matcher = s(&["--ego", "0", "--policy", &self.policy, "--matching", &matching]);
         let keypoints = self.keypoints.to_string();
         let mut encoder = s(&["--keypoints", &keypoints]);
         if self.no_tracking {

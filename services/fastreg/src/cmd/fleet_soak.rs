@@ -66,6 +66,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         keypoints: a.fleet.keypoints,
         policy: "ego".into(),
         no_tracking: false,
+        matching: fastreg_network::pipeline::DEFAULT_MATCHING,
         kills,
         soak: true,
         timeout_s: a.seconds,
