@@ -164,8 +164,8 @@ const D: usize = crate::weights::FEATURE_DIM;
 pub const FINE_EDGES: usize = 12;
 
 /// Coarse to fine falls back to the dense pair half when its fine RANSAC keeps fewer inliers than
-/// this share of the source keypoints (82 of 2048). On the validation towns every pair it failed had
-/// fewer (66 and 68), and 8 of 600 pairs fall back (docs/RESULTS.md, "The cost frontier").
+/// this share of the source keypoints (82 of 2048). On the validation towns both pairs it failed had
+/// fewer (66 and 68), and 9 of 600 pairs fall back (docs/RESULTS.md, "The cost frontier").
 pub const DENSE_BELOW: f64 = 0.04;
 
 /// What the fine half found, and its times (ms).
