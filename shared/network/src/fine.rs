@@ -1,7 +1,7 @@
 //! The fine half of coarse-to-fine matching (semantics §11): given a coarse `target_from_source`,
 //! each source keypoint only looks at the target keypoints near where the estimate maps it. Cross
-//! attention takes its edges among those (up to 32 cosine-nearest, as the dense layer does among all
-//! K), and the match is the most similar of them. The work per keypoint is the size of its
+//! attention takes its edges among those (the cosine-nearest, as the dense layer takes its 32 among
+//! all K), and the match is the most similar of them. The work per keypoint is the size of its
 //! neighbourhood, not K.
 
 use fastreg_registration::NearestSearch;

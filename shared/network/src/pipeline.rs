@@ -81,7 +81,8 @@ pub enum PairMatching {
     CoarseToFine { coarse: usize, radius: f32, attention: f32 },
 }
 
-/// The default pair matching: coarse to fine from 512 keypoints (docs/RESULTS.md, "The cost frontier").
+/// The default pair matching: coarse to fine from 512 keypoints (docs/RESULTS.md, "Coarse-to-fine
+/// pair matching").
 pub const DEFAULT_MATCHING: PairMatching = PairMatching::CoarseToFine { coarse: 512, radius: 5.0, attention: 4.0 };
 
 impl PairMatching {

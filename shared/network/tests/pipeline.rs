@@ -16,6 +16,16 @@ fn tmp(name: &str) -> std::path::PathBuf {
     d.join(name)
 }
 
+/// The real pairs of the reference folder: source, target, ground-truth `target_from_source`.
+const REAL_PAIRS: [(&str, &str, &str); 2] = [
+    (
+        "data/real/kitti-ppp/000005.bin",
+        "data/real/kitti-ppp/000000.bin",
+        "data/real/kitti-ppp/target_from_source_000005_to_000000.txt",
+    ),
+    ("data/real/hdl32/source.ply", "data/real/hdl32/target.ply", "data/real/hdl32/T_target_source.txt"),
+];
+
 #[test]
 fn official_kitti_weights_register_the_real_pairs() {
     let Some(dir) = reference() else { return };
@@ -23,15 +33,7 @@ fn official_kitti_weights_register_the_real_pairs() {
         Network::load(dir.join("checkpoints/fastreg-kitti-checkpoint.pth")).expect("weights"),
         FastRegConfig::default(),
     );
-    let cases = [
-        (
-            "data/real/kitti-ppp/000005.bin",
-            "data/real/kitti-ppp/000000.bin",
-            "data/real/kitti-ppp/target_from_source_000005_to_000000.txt",
-        ),
-        ("data/real/hdl32/source.ply", "data/real/hdl32/target.ply", "data/real/hdl32/T_target_source.txt"),
-    ];
-    for (s, t, g) in cases {
+    for (s, t, g) in REAL_PAIRS {
         let (src, _) = io::read(dir.join(s)).expect("source");
         let (tgt, _) = io::read(dir.join(t)).expect("target");
         let gt = transform::read(&dir.join(g)).expect("gt");
@@ -230,15 +232,7 @@ fn coarse_to_fine_registers_the_real_pairs() {
     let c2f = FastReg::new(net.clone(), FastRegConfig::default());
     assert!(matches!(c2f.cfg.matching, PairMatching::CoarseToFine { .. }), "coarse to fine is the default");
     let dense = FastReg::new(net, FastRegConfig { matching: PairMatching::Dense, ..Default::default() });
-    let cases = [
-        (
-            "data/real/kitti-ppp/000005.bin",
-            "data/real/kitti-ppp/000000.bin",
-            "data/real/kitti-ppp/target_from_source_000005_to_000000.txt",
-        ),
-        ("data/real/hdl32/source.ply", "data/real/hdl32/target.ply", "data/real/hdl32/T_target_source.txt"),
-    ];
-    for (s, t, g) in cases {
+    for (s, t, g) in REAL_PAIRS {
         let (src, _) = io::read(dir.join(s)).expect("source");
         let (tgt, _) = io::read(dir.join(t)).expect("target");
         let gt = transform::read(&dir.join(g)).expect("gt");
