@@ -77,6 +77,34 @@ pub fn gated_matches(src: &[f32], tgt: &[f32], near: &[Vec<(usize, f32)>]) -> Ve
         .collect()
 }
 
+/// `conv.forward(tgt, src, incoming(knn))` computed on the nodes that take part only: the targets
+/// with an incoming edge and the sources with an outgoing one. Every other target aggregates 0, so
+/// its output is `x + BN(0)` (semantics §2), the value the full layer gives it; the per-node
+/// products, factors and gates are those of the full layer row for row.
+pub fn gated_cross_attention(conv: &crate::model::CgConv, tgt: &[f32], src: &[f32], knn: &[Vec<u32>]) -> Vec<f32> {
+    let nt = tgt.len() / D;
+    let mut src_slot = vec![u32::MAX; knn.len()];
+    let mut src_rows = Vec::new();
+    for (j, row) in knn.iter().enumerate() {
+        if !row.is_empty() {
+            src_slot[j] = (src_rows.len() / D) as u32;
+            src_rows.extend_from_slice(&src[j * D..(j + 1) * D]);
+        }
+    }
+    let edges = crate::attention::incoming(knn, nt);
+    let active: Vec<usize> = (0..nt).filter(|&i| !edges[i].is_empty()).collect();
+    let tgt_rows: Vec<f32> = active.iter().flat_map(|&i| tgt[i * D..(i + 1) * D].iter().copied()).collect();
+    let compact: Vec<Vec<u32>> =
+        active.iter().map(|&i| edges[i].iter().map(|&j| src_slot[j as usize]).collect()).collect();
+    let got = conv.forward(&tgt_rows, &src_rows, &compact);
+    let mut out: Vec<f32> =
+        tgt.chunks_exact(D).flat_map(|row| row.iter().zip(&conv.bn.shift).map(|(x, b)| x + b)).collect();
+    for (k, &i) in active.iter().enumerate() {
+        out[i * D..(i + 1) * D].copy_from_slice(&got[k * D..(k + 1) * D]);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -130,6 +158,23 @@ mod tests {
             want.sort_by(|x, y| cos(*x).total_cmp(&cos(*y)));
             want.truncate(4);
             assert_eq!(row.iter().map(|&i| i as usize).collect::<Vec<_>>(), want, "row {j}");
+        }
+    }
+
+    #[test]
+    fn gated_cross_attention_equals_the_full_layer() {
+        let net = crate::Network::from_weights(&crate::weights::init_official(4)).expect("weights");
+        let mut r = SplitMix::new(4);
+        let (src, tgt) = (rows(&mut r, 40), rows(&mut r, 60));
+        // sources 0..30 send edges to a few targets each, the rest none; targets ≥ 45 receive none
+        let knn: Vec<Vec<u32>> = (0..40u32)
+            .map(|j| if j < 30 { (0..j % 5).map(|k| (j + 7 * k) % 45).collect() } else { Vec::new() })
+            .collect();
+        let full = net.conv2.forward(&tgt, &src, &crate::attention::incoming(&knn, 60));
+        let fast = gated_cross_attention(&net.conv2, &tgt, &src, &knn);
+        assert_eq!(fast.len(), full.len());
+        for (k, (a, b)) in fast.iter().zip(&full).enumerate() {
+            assert_eq!(a.to_bits(), b.to_bits(), "element {k}: {a} vs {b}");
         }
     }
 

@@ -306,8 +306,7 @@ impl FastReg {
         let reach = radius.max(attention);
         let near = fine::neighbourhoods(index, &src.keypoints, coarse, reach);
         let knn = fine::gated_knn(&src.features, &tgt.features, &near, attention, FINE_EDGES);
-        let edges = crate::attention::incoming(&knn, tgt.keypoints.len());
-        let ft = l2_normalise(&self.net.conv2.forward(&tgt.features, &src.features, &edges));
+        let ft = l2_normalise(&fine::gated_cross_attention(&self.net.conv2, &tgt.features, &src.features, &knn));
         // a source node receives no message: its output is x + BN(0) (semantics §2)
         let shift = &self.net.conv2.bn.shift;
         let fs: Vec<f32> =
