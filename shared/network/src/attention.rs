@@ -278,6 +278,11 @@ pub fn incoming(table: &[Vec<u32>], n_targets: usize) -> Edges {
 }
 
 impl CgConv {
+    /// The output of nodes that receive no message: `x + BN(0)`, each row plus the BN shift.
+    pub fn unreached(&self, x: &[f32]) -> Vec<f32> {
+        x.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.bn.shift[c])).collect()
+    }
+
     /// `out_i = BN(max_{j→i} σ(lin_f z)·softplus(lin_s z)) + x_i`, `z = [x_i ‖ x_j]`; nodes with no
     /// incoming edge aggregate 0.
     pub fn forward(&self, x_tgt: &[f32], x_src: &[f32], edges: &Edges) -> Vec<f32> {
@@ -360,7 +365,7 @@ impl Network {
                 // their k cosine-nearest source nodes
                 self.conv2.forward(src, tgt, &incoming(&cosine_knn(tgt, src), src.len() / D))
             } else {
-                src.chunks(D).flat_map(|r| (0..D).map(move |c| r[c] + self.conv2.bn.shift[c])).collect()
+                self.conv2.unreached(src)
             };
             CrossOutput { src: src_out, tgt: tgt_out, knn }
         })

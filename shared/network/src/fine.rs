@@ -97,8 +97,7 @@ pub fn gated_cross_attention(conv: &crate::model::CgConv, tgt: &[f32], src: &[f3
     let compact: Vec<Vec<u32>> =
         active.iter().map(|&i| edges[i].iter().map(|&j| src_slot[j as usize]).collect()).collect();
     let got = conv.forward(&tgt_rows, &src_rows, &compact);
-    let mut out: Vec<f32> =
-        tgt.chunks_exact(D).flat_map(|row| row.iter().zip(&conv.bn.shift).map(|(x, b)| x + b)).collect();
+    let mut out = conv.unreached(tgt);
     for (k, &i) in active.iter().enumerate() {
         out[i * D..(i + 1) * D].copy_from_slice(&got[k * D..(k + 1) * D]);
     }

@@ -308,10 +308,7 @@ impl FastReg {
         let knn = fine::gated_knn(&src.features, &tgt.features, &near, attention, FINE_EDGES);
         let ft = l2_normalise(&fine::gated_cross_attention(&self.net.conv2, &tgt.features, &src.features, &knn));
         // a source node receives no message: its output is x + BN(0) (semantics §2)
-        let shift = &self.net.conv2.bn.shift;
-        let fs: Vec<f32> =
-            src.features.chunks_exact(D).flat_map(|row| row.iter().zip(shift).map(|(v, b)| v + b)).collect();
-        let fs = l2_normalise(&fs);
+        let fs = l2_normalise(&self.net.conv2.unreached(&src.features));
         let mut out = Fine { attention_ms: ms(t), matching_ms: 0.0, ransac_ms: 0.0, fit: None };
         let mut pose = *coarse;
         let mut near = Some(near);
