@@ -12,8 +12,8 @@ use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use fastreg_link::config::LinkConfig;
-use fastreg_link::wire::{self, Body, Envelope, Features, Frame, Precision};
 use fastreg_link::zenoh::Wait;
+use fastreg_messages::wire::{self, Body, Envelope, Features, Frame, Precision};
 use fastreg_messages::{PairMsg, ipc};
 
 fn free_port() -> u16 {

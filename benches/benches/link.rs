@@ -10,9 +10,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fastreg_link::config::{AgentMap, LinkConfig, PeerConfig};
-use fastreg_link::wire::{self, Precision};
 use fastreg_link::zenoh::Wait;
 use fastreg_link::{Bus, Link, key};
+use fastreg_messages::wire::{self, Precision};
 use fastreg_messages::{FeatureRow, Header, MAX_KEYPOINTS as KEYPOINTS, ipc, realtime_ns};
 
 const AGENTS: u32 = 8;

@@ -9,7 +9,7 @@ use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose,
 };
 
-use crate::wire::valid_name;
+use fastreg_messages::wire::valid_name;
 
 fn write(path: &Path, text: &str, secret: bool) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;

@@ -15,7 +15,7 @@ pub mod certs;
 pub mod clock;
 pub mod config;
 pub mod gate;
-pub mod wire;
+pub use fastreg_messages::wire;
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -36,10 +36,11 @@ pub use zenoh;
 use zenoh::Wait;
 
 use crate::config::LinkConfig;
-use crate::wire::{Body, Envelope, Features, Frame, WireError};
+use fastreg_messages::wire::{Body, Envelope, Features, Frame, WireError};
 
 /// The largest message zenoh reassembles for the link (bytes); larger ones are dropped by zenoh.
 pub const ZENOH_MAX_MESSAGE: usize = 2 << 20;
+const _: () = assert!(wire::MAX_FRAME <= ZENOH_MAX_MESSAGE, "a whole frame fits one zenoh message");
 
 /// The root of the link's zenoh keys.
 pub const KEY_ROOT: &str = "fastreg/link";

@@ -4,6 +4,7 @@
 pub mod codd;
 pub mod kitti;
 pub mod sim;
+pub mod split;
 
 use std::path::PathBuf;
 

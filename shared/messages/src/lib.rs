@@ -15,6 +15,7 @@ use iceoryx2::prelude::*;
 
 pub mod ipc;
 pub mod log;
+pub mod wire;
 
 /// A fleet process's configuration (its flags, weights, confidence model, source or deployment
 /// prefix) is unusable. Restarting cannot help: the process exits with [`EXIT_CONFIG`] and its

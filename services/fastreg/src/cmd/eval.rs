@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use fastreg_link::wire::Precision;
+use fastreg_messages::wire::Precision;
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::{EncodedCloud, FastReg, Network};
 use fastreg_registration::metrics::{
@@ -19,9 +19,9 @@ use fastreg_registration::{IcpConfig, KdIndex, Pose, icp};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use super::data::{Reader, Split};
 use crate::cli::EvalArgs;
 use crate::plot::{EcdfPanel, ScatterPanel, ecdf_png, scatter_png};
+use fastreg_datasets::split::{Reader, Split};
 
 /// The overlap buckets of Table II (strict lower bounds).
 pub const BUCKETS: [f64; 4] = [0.6, 0.5, 0.4, 0.0];
@@ -330,7 +330,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
         records.push(rec("fastreg", &est, enc, pair, 0.0));
         if a.link_f16 {
             let flat: Vec<f32> = es.keypoints.iter().flatten().copied().collect();
-            let (xyz, features) = fastreg_link::wire::through_wire(&flat, &es.features, Precision::F16)?;
+            let (xyz, features) = fastreg_messages::wire::through_wire(&flat, &es.features, Precision::F16)?;
             let remote = EncodedCloud {
                 keypoints: xyz.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
                 features,

@@ -7,7 +7,6 @@ use crate::cli::{Cli, Command};
 
 mod average;
 mod bench;
-mod data;
 mod demo;
 mod eval;
 mod fleet;

@@ -24,9 +24,9 @@ use fastreg_registration::{PointCloud, Pose};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use super::data::{Reader, Split};
 use crate::cli::TrainArgs;
 use crate::plot::{LinePanel, line_png};
+use fastreg_datasets::split::{Reader, Split};
 
 fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     let mut r = SplitMix::new(mix(seed ^ mix(epoch as u64 + 1)));

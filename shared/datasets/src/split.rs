@@ -3,32 +3,39 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
-use fastreg_datasets::codd::{CoddFile, Pair, pairs};
 use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{PointCloud, Pose};
 
+use crate::codd::{CoddFile, Pair, pairs};
+use crate::{Error, Result};
+
+fn file_error(path: &Path, what: impl std::fmt::Display) -> Error {
+    Error::File { path: path.to_path_buf(), what: what.to_string() }
+}
+
 /// Every pair of a split: (file index, pair).
+#[derive(Debug)]
 pub struct Split {
     pub files: Vec<PathBuf>,
     pub pairs: Vec<(usize, Pair)>,
 }
 
 impl Split {
+    /// The `.hdf5` / `.h5` snippets of `dir`, in name order, and every pair of each.
     pub fn load(dir: &Path) -> Result<Self> {
         let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .with_context(|| format!("reading {}", dir.display()))?
+            .map_err(|e| file_error(dir, format!("reading the folder: {e}")))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|e| e == "hdf5" || e == "h5"))
             .collect();
         files.sort();
         let mut out = Vec::new();
         for (i, f) in files.iter().enumerate() {
-            let c = CoddFile::open(f).with_context(|| format!("opening {}", f.display()))?;
+            let c = CoddFile::open(f)?;
             out.extend(pairs(&c)?.into_iter().map(|p| (i, p)));
         }
         if out.is_empty() {
-            bail!("{}: no pairs (expected CODD-layout .hdf5 snippets)", dir.display());
+            return Err(file_error(dir, "no pairs (expected CODD-layout .hdf5 snippets)"));
         }
         Ok(Self { files, pairs: out })
     }
@@ -37,6 +44,7 @@ impl Split {
 /// Reads one pair's two voxelised clouds, keeping voxelised clouds in memory up to a byte budget so
 /// that later epochs skip the HDF5 decoding (a cloud is the same bits either way: the yaw is applied
 /// after voxelisation).
+#[derive(Debug)]
 pub struct Reader<'a> {
     split: &'a Split,
     open: HashMap<usize, CoddFile>,
@@ -68,8 +76,16 @@ impl<'a> Reader<'a> {
         self.used
     }
 
+    /// Whether the split has no pairs (never, for a loaded split).
+    pub fn is_empty(&self) -> bool {
+        self.split.pairs.is_empty()
+    }
+
+    /// Pair `k`'s voxelised source and target clouds and `target_from_source`.
     pub fn clouds(&mut self, k: usize) -> Result<(PointCloud, PointCloud, Pose)> {
-        let (fi, p) = &self.split.pairs[k];
+        let Some((fi, p)) = self.split.pairs.get(k) else {
+            return Err(Error::Invalid(format!("pair {k} of a split of {}", self.split.pairs.len())));
+        };
         let (ks, kt) = ((*fi, p.frame, p.source), (*fi, p.frame, p.target));
         if let (Some(s), Some(t)) = (self.cache.get(&ks), self.cache.get(&kt)) {
             return Ok((s.clone(), t.clone(), p.target_from_source));
@@ -82,11 +98,11 @@ impl<'a> Reader<'a> {
             self.open.insert(*fi, CoddFile::open(path)?);
         }
         let f = &self.open[fi];
-        let frame = f.read_frame(p.frame).with_context(|| format!("{} frame {}", path.display(), p.frame))?;
+        let frame = f.read_frame(p.frame)?;
         let s = voxel_downsample(&frame[p.source], self.voxel)?;
         let t = voxel_downsample(&frame[p.target], self.voxel)?;
         if s.is_empty() || t.is_empty() {
-            bail!("{} frame {} pair {}→{}: empty cloud", path.display(), p.frame, p.source, p.target);
+            return Err(file_error(path, format!("frame {} pair {}→{}: empty cloud", p.frame, p.source, p.target)));
         }
         for (key, c) in [(ks, &s), (kt, &t)] {
             let bytes = c.points.len() * std::mem::size_of::<fastreg_registration::Point>();
@@ -102,9 +118,9 @@ impl<'a> Reader<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use fastreg_datasets::codd::write_snippet;
-    use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
-    use fastreg_datasets::sim::town::{Town, TownStyle};
+    use crate::codd::write_snippet;
+    use crate::sim::snippet::{SnippetConfig, simulate};
+    use crate::sim::town::{Town, TownStyle};
 
     /// Cached clouds are the clouds the file gives; once cached, a pair no longer needs the file, and
     /// the budget is respected.
