@@ -30,7 +30,8 @@ pub fn run(inputs: &[PathBuf], out: &Path, recalibrate: Option<&Path>, bn_batche
             Some(t) => toml::from_str(t).context("the weights' fastreg.config metadata")?,
             None => TrainConfig::default(),
         };
-        avg = super::train::recalibrate_bn(&avg, data, bn_batches, &cfg).context("BN recalibration")?;
+        avg = fastreg_train::recalibrate_bn(&avg, data, bn_batches, &cfg, &mut |w| eprintln!("warning: {w}"))
+            .context("BN recalibration")?;
     }
     avg.save(out).with_context(|| format!("writing {}", out.display()))?;
     println!("average of {}: {} → {}", sets.len(), sources.join(", "), out.display());

@@ -144,7 +144,10 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             std::fs::write(out.join("throughput.json"), serde_json::to_string_pretty(&tp)?)?;
         }
         let series = |f: fn(&Record) -> f64| -> Vec<(String, Vec<f64>)> {
-            methods.iter().map(|m| (m.to_string(), records.iter().filter(|r| &r.method == m).map(f).collect())).collect()
+            methods
+                .iter()
+                .map(|m| (m.to_string(), records.iter().filter(|r| &r.method == m).map(f).collect()))
+                .collect()
         };
         ecdf_png(
             &out.join("ecdf.png"),
