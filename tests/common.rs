@@ -19,7 +19,7 @@ pub fn run(name: &str, args: &[&str]) -> Output {
 
 /// The reference folder (`FASTREG_REFERENCE`); `None` (with a note) outside CI when it is not set.
 pub fn reference() -> Option<PathBuf> {
-    fastreg_registration::reference_or_skip()
+    fastreg_testkit::reference_or_skip()
 }
 
 pub fn temp_dir(tag: &str) -> PathBuf {

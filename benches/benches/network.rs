@@ -12,7 +12,7 @@ use fastreg_benches::scan;
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::weights::init_official;
 use fastreg_network::{FastReg, Network};
-use fastreg_registration::reference_dir;
+use fastreg_testkit::reference_dir;
 
 fn benches(c: &mut Criterion) {
     let net = reference_dir()

@@ -78,7 +78,7 @@ fn main() {
         println!("{r:>6.1} {g:>10.0} {a:>10.0} {e:>10.0} {:>12.2}", a / g);
     }
     // the true target_from_source of the real pair, or the identity for the synthetic street
-    let truth = fastreg_registration::reference_dir()
+    let truth = fastreg_testkit::reference_dir()
         .and_then(|d| {
             std::fs::read_to_string(d.join("data/real/kitti-ppp/target_from_source_000005_to_000000.txt")).ok()
         })

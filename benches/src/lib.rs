@@ -2,7 +2,8 @@
 //! otherwise a deterministic synthetic 64-beam scan of a street of the same size.
 
 use fastreg_registration::rng::SplitMix;
-use fastreg_registration::{Point, PointCloud, io, reference_dir};
+use fastreg_registration::{Point, PointCloud, io};
+use fastreg_testkit::reference_dir;
 
 /// A KITTI scan (000000.bin), or a synthetic one of ~124k points.
 pub fn scan(index: usize) -> PointCloud {

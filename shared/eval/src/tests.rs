@@ -1,4 +1,4 @@
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use fastreg_datasets::codd::write_snippet;
 use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
@@ -9,7 +9,7 @@ use fastreg_registration::metrics::translation_error;
 use super::*;
 
 fn shipped() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors")
+    fastreg_testkit::shipped_weights()
 }
 
 #[test]

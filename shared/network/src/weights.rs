@@ -300,8 +300,22 @@ impl Weights {
     }
 }
 
-/// The weights a tool uses: the given path, else `FASTREG_WEIGHTS`, else the shipped model
-/// (`models/fastreg-sim.safetensors` of the workspace).
+/// The shipped model's file name.
+pub const SHIPPED: &str = "fastreg-sim.safetensors";
+
+/// The shipped model of an install or a build, found from the executable's place: `ROOT/models/`
+/// or `ROOT/share/fastreg/models/` for an executable at `ROOT/bin/x`, `ROOT/target/release/x` or
+/// `ROOT/target/<triple>/release/x` (the first of its 4 nearest ancestors that has one).
+pub fn shipped_beside(exe: &Path) -> Option<std::path::PathBuf> {
+    exe.ancestors()
+        .skip(1)
+        .take(4)
+        .flat_map(|root| [root.join("models").join(SHIPPED), root.join("share/fastreg/models").join(SHIPPED)])
+        .find(|p| p.is_file())
+}
+
+/// The weights a tool uses: the given path, else `FASTREG_WEIGHTS`, else the shipped model beside
+/// the running executable ([`shipped_beside`]).
 pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
     if let Some(p) = flag {
         return Ok(p.to_path_buf());
@@ -309,11 +323,12 @@ pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
     if let Some(p) = std::env::var_os("FASTREG_WEIGHTS") {
         return Ok(p.into());
     }
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
-    if shipped.is_file() {
-        return Ok(shipped);
+    if let Some(p) = std::env::current_exe().ok().and_then(|e| shipped_beside(&e)) {
+        return Ok(p);
     }
-    Err(Error::Input("no weights: pass --weights FILE (.safetensors or .pth), or set FASTREG_WEIGHTS".into()))
+    Err(Error::Input(format!(
+        "no weights: pass --weights FILE (.safetensors or .pth), set FASTREG_WEIGHTS, or install {SHIPPED} in ROOT/models beside ROOT/bin"
+    )))
 }
 
 #[cfg(test)]
@@ -427,13 +442,26 @@ mod tests {
     /// and written again, its header entries and its data bytes are the same.
     #[test]
     fn the_shipped_weights_are_rewritten_to_the_same_layout() -> Result<()> {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fastreg-sim.safetensors");
+        let path = fastreg_testkit::shipped_weights();
         let bytes = std::fs::read(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
         let again = Weights::from_safetensors(&bytes)?.to_safetensors()?;
         let ((h1, d1), (h2, d2)) = (split(&again)?, split(&bytes)?);
         assert_eq!(h1, h2);
         assert!(d1 == d2, "the same data bytes in the same order");
         Ok(())
+    }
+
+    #[test]
+    fn the_shipped_model_is_found_beside_an_install_or_a_build() {
+        let root = std::env::temp_dir().join(format!("fastreg-shipped-{}", std::process::id()));
+        let models = root.join("models");
+        std::fs::create_dir_all(&models).expect("models");
+        std::fs::write(models.join(SHIPPED), b"x").expect("model");
+        for exe in ["bin/fastreg", "target/release/fastreg", "target/aarch64-unknown-linux-gnu/release/fastreg"] {
+            assert_eq!(shipped_beside(&root.join(exe)), Some(models.join(SHIPPED)), "{exe}");
+        }
+        assert_eq!(shipped_beside(&root.join("a/b/c/d/e/fastreg")), None, "too far from the root");
+        std::fs::remove_dir_all(&root).expect("remove");
     }
 
     #[test]

@@ -9,7 +9,7 @@ use fastreg_registration::io;
 use fastreg_registration::voxel::voxel_downsample;
 
 fn reference() -> Option<std::path::PathBuf> {
-    fastreg_registration::reference_or_skip()
+    fastreg_testkit::reference_or_skip()
 }
 
 struct Golden(Weights);

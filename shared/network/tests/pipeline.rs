@@ -7,7 +7,7 @@ use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_
 use fastreg_registration::{Point, PointCloud, io, transform};
 
 fn reference() -> Option<std::path::PathBuf> {
-    fastreg_registration::reference_or_skip()
+    fastreg_testkit::reference_or_skip()
 }
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -226,7 +226,7 @@ fn pair_matching_parses_and_refuses_by_name() {
 fn coarse_to_fine_registers_the_real_pairs() {
     use fastreg_network::pipeline::{NO_MATCH, PairMatching};
     let Some(dir) = reference() else { return };
-    let weights = fastreg_network::weights::resolve(None).expect("shipped weights");
+    let weights = fastreg_testkit::shipped_weights();
     let net =
         Network::load(&weights).expect("weights").with_density(fastreg_network::DEFAULT_CENTRES).expect("density");
     let c2f = FastReg::new(net.clone(), FastRegConfig::default());

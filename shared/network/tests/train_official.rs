@@ -10,7 +10,7 @@ use fastreg_registration::{io, transform};
 
 #[test]
 fn official_weights_round_trip_through_the_trainer_and_train_mode_matches_a_real_pair() {
-    let Some(dir) = fastreg_registration::reference_or_skip() else { return };
+    let Some(dir) = fastreg_testkit::reference_or_skip() else { return };
     let w = Weights::load(dir.join("checkpoints/fastreg-kitti-checkpoint.pth")).expect("official weights");
     let m = TrainModel::<f32>::from_weights(Arch::official(AttentionMode::OneWay), &w).expect("--init");
     let back = m.to_weights();

@@ -7,7 +7,7 @@ use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{KdIndex, Pose, io};
 
 fn reference() -> Option<std::path::PathBuf> {
-    fastreg_registration::reference_or_skip()
+    fastreg_testkit::reference_or_skip()
 }
 
 fn refine(src: &str, tgt: &str, gt: &Pose, voxel: f64) -> Pose {

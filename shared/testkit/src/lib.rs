@@ -1,0 +1,41 @@
+//! Test and bench support: where the reference material (`../shared` beside a checkout: real scans,
+//! golden tensors, official checkpoints) and the shipped artefacts of this checkout are. Only
+//! tests, benches and examples depend on this crate.
+
+use std::path::PathBuf;
+
+/// The workspace root of this checkout.
+pub fn workspace() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+/// A file of the shipped models folder (`models/NAME`).
+pub fn shipped(name: &str) -> PathBuf {
+    workspace().join("models").join(name)
+}
+
+/// The shipped weights, `models/fastreg-sim.safetensors`.
+pub fn shipped_weights() -> PathBuf {
+    shipped("fastreg-sim.safetensors")
+}
+
+/// The reference folder, from the environment variable `FASTREG_REFERENCE`, when it holds the
+/// reference data (a relative path would resolve against each test's package folder, not where
+/// cargo was started: only a folder with `data/real` counts).
+pub fn reference_dir() -> Option<PathBuf> {
+    std::env::var_os("FASTREG_REFERENCE").map(PathBuf::from).filter(|p| p.join("data/real").is_dir())
+}
+
+/// The reference folder, or `None` with a note on stderr when `FASTREG_REFERENCE` is not set.
+/// Under CI (`CI` set) a missing folder is a failure, not a skip.
+pub fn reference_or_skip() -> Option<PathBuf> {
+    let dir = reference_dir();
+    if dir.is_none() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "FASTREG_REFERENCE is not set or not the reference folder: CI must point it at ../shared (an absolute path)"
+        );
+        eprintln!("skipped: FASTREG_REFERENCE is not set to the reference folder (FASTREG_REFERENCE=$PWD/../shared)");
+    }
+    dir
+}
