@@ -253,8 +253,8 @@ pub struct FleetBenchArgs {
     #[arg(long, value_delimiter = ',', default_value = "21,22,23,24")]
     pub towns: Vec<u32>,
     /// `ego` or `all`.
-    #[arg(long, default_value = "ego")]
-    pub policy: String,
+    #[arg(long, default_value_t = fastreg_messages::Policy::Ego)]
+    pub policy: fastreg_messages::Policy,
     /// Register every pair globally at every frame (the fleet without tracking), for comparison.
     #[arg(long)]
     pub no_tracking: bool,
@@ -282,8 +282,8 @@ pub struct SceneArgs {
     #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
     pub keypoints: fastreg_network::Centres,
     /// `ego` or `all`.
-    #[arg(long, default_value = "ego")]
-    pub policy: String,
+    #[arg(long, default_value_t = fastreg_messages::Policy::Ego)]
+    pub policy: fastreg_messages::Policy,
 }
 
 #[derive(Debug, clap::Args)]
@@ -394,8 +394,8 @@ pub struct DemoArgs {
     pub agents: u32,
     /// Matcher policy: `ego` (every agent against agent 0) or `all` (every pair; fusion then has
     /// cycles to reject outliers with).
-    #[arg(long, default_value = "ego")]
-    pub policy: String,
+    #[arg(long, default_value_t = fastreg_messages::Policy::Ego)]
+    pub policy: fastreg_messages::Policy,
     /// Write the last fused frame's merged cloud in agent 0's frame (.pcd or .ply).
     #[arg(long)]
     pub merged_cloud: Option<PathBuf>,

@@ -24,8 +24,7 @@ use anyhow::{Context, Result};
 use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
-    FEATURE_DIM, FeatureRow, Header, LAYOUT_VERSION, LINK_REJECT_KINDS, LinkPeer, LinkReject, LinkStatusMsg, Stage,
-    now_ns, realtime_ns,
+    FEATURE_DIM, FeatureRow, Header, LINK_REJECT_KINDS, LinkPeer, LinkReject, LinkStatusMsg, Stage, now_ns, realtime_ns,
 };
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -400,14 +399,6 @@ impl<'a> Bus<'a> {
     }
 }
 
-/// Why a local features sample is not sent.
-fn check_local(h: &Header, rows: &[FeatureRow], agent: u32) -> Option<String> {
-    if h.layout != LAYOUT_VERSION || h.agent != agent || !fastreg_messages::keypoints_in_range(rows.len()) {
-        return Some(format!("layout {} agent {} rows {}", h.layout, h.agent, rows.len()));
-    }
-    None
-}
-
 pub fn run(a: &Args) -> Result<()> {
     let cfg = LinkConfig::load(&a.config).or_config()?;
     let session = open_session(&cfg)?;
@@ -454,7 +445,7 @@ pub fn run(a: &Args) -> Result<()> {
                 newest = Some(s);
             }
             let Some(s) = newest else { continue };
-            if let Some(why) = check_local(s.user_header(), s.payload(), agent) {
+            if let Err(why) = fastreg_messages::check_features(s.user_header(), s.payload(), agent) {
                 tracing::warn!(agent, "not sending malformed local features: {why}");
                 continue;
             }

@@ -16,8 +16,8 @@ use anyhow::{Context, Result};
 use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
 use fastreg_messages::{
-    DemandMsg, FEATURE_DIM, FeatureRow, Header, MAX_DEMAND, PairMsg, Reason, Stage, Status, WirePoint, now_ns, pose_of,
-    rows_of,
+    DemandMsg, FEATURE_DIM, FeatureRow, Header, MAX_DEMAND, PairMsg, Policy, Reason, Stage, Status, WirePoint, now_ns,
+    pose_of, rows_of,
 };
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
@@ -30,20 +30,13 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Policy {
-    /// Every agent against the ego.
-    Ego,
-    /// Every pair (fusion then has cycles and second paths).
-    All,
-}
-
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Registers and tracks agent pairs and publishes the estimates with their confidence")]
 pub struct Args {
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
-    #[arg(long, value_enum, default_value_t = Policy::Ego)]
+    /// `ego` (every agent against the ego) or `all` (every pair).
+    #[arg(long, default_value_t = Policy::Ego)]
     pub policy: Policy,
     /// The ego agent (default: the lowest id seen).
     #[arg(long)]
@@ -237,38 +230,8 @@ fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts> {
     Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
 }
 
-/// Every (source, target) pair of `present` under the policy.
-pub fn pairs_of(policy: Policy, ego: u32, present: &[u32]) -> Vec<(u32, u32)> {
-    match policy {
-        Policy::All => {
-            present.iter().flat_map(|&t| present.iter().filter(move |&&s| s > t).map(move |&s| (s, t))).collect()
-        }
-        Policy::Ego if present.contains(&ego) => present.iter().filter(|&&x| x != ego).map(|&x| (x, ego)).collect(),
-        Policy::Ego => Vec::new(),
-    }
-}
-
 fn sensor_s(h: &Header) -> f64 {
     h.stamps_ns[Stage::Sensor as usize] as f64 * 1e-9
-}
-
-fn reason_code(r: Option<Abstain>) -> Reason {
-    match r {
-        None => Reason::None,
-        Some(Abstain::TooFewInliers) => Reason::TooFewInliers,
-        Some(Abstain::LowConfidence) => Reason::LowConfidence,
-        Some(Abstain::DisagreesWithTrack) => Reason::DisagreesWithTrack,
-        Some(Abstain::OutOfRange) => Reason::OutOfRange,
-    }
-}
-
-fn status_code(s: fastreg_tracking::Status) -> Status {
-    match s {
-        fastreg_tracking::Status::Unknown => Status::Unknown,
-        fastreg_tracking::Status::Registered => Status::Registered,
-        fastreg_tracking::Status::Tracked => Status::Tracked,
-        fastreg_tracking::Status::Predicted => Status::Predicted,
-    }
 }
 
 /// The pair message of an outcome (stamps of the newer cloud, ground truth when both carried it).
@@ -278,8 +241,8 @@ fn pair_msg(s: u32, t: u32, hs: &Header, ht: &Header, o: &Outcome, inliers: u32,
         source: s,
         target: t,
         inliers,
-        status: status_code(o.status) as u32,
-        reason: reason_code(o.reason) as u32,
+        status: o.status as u32,
+        reason: Abstain::reason(o.reason) as u32,
         source_seq: hs.seq,
         target_seq: ht.seq,
         target_from_source: o.target_from_source.as_ref().map_or(fastreg_messages::IDENTITY, rows_of),
@@ -473,7 +436,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         present.sort_unstable();
         present.dedup();
         let Some(ego) = a.ego.or_else(|| present.first().copied()) else { continue };
-        let wanted_pairs = pairs_of(a.policy, ego, &present);
+        let wanted_pairs = a.policy.pairs(ego, &present);
         pairs.retain(|k, _| wanted_pairs.contains(k));
         let mut joined = false;
         for k in &wanted_pairs {
@@ -697,11 +660,11 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             n.globals += 1;
             let verify_ms = t0.elapsed().as_secs_f64() * 1e3;
             // a check that did not change a healthy track's frame says nothing new downstream
-            if was_tracking && o.status != fastreg_tracking::Status::Registered {
+            if was_tracking && o.status != Status::Registered {
                 tracing::debug!(source = s, target = t, reason = ?o.reason, "global check did not confirm the track");
                 continue;
             }
-            let registered = o.status == fastreg_tracking::Status::Registered;
+            let registered = o.status == Status::Registered;
             // The global's own frame goes out (late, by its stamps), unless it pairs two instants:
             // that estimate is no pose of one instant (fusion would take it for one), so it only
             // seeds the track. Of the frames it is carried through, only those still within the
@@ -783,17 +746,4 @@ fn carry_forward(
         }
     }
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{Policy, pairs_of};
-
-    #[test]
-    fn policies_pair_every_agent_with_the_ego_or_everyone() {
-        let present = [0, 1, 2, 3];
-        assert_eq!(pairs_of(Policy::Ego, 0, &present), vec![(1, 0), (2, 0), (3, 0)]);
-        assert_eq!(pairs_of(Policy::Ego, 0, &[1, 2]), Vec::<(u32, u32)>::new());
-        assert_eq!(pairs_of(Policy::All, 0, &[0, 1, 2]), vec![(1, 0), (2, 0), (2, 1)]);
-    }
 }

@@ -74,36 +74,52 @@ pub fn keypoints_in_range(n: usize) -> bool {
 /// The largest cloud a publisher pre-sizes for (points after voxelisation).
 pub const MAX_CLOUD_POINTS: usize = 200_000;
 
-fn check_header(h: &Header, agent: u32) -> Result<(), String> {
+/// Why a message on an agent's service is refused (every receiver checks with [`check_cloud`] or
+/// [`check_features`], and counts and logs what it drops).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum Malformed {
+    #[error("layout {0} (expected {LAYOUT_VERSION})")]
+    Layout(u32),
+    #[error("header names agent {named} on agent {service}'s service")]
+    Agent { named: u32, service: u32 },
+    #[error("{0} points (1..={MAX_CLOUD_POINTS} accepted)")]
+    Points(usize),
+    #[error("{0} rows ({MIN_KEYPOINTS}..={MAX_KEYPOINTS} accepted)")]
+    Rows(usize),
+    #[error("{what} {index} is not finite")]
+    NotFinite { what: &'static str, index: usize },
+}
+
+fn check_header(h: &Header, agent: u32) -> Result<(), Malformed> {
     if h.layout != LAYOUT_VERSION {
-        return Err(format!("layout {} (expected {LAYOUT_VERSION})", h.layout));
+        return Err(Malformed::Layout(h.layout));
     }
     if h.agent != agent {
-        return Err(format!("header names agent {} on agent {agent}'s service", h.agent));
+        return Err(Malformed::Agent { named: h.agent, service: agent });
     }
     Ok(())
 }
 
-/// Why a cloud message on `agent`'s service is malformed, if it is (every receiver checks this).
-pub fn check_cloud(h: &Header, pts: &[WirePoint], agent: u32) -> Result<(), String> {
+/// Whether a cloud message on `agent`'s service is well formed.
+pub fn check_cloud(h: &Header, pts: &[WirePoint], agent: u32) -> Result<(), Malformed> {
     check_header(h, agent)?;
     if pts.is_empty() || pts.len() > MAX_CLOUD_POINTS {
-        return Err(format!("{} points (1..={MAX_CLOUD_POINTS} accepted)", pts.len()));
+        return Err(Malformed::Points(pts.len()));
     }
-    if let Some(i) = pts.iter().position(|p| ![p.x, p.y, p.z, p.intensity].iter().all(|v| v.is_finite())) {
-        return Err(format!("point {i} is not finite"));
+    if let Some(index) = pts.iter().position(|p| ![p.x, p.y, p.z, p.intensity].iter().all(|v| v.is_finite())) {
+        return Err(Malformed::NotFinite { what: "point", index });
     }
     Ok(())
 }
 
-/// Why a features message on `agent`'s service is malformed, if it is.
-pub fn check_features(h: &Header, rows: &[FeatureRow], agent: u32) -> Result<(), String> {
+/// Whether a features message on `agent`'s service is well formed.
+pub fn check_features(h: &Header, rows: &[FeatureRow], agent: u32) -> Result<(), Malformed> {
     check_header(h, agent)?;
     if !keypoints_in_range(rows.len()) {
-        return Err(format!("{} rows ({MIN_KEYPOINTS}..={MAX_KEYPOINTS} accepted)", rows.len()));
+        return Err(Malformed::Rows(rows.len()));
     }
-    if let Some(i) = rows.iter().position(|r| !r.f.iter().chain(&r.xyz).all(|v| v.is_finite())) {
-        return Err(format!("row {i} is not finite"));
+    if let Some(index) = rows.iter().position(|r| !r.f.iter().chain(&r.xyz).all(|v| v.is_finite())) {
+        return Err(Malformed::NotFinite { what: "row", index });
     }
     Ok(())
 }
@@ -250,6 +266,58 @@ impl TryFrom<u32> for Status {
     type Error = u32;
     fn try_from(v: u32) -> Result<Self, u32> {
         Self::ALL.get(v as usize).copied().ok_or(v)
+    }
+}
+
+/// Which agent pairs the matcher registers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Policy {
+    /// Every agent against the ego.
+    #[default]
+    Ego,
+    /// Every pair (fusion then has cycles and second paths).
+    All,
+}
+
+impl Policy {
+    pub const ALL: [Self; 2] = [Self::Ego, Self::All];
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ego => "ego",
+            Self::All => "all",
+        }
+    }
+
+    /// Every (source, target) pair of the agents `present` (ascending ids give ascending pairs):
+    /// `(a, ego)` for every other agent, or `(s, t)` for every `s > t`.
+    pub fn pairs(self, ego: u32, present: &[u32]) -> Vec<(u32, u32)> {
+        match self {
+            Self::All => {
+                present.iter().flat_map(|&t| present.iter().filter(move |&&s| s > t).map(move |&s| (s, t))).collect()
+            }
+            Self::Ego if present.contains(&ego) => present.iter().filter(|&&x| x != ego).map(|&x| (x, ego)).collect(),
+            Self::Ego => Vec::new(),
+        }
+    }
+}
+
+impl std::fmt::Display for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl TryFrom<&str> for Policy {
+    type Error = String;
+    fn try_from(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|p| p.name() == s).ok_or_else(|| format!("policy `{s}`: expected ego or all"))
+    }
+}
+
+impl std::str::FromStr for Policy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::try_from(s)
     }
 }
 
@@ -594,6 +662,40 @@ pub fn agent_of(service: &str, kind: &str) -> Option<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn policies_pair_every_agent_with_the_ego_or_everyone_and_parse_by_name() {
+        let present = [0, 1, 2, 3];
+        assert_eq!(Policy::Ego.pairs(0, &present), vec![(1, 0), (2, 0), (3, 0)]);
+        assert_eq!(Policy::Ego.pairs(0, &[1, 2]), Vec::<(u32, u32)>::new());
+        assert_eq!(Policy::All.pairs(0, &[0, 1, 2]), vec![(1, 0), (2, 0), (2, 1)]);
+        for p in Policy::ALL {
+            assert_eq!(p.to_string().parse::<Policy>(), Ok(p));
+        }
+        assert!("every".parse::<Policy>().is_err_and(|e| e.contains("every")));
+    }
+
+    #[test]
+    fn every_malformed_message_is_named() {
+        let h = Header { agent: 3, ..Default::default() };
+        let rows = vec![FeatureRow::default(); MIN_KEYPOINTS];
+        assert_eq!(check_features(&h, &rows, 3), Ok(()));
+        assert_eq!(check_features(&h, &rows, 4), Err(Malformed::Agent { named: 3, service: 4 }));
+        assert_eq!(check_features(&h, &rows[1..], 3), Err(Malformed::Rows(MIN_KEYPOINTS - 1)));
+        let mut bad = rows.clone();
+        bad[9].f[0] = f32::NAN;
+        assert_eq!(check_features(&h, &bad, 3), Err(Malformed::NotFinite { what: "row", index: 9 }));
+        let old = Header { layout: LAYOUT_VERSION + 1, ..h };
+        assert_eq!(check_features(&old, &rows, 3), Err(Malformed::Layout(LAYOUT_VERSION + 1)));
+        let pts = [
+            WirePoint { x: 1.0, y: 2.0, z: 3.0, intensity: 0.5 },
+            WirePoint { x: f32::INFINITY, ..Default::default() },
+        ];
+        assert_eq!(check_cloud(&h, &pts[..1], 3), Ok(()));
+        assert_eq!(check_cloud(&h, &[], 3), Err(Malformed::Points(0)));
+        assert_eq!(check_cloud(&h, &pts, 3), Err(Malformed::NotFinite { what: "point", index: 1 }));
+        assert!(Malformed::Rows(1).to_string().contains("1 rows"));
+    }
 
     #[test]
     fn wire_point_matches_the_registration_point_layout() {

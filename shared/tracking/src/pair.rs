@@ -14,18 +14,8 @@ use crate::confidence::{ConfidenceModel, Evidence, Kind};
 use crate::odometry::Odometry;
 use crate::refine::{RefineConfig, refine};
 
-/// What an estimate is, as published.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Status {
-    /// No pose: never registered, or the track was lost.
-    Unknown,
-    /// A global registration (prior-free) that passed verification.
-    Registered,
-    /// Refined from the track's prediction and verified.
-    Tracked,
-    /// The track's prediction; this frame's estimate did not pass (see the reason).
-    Predicted,
-}
+/// What an estimate is, as published (the fleet's one status code).
+pub use fastreg_messages::Status;
 
 /// Why no registered or tracked pose was published.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -38,6 +28,20 @@ pub enum Abstain {
     DisagreesWithTrack,
     /// The estimate puts the agents beyond the pair range.
     OutOfRange,
+}
+
+impl Abstain {
+    /// The published reason code of an outcome that abstained for `why` (or did not abstain).
+    pub fn reason(why: Option<Self>) -> fastreg_messages::Reason {
+        use fastreg_messages::Reason;
+        match why {
+            None => Reason::None,
+            Some(Self::TooFewInliers) => Reason::TooFewInliers,
+            Some(Self::LowConfidence) => Reason::LowConfidence,
+            Some(Self::DisagreesWithTrack) => Reason::DisagreesWithTrack,
+            Some(Self::OutOfRange) => Reason::OutOfRange,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]

@@ -73,20 +73,13 @@ impl Scene {
     }
 }
 
-/// How pairs are chosen: every agent against agent 0, or every pair.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Policy {
-    Ego,
-    All,
-}
+/// How pairs are chosen (the matcher's policy): every agent against agent 0, or every pair.
+pub use fastreg_messages::Policy;
 
-impl Policy {
-    pub fn pairs(self, agents: usize) -> Vec<(usize, usize)> {
-        match self {
-            Policy::Ego => (1..agents).map(|a| (a, 0)).collect(),
-            Policy::All => (0..agents).flat_map(|t| (t + 1..agents).map(move |s| (s, t))).collect(),
-        }
-    }
+/// The pairs of agents `0..agents` under `policy`, agent 0 the ego.
+fn pairs(policy: Policy, agents: usize) -> Vec<(usize, usize)> {
+    let present: Vec<u32> = (0..agents as u32).collect();
+    policy.pairs(0, &present).into_iter().map(|(s, t)| (s as usize, t as usize)).collect()
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -158,7 +151,7 @@ fn err(est: &Pose, gt: &Pose) -> (f64, f64) {
 /// Replays a scene.
 pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &ConfidenceModel) -> Result<Vec<PairRecord>> {
     let agents = scene.clouds.first().map_or(0, Vec::len);
-    let pairs = cfg.policy.pairs(agents);
+    let pairs = pairs(cfg.policy, agents);
     let mut trackers: BTreeMap<(usize, usize), PairTracker> =
         pairs.iter().map(|&p| (p, PairTracker::new(cfg.pair.clone()))).collect();
     let mut odometry: Option<Vec<Odometry>> = cfg
@@ -250,7 +243,7 @@ pub type Sample = (Evidence, bool);
 /// prediction (its drift: up to 0.6 m and 1.2°, three levels, the short refinement).
 pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, every: usize) -> Result<Vec<Sample>> {
     let agents = scene.clouds.first().map_or(0, Vec::len);
-    let pairs = cfg.policy.pairs(agents);
+    let pairs = pairs(cfg.policy, agents);
     let mut out = Vec::new();
     let mut rng = fastreg_registration::rng::SplitMix::new(0x00ca_11b7);
     let null = ConfidenceModel { threshold: 0.0, ..ConfidenceModel::shipped() };

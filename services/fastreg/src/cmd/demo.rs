@@ -108,7 +108,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         late: Some((last_agent, a.late_frame)),
         leave: leaving.map(|ag| (ag, a.leave_frame)),
         keypoints: a.keypoints,
-        policy: a.policy.clone(),
+        policy: a.policy,
         no_tracking: a.no_tracking,
         matching: fastreg_network::pipeline::DEFAULT_MATCHING,
         kills,
@@ -433,13 +433,8 @@ pub fn records_of(poses: &[PoseMsg], gt: &BTreeMap<(u32, u64), Pose>) -> Vec<Pai
     gt.iter()
         .map(|(&(agent, seq), g)| {
             let p = best.get(&(agent, seq));
-            let status = match p.map(|p| Status::try_from(p.status)) {
-                Some(Ok(Status::Registered)) => fastreg_tracking::Status::Registered,
-                Some(Ok(Status::Tracked)) => fastreg_tracking::Status::Tracked,
-                Some(Ok(Status::Predicted)) => fastreg_tracking::Status::Predicted,
-                _ => fastreg_tracking::Status::Unknown,
-            };
-            let error = p.filter(|_| status != fastreg_tracking::Status::Unknown).map(|p| {
+            let status = p.and_then(|p| Status::try_from(p.status).ok()).unwrap_or(Status::Unknown);
+            let error = p.filter(|_| status != Status::Unknown).map(|p| {
                 let e = pose_of(&p.ego_from_agent);
                 (translation_error(&e, g), rotation_error_deg(&e, g))
             });

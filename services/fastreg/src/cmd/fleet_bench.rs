@@ -59,7 +59,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
             late: None,
             leave: None,
             keypoints: a.fleet.keypoints,
-            policy: a.policy.clone(),
+            policy: a.policy,
             no_tracking: a.no_tracking,
             matching: a.matching,
             kills: Vec::new(),

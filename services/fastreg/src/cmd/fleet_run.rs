@@ -31,7 +31,7 @@ pub struct Scenario {
     pub late: Option<(u32, usize)>,
     pub leave: Option<(u32, usize)>,
     pub keypoints: fastreg_network::Centres,
-    pub policy: String,
+    pub policy: fastreg_messages::Policy,
     pub no_tracking: bool,
     /// The matcher's pair matching (`--matching`).
     pub matching: fastreg_network::pipeline::PairMatching,
@@ -90,7 +90,7 @@ impl Scenario {
         };
         let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
         let matching = self.matching.to_string();
-        let mut matcher = s(&["--ego", "0", "--policy", &self.policy, "--matching", &matching]);
+        let mut matcher = s(&["--ego", "0", "--policy", self.policy.name(), "--matching", &matching]);
         let keypoints = self.keypoints.to_string();
         let mut encoder = s(&["--keypoints", &keypoints]);
         if self.no_tracking {

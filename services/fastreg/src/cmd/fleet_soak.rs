@@ -64,7 +64,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         late: None,
         leave: None,
         keypoints: a.fleet.keypoints,
-        policy: "ego".into(),
+        policy: fastreg_messages::Policy::Ego,
         no_tracking: false,
         matching: fastreg_network::pipeline::DEFAULT_MATCHING,
         kills,

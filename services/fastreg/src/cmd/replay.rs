@@ -1,20 +1,12 @@
 //! `fastreg fleet replay` and `fastreg fleet calibrate`: the offline fleet protocol of
 //! `fastreg_tracking::replay`, printed.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
 use fastreg_tracking::confidence::{ConfidenceModel, Kind, Logistic, pr_curve};
-use fastreg_tracking::replay::{self, BUCKETS, Mode, Policy, ReplayConfig, Summary};
+use fastreg_tracking::replay::{self, BUCKETS, Mode, ReplayConfig, Summary};
 
 use crate::cli::{CalibrateArgs, ReplayArgs, SceneArgs};
-
-fn policy(s: &str) -> Result<Policy> {
-    match s {
-        "ego" => Ok(Policy::Ego),
-        "all" => Ok(Policy::All),
-        _ => bail!("--policy {s}: expected ego or all"),
-    }
-}
 
 fn fastreg(a: &SceneArgs) -> Result<FastReg> {
     let weights = super::weights_path(a.weights.as_deref())?;
@@ -75,7 +67,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         )?,
         None => ConfidenceModel::shipped(),
     };
-    let mut cfg = ReplayConfig { policy: policy(&a.scene.policy)?, ..Default::default() };
+    let mut cfg = ReplayConfig { policy: a.scene.policy, ..Default::default() };
     if a.no_odometry {
         cfg.odometry = None;
     }
@@ -109,7 +101,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
 
 pub fn calibrate(a: &CalibrateArgs) -> Result<()> {
     let fr = fastreg(&a.scene)?;
-    let cfg = ReplayConfig { policy: policy(&a.scene.policy)?, ..Default::default() };
+    let cfg = ReplayConfig { policy: a.scene.policy, ..Default::default() };
     let mut samples = Vec::new();
     for sc in scenes(&a.scene) {
         let (m, seed, sc) = sc?;
