@@ -22,10 +22,6 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-// the wire is sized for the network's largest keypoint count
-const _: () = assert!(MAX_KEYPOINTS == fastreg_network::MAX_KEYPOINTS);
-const _: () = assert!(fastreg_messages::MIN_KEYPOINTS == fastreg_network::MIN_KEYPOINTS);
-
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Encodes every agent's cloud once and publishes its features")]
 pub struct Args {

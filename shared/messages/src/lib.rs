@@ -60,12 +60,11 @@ pub fn exit_status(e: &(dyn std::error::Error + 'static)) -> u8 {
 
 /// Bumped whenever a wire type changes; receivers drop messages of another layout.
 pub const LAYOUT_VERSION: u32 = 2;
-/// Feature width (semantics §1).
-pub const FEATURE_DIM: usize = 128;
-/// Keypoints per feature message: publishers pre-size for the most, receivers accept any count in
-/// range (the encoder's `--keypoints`; the same bounds as `fastreg_network`).
-pub const MIN_KEYPOINTS: usize = 64;
-pub const MAX_KEYPOINTS: usize = 2048;
+/// Feature width (semantics §1) and the keypoints per feature message, the network's own bounds:
+/// publishers pre-size for the most, receivers accept any count in range (the encoder's
+/// `--keypoints`).
+pub use fastreg_network::weights::FEATURE_DIM;
+pub use fastreg_network::{MAX_KEYPOINTS, MIN_KEYPOINTS};
 
 /// Whether a feature message of `n` keypoints is in range (what every receiver checks).
 pub fn keypoints_in_range(n: usize) -> bool {
