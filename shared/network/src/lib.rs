@@ -13,6 +13,7 @@ pub mod fine;
 mod gemm;
 pub mod matching;
 pub mod model;
+pub mod names;
 pub mod pipeline;
 pub mod pth;
 mod scratch;

@@ -1,6 +1,7 @@
 //! The network's parameters in inference form: every conv + eval-mode BN folded into one affine map,
 //! `W' = W·γ/√(σ² + ε)`, `b' = β − μ·γ/√(σ² + ε)` (computed in f64), ε = 1e-5 (semantics §1).
 
+use crate::names;
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
@@ -145,12 +146,11 @@ pub struct Network {
 }
 
 fn bn_affine(w: &Weights, prefix: &str, c: usize) -> Result<(Vec<f64>, Vec<f64>)> {
-    let g = w.get(&format!("{prefix}.weight"), &[c])?;
-    let b = w.get(&format!("{prefix}.bias"), &[c])?;
-    let m = w.get(&format!("{prefix}.running_mean"), &[c])?;
-    let v = w.get(&format!("{prefix}.running_var"), &[c])?;
+    let [g, b] = names::AFFINE.map(|p| w.get(&names::part(prefix, p), &[c]));
+    let [m, v] = names::RUNNING.map(|p| w.get(&names::part(prefix, p), &[c]));
+    let (g, b, m, v) = (g?, b?, m?, v?);
     if let Some(i) = v.iter().position(|x| *x < 0.0) {
-        return Err(crate::Error::tensor(format!("{prefix}.running_var"), format!("element {i} is negative")));
+        return Err(crate::Error::tensor(names::part(prefix, names::RUNNING[1]), format!("element {i} is negative")));
     }
     let scale: Vec<f64> = (0..c).map(|i| f64::from(g[i]) / (f64::from(v[i]) + BN_EPS).sqrt()).collect();
     let shift = (0..c).map(|i| f64::from(b[i]) - f64::from(m[i]) * scale[i]).collect();
@@ -158,8 +158,8 @@ fn bn_affine(w: &Weights, prefix: &str, c: usize) -> Result<(Vec<f64>, Vec<f64>)
 }
 
 fn conv_bn(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> {
-    let k = w.get(&format!("{prefix}.conv.weight"), &[cout, cin, 1, 1])?;
-    let (scale, shift) = bn_affine(w, &format!("{prefix}.bn.bn"), cout)?;
+    let k = w.get(&names::conv_weight(prefix), &[cout, cin, 1, 1])?;
+    let (scale, shift) = bn_affine(w, &names::conv_bn(prefix), cout)?;
     let wf = (0..cout * cin).map(|i| (f64::from(k[i]) * scale[i / cin]) as f32).collect();
     Ok(Linear::new(cin, cout, wf, shift.into_iter().map(|x| x as f32).collect()))
 }
@@ -168,17 +168,18 @@ fn linear(w: &Weights, prefix: &str, cin: usize, cout: usize) -> Result<Linear> 
     Ok(Linear::new(
         cin,
         cout,
-        w.get(&format!("{prefix}.weight"), &[cout, cin])?.to_vec(),
-        w.get(&format!("{prefix}.bias"), &[cout])?.to_vec(),
+        w.get(&names::part(prefix, names::AFFINE[0]), &[cout, cin])?.to_vec(),
+        w.get(&names::part(prefix, names::AFFINE[1]), &[cout])?.to_vec(),
     ))
 }
 
 fn cgconv(w: &Weights, prefix: &str) -> Result<CgConv> {
     let d = FEATURE_DIM;
-    let (scale, shift) = bn_affine(w, &format!("{prefix}.bn"), d)?;
+    let (scale, shift) = bn_affine(w, &names::cgconv_bn(prefix), d)?;
+    let [lin_f, lin_s] = names::CGCONV_LINEARS.map(|l| names::part(prefix, l));
     Ok(CgConv::new(
-        linear(w, &format!("{prefix}.lin_f"), 2 * d, d)?,
-        linear(w, &format!("{prefix}.lin_s"), 2 * d, d)?,
+        linear(w, &lin_f, 2 * d, d)?,
+        linear(w, &lin_s, 2 * d, d)?,
         Affine {
             scale: scale.into_iter().map(|x| x as f32).collect(),
             shift: shift.into_iter().map(|x| x as f32).collect(),
@@ -193,15 +194,16 @@ impl Network {
         let mut sa = Vec::new();
         for (l, (npoint, radius, nsample, ch)) in SA_LAYERS.iter().enumerate() {
             let mlp = (0..ch.len() - 1)
-                .map(|k| conv_bn(w, &format!("enc.sa{}.mlps.0.layer{k}", l + 1), ch[k], ch[k + 1]))
+                .map(|k| conv_bn(w, &names::sa_layer(l, k), ch[k], ch[k + 1]))
                 .collect::<Result<Vec<_>>>()?;
             sa.push(SetAbstraction { npoint: *npoint, radius: *radius, nsample: *nsample, mlp });
         }
         let fp = (0..2)
-            .map(|k| conv_bn(w, &format!("enc.fp1.mlp.layer{k}"), FP_CHANNELS[k], FP_CHANNELS[k + 1]))
+            .map(|k| conv_bn(w, &names::fp_layer(k), FP_CHANNELS[k], FP_CHANNELS[k + 1]))
             .collect::<Result<Vec<_>>>()?;
         let attention = AttentionMode::of_weights(w)?;
-        Ok(Self { sa, fp, conv1: cgconv(w, "gnn.conv1")?, conv2: cgconv(w, "gnn.conv2")?, attention })
+        let (conv1, conv2) = (cgconv(w, &names::cgconv(1))?, cgconv(w, &names::cgconv(2))?);
+        Ok(Self { sa, fp, conv1, conv2, attention })
     }
 
     pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {

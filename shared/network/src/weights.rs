@@ -57,31 +57,24 @@ pub const KEYPOINTS: usize = 512;
 
 /// Every tensor of the official state dict with its shape, in state-dict order.
 pub fn official_shapes() -> Vec<(String, Vec<usize>)> {
+    use crate::names::{self, AFFINE, BATCHES_TRACKED, CGCONV_LINEARS, RUNNING, part};
     let mut v = Vec::new();
-    let conv_bn = |v: &mut Vec<(String, Vec<usize>)>, prefix: String, cin: usize, cout: usize| {
-        v.push((format!("{prefix}.conv.weight"), vec![cout, cin, 1, 1]));
-        for p in ["weight", "bias", "running_mean", "running_var"] {
-            v.push((format!("{prefix}.bn.bn.{p}"), vec![cout]));
-        }
-        v.push((format!("{prefix}.bn.bn.num_batches_tracked"), vec![]));
-    };
-    for (l, (_, _, _, ch)) in SA_LAYERS.iter().enumerate() {
-        for k in 0..ch.len() - 1 {
-            conv_bn(&mut v, format!("enc.sa{}.mlps.0.layer{k}", l + 1), ch[k], ch[k + 1]);
-        }
-    }
-    for k in 0..2 {
-        conv_bn(&mut v, format!("enc.fp1.mlp.layer{k}"), FP_CHANNELS[k], FP_CHANNELS[k + 1]);
+    for (layer, cin, cout) in names::encoder_layers(SA_LAYERS.iter().map(|l| l.3), &FP_CHANNELS) {
+        v.push((names::conv_weight(&layer), vec![cout, cin, 1, 1]));
+        let bn = names::conv_bn(&layer);
+        v.extend(AFFINE.iter().chain(&RUNNING).map(|p| (part(&bn, p), vec![cout])));
+        v.push((part(&bn, BATCHES_TRACKED), vec![]));
     }
     for c in 1..=2 {
-        for lin in ["lin_f", "lin_s"] {
-            v.push((format!("gnn.conv{c}.{lin}.weight"), vec![FEATURE_DIM, 2 * FEATURE_DIM]));
-            v.push((format!("gnn.conv{c}.{lin}.bias"), vec![FEATURE_DIM]));
+        let conv = names::cgconv(c);
+        for lin in CGCONV_LINEARS {
+            let lin = part(&conv, lin);
+            v.push((part(&lin, AFFINE[0]), vec![FEATURE_DIM, 2 * FEATURE_DIM]));
+            v.push((part(&lin, AFFINE[1]), vec![FEATURE_DIM]));
         }
-        for p in ["weight", "bias", "running_mean", "running_var"] {
-            v.push((format!("gnn.conv{c}.bn.{p}"), vec![FEATURE_DIM]));
-        }
-        v.push((format!("gnn.conv{c}.bn.num_batches_tracked"), vec![]));
+        let bn = names::cgconv_bn(&conv);
+        v.extend(AFFINE.iter().chain(&RUNNING).map(|p| (part(&bn, p), vec![FEATURE_DIM])));
+        v.push((part(&bn, BATCHES_TRACKED), vec![]));
     }
     v
 }

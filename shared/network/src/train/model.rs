@@ -6,6 +6,7 @@
 //! self-attention conv runs once over the sources and once over the targets (two BN batches, running
 //! stats updated twice); the cross conv runs over all nodes, cloud-0 nodes aggregating 0 (semantics §2).
 
+use crate::names;
 use std::collections::{BTreeMap, HashMap};
 use std::mem::MaybeUninit;
 
@@ -114,38 +115,32 @@ impl Arch {
     }
 
     fn sa_prefix(l: usize, k: usize) -> String {
-        format!("enc.sa{}.mlps.0.layer{k}", l + 1)
+        names::sa_layer(l, k)
     }
     fn fp_prefix(k: usize) -> String {
-        format!("enc.fp1.mlp.layer{k}")
+        names::fp_layer(k)
     }
 
     /// Trainable tensors (official names and shapes) and BatchNorm prefixes with their widths.
     fn layout(&self) -> (Vec<NamedShape>, Vec<(String, usize)>) {
         let (mut p, mut bn) = (Vec::new(), Vec::new());
-        let mut conv = |p: &mut Vec<(String, Vec<usize>)>, prefix: String, cin: usize, cout: usize| {
-            p.push((format!("{prefix}.conv.weight"), vec![cout, cin, 1, 1]));
-            p.push((format!("{prefix}.bn.bn.weight"), vec![cout]));
-            p.push((format!("{prefix}.bn.bn.bias"), vec![cout]));
-            bn.push((format!("{prefix}.bn.bn"), cout));
-        };
-        for (l, s) in self.sa.iter().enumerate() {
-            for k in 0..s.channels.len() - 1 {
-                conv(&mut p, Self::sa_prefix(l, k), s.channels[k], s.channels[k + 1]);
-            }
-        }
-        for k in 0..2 {
-            conv(&mut p, Self::fp_prefix(k), self.fp[k], self.fp[k + 1]);
+        for (layer, cin, cout) in names::encoder_layers(self.sa.iter().map(|s| &s.channels[..]), &self.fp) {
+            p.push((names::conv_weight(&layer), vec![cout, cin, 1, 1]));
+            let b = names::conv_bn(&layer);
+            p.extend(names::AFFINE.map(|a| (names::part(&b, a), vec![cout])));
+            bn.push((b, cout));
         }
         let d = self.dim();
         for c in 1..=2 {
-            for lin in ["lin_f", "lin_s"] {
-                p.push((format!("gnn.conv{c}.{lin}.weight"), vec![d, 2 * d]));
-                p.push((format!("gnn.conv{c}.{lin}.bias"), vec![d]));
+            let conv = names::cgconv(c);
+            for lin in names::CGCONV_LINEARS {
+                let lin = names::part(&conv, lin);
+                p.push((names::part(&lin, names::AFFINE[0]), vec![d, 2 * d]));
+                p.push((names::part(&lin, names::AFFINE[1]), vec![d]));
             }
-            p.push((format!("gnn.conv{c}.bn.weight"), vec![d]));
-            p.push((format!("gnn.conv{c}.bn.bias"), vec![d]));
-            bn.push((format!("gnn.conv{c}.bn"), d));
+            let b = names::cgconv_bn(&conv);
+            p.extend(names::AFFINE.map(|a| (names::part(&b, a), vec![d])));
+            bn.push((b, d));
         }
         (p, bn)
     }
@@ -245,11 +240,11 @@ impl<T: Real> TrainModel<T> {
         }
         for (prefix, st) in m.stats.iter_mut() {
             let c = st.mean.len();
-            st.mean = w.get(&format!("{prefix}.running_mean"), &[c])?.to_vec();
-            st.var = w.get(&format!("{prefix}.running_var"), &[c])?.to_vec();
+            st.mean = w.get(&names::part(&prefix, names::RUNNING[0]), &[c])?.to_vec();
+            st.var = w.get(&names::part(&prefix, names::RUNNING[1]), &[c])?.to_vec();
             st.batches = w
                 .tensors
-                .get(&format!("{prefix}.num_batches_tracked"))
+                .get(&names::part(&prefix, names::BATCHES_TRACKED))
                 .and_then(|t| t.as_i64())
                 .and_then(|v| v.first().copied())
                 .unwrap_or(0);
@@ -267,10 +262,10 @@ impl<T: Real> TrainModel<T> {
         }
         for (prefix, st) in &self.stats {
             let c = st.mean.len();
-            w.tensors.insert(format!("{prefix}.running_mean"), Tensor::f32(vec![c], st.mean.clone()));
-            w.tensors.insert(format!("{prefix}.running_var"), Tensor::f32(vec![c], st.var.clone()));
+            w.tensors.insert(names::part(&prefix, names::RUNNING[0]), Tensor::f32(vec![c], st.mean.clone()));
+            w.tensors.insert(names::part(&prefix, names::RUNNING[1]), Tensor::f32(vec![c], st.var.clone()));
             w.tensors.insert(
-                format!("{prefix}.num_batches_tracked"),
+                names::part(&prefix, names::BATCHES_TRACKED),
                 Tensor { shape: vec![], data: TensorData::I64(vec![st.batches]) },
             );
         }
@@ -630,7 +625,7 @@ impl<T: Real> TrainModel<T> {
         let mut fwd = stack::forward(&x0, gathered, &mult, &layers, &seg, eps);
         for (k, st) in fwd.layers.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
-            record(stats, format!("{prefix}.bn.bn"), &st.stats);
+            record(stats, names::conv_bn(&prefix), &st.stats);
         }
         let out = std::mem::take(&mut fwd.out);
         (out, SaCache { x0, src, mult, seg, fwd, clouds })
@@ -644,12 +639,12 @@ impl<T: Real> TrainModel<T> {
                 let prefix = Arch::sa_prefix(l, k);
                 let (w, inp) = match (k, wx) {
                     (0, Some(wx)) => (wx, 3),
-                    _ => (self.p(&format!("{prefix}.conv.weight")), ch[k]),
+                    _ => (self.p(&names::conv_weight(&prefix)), ch[k]),
                 };
                 stack::Layer {
                     w,
-                    gamma: self.p(&format!("{prefix}.bn.bn.weight")),
-                    beta: self.p(&format!("{prefix}.bn.bn.bias")),
+                    gamma: self.p(&names::weight(&names::conv_bn(&prefix))),
+                    beta: self.p(&names::bias(&names::conv_bn(&prefix))),
                     inp,
                     out: ch[k + 1],
                 }
@@ -659,7 +654,7 @@ impl<T: Real> TrainModel<T> {
 
     /// The first layer's `W = [W_x | W_f]` (`c1 × (3 + cin)`) as `W_x` (`c1 × 3`) and `W_f` (`c1 × cin`).
     fn first_layer_split(&self, l: usize, cin: usize) -> (Vec<T>, Vec<T>) {
-        let w = self.p(&format!("{}.conv.weight", Arch::sa_prefix(l, 0)));
+        let w = self.p(&names::conv_weight(&Arch::sa_prefix(l, 0)));
         let width = 3 + cin;
         let wx = w.chunks_exact(width).flat_map(|r| r[..3].iter().copied()).collect();
         let wf = w.chunks_exact(width).flat_map(|r| r[3..].iter().copied()).collect();
@@ -687,14 +682,14 @@ impl<T: Real> TrainModel<T> {
             stack::backward(&cache.x0, &cache.mult, &layers, &cache.seg, &cache.fwd, dout, need_input || gather);
         for (k, g) in grads_l.iter().enumerate() {
             let prefix = Arch::sa_prefix(l, k);
-            self.add_grad(grads, &format!("{prefix}.bn.bn.weight"), &g.dgamma);
-            self.add_grad(grads, &format!("{prefix}.bn.bn.bias"), &g.dbeta);
+            self.add_grad(grads, &names::weight(&names::conv_bn(&prefix)), &g.dgamma);
+            self.add_grad(grads, &names::bias(&names::conv_bn(&prefix)), &g.dbeta);
             if k > 0 || !gather {
-                self.add_grad(grads, &format!("{prefix}.conv.weight"), &g.dw);
+                self.add_grad(grads, &names::conv_weight(&prefix), &g.dw);
             }
         }
         let d0 = d0?;
-        let prefix0 = format!("{}.conv.weight", Arch::sa_prefix(l, 0));
+        let prefix0 = names::conv_weight(&Arch::sa_prefix(l, 0));
         if !gather {
             // d x0: scatter the feature columns to the source rows (a unique row's gradient already sums
             // its copies)
@@ -765,23 +760,23 @@ impl<T: Real> TrainModel<T> {
         }
         let eps = T::cast(LossConfig::default().bn_eps);
         let (p0, p1) = (Arch::fp_prefix(0), Arch::fp_prefix(1));
-        let h0 = plinear(&x, rows, self.p(&format!("{p0}.conv.weight")), cin, hid);
-        let (g0, b0) = (self.p(&format!("{p0}.bn.bn.weight")), self.p(&format!("{p0}.bn.bn.bias")));
+        let h0 = plinear(&x, rows, self.p(&names::conv_weight(&p0)), cin, hid);
+        let (g0, b0) = (self.p(&names::weight(&names::conv_bn(&p0))), self.p(&names::bias(&names::conv_bn(&p0))));
         let (a1, bn0) = batchnorm_train_act(&h0, hid, None, g0, b0, eps, true);
-        let h1 = plinear(&a1, rows, self.p(&format!("{p1}.conv.weight")), hid, d);
+        let h1 = plinear(&a1, rows, self.p(&names::conv_weight(&p1)), hid, d);
         let (mut out, bn1) = batchnorm_train(
             &h1,
             d,
             None,
-            self.p(&format!("{p1}.bn.bn.weight")),
-            self.p(&format!("{p1}.bn.bn.bias")),
+            self.p(&names::weight(&names::conv_bn(&p1))),
+            self.p(&names::bias(&names::conv_bn(&p1))),
             eps,
         );
         for (o, f) in out.iter_mut().zip(f3) {
             *o = o.max(T::zero()) + *f;
         }
-        record(stats, format!("{p0}.bn.bn"), &bn0.stats);
-        record(stats, format!("{p1}.bn.bn"), &bn1.stats);
+        record(stats, names::conv_bn(&p0), &bn0.stats);
+        record(stats, names::conv_bn(&p1), &bn1.stats);
         (out, FpCache { x, bn: [bn0, bn1] })
     }
 
@@ -791,21 +786,20 @@ impl<T: Real> TrainModel<T> {
         let c4 = cin - d;
         let (n3, n4) = (self.arch.sa[2].npoint, self.arch.sa[3].npoint);
         let (p0, p1) = (Arch::fp_prefix(0), Arch::fp_prefix(1));
-        let (g0, b0) = (self.p(&format!("{p0}.bn.bn.weight")), self.p(&format!("{p0}.bn.bn.bias")));
-        let (g1, b1) = (self.p(&format!("{p1}.bn.bn.weight")), self.p(&format!("{p1}.bn.bn.bias")));
+        let (g0, b0) = (self.p(&names::weight(&names::conv_bn(&p0))), self.p(&names::bias(&names::conv_bn(&p0))));
+        let (g1, b1) = (self.p(&names::weight(&names::conv_bn(&p1))), self.p(&names::bias(&names::conv_bn(&p1))));
         let mut df3 = dout.to_vec();
         let (dh1, dg1, db1) = batchnorm_train_act_backward(dout, d, None, g1, Some(b1), &cache.bn[1]);
-        self.add_grad(grads, &format!("{p1}.bn.bn.weight"), &dg1);
-        self.add_grad(grads, &format!("{p1}.bn.bn.bias"), &db1);
-        let w1 = self.p(&format!("{p1}.conv.weight"));
+        self.add_grad(grads, &names::weight(&names::conv_bn(&p1)), &dg1);
+        self.add_grad(grads, &names::bias(&names::conv_bn(&p1)), &db1);
+        let w1 = self.p(&names::conv_weight(&p1));
         let (da1, dw1) = plinear_backward(Input::BnRelu(&cache.bn[0], g0, b0), &dh1, w1, hid, d, true);
-        self.add_grad(grads, &format!("{p1}.conv.weight"), &dw1);
+        self.add_grad(grads, &names::conv_weight(&p1), &dw1);
         let (dh0, dg0, db0) = batchnorm_train_act_backward(&da1, hid, None, g0, Some(b0), &cache.bn[0]);
-        self.add_grad(grads, &format!("{p0}.bn.bn.weight"), &dg0);
-        self.add_grad(grads, &format!("{p0}.bn.bn.bias"), &db0);
-        let (dx, dw0) =
-            plinear_backward(Input::Rows(&cache.x), &dh0, self.p(&format!("{p0}.conv.weight")), cin, hid, true);
-        self.add_grad(grads, &format!("{p0}.conv.weight"), &dw0);
+        self.add_grad(grads, &names::weight(&names::conv_bn(&p0)), &dg0);
+        self.add_grad(grads, &names::bias(&names::conv_bn(&p0)), &db0);
+        let (dx, dw0) = plinear_backward(Input::Rows(&cache.x), &dh0, self.p(&names::conv_weight(&p0)), cin, hid, true);
+        self.add_grad(grads, &names::conv_weight(&p0), &dw0);
         let mut df4 = vec![T::zero(); geo.len() * n4 * c4];
         for (c, g) in geo.iter().enumerate() {
             for (i, (ii, w)) in g.fp_nn.iter().enumerate() {
@@ -830,11 +824,11 @@ impl<T: Real> TrainModel<T> {
     fn cg_forward(&self, conv: usize, x: &[T], edges: &Edges, stats: &mut Vec<BatchStats>) -> (Vec<T>, CgCache<T>) {
         let d = self.arch.dim();
         let n = x.len() / d;
-        let pre = format!("gnn.conv{conv}");
-        let (ft, fb) = halves(self.p(&format!("{pre}.lin_f.weight")), d);
-        let (st, sb) = halves(self.p(&format!("{pre}.lin_s.weight")), d);
-        let af = linear(x, n, &ft, Some(self.p(&format!("{pre}.lin_f.bias"))), d, d);
-        let as_ = linear(x, n, &st, Some(self.p(&format!("{pre}.lin_s.bias"))), d, d);
+        let pre = names::cgconv(conv);
+        let (ft, fb) = halves(self.p(&names::weight(&names::part(&pre, names::CGCONV_LINEARS[0]))), d);
+        let (st, sb) = halves(self.p(&names::weight(&names::part(&pre, names::CGCONV_LINEARS[1]))), d);
+        let af = linear(x, n, &ft, Some(self.p(&names::bias(&names::part(&pre, names::CGCONV_LINEARS[0])))), d, d);
+        let as_ = linear(x, n, &st, Some(self.p(&names::bias(&names::part(&pre, names::CGCONV_LINEARS[1])))), d, d);
         let bf = linear(x, n, &fb, None, d, d);
         let bs = linear(x, n, &sb, None, d, d);
         let (aggr, arg) = gate_max(&af, &as_, &bf, &bs, edges, d);
@@ -843,33 +837,34 @@ impl<T: Real> TrainModel<T> {
             &aggr,
             d,
             None,
-            self.p(&format!("{pre}.bn.weight")),
-            self.p(&format!("{pre}.bn.bias")),
+            self.p(&names::weight(&names::cgconv_bn(&pre))),
+            self.p(&names::bias(&names::cgconv_bn(&pre))),
             eps,
         );
         for (o, v) in y.iter_mut().zip(x) {
             *o += *v;
         }
-        record(stats, format!("{pre}.bn"), &bn.stats);
+        record(stats, names::cgconv_bn(&pre), &bn.stats);
         (y, CgCache { x: x.to_vec(), af, as_, bf, bs, arg, bn })
     }
 
     fn cg_backward(&self, conv: usize, cache: &CgCache<T>, dout: &[T], grads: &mut [T]) -> Vec<T> {
         let d = self.arch.dim();
         let n = cache.x.len() / d;
-        let pre = format!("gnn.conv{conv}");
-        let (daggr, dg, db) = batchnorm_train_backward(dout, d, None, self.p(&format!("{pre}.bn.weight")), &cache.bn);
-        self.add_grad(grads, &format!("{pre}.bn.weight"), &dg);
-        self.add_grad(grads, &format!("{pre}.bn.bias"), &db);
+        let pre = names::cgconv(conv);
+        let (daggr, dg, db) =
+            batchnorm_train_backward(dout, d, None, self.p(&names::weight(&names::cgconv_bn(&pre))), &cache.bn);
+        self.add_grad(grads, &names::weight(&names::cgconv_bn(&pre)), &dg);
+        self.add_grad(grads, &names::bias(&names::cgconv_bn(&pre)), &db);
         let [daf, das, dbf, dbs] =
             gate_max_backward(&cache.af, &cache.as_, &cache.bf, &cache.bs, &cache.arg, &daggr, d, n);
         let mut dx = dout.to_vec();
         for (lin, da, dbb) in [("lin_f", &daf, &dbf), ("lin_s", &das, &dbs)] {
-            let (top, bot) = halves(self.p(&format!("{pre}.{lin}.weight")), d);
+            let (top, bot) = halves(self.p(&names::weight(&names::part(&pre, lin))), d);
             let (dx1, dwt, dbias) = linear_backward(&cache.x, da, n, &top, d, d);
             let (dx2, dwb, _) = linear_backward(&cache.x, dbb, n, &bot, d, d);
-            self.add_grad(grads, &format!("{pre}.{lin}.weight"), &join_halves(&dwt, &dwb, d));
-            self.add_grad(grads, &format!("{pre}.{lin}.bias"), &dbias);
+            self.add_grad(grads, &names::weight(&names::part(&pre, lin)), &join_halves(&dwt, &dwb, d));
+            self.add_grad(grads, &names::bias(&names::part(&pre, lin)), &dbias);
             for ((o, a), b) in dx.iter_mut().zip(dx1).zip(dx2) {
                 *o += a + b;
             }
