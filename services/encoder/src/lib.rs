@@ -7,6 +7,7 @@
 //! the newest cloud per agent (older ones are dropped: latency over completeness). A malformed
 //! message is counted and dropped.
 
+use fastreg_messages::ipc::OrIpc;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -76,23 +77,18 @@ struct AgentPorts {
 fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
     let e = |what: &str| format!("agent {agent}: {what}");
     let clouds = ipc::cloud_service(node, agent)?;
-    let subscriber = clouds
-        .subscriber_builder()
-        .history_request(1)
-        .create()
-        .map_err(|x| anyhow::anyhow!("{}: {x:?}", e("subscriber")))?;
+    let subscriber = clouds.subscriber_builder().history_request(1).create().or_ipc(e("subscriber"))?;
     let cloud_events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
-    let listener = cloud_events.listener_builder().create().map_err(|x| anyhow::anyhow!("{}: {x:?}", e("listener")))?;
+    let listener = cloud_events.listener_builder().create().or_ipc(e("listener"))?;
     let features = ipc::features_service(node, agent)?;
     let publisher = features
         .publisher_builder()
         .initial_max_slice_len(MAX_KEYPOINTS)
         .max_loaned_samples(1)
         .create()
-        .map_err(|x| anyhow::anyhow!("{}: {x:?}", e("features publisher")))?;
+        .or_ipc(e("features publisher"))?;
     let feature_events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
-    let notifier =
-        feature_events.notifier_builder().create().map_err(|x| anyhow::anyhow!("{}: {x:?}", e("notifier")))?;
+    let notifier = feature_events.notifier_builder().create().or_ipc(e("notifier"))?;
     Ok(AgentPorts {
         _clouds: clouds,
         subscriber,
@@ -124,12 +120,11 @@ pub fn run(a: &Args) -> Result<()> {
     let config = ipc::config().or_config()?;
     let node = ipc::node("encoder", &config)?;
     let demand_svc = ipc::demand_service(&node)?;
-    let demand_sub =
-        demand_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("demand subscriber: {e:?}"))?;
+    let demand_sub = demand_svc.subscriber_builder().create().or_ipc("demand subscriber")?;
     // the newest demand: agents, most valuable first, and when it arrived
     let mut demand: Option<(Vec<u32>, Instant)> = None;
     let (mut skipped, mut encoded_total) = (0u64, 0u64);
-    let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let mut agents: BTreeMap<u32, AgentPorts> = BTreeMap::new();
     let mut last_scan: Option<Instant> = None;
     let mut last_cloud = Instant::now();
@@ -142,7 +137,7 @@ pub fn run(a: &Args) -> Result<()> {
                 &config,
                 "cloud",
                 &mut agents,
-                |id| open_agent(&node, id).map_err(|e| Box::new(format!("{e:#}")) as _),
+                |id| open_agent(&node, id),
                 |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
             )?;
         }

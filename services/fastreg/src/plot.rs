@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use anyhow::{Result, anyhow};
+use anyhow::{Context, Result};
 use plotters::prelude::*;
 
 static FONT: Once = Once::new();
@@ -38,7 +38,7 @@ const COLOURS: [RGBColor; 6] = [
 pub fn ecdf_png(path: &Path, panels: &[EcdfPanel], width: u32, height: u32) -> Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    root.fill(&WHITE)?;
     let areas = root.split_evenly((1, panels.len().max(1)));
     for (area, p) in areas.iter().zip(panels) {
         let all: Vec<f64> = p.series.iter().flat_map(|s| s.1.iter().copied()).filter(|v| v.is_finite()).collect();
@@ -52,15 +52,13 @@ pub fn ecdf_png(path: &Path, panels: &[EcdfPanel], width: u32, height: u32) -> R
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(50)
-            .build_cartesian_2d(lo..hi, 0f64..1f64)
-            .map_err(|e| anyhow!("{e}"))?;
+            .build_cartesian_2d(lo..hi, 0f64..1f64)?;
         chart
             .configure_mesh()
             .x_desc(p.xlabel)
             .y_desc("fraction of pairs ≤ x")
             .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+            .draw()?;
         for (k, (name, v)) in p.series.iter().enumerate() {
             let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
             s.sort_by(f64::total_cmp);
@@ -69,14 +67,13 @@ pub fn ecdf_png(path: &Path, panels: &[EcdfPanel], width: u32, height: u32) -> R
                 s.iter().enumerate().map(|(i, &x)| (x.clamp(lo, hi), (i + 1) as f64 / n)).collect();
             let c = COLOURS[k % COLOURS.len()];
             chart
-                .draw_series(LineSeries::new(pts, c.stroke_width(2)))
-                .map_err(|e| anyhow!("{e}"))?
+                .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
         }
         draw_legend(&mut chart, 14, SeriesLabelPosition::LowerRight)?;
     }
-    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    root.present().with_context(|| path.display().to_string())?;
     Ok(())
 }
 
@@ -92,7 +89,7 @@ pub struct LinePanel<'a> {
 pub fn line_png(path: &Path, panels: &[LinePanel], width: u32, height: u32) -> Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    root.fill(&WHITE)?;
     let areas = root.split_evenly((1, panels.len().max(1)));
     for (area, p) in areas.iter().zip(panels) {
         let pts: Vec<(f64, f64)> =
@@ -115,30 +112,22 @@ pub fn line_png(path: &Path, panels: &[LinePanel], width: u32, height: u32) -> R
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
-            .map_err(|e| anyhow!("{e}"))?;
-        chart
-            .configure_mesh()
-            .x_desc(p.xlabel)
-            .y_desc(p.ylabel)
-            .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
+        chart.configure_mesh().x_desc(p.xlabel).y_desc(p.ylabel).label_style(("sans-serif", 14)).draw()?;
         for (k, (name, v)) in p.series.iter().enumerate() {
             let c = COLOURS[k % COLOURS.len()];
             let v: Vec<(f64, f64)> = v.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
             chart
-                .draw_series(LineSeries::new(v.clone(), c.stroke_width(2)))
-                .map_err(|e| anyhow!("{e}"))?
+                .draw_series(LineSeries::new(v.clone(), c.stroke_width(2)))?
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
             if v.len() < 40 {
-                chart.draw_series(v.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(|e| anyhow!("{e}"))?;
+                chart.draw_series(v.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
             }
         }
         draw_legend(&mut chart, 14, legend_corner(&pts, (x0, x1), (y0 - pad, y1 + pad)).position())?;
     }
-    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    root.present().with_context(|| path.display().to_string())?;
     Ok(())
 }
 
@@ -155,7 +144,7 @@ fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
         .label_font(("sans-serif", font))
         .position(at)
         .draw()
-        .map_err(|e| anyhow!("{e}"))?;
+        .map_err(|e| anyhow::anyhow!("legend: {e}"))?; // a generic backend's error is not 'static
     Ok(())
 }
 
@@ -216,7 +205,7 @@ pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u
     let columns = columns.max(1);
     let rows = panels.len().div_ceil(columns).max(1);
     let root = BitMapBackend::new(path, (size * columns as u32, size * rows as u32)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    root.fill(&WHITE)?;
     let areas = root.split_evenly((rows, columns));
     for (area, p) in areas.iter().zip(panels) {
         let frame = p.clouds.first().map(|c| c.1.as_slice()).unwrap_or(&[]);
@@ -237,9 +226,8 @@ pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u
             .margin(8)
             .x_label_area_size(30)
             .y_label_area_size(40)
-            .build_cartesian_2d((c[0] - half)..(c[0] + half), (c[1] - half)..(c[1] + half))
-            .map_err(|e| anyhow!("{e}"))?;
-        chart.configure_mesh().label_style(("sans-serif", 12)).draw().map_err(|e| anyhow!("{e}"))?;
+            .build_cartesian_2d((c[0] - half)..(c[0] + half), (c[1] - half)..(c[1] + half))?;
+        chart.configure_mesh().label_style(("sans-serif", 12)).draw()?;
         for (k, (name, pts)) in p.clouds.iter().enumerate() {
             let col = COLOURS[k % COLOURS.len()];
             // at most ~20k points per cloud keep the PNG readable and small
@@ -247,14 +235,13 @@ pub fn scatter_png(path: &Path, panels: &[ScatterPanel], columns: usize, size: u
             chart
                 .draw_series(
                     pts.iter().step_by(step).map(|q| Pixel::new((f64::from(q[0]), f64::from(q[1])), col.mix(0.6))),
-                )
-                .map_err(|e| anyhow!("{e}"))?
+                )?
                 .label(name.clone())
                 .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 12, y + 4)], col.filled()));
         }
         draw_legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
     }
-    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    root.present().with_context(|| path.display().to_string())?;
     Ok(())
 }
 
@@ -277,7 +264,7 @@ pub struct MapPanel {
 pub fn map_png(path: &Path, p: &MapPanel, size: u32) -> Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (size, size)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    root.fill(&WHITE)?;
     let pts = p
         .series
         .iter()
@@ -299,21 +286,12 @@ pub fn map_png(path: &Path, p: &MapPanel, size: u32) -> Result<()> {
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(40)
-        .build_cartesian_2d((c[0] - half)..(c[0] + half), (c[1] - half)..(c[1] + half))
-        .map_err(|e| anyhow!("{e}"))?;
-    chart
-        .configure_mesh()
-        .x_desc("x m")
-        .y_desc("y m")
-        .label_style(("sans-serif", 12))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
+        .build_cartesian_2d((c[0] - half)..(c[0] + half), (c[1] - half)..(c[1] + half))?;
+    chart.configure_mesh().x_desc("x m").y_desc("y m").label_style(("sans-serif", 12)).draw()?;
     let step = (p.cloud.len() / 40_000).max(1);
-    chart
-        .draw_series(
-            p.cloud.iter().step_by(step).map(|q| Pixel::new((f64::from(q[0]), f64::from(q[1])), BLACK.mix(0.25))),
-        )
-        .map_err(|e| anyhow!("{e}"))?;
+    chart.draw_series(
+        p.cloud.iter().step_by(step).map(|q| Pixel::new((f64::from(q[0]), f64::from(q[1])), BLACK.mix(0.25))),
+    )?;
     for (k, t) in p.series.iter().enumerate() {
         let (col, name) = (COLOURS[(k / 2) % COLOURS.len()], &t.name);
         let v: Vec<(f64, f64)> = t.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
@@ -322,20 +300,18 @@ pub fn map_png(path: &Path, p: &MapPanel, size: u32) -> Result<()> {
         }
         if t.line {
             chart
-                .draw_series(LineSeries::new(v, col.stroke_width(2)))
-                .map_err(|e| anyhow!("{e}"))?
+                .draw_series(LineSeries::new(v, col.stroke_width(2)))?
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], col.stroke_width(2)));
         } else {
             chart
-                .draw_series(v.into_iter().map(|q| Circle::new(q, 3, col.filled())))
-                .map_err(|e| anyhow!("{e}"))?
+                .draw_series(v.into_iter().map(|q| Circle::new(q, 3, col.filled())))?
                 .label(name.clone())
                 .legend(move |(x, y)| Circle::new((x + 10, y), 3, col.filled()));
         }
     }
     draw_legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
-    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    root.present().with_context(|| path.display().to_string())?;
     Ok(())
 }
 

@@ -5,6 +5,7 @@
 //! published as well for this frame: directly, or through a third agent. An agent the graph cannot
 //! place gets its pair's own status (a track's prediction, or unknown) with the reason.
 
+use fastreg_messages::ipc::OrIpc;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -185,14 +186,14 @@ pub fn run(a: &Args) -> Result<()> {
     let config = ipc::config().or_config()?;
     let node = ipc::node("fusion", &config)?;
     let pairs = ipc::pairs_service(&node)?;
-    let subscriber = pairs.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
+    let subscriber = pairs.subscriber_builder().create().or_ipc("pairs subscriber")?;
     let pair_events = ipc::event_service(&node, fastreg_messages::PAIRS_SERVICE)?;
-    let listener = pair_events.listener_builder().create().map_err(|e| anyhow::anyhow!("listener: {e:?}"))?;
+    let listener = pair_events.listener_builder().create().or_ipc("listener")?;
     let poses = ipc::poses_service(&node)?;
-    let publisher = poses.publisher_builder().create().map_err(|e| anyhow::anyhow!("poses publisher: {e:?}"))?;
+    let publisher = poses.publisher_builder().create().or_ipc("poses publisher")?;
     let pose_events = ipc::event_service(&node, fastreg_messages::POSES_SERVICE)?;
-    let notifier = pose_events.notifier_builder().create().map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
-    let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let notifier = pose_events.notifier_builder().create().or_ipc("notifier")?;
+    let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let solve = SolveConfig::default();
     // frames by their sequence number; the newest few are kept for late estimates
     let mut frames: BTreeMap<u64, Frame> = BTreeMap::new();

@@ -11,6 +11,7 @@
 //! - `folder:DIR`: `.bin`/`.pcd`/`.ply` files in name order (no ground truth): `DIR/<agent>/` per
 //!   agent when such folders exist, else the files of `DIR` for every listed agent.
 
+use fastreg_messages::ipc::OrIpc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -381,9 +382,9 @@ pub fn run(a: &Args) -> Result<()> {
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| anyhow::anyhow!("cloud publisher of agent {agent}: {e:?}"))?;
+            .or_ipc(format!("cloud publisher of agent {agent}"))?;
         let ev = ipc::event_service(&node, &fastreg_messages::cloud_service(agent))?;
-        let notifier = ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
+        let notifier = ev.notifier_builder().create().or_ipc("notifier")?;
         Ok((agent, svc, publisher, ev, notifier))
     };
     let mut ports: Vec<Option<Ports>> = Vec::new();
@@ -462,9 +463,8 @@ pub fn run(a: &Args) -> Result<()> {
                     continue;
                 }
             };
-            let mut sample = publisher
-                .loan_slice_uninit(v.len())
-                .map_err(|e| anyhow::anyhow!("loaning {} points for agent {agent}: {e:?}", v.len()))?;
+            let mut sample =
+                publisher.loan_slice_uninit(v.len()).or_ipc(format!("loaning {} points for agent {agent}", v.len()))?;
             let mut h = Header { agent: *agent, seq, ..Default::default() };
             h.stamps_ns[Stage::Sensor as usize] = sensor_ns;
             if let Some(p) = pose {
@@ -478,7 +478,7 @@ pub fn run(a: &Args) -> Result<()> {
                 WirePoint { x: p.x, y: p.y, z: p.z, intensity: p.intensity }
             });
             sample.user_header_mut().stamps_ns[Stage::Ingest as usize] = now_ns();
-            sample.send().map_err(|e| anyhow::anyhow!("sending agent {agent}'s cloud: {e:?}"))?;
+            sample.send().or_ipc(format!("sending agent {agent}'s cloud"))?;
             let _ = notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
             published += 1;
         }

@@ -17,6 +17,7 @@ pub mod config;
 pub mod gate;
 pub use fastreg_messages::wire;
 
+use fastreg_messages::ipc::OrIpc;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -60,8 +61,8 @@ pub struct Args {
 /// Opens the zenoh session a link configuration describes.
 pub fn open_session(cfg: &LinkConfig) -> Result<zenoh::Session> {
     let json = cfg.zenoh_json()?;
-    let z = zenoh::Config::from_json5(&json).map_err(|e| anyhow::anyhow!("zenoh configuration: {e}"))?;
-    zenoh::open(z).wait().map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
+    let z = zenoh::Config::from_json5(&json).or_ipc("zenoh configuration")?;
+    Ok(zenoh::open(z).wait().or_ipc("opening the zenoh session")?)
 }
 
 /// What the link knows of one peer.
@@ -95,10 +96,9 @@ struct Inbound {
 
 fn open_outbound(node: &Node<Svc>, agent: u32) -> Result<Outbound> {
     let svc = ipc::features_service(node, agent)?;
-    let subscriber =
-        svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: features subscriber: {e:?}"))?;
+    let subscriber = svc.subscriber_builder().create().or_ipc(format!("agent {agent}: features subscriber"))?;
     let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
-    let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: listener: {e:?}"))?;
+    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
     Ok(Outbound { _svc: svc, subscriber, _events: events, listener })
 }
 
@@ -109,9 +109,9 @@ fn open_inbound(node: &Node<Svc>, agent: u32) -> Result<Inbound> {
         .initial_max_slice_len(fastreg_messages::MAX_KEYPOINTS)
         .max_loaned_samples(1)
         .create()
-        .map_err(|e| anyhow::anyhow!("agent {agent}: features publisher (is a local encoder publishing it?): {e:?}"))?;
+        .or_ipc(format!("agent {agent}: features publisher (is a local encoder publishing it?)"))?;
     let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
-    let notifier = events.notifier_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: notifier: {e:?}"))?;
+    let notifier = events.notifier_builder().create().or_ipc(format!("agent {agent}: notifier"))?;
     Ok(Inbound { _svc: svc, publisher, _events: events, notifier })
 }
 
@@ -409,7 +409,7 @@ pub fn run(a: &Args) -> Result<()> {
             .congestion_control(zenoh::qos::CongestionControl::Drop)
             .express(true)
             .wait()
-            .map_err(|e| anyhow::anyhow!("declaring the publisher {k}: {e}"))
+            .or_ipc(format!("declaring the publisher {k}"))
     };
     let features_pub = pub_opts(key(&v, "features"))?;
     let hello_pub = pub_opts(key(&v, "hello"))?;
@@ -418,17 +418,17 @@ pub fn run(a: &Args) -> Result<()> {
         .declare_subscriber(format!("{KEY_ROOT}/**"))
         .with(zenoh::handlers::RingChannel::new(64))
         .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the subscriber: {e}"))?;
+        .or_ipc("declaring the subscriber")?;
     let config = ipc::config().or_config()?;
     let node = ipc::node("link", &config)?;
     let status_svc = ipc::link_service(&node)?;
-    let status_pub = status_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("link status: {e:?}"))?;
+    let status_pub = status_svc.publisher_builder().create().or_ipc("link status")?;
     let mut outbound = BTreeMap::new();
     for &agent in &cfg.export {
         outbound.insert(agent, open_outbound(&node, agent).context("exported agent")?);
     }
     let mut bus = Bus::new(&node);
-    let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let hello_every = Duration::from_millis(cfg.hello_ms.max(50));
     let mut link = Link::new(cfg);
     let (mut last_hello, mut last_status) = (Instant::now() - hello_every, Instant::now());

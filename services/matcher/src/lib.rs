@@ -7,6 +7,7 @@
 //! threshold goes out as "no registration" with its reason. Work older than its deadline is dropped
 //! and counted.
 
+use fastreg_messages::ipc::OrIpc;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::mpsc;
@@ -202,10 +203,9 @@ fn spawn_worker(fr: FastReg, nice: i32) -> Result<(mpsc::Sender<Job>, mpsc::Rece
 
 fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
     let svc = ipc::cloud_service(node, agent)?;
-    let subscriber =
-        svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: cloud subscriber: {e:?}"))?;
+    let subscriber = svc.subscriber_builder().create().or_ipc(format!("agent {agent}: cloud subscriber"))?;
     let events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
-    let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: listener: {e:?}"))?;
+    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
     Ok(CloudPorts {
         _svc: svc,
         subscriber,
@@ -220,13 +220,10 @@ fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
 
 fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts> {
     let svc = ipc::features_service(node, agent)?;
-    let subscriber = svc
-        .subscriber_builder()
-        .history_request(1)
-        .create()
-        .map_err(|e| anyhow::anyhow!("agent {agent}: features subscriber: {e:?}"))?;
+    let subscriber =
+        svc.subscriber_builder().history_request(1).create().or_ipc(format!("agent {agent}: features subscriber"))?;
     let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
-    let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("agent {agent}: listener: {e:?}"))?;
+    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
     Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
 }
 
@@ -322,12 +319,12 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     let config = ipc::config().or_config()?;
     let node = ipc::node("matcher", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
-    let publisher = pairs_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("pairs publisher: {e:?}"))?;
+    let publisher = pairs_svc.publisher_builder().create().or_ipc("pairs publisher")?;
     let pair_events = ipc::event_service(&node, fastreg_messages::PAIRS_SERVICE)?;
-    let notifier = pair_events.notifier_builder().create().map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
+    let notifier = pair_events.notifier_builder().create().or_ipc("notifier")?;
     let demand_svc = ipc::demand_service(&node)?;
-    let demand_pub = demand_svc.publisher_builder().create().map_err(|e| anyhow::anyhow!("demand publisher: {e:?}"))?;
-    let waitset = WaitSetBuilder::new().create::<Svc>().map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let demand_pub = demand_svc.publisher_builder().create().or_ipc("demand publisher")?;
+    let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let mut clouds: BTreeMap<u32, CloudPorts> = BTreeMap::new();
     let mut features: BTreeMap<u32, FeaturePorts> = BTreeMap::new();
     let mut pairs: BTreeMap<(u32, u32), PairState> = BTreeMap::new();
@@ -351,19 +348,18 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     loop {
         if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
             last_scan = Some(Instant::now());
-            let opener = |e: anyhow::Error| Box::new(format!("{e:#}")) as Box<dyn std::fmt::Display>;
             ipc::rediscover(
                 &config,
                 "cloud",
                 &mut clouds,
-                |id| open_clouds(&node, id).map_err(opener),
+                |id| open_clouds(&node, id),
                 |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
             )?;
             ipc::rediscover(
                 &config,
                 "features",
                 &mut features,
-                |id| open_features(&node, id).map_err(opener),
+                |id| open_features(&node, id),
                 |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
             )?;
         }

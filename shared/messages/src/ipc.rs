@@ -39,6 +39,18 @@ pub struct IpcError {
 
 pub type Result<T> = std::result::Result<T, IpcError>;
 
+/// The one conversion of a transport error (iceoryx2's port builders, zenoh's declarations, whose
+/// errors are not `std::error::Error`) into an [`IpcError`] naming what failed.
+pub trait OrIpc<T> {
+    fn or_ipc(self, what: impl Into<String>) -> Result<T>;
+}
+
+impl<T, E: std::fmt::Debug> OrIpc<T> for std::result::Result<T, E> {
+    fn or_ipc(self, what: impl Into<String>) -> Result<T> {
+        self.map_err(|e| IpcError { what: what.into(), detail: format!("{e:?}") })
+    }
+}
+
 fn fail<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
     let what = what.into();
     move |e| IpcError { what, detail: format!("{e:?}") }
@@ -253,10 +265,10 @@ pub fn remove_leftovers(prefix: &str) {
 /// (runtime join) and drops an agent that has been `silent` (stopped or died; it joins again when it
 /// publishes and is listed).
 /// Logs joins and departures with the member count.
-pub fn sync_members<T>(
+pub fn sync_members<T, E: std::fmt::Display>(
     members: &mut std::collections::BTreeMap<u32, T>,
     listed: &[u32],
-    mut open: impl FnMut(u32) -> anyhow_like::Result<T>,
+    mut open: impl FnMut(u32) -> std::result::Result<T, E>,
     silent: impl Fn(&T) -> bool,
 ) {
     for &id in listed {
@@ -266,7 +278,7 @@ pub fn sync_members<T>(
                     v.insert(p);
                     tracing::info!(agent = id, agents = members.len(), "agent joined");
                 }
-                Err(e) => tracing::warn!(agent = id, "cannot open agent: {e}"),
+                Err(e) => tracing::warn!(agent = id, "cannot open agent: {e:#}"),
             }
         }
     }
@@ -279,19 +291,14 @@ pub fn sync_members<T>(
 
 /// One discovery step of a per-agent process: scan for agents with a `kind` service and bring
 /// `members` in line ([`list_agents`], [`sync_members`]); a port that cannot be opened is logged.
-pub fn rediscover<T>(
+pub fn rediscover<T, E: std::fmt::Display>(
     config: &Config,
     kind: &str,
     members: &mut std::collections::BTreeMap<u32, T>,
-    open: impl FnMut(u32) -> anyhow_like::Result<T>,
+    open: impl FnMut(u32) -> std::result::Result<T, E>,
     silent: impl Fn(&T) -> bool,
 ) -> Result<()> {
     let listed = list_agents(config, kind)?;
     sync_members(members, &listed, open, silent);
     Ok(())
-}
-
-/// Errors of a port opener, shown in the log.
-pub mod anyhow_like {
-    pub type Result<T> = std::result::Result<T, Box<dyn std::fmt::Display>>;
 }

@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use fastreg_messages::{PairMsg, PoseMsg, Reason, Rows, STAGES, Stage, Status};
 use fastreg_registration::Pose;
 use fastreg_registration::metrics::{
@@ -92,7 +92,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         Some(k) => {
             let (name, secs) =
                 k.split_once(':').ok_or_else(|| anyhow::anyhow!("--kill {k}: expected PROCESS:SECONDS"))?;
-            vec![(name.to_string(), secs.parse::<f64>().map_err(|e| anyhow::anyhow!("--kill {k}: {e}"))?)]
+            vec![(name.to_string(), secs.parse::<f64>().with_context(|| format!("--kill {k}"))?)]
         }
         None => Vec::new(),
     };

@@ -2,6 +2,7 @@
 //! of `fleet bench` (ingest, encoder, matcher, fusion over iceoryx2), started and supervised here,
 //! with every cloud, feature, pair estimate and fused pose they publish collected for the report.
 
+use fastreg_messages::ipc::OrIpc;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -158,21 +159,18 @@ impl Scenario {
         }
         let config = ipc::config()?;
         let node = ipc::node("demo", &config)?;
-        let err = |what: &'static str| {
-            move |e: fastreg_messages::ipc::SubscriberCreateError| anyhow::anyhow!("{what} subscriber: {e:?}")
-        };
         let pairs_svc = ipc::pairs_service(&node)?;
-        let pairs = pairs_svc.subscriber_builder().create().map_err(err("pairs"))?;
+        let pairs = pairs_svc.subscriber_builder().create().or_ipc("pairs subscriber")?;
         let poses_svc = ipc::poses_service(&node)?;
-        let poses = poses_svc.subscriber_builder().create().map_err(err("poses"))?;
+        let poses = poses_svc.subscriber_builder().create().or_ipc("poses subscriber")?;
         let mut cloud_subs = Vec::new();
         let mut feature_subs = Vec::new();
         for id in 0..self.agents {
             let svc = ipc::cloud_service(&node, id)?;
-            let sub = svc.subscriber_builder().create().map_err(err("cloud"))?;
+            let sub = svc.subscriber_builder().create().or_ipc("cloud subscriber")?;
             cloud_subs.push((id, svc, sub));
             let svc = ipc::features_service(&node, id)?;
-            let sub = svc.subscriber_builder().create().map_err(err("features"))?;
+            let sub = svc.subscriber_builder().create().or_ipc("features subscriber")?;
             feature_subs.push((id, svc, sub));
         }
         catch_signals();

@@ -2,6 +2,7 @@
 //! end to end from sensor time — from the stage stamps the messages carry; optionally a Chrome /
 //! Perfetto trace (`chrome://tracing`, ui.perfetto.dev) of every message seen.
 
+use fastreg_messages::ipc::OrIpc;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
@@ -107,11 +108,11 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     }
     let node = ipc::node("stats", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
-    let pairs = pairs_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("pairs subscriber: {e:?}"))?;
+    let pairs = pairs_svc.subscriber_builder().create().or_ipc("pairs subscriber")?;
     let poses_svc = ipc::poses_service(&node)?;
-    let poses = poses_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("poses subscriber: {e:?}"))?;
+    let poses = poses_svc.subscriber_builder().create().or_ipc("poses subscriber")?;
     let link_svc = ipc::link_service(&node)?;
-    let link = link_svc.subscriber_builder().create().map_err(|e| anyhow::anyhow!("link subscriber: {e:?}"))?;
+    let link = link_svc.subscriber_builder().create().or_ipc("link subscriber")?;
     let mut link_status: Option<fastreg_messages::LinkStatusMsg> = None;
     catch_signals();
     let start = Instant::now();

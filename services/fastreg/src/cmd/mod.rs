@@ -25,7 +25,7 @@ mod usage;
 
 pub fn run(cli: Cli) -> Result<()> {
     // a misspelt FASTREG_SIMD is refused before any work, not silently run at the detected level
-    fastreg_simd::check_env().map_err(|e| anyhow::anyhow!("{}: {e}", fastreg_simd::ENV))?;
+    fastreg_simd::check_env().context(fastreg_simd::ENV)?;
     match cli.command {
         Command::Info { files, json } => info::run(&files, json),
         Command::Icp(a) => icp::run(&a),
