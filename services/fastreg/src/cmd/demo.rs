@@ -210,7 +210,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         let t0 = got_pairs.iter().map(|p| p.stamps_ns[Stage::Sensor as usize]).filter(|&v| v > 0).min().unwrap_or(0);
         let mut ev = Vec::new();
         for p in got_pairs {
-            super::live::trace_events(&mut ev, p.source, &format!("pair {}→{}", p.source, p.target), &p.stamps_ns, t0);
+            super::stats::trace_events(&mut ev, p.source, &format!("pair {}→{}", p.source, p.target), &p.stamps_ns, t0);
         }
         std::fs::write(path, format!("{{\"traceEvents\":[\n{}\n]}}\n", ev.join(",\n")))?;
         println!("trace written to {}", path.display());

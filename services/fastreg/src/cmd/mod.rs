@@ -7,15 +7,17 @@ use crate::cli::{Cli, Command};
 
 mod average;
 mod bench;
+mod convert;
+mod dataset_stats;
 mod demo;
 mod eval;
+mod features;
 mod fleet;
 mod fleet_bench;
 mod fleet_run;
 mod fleet_soak;
 mod icp;
 mod info;
-mod live;
 mod register;
 mod replay;
 mod simulate;
@@ -29,10 +31,10 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info { files, json } => info::run(&files, json),
         Command::Icp(a) => icp::run(&a),
-        Command::Convert { src, dst } => register::convert(&src, &dst),
+        Command::Convert { src, dst } => convert::run(&src, &dst),
         Command::Register(a) => register::run(&a),
         Command::Features { cloud, weights, keypoints, out } => {
-            register::features(&cloud, weights.as_deref(), keypoints, &out)
+            features::run(&cloud, weights.as_deref(), keypoints, &out)
         }
         Command::Bench(a) => bench::run(&a),
         Command::Simulate(a) => simulate::run(&a),
@@ -42,7 +44,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Eval(a) => eval::run(&a),
         Command::Demo(a) => demo::run(&a),
-        Command::Stats(a) => live::run(&a),
+        Command::Stats(a) => stats::run(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => fleet::up(&file, logs.as_deref()),
         Command::Fleet { command: crate::cli::FleetCommand::Replay(a) } => replay::replay(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Calibrate(a) } => replay::calibrate(&a),
@@ -59,7 +61,7 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::DatasetStats { dir, plot, json } => stats::run(&dir, plot.as_deref(), json),
+        Command::DatasetStats { dir, plot, json } => dataset_stats::run(&dir, plot.as_deref(), json),
     }
 }
 

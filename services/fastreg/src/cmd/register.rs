@@ -1,9 +1,9 @@
-use std::collections::BTreeMap;
+//! `fastreg register`: one pair through the pipeline, with its errors against a known transform.
+
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use fastreg_network::pipeline::FastRegConfig;
-use fastreg_network::weights::{Tensor, Weights};
 use fastreg_network::{Centres, FastReg, Network};
 use fastreg_registration::metrics::{OVERLAP_GAMMA, is_success, overlap_ratio, rotation_error_deg, translation_error};
 use fastreg_registration::{io, transform};
@@ -11,17 +11,6 @@ use serde_json::json;
 
 use super::{parse_pose, pose_json, weights_path};
 use crate::cli::RegisterArgs;
-
-pub fn convert(src: &Path, dst: &Path) -> Result<()> {
-    super::not_an_input(dst, &[src])?;
-    let mut w = Weights::load(src)?;
-    w.validate().with_context(|| format!("{} is not a FastReg checkpoint", src.display()))?;
-    w.metadata.insert("source".into(), src.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default());
-    w.metadata.insert("format".into(), "fastreg official state-dict names".into());
-    w.save(dst)?;
-    println!("{} tensors, {} trainable parameters → {}", w.tensors.len(), w.trainable_parameters(), dst.display());
-    Ok(())
-}
 
 /// The weights at a density (`--keypoints`), with the paper's pipeline settings.
 pub fn load(weights: Option<&Path>, density: Centres) -> Result<FastReg> {
@@ -92,39 +81,5 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
             );
         }
     }
-    Ok(())
-}
-
-pub fn features(cloud: &Path, weights: Option<&Path>, keypoints: Centres, out: &Path) -> Result<()> {
-    super::not_an_input(out, &[cloud, &weights_path(weights)?])?;
-    let fr = load(weights, keypoints)?;
-    let (c, _) = io::read(cloud)?;
-    let v = fr.prepare(&c)?;
-    let e = fr.encode(&v)?;
-    let mut w = Weights::default();
-    w.tensors.insert(
-        "keypoints".into(),
-        Tensor::f32(vec![e.keypoints.len(), 3], e.keypoints.iter().flatten().copied().collect()),
-    );
-    w.tensors.insert(
-        "features".into(),
-        Tensor::f32(vec![e.keypoints.len(), e.features.len() / e.keypoints.len().max(1)], e.features.clone()),
-    );
-    w.metadata = BTreeMap::from([
-        ("cloud".to_string(), cloud.display().to_string()),
-        ("voxelised_points".to_string(), v.len().to_string()),
-        ("stage".to_string(), "encoder + self attention (not normalised)".to_string()),
-    ]);
-    w.save(out)?;
-    println!(
-        "{}: {} voxels → {} keypoints × {} features in {:.1} + {:.1} ms → {}",
-        cloud.display(),
-        v.len(),
-        e.keypoints.len(),
-        e.features.len() / e.keypoints.len().max(1),
-        e.encode_ms,
-        e.self_attention_ms,
-        out.display()
-    );
     Ok(())
 }
