@@ -63,7 +63,7 @@ pub enum Command {
     Matcher(fastreg_matcher::Args),
     /// Fleet process: pose fusion (`fastreg-fusion`).
     #[command(hide = true)]
-    Fusion(fastreg_fusion_service::Args),
+    Fusion(fastreg_fusion::Args),
     /// Fleet process: the zenoh link between vehicles (`fastreg-link`).
     #[command(hide = true)]
     Link(fastreg_link::Args),

@@ -1,6 +1,6 @@
 //! Pose fusion: every agent's pose in the ego frame, published as the pair estimates of a frame
 //! arrive (incremental, no settle wait). Each arrival re-solves the frame's robust pose graph
-//! (`fastreg_fusion::graph`: Cauchy kernel, triangle-cycle checks) over the estimates the matcher
+//! (`fastreg_posegraph::graph`: Cauchy kernel, triangle-cycle checks) over the estimates the matcher
 //! vouches for (registered or tracked) and publishes every agent the graph places that was not yet
 //! published as well for this frame: directly, or through a third agent. An agent the graph cannot
 //! place gets its pair's own status (a track's prediction, or unknown) with the reason.
@@ -10,10 +10,10 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use fastreg_fusion::graph::{Edge, EdgeVerdict, PoseGraph, SolveConfig};
 use fastreg_messages::OrConfig;
 use fastreg_messages::ipc::{self, EV_DATA, Svc};
 use fastreg_messages::{LAYOUT_VERSION, PairMsg, PoseMsg, Reason, Stage, Status, now_ns, pose_of, rows_of};
+use fastreg_posegraph::graph::{Edge, EdgeVerdict, PoseGraph, SolveConfig};
 use fastreg_registration::Pose;
 use iceoryx2::prelude::*;
 use nalgebra::Matrix6;

@@ -1,10 +1,10 @@
-//! `fastreg-fusion`: a thin main; the logic is `fastreg_fusion_service::run`, testable in-process.
+//! `fastreg-fusion`: a thin main; the logic is `fastreg_fusion::run`, testable in-process.
 
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     fastreg_messages::log::init();
-    match fastreg_fusion_service::run(&fastreg_fusion_service::Args::parse()) {
+    match fastreg_fusion::run(&fastreg_fusion::Args::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("fastreg-fusion: {e:#}");

@@ -11,7 +11,7 @@
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-use fastreg_fusion::lie::{exp, log};
+use fastreg_posegraph::lie::{exp, log};
 use fastreg_registration::Pose;
 
 use crate::Result;

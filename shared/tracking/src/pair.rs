@@ -3,9 +3,9 @@
 //! from the two agents' own lidar odometry since its last verified frame ([`crate::odometry`]), or,
 //! without odometry, at constant velocity from its last two verified estimates:
 //! `T(t) = T₂ · exp(ξ (t − t₂))` with the body twist `ξ = log(T₁⁻¹ T₂) / (t₂ − t₁)`
-//! (`fastreg_fusion::lie`), the relative motion of two vehicles.
+//! (`fastreg_posegraph::lie`), the relative motion of two vehicles.
 
-use fastreg_fusion::lie::{exp, log};
+use fastreg_posegraph::lie::{exp, log};
 use fastreg_registration::{Pose, RegistrationResult};
 
 use crate::Result;

@@ -16,8 +16,8 @@ use fastreg_tracking::replay::{PAIR_RANGE_M, PairRecord, Summary, summarise};
 use super::fleet_run::{Outcome, Scenario};
 use crate::cli::DemoArgs;
 use crate::plot::{MapPanel, Trajectory};
-use fastreg_fusion::filter::TrackStatus;
-use fastreg_fusion::fleet::{AgentState, merge_clouds};
+use fastreg_posegraph::filter::TrackStatus;
+use fastreg_posegraph::fleet::{AgentState, merge_clouds};
 
 /// Wire rows as a pose (identity for rows that are not a rigid transform; printed as a failure).
 fn pose_of(r: &Rows) -> Pose {

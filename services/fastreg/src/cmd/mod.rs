@@ -53,7 +53,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Ingest(a) => service(|| fastreg_ingest::run(&a)),
         Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),
         Command::Matcher(a) => service(|| fastreg_matcher::run(&a)),
-        Command::Fusion(a) => service(|| fastreg_fusion_service::run(&a)),
+        Command::Fusion(a) => service(|| fastreg_fusion::run(&a)),
         Command::Link(a) => service(|| fastreg_link::run(&a)),
         Command::LinkCerts { out, vehicles, days } => {
             for f in fastreg_link::certs::make(&out, &vehicles, days)? {

@@ -1,8 +1,8 @@
 //! Pose fusion on synthetic graphs and tracks.
 
-use fastreg_fusion::filter::{AgentFilter, FilterConfig, TrackStatus, Update};
-use fastreg_fusion::graph::{Edge, EdgeVerdict, PoseGraph, SolveConfig};
-use fastreg_fusion::lie::{Pose, distance, exp};
+use fastreg_posegraph::filter::{AgentFilter, FilterConfig, TrackStatus, Update};
+use fastreg_posegraph::graph::{Edge, EdgeVerdict, PoseGraph, SolveConfig};
+use fastreg_posegraph::lie::{Pose, distance, exp};
 use fastreg_registration::rng::SplitMix;
 use nalgebra::{Matrix6, Vector6};
 
@@ -159,7 +159,7 @@ fn filter_coasts_through_three_missing_frames() {
 
 #[test]
 fn fleet_fusion_tracks_agents_over_frames_and_bridges_a_gap() {
-    use fastreg_fusion::{FleetFusion, PairEstimate, merge_clouds};
+    use fastreg_posegraph::{FleetFusion, PairEstimate, merge_clouds};
     let mut r = SplitMix::new(11);
     let mut fusion = FleetFusion::new(0, SolveConfig::default(), FilterConfig::default());
     fusion.add_agent(3); // joins, never registered
