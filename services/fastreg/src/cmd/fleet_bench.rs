@@ -11,9 +11,11 @@ use anyhow::Result;
 use fastreg_messages::{PairMsg, Reason, STAGES, Status};
 use fastreg_tracking::replay::{BUCKETS, PAIR_RANGE_M, PairRecord, summarise};
 
-use super::demo::{direct_poses, ground_truth, latency_by_status, latency_table, latest_poses, records_of};
-use super::fleet_run::{Outcome, Scenario};
 use crate::cli::FleetBenchArgs;
+use fastreg_supervisor::score::{
+    direct_poses, ground_truth, latency_by_status, latency_table, latest_poses, records_of,
+};
+use fastreg_supervisor::{Outcome, Scenario};
 
 /// Per town: its outcome's figures that the table adds up.
 struct TownRun {
@@ -45,7 +47,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
     let mut runs = Vec::new();
     for &map in &a.towns {
         let t = Instant::now();
-        let dir = super::fleet_run::cast_drive(a.fleet.agents, frames, a.fleet.rate_hz, map, a.fleet.seed, &cache)?;
+        let dir = fastreg_supervisor::cast_drive(a.fleet.agents, frames, a.fleet.rate_hz, map, a.fleet.seed, &cache)?;
         eprintln!("town {map}: sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
         let log_dir = std::env::temp_dir().join(format!("fastreg-bench-{}-town{map}", std::process::id()));
         let scenario = Scenario {
@@ -194,7 +196,7 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
     o += "processes, per town (CPU as a share of one core over the run; 2 cores are 200 %)\n";
     for r in runs {
         o += &format!("town {} ({:.0} s wall)\n", r.map, r.wall_s);
-        o += &r.out.usage.as_ref().map_or(String::new(), super::usage::Usage::table);
+        o += &r.out.usage.as_ref().map_or(String::new(), fastreg_supervisor::usage::Usage::table);
         if !r.out.restarts.is_empty() {
             o += &format!("restarts: {:?}\n", r.out.restarts);
         }

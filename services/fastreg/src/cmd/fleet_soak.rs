@@ -10,8 +10,8 @@ use anyhow::Result;
 use fastreg_messages::Stage;
 use fastreg_registration::rng::SplitMix;
 
-use super::fleet_run::Scenario;
 use crate::cli::FleetSoakArgs;
+use fastreg_supervisor::Scenario;
 
 /// The processes a soak kills (the supervisor restarts each).
 const VICTIMS: [&str; 4] = ["encoder", "matcher", "fusion", "ingest"];
@@ -42,7 +42,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
     let frames = (a.seconds * a.fleet.rate_hz).round().max(1.0) as usize;
     let cache = a.fleet.cache_dir();
     let t = Instant::now();
-    let dir = super::fleet_run::cast_drive(a.fleet.agents, frames, a.fleet.rate_hz, a.town, a.fleet.seed, &cache)?;
+    let dir = fastreg_supervisor::cast_drive(a.fleet.agents, frames, a.fleet.rate_hz, a.town, a.fleet.seed, &cache)?;
     eprintln!("sweeps ready in {} ({:.0} s)", dir.display(), t.elapsed().as_secs_f64());
     // kills at every interval after the first, the victim drawn at random (seeded)
     let mut rng = SplitMix::new(a.fleet.seed ^ 0x50a4);
@@ -125,7 +125,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
     );
     println!("longest recovery: {worst:.2} s; restarts: {}", out.restarted.len());
     println!("processes (resident memory after the warm-up and at the end):");
-    print!("{}", out.usage.as_ref().map_or(String::new(), super::usage::Usage::table));
+    print!("{}", out.usage.as_ref().map_or(String::new(), fastreg_supervisor::usage::Usage::table));
     println!("left in /dev/shm and /tmp/iceoryx2 after the stop: {}", left.len());
     for l in &left {
         println!("  {l}");

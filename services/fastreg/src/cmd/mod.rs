@@ -12,9 +12,7 @@ mod dataset_stats;
 mod demo;
 mod eval;
 mod features;
-mod fleet;
 mod fleet_bench;
-mod fleet_run;
 mod fleet_soak;
 mod icp;
 mod info;
@@ -23,7 +21,6 @@ mod replay;
 mod simulate;
 mod stats;
 mod train;
-mod usage;
 
 pub fn run(cli: Cli) -> Result<()> {
     // a misspelt FASTREG_SIMD is refused before any work, not silently run at the detected level
@@ -45,7 +42,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => eval::run(&a),
         Command::Demo(a) => demo::run(&a),
         Command::Stats(a) => stats::run(&a),
-        Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => fleet::up(&file, logs.as_deref()),
+        Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => {
+            fastreg_supervisor::up(&file, logs.as_deref())
+        }
         Command::Fleet { command: crate::cli::FleetCommand::Replay(a) } => replay::replay(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Calibrate(a) } => replay::calibrate(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Bench(a) } => fleet_bench::run(&a),

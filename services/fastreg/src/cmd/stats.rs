@@ -11,9 +11,9 @@ use fastreg_messages::ipc;
 use fastreg_messages::ipc::OrIpc;
 use fastreg_messages::{STAGE_NAMES, STAGES, Stage};
 
-use super::demo::latency_table;
-use super::fleet::{catch_signals, stop_requested};
 use crate::cli::StatsArgs;
+use fastreg_supervisor::score::latency_table;
+use fastreg_supervisor::supervisor::{catch_signals, stop_requested};
 
 /// Chrome trace events (`ph: "X"` complete events, µs) for one message's stamps: one span per
 /// stage interval, on the process that did it, one thread per agent.

@@ -12,8 +12,8 @@ use fastreg_messages::ipc;
 use fastreg_messages::{PairMsg, PoseMsg};
 use fastreg_registration::Pose;
 
-use super::fleet::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
-use super::usage::Usage;
+use crate::supervisor::{FleetFile, ProcessSpec, Restart, Supervisor, catch_signals, stop_requested};
+use crate::usage::Usage;
 
 /// The fleet's processes, as the supervisor names them.
 pub const PROCESSES: [&str; 4] = ["ingest", "encoder", "matcher", "fusion"];

@@ -171,6 +171,7 @@ pub fn backoff(failures: u32) -> Duration {
 }
 
 /// Running processes of one fleet.
+#[allow(missing_debug_implementations)] // holds child processes
 pub struct Supervisor {
     procs: Vec<Running>,
     env: Vec<(String, String)>,
