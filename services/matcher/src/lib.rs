@@ -15,21 +15,22 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use fastreg_messages::OrConfig;
-use fastreg_messages::ipc::{self, CloudService, EV_DATA, EventService, FeatureService, Svc};
-use fastreg_messages::{
-    DemandMsg, FEATURE_DIM, FeatureRow, Header, MAX_DEMAND, PairMsg, Policy, Reason, Stage, Status, WirePoint, now_ns,
-    pose_of, rows_of,
-};
+use fastreg_messages::ipc::{self, EV_DATA, Svc};
+use fastreg_messages::{DemandMsg, FEATURE_DIM, Header, MAX_DEMAND, PairMsg, Policy, Reason, Stage, Status, now_ns};
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use fastreg_tracking::cloud::CloudConfig;
-use fastreg_tracking::{
-    Abstain, ConfidenceModel, Odometry, OdometryConfig, Outcome, PairConfig, PairFrame, PairTracker, Schedule,
-    TrackCloud,
-};
+use fastreg_tracking::{ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud};
 use iceoryx2::port::listener::Listener;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+
+mod ports;
+mod publish;
+mod worker;
+
+use ports::{CloudPorts, FeaturePorts, open_clouds, open_features};
+use publish::{carry_forward, pair_msg};
+use worker::{Done, Job, spawn_worker};
 
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Registers and tracks agent pairs and publishes the estimates with their confidence")]
@@ -80,192 +81,31 @@ pub struct Args {
     pub confidence: Option<std::path::PathBuf>,
 }
 
-struct CloudPorts {
-    _svc: CloudService,
-    subscriber: Subscriber<Svc, [WirePoint], Header>,
-    _events: EventService,
-    listener: Listener<Svc>,
-    last_seen: Instant,
-    /// The newest clouds, oldest first (a global registration verifies on the clouds of its frame).
-    recent: Vec<(Header, Arc<TrackCloud>)>,
-    /// The agent's lidar odometry over its clouds: every pair's track predicts from it.
-    odometry: Odometry,
-    /// Clouds received but not yet prepared for tracking nor stepped through the odometry: an
-    /// agent's clouds are settled when a tracked pair of it needs them, so that the agents without
-    /// a track (most of a large fleet's pairs are out of range) do not delay the tracked poses.
-    pending: Vec<(Header, PointCloud)>,
-}
-
-impl CloudPorts {
-    /// Prepares the pending clouds for tracking and steps the odometry through them, in order.
-    fn settle(&mut self, id: u32, cfg: &CloudConfig) {
-        for (h, pc) in std::mem::take(&mut self.pending) {
-            match TrackCloud::new(&pc, cfg) {
-                Ok(tc) => {
-                    let tc = Arc::new(tc);
-                    let t0 = Instant::now();
-                    match self.odometry.update(h.seq, sensor_s(&h), tc.clone()) {
-                        Ok(step) => tracing::debug!(
-                            agent = id,
-                            seq = h.seq,
-                            ms = t0.elapsed().as_secs_f64() * 1e3,
-                            ?step,
-                            "odometry"
-                        ),
-                        Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
-                    }
-                    self.recent.push((h, tc));
-                    if self.recent.len() > RECENT {
-                        self.recent.remove(0);
-                    }
-                }
-                Err(e) => tracing::warn!(agent = id, seq = h.seq, "cloud not usable for tracking: {e}"),
-            }
-        }
-    }
-}
-
-struct FeaturePorts {
-    _svc: FeatureService,
-    subscriber: Subscriber<Svc, [FeatureRow], Header>,
-    _events: EventService,
-    listener: Listener<Svc>,
-    last_seen: Instant,
-    latest: Option<(Header, Arc<EncodedCloud>)>,
-}
-
 /// (source, target) agents.
-type Pair = (u32, u32);
+pub(crate) type Pair = (u32, u32);
 /// (source seq, target seq).
 type Frames = (u64, u64);
 
 /// Clouds kept per agent: a global registration finishes a few frames after its clouds were taken,
 /// verifies on them, and tracks forward through the newer ones.
-const RECENT: usize = 8;
+pub(crate) const RECENT: usize = 8;
 
 /// A global registration of a trackable pair may pair features this far apart in sensor time (s):
 /// the agents' odometry bridges the gap.
 const MAX_ODOMETRY_SKEW_S: f64 = 1.0;
 
-/// A global registration for the worker thread: the pair's features at one frame each.
-struct Job {
-    pair: (u32, u32),
-    hs: Header,
-    ht: Header,
-    es: Arc<EncodedCloud>,
-    et: Arc<EncodedCloud>,
-}
-
-/// A finished global registration.
-struct Done {
-    job: Job,
-    ransac: std::result::Result<fastreg_registration::RegistrationResult, String>,
-    ms: f64,
-}
-
-/// The worker that runs global registrations (cross attention, matching, RANSAC: hundreds of
-/// milliseconds on two cores) while the matcher loop keeps tracking every pair at frame rate. Its
-/// parallel loops run on a pool of their own at lower priority (`nice`), so that tracking, on the
-/// global pool, never queues behind them.
-fn spawn_worker(fr: FastReg, nice: i32) -> Result<(mpsc::Sender<Job>, mpsc::Receiver<Done>)> {
-    let (job_tx, job_rx) = mpsc::channel::<Job>();
-    let (done_tx, done_rx) = mpsc::channel::<Done>();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(rayon::current_num_threads())
-        .thread_name(|i| format!("global-{i}"))
-        .start_handler(move |_| {
-            // SAFETY: nice(2) changes the calling thread's scheduling priority only (Linux threads
-            // are scheduled one by one).
-            unsafe {
-                libc::nice(nice);
-            }
-        })
-        .build()
-        .context("building the global registration pool")?;
-    std::thread::Builder::new()
-        .name("global".into())
-        .spawn(move || {
-            for job in job_rx {
-                let t0 = Instant::now();
-                let ransac = pool
-                    .install(|| fr.register_encoded(&job.es, &job.et))
-                    .map(|r| r.ransac)
-                    .map_err(|e| format!("{e:#}"));
-                let ms = t0.elapsed().as_secs_f64() * 1e3;
-                if done_tx.send(Done { job, ransac, ms }).is_err() {
-                    break;
-                }
-            }
-        })
-        .context("starting the global registration thread")?;
-    Ok((job_tx, done_rx))
-}
-
-fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
-    let svc = ipc::cloud_service(node, agent)?;
-    let subscriber = svc.subscriber_builder().create().or_ipc(format!("agent {agent}: cloud subscriber"))?;
-    let events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
-    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
-    Ok(CloudPorts {
-        _svc: svc,
-        subscriber,
-        _events: events,
-        listener,
-        last_seen: Instant::now(),
-        recent: Vec::new(),
-        odometry: Odometry::new(OdometryConfig::default()),
-        pending: Vec::new(),
-    })
-}
-
-fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts> {
-    let svc = ipc::features_service(node, agent)?;
-    let subscriber =
-        svc.subscriber_builder().history_request(1).create().or_ipc(format!("agent {agent}: features subscriber"))?;
-    let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
-    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
-    Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
-}
-
-fn sensor_s(h: &Header) -> f64 {
+pub(crate) fn sensor_s(h: &Header) -> f64 {
     h.stamps_ns[Stage::Sensor as usize] as f64 * 1e-9
 }
 
-/// The pair message of an outcome (stamps of the newer cloud, ground truth when both carried it).
-fn pair_msg(s: u32, t: u32, hs: &Header, ht: &Header, o: &Outcome, inliers: u32, fitness: f64) -> PairMsg {
-    let newer = if hs.stamps_ns[Stage::Sensor as usize] >= ht.stamps_ns[Stage::Sensor as usize] { hs } else { ht };
-    let mut m = PairMsg {
-        source: s,
-        target: t,
-        inliers,
-        status: o.status as u32,
-        reason: Abstain::reason(o.reason) as u32,
-        source_seq: hs.seq,
-        target_seq: ht.seq,
-        target_from_source: o.target_from_source.as_ref().map_or(fastreg_messages::IDENTITY, rows_of),
-        fitness,
-        confidence: o.confidence,
-        stamps_ns: newer.stamps_ns,
-        ..Default::default()
-    };
-    if hs.has_gt == 1
-        && ht.has_gt == 1
-        && let (Some(wt), Some(ws)) = (pose_of(&ht.gt_world_from_sensor), pose_of(&hs.gt_world_from_sensor))
-    {
-        m.gt_target_from_source = rows_of(&(wt.inverse() * ws));
-        m.has_gt = 1;
-    }
-    m
-}
-
 /// Per pair: the tracker, the frames already handled, and a pending global request.
-struct PairState {
-    tracker: PairTracker,
+pub(crate) struct PairState {
+    pub(crate) tracker: PairTracker,
     /// (source seq, target seq) of the last tracked or announced frame, and of the last global.
-    tracked: Option<(u64, u64)>,
-    globaled: Option<(u64, u64)>,
+    pub(crate) tracked: Option<(u64, u64)>,
+    pub(crate) globaled: Option<(u64, u64)>,
     /// A global registration asked for at this instant.
-    wanted: Option<Instant>,
+    pub(crate) wanted: Option<Instant>,
 }
 
 /// Counters the matcher logs.
@@ -692,54 +532,4 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             return Ok(());
         }
     }
-}
-
-/// Tracks a freshly registered pair forward from its frames `(hs, ht)` through the newer clouds both
-/// agents hold, each source cloud with the target cloud nearest in time, so that the track is
-/// current (and has its motion) at once. Returns the carried frames' messages, oldest first; it
-/// stops where the track is lost.
-fn carry_forward(
-    st: &mut PairState,
-    (s, t): Pair,
-    (hs, ht): (&Header, &Header),
-    (ps, pt): (&CloudPorts, &CloudPorts),
-    model: &ConfidenceModel,
-    max_skew_ms: f64,
-) -> Vec<PairMsg> {
-    let mut out = Vec::new();
-    for (hs2, cs2) in ps.recent.iter().filter(|(h, _)| h.seq > hs.seq) {
-        let gap = |h: &Header| (sensor_s(h) - sensor_s(hs2)).abs();
-        let Some((ht2, ct2)) = pt
-            .recent
-            .iter()
-            .filter(|(h, _)| h.seq >= ht.seq && gap(h) * 1e3 <= max_skew_ms)
-            .min_by(|x, y| gap(&x.0).total_cmp(&gap(&y.0)))
-        else {
-            continue;
-        };
-        let t0 = Instant::now();
-        let f = PairFrame {
-            t: sensor_s(hs2).max(sensor_s(ht2)),
-            frames: (hs2.seq, ht2.seq),
-            source: cs2,
-            target: ct2,
-            motion: Some((&ps.odometry, &pt.odometry)),
-        };
-        match st.tracker.track(&f, model) {
-            Ok(o) => {
-                let mut m = pair_msg(s, t, hs2, ht2, &o, 0, 0.0);
-                m.match_ms = t0.elapsed().as_secs_f64() * 1e3;
-                out.push(m);
-                st.tracked = st.tracked.max(Some((hs2.seq, ht2.seq)));
-                if !st.tracker.is_tracking() {
-                    break;
-                }
-            }
-            Err(e) => {
-                tracing::warn!(source = s, target = t, "tracking failed: {e}");
-                break;
-            }
-        }
-    }
-    out
 }

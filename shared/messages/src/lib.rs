@@ -13,50 +13,16 @@
 
 use iceoryx2::prelude::*;
 
+mod check;
+mod codes;
+mod config;
 pub mod ipc;
 pub mod log;
 pub mod wire;
 
-/// A fleet process's configuration (its flags, weights, confidence model, source or deployment
-/// prefix) is unusable. Restarting cannot help: the process exits with [`EXIT_CONFIG`] and its
-/// supervisor stops the fleet with the message instead of restarting it.
-#[derive(Debug)]
-pub struct ConfigError(pub String);
-
-impl std::fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "configuration: {}", self.0)
-    }
-}
-
-impl std::error::Error for ConfigError {}
-
-/// sysexits' `EX_CONFIG`: the exit status of a process stopped by a [`ConfigError`].
-pub const EXIT_CONFIG: u8 = 78;
-
-/// Marks a setup step's error as a configuration error (the whole chain, `{:#}`, in its message).
-pub trait OrConfig<T> {
-    fn or_config(self) -> std::result::Result<T, ConfigError>;
-}
-
-impl<T, E: std::fmt::Display> OrConfig<T> for std::result::Result<T, E> {
-    fn or_config(self) -> std::result::Result<T, ConfigError> {
-        self.map_err(|e| ConfigError(format!("{e:#}")))
-    }
-}
-
-/// The exit status of a fleet process that stopped on `e`: [`EXIT_CONFIG`] when a
-/// [`ConfigError`] is in its chain of causes, else 1.
-pub fn exit_status(e: &(dyn std::error::Error + 'static)) -> u8 {
-    let mut cause = Some(e);
-    while let Some(c) = cause {
-        if c.is::<ConfigError>() {
-            return EXIT_CONFIG;
-        }
-        cause = c.source();
-    }
-    1
-}
+pub use check::{Malformed, check_cloud, check_features};
+pub use codes::{Policy, Reason, Status};
+pub use config::{ConfigError, EXIT_CONFIG, OrConfig, exit_status};
 
 /// Bumped whenever a wire type changes; receivers drop messages of another layout.
 pub const LAYOUT_VERSION: u32 = 2;
@@ -72,56 +38,6 @@ pub fn keypoints_in_range(n: usize) -> bool {
 }
 /// The largest cloud a publisher pre-sizes for (points after voxelisation).
 pub const MAX_CLOUD_POINTS: usize = 200_000;
-
-/// Why a message on an agent's service is refused (every receiver checks with [`check_cloud`] or
-/// [`check_features`], and counts and logs what it drops).
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-pub enum Malformed {
-    #[error("layout {0} (expected {LAYOUT_VERSION})")]
-    Layout(u32),
-    #[error("header names agent {named} on agent {service}'s service")]
-    Agent { named: u32, service: u32 },
-    #[error("{0} points (1..={MAX_CLOUD_POINTS} accepted)")]
-    Points(usize),
-    #[error("{0} rows ({MIN_KEYPOINTS}..={MAX_KEYPOINTS} accepted)")]
-    Rows(usize),
-    #[error("{what} {index} is not finite")]
-    NotFinite { what: &'static str, index: usize },
-}
-
-fn check_header(h: &Header, agent: u32) -> Result<(), Malformed> {
-    if h.layout != LAYOUT_VERSION {
-        return Err(Malformed::Layout(h.layout));
-    }
-    if h.agent != agent {
-        return Err(Malformed::Agent { named: h.agent, service: agent });
-    }
-    Ok(())
-}
-
-/// Whether a cloud message on `agent`'s service is well formed.
-pub fn check_cloud(h: &Header, pts: &[WirePoint], agent: u32) -> Result<(), Malformed> {
-    check_header(h, agent)?;
-    if pts.is_empty() || pts.len() > MAX_CLOUD_POINTS {
-        return Err(Malformed::Points(pts.len()));
-    }
-    if let Some(index) = pts.iter().position(|p| ![p.x, p.y, p.z, p.intensity].iter().all(|v| v.is_finite())) {
-        return Err(Malformed::NotFinite { what: "point", index });
-    }
-    Ok(())
-}
-
-/// Whether a features message on `agent`'s service is well formed.
-pub fn check_features(h: &Header, rows: &[FeatureRow], agent: u32) -> Result<(), Malformed> {
-    check_header(h, agent)?;
-    if !keypoints_in_range(rows.len()) {
-        return Err(Malformed::Rows(rows.len()));
-    }
-    if let Some(index) = rows.iter().position(|r| !r.f.iter().chain(&r.xyz).all(|v| v.is_finite())) {
-        return Err(Malformed::NotFinite { what: "row", index });
-    }
-    Ok(())
-}
 
 /// Stages a message passed, in order; `Header::stamps_ns[stage]` is CLOCK_MONOTONIC at that point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -227,141 +143,6 @@ pub struct FeatureRow {
 impl Default for FeatureRow {
     fn default() -> Self {
         Self { xyz: [0.0; 3], _pad: 0.0, f: [0.0; FEATURE_DIM] }
-    }
-}
-
-/// What a pair estimate or a fused pose is. Downstream users filter on this one field: registered
-/// and tracked poses passed verification at the calibrated confidence threshold.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u32)]
-pub enum Status {
-    /// No pose (never registered, or the track was lost); the pose rows are the identity.
-    Unknown = 0,
-    /// A global (prior-free) registration that passed verification.
-    Registered = 1,
-    /// Refined from the track's prediction and verified.
-    Tracked = 2,
-    /// The track's prediction: this frame's estimate did not pass (see the reason).
-    Predicted = 3,
-}
-
-impl Status {
-    pub const ALL: [Self; 4] = [Self::Unknown, Self::Registered, Self::Tracked, Self::Predicted];
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Unknown => "unknown",
-            Self::Registered => "registered",
-            Self::Tracked => "tracked",
-            Self::Predicted => "predicted",
-        }
-    }
-    /// Registered or tracked: a pose the fleet vouches for.
-    pub fn is_reported(self) -> bool {
-        matches!(self, Self::Registered | Self::Tracked)
-    }
-}
-
-impl TryFrom<u32> for Status {
-    type Error = u32;
-    fn try_from(v: u32) -> Result<Self, u32> {
-        Self::ALL.get(v as usize).copied().ok_or(v)
-    }
-}
-
-/// Which agent pairs the matcher registers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum Policy {
-    /// Every agent against the ego.
-    #[default]
-    Ego,
-    /// Every pair (fusion then has cycles and second paths).
-    All,
-}
-
-impl Policy {
-    pub const ALL: [Self; 2] = [Self::Ego, Self::All];
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Ego => "ego",
-            Self::All => "all",
-        }
-    }
-
-    /// Every (source, target) pair of the agents `present` (ascending ids give ascending pairs):
-    /// `(a, ego)` for every other agent, or `(s, t)` for every `s > t`.
-    pub fn pairs(self, ego: u32, present: &[u32]) -> Vec<(u32, u32)> {
-        match self {
-            Self::All => {
-                present.iter().flat_map(|&t| present.iter().filter(move |&&s| s > t).map(move |&s| (s, t))).collect()
-            }
-            Self::Ego if present.contains(&ego) => present.iter().filter(|&&x| x != ego).map(|&x| (x, ego)).collect(),
-            Self::Ego => Vec::new(),
-        }
-    }
-}
-
-impl std::fmt::Display for Policy {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl TryFrom<&str> for Policy {
-    type Error = String;
-    fn try_from(s: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|p| p.name() == s).ok_or_else(|| format!("policy `{s}`: expected ego or all"))
-    }
-}
-
-impl std::str::FromStr for Policy {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::try_from(s)
-    }
-}
-
-/// Why an estimate is not registered or tracked.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u32)]
-pub enum Reason {
-    None = 0,
-    /// RANSAC found fewer consistent matches than a registration needs.
-    TooFewInliers = 1,
-    /// Verified confidence below the threshold.
-    LowConfidence = 2,
-    /// A confident global estimate that contradicts a confident track.
-    DisagreesWithTrack = 3,
-    /// The estimate puts the agents beyond the pair range.
-    OutOfRange = 4,
-    /// No track yet, and no global registration has been made for this frame.
-    NoTrack = 5,
-}
-
-impl Reason {
-    pub const ALL: [Self; 6] = [
-        Self::None,
-        Self::TooFewInliers,
-        Self::LowConfidence,
-        Self::DisagreesWithTrack,
-        Self::OutOfRange,
-        Self::NoTrack,
-    ];
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::None => "",
-            Self::TooFewInliers => "too few inliers",
-            Self::LowConfidence => "low confidence",
-            Self::DisagreesWithTrack => "disagrees with the track",
-            Self::OutOfRange => "outside range",
-            Self::NoTrack => "no track yet",
-        }
-    }
-}
-
-impl TryFrom<u32> for Reason {
-    type Error = u32;
-    fn try_from(v: u32) -> Result<Self, u32> {
-        Self::ALL.get(v as usize).copied().ok_or(v)
     }
 }
 

@@ -1,0 +1,98 @@
+//! The matcher's per-agent ports: an agent's clouds (with their odometry and the clouds kept for
+//! tracking) and its features.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Result;
+use fastreg_messages::ipc::{self, CloudService, EventService, FeatureService, OrIpc, Svc};
+use fastreg_messages::{FeatureRow, Header, WirePoint};
+use fastreg_network::EncodedCloud;
+use fastreg_registration::PointCloud;
+use fastreg_tracking::cloud::CloudConfig;
+use fastreg_tracking::{Odometry, OdometryConfig, TrackCloud};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::{RECENT, sensor_s};
+
+pub(crate) struct CloudPorts {
+    pub(crate) _svc: CloudService,
+    pub(crate) subscriber: Subscriber<Svc, [WirePoint], Header>,
+    pub(crate) _events: EventService,
+    pub(crate) listener: Listener<Svc>,
+    pub(crate) last_seen: Instant,
+    /// The newest clouds, oldest first (a global registration verifies on the clouds of its frame).
+    pub(crate) recent: Vec<(Header, Arc<TrackCloud>)>,
+    /// The agent's lidar odometry over its clouds: every pair's track predicts from it.
+    pub(crate) odometry: Odometry,
+    /// Clouds received but not yet prepared for tracking nor stepped through the odometry: an
+    /// agent's clouds are settled when a tracked pair of it needs them, so that the agents without
+    /// a track (most of a large fleet's pairs are out of range) do not delay the tracked poses.
+    pub(crate) pending: Vec<(Header, PointCloud)>,
+}
+
+impl CloudPorts {
+    /// Prepares the pending clouds for tracking and steps the odometry through them, in order.
+    pub(crate) fn settle(&mut self, id: u32, cfg: &CloudConfig) {
+        for (h, pc) in std::mem::take(&mut self.pending) {
+            match TrackCloud::new(&pc, cfg) {
+                Ok(tc) => {
+                    let tc = Arc::new(tc);
+                    let t0 = Instant::now();
+                    match self.odometry.update(h.seq, sensor_s(&h), tc.clone()) {
+                        Ok(step) => tracing::debug!(
+                            agent = id,
+                            seq = h.seq,
+                            ms = t0.elapsed().as_secs_f64() * 1e3,
+                            ?step,
+                            "odometry"
+                        ),
+                        Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
+                    }
+                    self.recent.push((h, tc));
+                    if self.recent.len() > RECENT {
+                        self.recent.remove(0);
+                    }
+                }
+                Err(e) => tracing::warn!(agent = id, seq = h.seq, "cloud not usable for tracking: {e}"),
+            }
+        }
+    }
+}
+
+pub(crate) struct FeaturePorts {
+    pub(crate) _svc: FeatureService,
+    pub(crate) subscriber: Subscriber<Svc, [FeatureRow], Header>,
+    pub(crate) _events: EventService,
+    pub(crate) listener: Listener<Svc>,
+    pub(crate) last_seen: Instant,
+    pub(crate) latest: Option<(Header, Arc<EncodedCloud>)>,
+}
+
+pub(crate) fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
+    let svc = ipc::cloud_service(node, agent)?;
+    let subscriber = svc.subscriber_builder().create().or_ipc(format!("agent {agent}: cloud subscriber"))?;
+    let events = ipc::event_service(node, &fastreg_messages::cloud_service(agent))?;
+    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
+    Ok(CloudPorts {
+        _svc: svc,
+        subscriber,
+        _events: events,
+        listener,
+        last_seen: Instant::now(),
+        recent: Vec::new(),
+        odometry: Odometry::new(OdometryConfig::default()),
+        pending: Vec::new(),
+    })
+}
+
+pub(crate) fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts> {
+    let svc = ipc::features_service(node, agent)?;
+    let subscriber =
+        svc.subscriber_builder().history_request(1).create().or_ipc(format!("agent {agent}: features subscriber"))?;
+    let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
+    let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
+    Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
+}
