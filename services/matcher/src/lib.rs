@@ -32,6 +32,15 @@ use ports::{CloudPorts, FeaturePorts, open_clouds, open_features};
 use publish::{carry_forward, pair_msg};
 use worker::{Done, Job, spawn_worker};
 
+/// The shipped calibration (`models/confidence.json`), built into the matcher.
+pub const SHIPPED_CONFIDENCE: &str = include_str!("../../../models/confidence.json");
+
+/// The shipped confidence model.
+pub fn shipped_confidence() -> ConfidenceModel {
+    #[allow(clippy::expect_used)]
+    ConfidenceModel::from_json(SHIPPED_CONFIDENCE).expect("models/confidence.json is checked by a test")
+}
+
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Registers and tracks agent pairs and publishes the estimates with their confidence")]
 pub struct Args {
@@ -137,7 +146,7 @@ pub fn run(a: &Args) -> Result<()> {
             .with_context(|| format!("reading {}", p.display()))
             .and_then(|t| Ok(ConfidenceModel::from_json(&t)?))
             .or_config()?,
-        None => ConfidenceModel::shipped(),
+        None => shipped_confidence(),
     };
     // Tracking's parallel loops are short (a few thousand nearest queries, well under a
     // millisecond): they run inline on the matcher's own thread, a pool of one, where a hop into a
@@ -531,5 +540,14 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             tracing::info!(?n, "idle; exiting");
             return Ok(());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_built_in_confidence_model_loads() {
+        let m = super::shipped_confidence();
+        assert!(m.threshold > 0.0 && m.threshold < 1.0, "{}", m.threshold);
     }
 }

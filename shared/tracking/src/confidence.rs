@@ -125,13 +125,12 @@ pub struct ConfidenceModel {
     pub provenance: String,
 }
 
-/// The shipped calibration.
-const SHIPPED: &str = include_str!("../../../models/confidence.json");
-
 impl ConfidenceModel {
-    pub fn shipped() -> Self {
-        #[allow(clippy::expect_used)]
-        Self::from_json(SHIPPED).expect("models/confidence.json is checked by a test")
+    /// A model under which every estimate is confident (threshold 0): what calibration runs the
+    /// tracker with, so that its samples do not depend on an earlier fit.
+    pub fn accept_all() -> Self {
+        let zero = Logistic { weights: [0.0; FEATURES] };
+        Self { global: zero.clone(), tracked: zero, threshold: 0.0, provenance: "accepts every estimate".into() }
     }
 
     pub fn from_json(s: &str) -> Result<Self> {
@@ -187,13 +186,21 @@ pub fn pr_curve(samples: &[(f64, bool)], thresholds: &[f64]) -> Vec<PrPoint> {
         .collect()
 }
 
+/// The shipped calibration, `models/confidence.json`, for tests.
+#[cfg(test)]
+pub(crate) fn shipped() -> ConfidenceModel {
+    let path = fastreg_testkit::shipped("confidence.json");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    ConfidenceModel::from_json(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn the_shipped_model_loads_and_orders_evidence() {
-        let m = ConfidenceModel::shipped();
+        let m = shipped();
         let good = Evidence {
             kind: Kind::Global,
             inliers: 80,

@@ -401,7 +401,7 @@ mod tests {
     #[test]
     fn the_tracker_registers_tracks_and_loses_a_pair() {
         let d = drive();
-        let model = ConfidenceModel::shipped();
+        let model = crate::confidence::shipped();
         let mut p = PairTracker::new(PairConfig::default());
         assert!(!p.is_tracking() && p.predict(0.0).is_none());
         // a RANSAC estimate off by half a metre, as the network gives: verified and refined
@@ -437,7 +437,7 @@ mod tests {
     #[test]
     fn contradictions_and_thin_ransac_results_are_not_published() {
         let d = drive();
-        let model = ConfidenceModel::shipped();
+        let model = crate::confidence::shipped();
         let mut p = PairTracker::new(PairConfig::default());
         let o = p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 3), &model).expect("global");
         assert_eq!((o.status, o.reason), (Status::Unknown, Some(Abstain::TooFewInliers)));
@@ -472,7 +472,7 @@ mod tests {
     #[test]
     fn the_schedule_orders_by_value_and_backs_off() {
         let d = drive();
-        let model = ConfidenceModel::shipped();
+        let model = crate::confidence::shipped();
         let s = Schedule { globals_per_frame: 3, recheck_s: 0.3, ..Default::default() };
         let fresh = PairTracker::new(PairConfig::default());
         let mut healthy = PairTracker::new(PairConfig::default());

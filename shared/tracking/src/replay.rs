@@ -246,7 +246,7 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
     let pairs = pairs(cfg.policy, agents);
     let mut out = Vec::new();
     let mut rng = fastreg_registration::rng::SplitMix::new(0x00ca_11b7);
-    let null = ConfidenceModel { threshold: 0.0, ..ConfidenceModel::shipped() };
+    let null = ConfidenceModel::accept_all();
     for (f, clouds) in scene.clouds.iter().enumerate().step_by(every.max(1)) {
         let tc: Vec<TrackCloud> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud)).collect::<Result<_>>()?;
         let enc: Vec<EncodedCloud> = clouds

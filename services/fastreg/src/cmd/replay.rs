@@ -65,7 +65,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         Some(p) => ConfidenceModel::from_json(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
         )?,
-        None => ConfidenceModel::shipped(),
+        None => fastreg_matcher::shipped_confidence(),
     };
     let mut cfg = ReplayConfig { policy: a.scene.policy, ..Default::default() };
     if a.no_odometry {
