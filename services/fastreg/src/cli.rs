@@ -147,11 +147,11 @@ pub struct SimulateArgs {
     pub only_pair_frames: bool,
 }
 
-#[derive(Debug, clap::Args)]
-pub struct RegisterArgs {
-    pub source: PathBuf,
-    pub target: PathBuf,
-    /// Weights (.safetensors or .pth); defaults to the shipped `models/fastreg-sim.safetensors`.
+/// The pipeline a command runs: its weights, density and pair matching.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PipelineArgs {
+    /// Weights (.safetensors or .pth; default: `FASTREG_WEIGHTS`, else the shipped model beside the
+    /// executable, `models/fastreg-sim.safetensors`).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
@@ -163,6 +163,14 @@ pub struct RegisterArgs {
     /// official, K² work).
     #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
     pub matching: fastreg_network::pipeline::PairMatching,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RegisterArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
     /// Refine with point-to-point ICP on the voxelised clouds ("FastReg + ICP").
     #[arg(long)]
     pub icp: bool,
@@ -226,10 +234,8 @@ pub struct SimFleetArgs {
     pub rate_hz: f64,
     #[arg(long, default_value_t = 3)]
     pub seed: u64,
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
-    pub keypoints: fastreg_network::Centres,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
     /// Folder of cast sweeps, reused between runs (default: `fastreg-sweeps` in the temp folder).
     #[arg(long)]
     pub cache: Option<PathBuf>,
@@ -258,9 +264,6 @@ pub struct FleetBenchArgs {
     /// Register every pair globally at every frame (the fleet without tracking), for comparison.
     #[arg(long)]
     pub no_tracking: bool,
-    /// The matcher's pair matching: `c2f:COARSE:RADIUS:ATTENTION` (the default) or `dense`.
-    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
-    pub matching: fastreg_network::pipeline::PairMatching,
 }
 
 #[derive(Debug, clap::Args)]
@@ -277,10 +280,8 @@ pub struct SceneArgs {
     pub frames: usize,
     #[arg(long, default_value_t = 5.0)]
     pub rate_hz: f64,
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
-    pub keypoints: fastreg_network::Centres,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
     /// `ego` or `all`.
     #[arg(long, default_value_t = fastreg_messages::Policy::Ego)]
     pub policy: fastreg_messages::Policy,
@@ -346,13 +347,8 @@ pub struct StatsArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
-    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
-    /// in the official network.
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
-    pub keypoints: fastreg_network::Centres,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
     /// Print every fused pose against the direct estimate of the same agent and frame.
     #[arg(long)]
     pub fusion_table: bool,
@@ -418,18 +414,8 @@ pub struct EvalArgs {
     pub data: PathBuf,
     #[arg(long, default_value = "test")]
     pub split: String,
-    /// FastReg weights (default: `FASTREG_WEIGHTS`, else the shipped model).
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
-    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
-    /// in the official network.
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
-    pub keypoints: fastreg_network::Centres,
-    /// Pair matching: `c2f:COARSE:RADIUS:ATTENTION` (coarse to fine, the default) or `dense` (the
-    /// official, K² work).
-    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
-    pub matching: fastreg_network::pipeline::PairMatching,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
     /// Weights of the variant without attention ("FastReg − Att"), evaluated as a fourth method.
     #[arg(long)]
     pub weights_no_att: Option<PathBuf>,
@@ -517,17 +503,8 @@ pub struct TrainArgs {
 pub struct BenchArgs {
     pub source: PathBuf,
     pub target: PathBuf,
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    /// Density: keypoints per cloud `K` (the paper's 512 up to 2048, SA2/SA4 by the preset rule) or
-    /// the centres of SA2,SA3,SA4 (SA3 = keypoints). The default is 2048 keypoints with SA2 and SA4 as
-    /// in the official network.
-    #[arg(long, default_value_t = fastreg_network::DEFAULT_CENTRES, value_parser = fastreg_network::parse_density)]
-    pub keypoints: fastreg_network::Centres,
-    /// Pair matching: `c2f:COARSE:RADIUS:ATTENTION` (coarse to fine, the default) or `dense` (the
-    /// official, K² work).
-    #[arg(long, default_value_t = fastreg_network::pipeline::DEFAULT_MATCHING, value_parser = parse_matching)]
-    pub matching: fastreg_network::pipeline::PairMatching,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
     /// Timed repetitions (after one warm-up).
     #[arg(long, default_value_t = 10)]
     pub iterations: usize,

@@ -14,8 +14,8 @@ fn summary(v: &mut [f64]) -> (f64, f64, f64) {
 }
 
 pub fn run(a: &BenchArgs) -> Result<()> {
-    let mut fr = load(a.weights.as_deref(), a.keypoints)?;
-    fr.cfg.matching = a.matching;
+    let mut fr = load(a.pipeline.weights.as_deref(), a.pipeline.keypoints)?;
+    fr.cfg.matching = a.pipeline.matching;
     let (src, _) = io::read(&a.source)?;
     let (tgt, _) = io::read(&a.target)?;
     let n = a.iterations.max(1);
@@ -88,7 +88,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"iterations": n, "threads": rayon_threads(), "matching": a.matching.to_string(), "runtime": super::info::runtime(), "stages": v, "encoder_levels": enc})
+                &json!({"iterations": n, "threads": rayon_threads(), "matching": a.pipeline.matching.to_string(), "runtime": super::info::runtime(), "stages": v, "encoder_levels": enc})
             )?
         );
     } else {
@@ -96,7 +96,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         println!(
             "{n} iterations, {} threads (per cloud for voxel/encode/self attention), matching {}",
             rayon_threads(),
-            a.matching
+            a.pipeline.matching
         );
         println!("{:<16} {:>9} {:>9} {:>9}", "stage", "mean ms", "p50 ms", "min ms");
         for (k, (mean, p50, min)) in rows {

@@ -37,7 +37,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     };
     let log_dir = std::env::temp_dir().join(format!("fastreg-demo-{}", std::process::id()));
     let scenario = Scenario {
-        weights: super::weights_path(a.weights.as_deref())?,
+        weights: super::weights_path(a.pipeline.weights.as_deref())?,
         prefix: a.prefix.clone().unwrap_or_else(|| format!("demo{}_", std::process::id())),
         agents: a.agents,
         frames: a.frames,
@@ -46,10 +46,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         seed: a.seed,
         late: Some((last_agent, a.late_frame)),
         leave: leaving.map(|ag| (ag, a.leave_frame)),
-        keypoints: a.keypoints,
+        keypoints: a.pipeline.keypoints,
         policy: a.policy,
         no_tracking: a.no_tracking,
-        matching: fastreg_network::pipeline::DEFAULT_MATCHING,
+        matching: a.pipeline.matching,
         kills,
         soak: false,
         timeout_s: a.timeout_s,

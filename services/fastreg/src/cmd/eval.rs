@@ -82,11 +82,11 @@ fn throughput_table(rows: &[Throughput]) -> String {
 pub fn run(a: &EvalArgs) -> Result<()> {
     let dir = a.data.join(&a.split);
     let split = Split::load(&dir)?;
-    let weights = super::weights_path(a.weights.as_deref())?;
-    let mut main = pipeline(&weights, a.keypoints, a.seed)?;
-    main.cfg.matching = a.matching;
+    let weights = super::weights_path(a.pipeline.weights.as_deref())?;
+    let mut main = pipeline(&weights, a.pipeline.keypoints, a.seed)?;
+    main.cfg.matching = a.pipeline.matching;
     let mut protocol = Protocol::new(main);
-    protocol.no_att = a.weights_no_att.as_deref().map(|p| pipeline(p, a.keypoints, a.seed)).transpose()?;
+    protocol.no_att = a.weights_no_att.as_deref().map(|p| pipeline(p, a.pipeline.keypoints, a.seed)).transpose()?;
     protocol.link_f16 = a.link_f16;
     protocol.icp_baseline = !a.no_icp_baseline;
     for m in &a.also_matching {

@@ -30,7 +30,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
     anyhow::ensure!(a.fleet.agents >= 2, "--agents {}: at least 2", a.fleet.agents);
     anyhow::ensure!(a.fleet.rate_hz > 0.0 && a.seconds > 0.0, "--rate-hz and --seconds must be positive");
     let frames = (a.seconds * a.fleet.rate_hz).round().max(1.0) as usize;
-    let weights = super::weights_path(a.fleet.weights.as_deref())?;
+    let weights = super::weights_path(a.fleet.pipeline.weights.as_deref())?;
     let cache = a.fleet.cache_dir();
     println!(
         "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}, matching {}",
@@ -40,8 +40,8 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
         a.towns,
         a.policy,
         if a.no_tracking { " without tracking" } else { "" },
-        a.fleet.keypoints,
-        a.matching
+        a.fleet.pipeline.keypoints,
+        a.fleet.pipeline.matching
     );
     println!("{}", super::info::runtime_line());
     let mut runs = Vec::new();
@@ -60,10 +60,10 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
             seed: a.fleet.seed,
             late: None,
             leave: None,
-            keypoints: a.fleet.keypoints,
+            keypoints: a.fleet.pipeline.keypoints,
             policy: a.policy,
             no_tracking: a.no_tracking,
-            matching: a.matching,
+            matching: a.fleet.pipeline.matching,
             kills: Vec::new(),
             soak: false,
             timeout_s: a.seconds + 120.0,

@@ -54,7 +54,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
     let prefix = format!("soak{}_", std::process::id());
     let log_dir = std::env::temp_dir().join(format!("fastreg-soak-{}", std::process::id()));
     let scenario = Scenario {
-        weights: super::weights_path(a.fleet.weights.as_deref())?,
+        weights: super::weights_path(a.fleet.pipeline.weights.as_deref())?,
         prefix: prefix.clone(),
         agents: a.fleet.agents,
         frames,
@@ -63,10 +63,10 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         seed: a.fleet.seed,
         late: None,
         leave: None,
-        keypoints: a.fleet.keypoints,
+        keypoints: a.fleet.pipeline.keypoints,
         policy: fastreg_messages::Policy::Ego,
         no_tracking: false,
-        matching: fastreg_network::pipeline::DEFAULT_MATCHING,
+        matching: a.fleet.pipeline.matching,
         kills,
         soak: true,
         timeout_s: a.seconds,

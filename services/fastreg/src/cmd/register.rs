@@ -20,8 +20,8 @@ pub fn load(weights: Option<&Path>, density: Centres) -> Result<FastReg> {
 }
 
 pub fn run(a: &RegisterArgs) -> Result<()> {
-    let mut fr = load(a.weights.as_deref(), a.keypoints)?;
-    fr.cfg.matching = a.matching;
+    let mut fr = load(a.pipeline.weights.as_deref(), a.pipeline.keypoints)?;
+    fr.cfg.matching = a.pipeline.matching;
     fr.cfg.ransac.seed = a.seed;
     fr.cfg.ransac.refit = !a.no_refit;
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;

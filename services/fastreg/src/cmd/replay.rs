@@ -9,11 +9,11 @@ use fastreg_tracking::replay::{self, BUCKETS, Mode, ReplayConfig, Summary};
 use crate::cli::{CalibrateArgs, ReplayArgs, SceneArgs};
 
 fn fastreg(a: &SceneArgs) -> Result<FastReg> {
-    let weights = super::weights_path(a.weights.as_deref())?;
+    let weights = super::weights_path(a.pipeline.weights.as_deref())?;
     let net = Network::load(&weights)
-        .and_then(|n| n.with_density(a.keypoints))
+        .and_then(|n| n.with_density(a.pipeline.keypoints))
         .with_context(|| format!("loading {}", weights.display()))?;
-    Ok(FastReg::new(net, FastRegConfig::default()))
+    Ok(FastReg::new(net, FastRegConfig { matching: a.pipeline.matching, ..Default::default() }))
 }
 
 fn scenes(a: &SceneArgs) -> impl Iterator<Item = Result<(u32, u64, replay::Scene)>> + '_ {
