@@ -74,6 +74,12 @@ struct AgentPorts {
     encoded: u64,
 }
 
+impl ipc::Member for AgentPorts {
+    fn last_seen(&self) -> Instant {
+        self.last_seen
+    }
+}
+
 fn open_agent(node: &Node<Svc>, agent: u32) -> Result<AgentPorts> {
     let e = |what: &str| format!("agent {agent}: {what}");
     let clouds = ipc::cloud_service(node, agent)?;
@@ -126,20 +132,17 @@ pub fn run(a: &Args) -> Result<()> {
     let (mut skipped, mut encoded_total) = (0u64, 0u64);
     let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let mut agents: BTreeMap<u32, AgentPorts> = BTreeMap::new();
-    let mut last_scan: Option<Instant> = None;
+    let mut discovery = ipc::Discovery::new(
+        &config,
+        Duration::from_millis(a.discovery_ms),
+        Duration::try_from_secs_f64(a.stale_s.max(0.0)).unwrap_or(Duration::MAX),
+    );
     let mut last_cloud = Instant::now();
     let mut dropped = 0u64;
     tracing::info!(weights = %weights.display(), density = %a.keypoints, "encoder up");
     loop {
-        if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
-            last_scan = Some(Instant::now());
-            ipc::rediscover(
-                &config,
-                "cloud",
-                &mut agents,
-                |id| open_agent(&node, id),
-                |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
-            )?;
+        if discovery.due() {
+            discovery.scan("cloud", &mut agents, |id| open_agent(&node, id))?;
         }
         let listeners: Vec<&Listener<Svc>> = agents.values().map(|p| &p.listener).collect();
         if !ipc::wait_any(&waitset, &listeners, Duration::from_millis(100))? {

@@ -177,7 +177,11 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     let mut clouds: BTreeMap<u32, CloudPorts> = BTreeMap::new();
     let mut features: BTreeMap<u32, FeaturePorts> = BTreeMap::new();
     let mut pairs: BTreeMap<(u32, u32), PairState> = BTreeMap::new();
-    let mut last_scan: Option<Instant> = None;
+    let mut discovery = ipc::Discovery::new(
+        &config,
+        Duration::from_millis(a.discovery_ms),
+        Duration::try_from_secs_f64(a.stale_s.max(0.0)).unwrap_or(Duration::MAX),
+    );
     let mut last_input = Instant::now();
     let mut last_demand: (Vec<u32>, Option<Instant>) = (Vec::new(), None);
     let mut ego_seq: Option<u64> = None;
@@ -195,22 +199,9 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     };
     tracing::info!(policy = ?a.policy, tracking = !a.no_tracking, "matcher up");
     loop {
-        if last_scan.is_none_or(|t| t.elapsed() >= Duration::from_millis(a.discovery_ms)) {
-            last_scan = Some(Instant::now());
-            ipc::rediscover(
-                &config,
-                "cloud",
-                &mut clouds,
-                |id| open_clouds(&node, id),
-                |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
-            )?;
-            ipc::rediscover(
-                &config,
-                "features",
-                &mut features,
-                |id| open_features(&node, id),
-                |p| p.last_seen.elapsed().as_secs_f64() > a.stale_s,
-            )?;
+        if discovery.due() {
+            discovery.scan("cloud", &mut clouds, |id| open_clouds(&node, id))?;
+            discovery.scan("features", &mut features, |id| open_features(&node, id))?;
         }
         let listeners: Vec<&Listener<Svc>> =
             clouds.values().map(|p| &p.listener).chain(features.values().map(|p| &p.listener)).collect();

@@ -96,3 +96,15 @@ pub(crate) fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts
     let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
     Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
 }
+
+impl ipc::Member for CloudPorts {
+    fn last_seen(&self) -> Instant {
+        self.last_seen
+    }
+}
+
+impl ipc::Member for FeaturePorts {
+    fn last_seen(&self) -> Instant {
+        self.last_seen
+    }
+}

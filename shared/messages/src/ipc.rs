@@ -289,6 +289,48 @@ pub fn sync_members<T, E: std::fmt::Display>(
     }
 }
 
+/// Per-agent ports that know when their agent was last heard from.
+pub trait Member {
+    fn last_seen(&self) -> std::time::Instant;
+}
+
+/// A per-agent process's discovery: a scan every `period` ([`rediscover`]), dropping agents silent
+/// for longer than `stale`.
+#[derive(Debug)]
+pub struct Discovery {
+    config: Config,
+    period: Duration,
+    stale: Duration,
+    last: Option<std::time::Instant>,
+}
+
+impl Discovery {
+    pub fn new(config: &Config, period: Duration, stale: Duration) -> Self {
+        Self { config: config.clone(), period, stale, last: None }
+    }
+
+    /// When a scan is due (the first call, then every `period`): brings `members` in line with the
+    /// agents that have a `kind` service.
+    pub fn scan<T: Member, E: std::fmt::Display>(
+        &mut self,
+        kind: &str,
+        members: &mut std::collections::BTreeMap<u32, T>,
+        open: impl FnMut(u32) -> std::result::Result<T, E>,
+    ) -> Result<()> {
+        let stale = self.stale;
+        rediscover(&self.config, kind, members, open, |p| p.last_seen().elapsed() > stale)
+    }
+
+    /// Whether a scan is due now; starts the next period when it is.
+    pub fn due(&mut self) -> bool {
+        let due = self.last.is_none_or(|t| t.elapsed() >= self.period);
+        if due {
+            self.last = Some(std::time::Instant::now());
+        }
+        due
+    }
+}
+
 /// One discovery step of a per-agent process: scan for agents with a `kind` service and bring
 /// `members` in line ([`list_agents`], [`sync_members`]); a port that cannot be opened is logged.
 pub fn rediscover<T, E: std::fmt::Display>(
