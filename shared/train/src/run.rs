@@ -264,7 +264,7 @@ impl Trainer {
                 obs.position(st.total);
                 st.wall_s = wall0 + run_start.elapsed().as_secs_f64();
                 let end_of_epoch = b + 1 == per_epoch;
-                let periodic = self.val_every > 0 && st.total % self.val_every == 0;
+                let periodic = self.val_every > 0 && st.total.is_multiple_of(self.val_every);
                 if self.bench.is_none() && (end_of_epoch || periodic) {
                     obs.validating(cfg.val_pairs);
                     let (vl, va, vr) = validate(&self.model, &mut val_reader, &cfg)?;

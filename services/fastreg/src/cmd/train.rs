@@ -112,7 +112,7 @@ impl Observer for Progress {
             "epoch {} loss {:.4} (mean {:.4}) acc {:.3} lr {:.4} {:.1} s/batch",
             e.epoch, e.loss, e.mean_loss, e.mean_accuracy, e.lr, e.seconds
         ));
-        if self.quiet && (e.total % 10 == 0 || self.bench) {
+        if self.quiet && (e.total.is_multiple_of(10) || self.bench) {
             let [a, b, c, d] = e.times;
             eprintln!(
                 "epoch {} batch {} loss {:.4} acc {:.3} {:.1} s/batch (encoder {a:.2} + attention/loss {b:.2} s forward, attention {c:.2} + encoder {d:.2} s backward)",

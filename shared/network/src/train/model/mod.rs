@@ -239,11 +239,11 @@ impl<T: Real> TrainModel<T> {
         }
         for (prefix, st) in m.stats.iter_mut() {
             let c = st.mean.len();
-            st.mean = w.get(&names::part(&prefix, names::RUNNING[0]), &[c])?.to_vec();
-            st.var = w.get(&names::part(&prefix, names::RUNNING[1]), &[c])?.to_vec();
+            st.mean = w.get(&names::part(prefix, names::RUNNING[0]), &[c])?.to_vec();
+            st.var = w.get(&names::part(prefix, names::RUNNING[1]), &[c])?.to_vec();
             st.batches = w
                 .tensors
-                .get(&names::part(&prefix, names::BATCHES_TRACKED))
+                .get(&names::part(prefix, names::BATCHES_TRACKED))
                 .and_then(|t| t.as_i64())
                 .and_then(|v| v.first().copied())
                 .unwrap_or(0);
@@ -261,10 +261,10 @@ impl<T: Real> TrainModel<T> {
         }
         for (prefix, st) in &self.stats {
             let c = st.mean.len();
-            w.tensors.insert(names::part(&prefix, names::RUNNING[0]), Tensor::f32(vec![c], st.mean.clone()));
-            w.tensors.insert(names::part(&prefix, names::RUNNING[1]), Tensor::f32(vec![c], st.var.clone()));
+            w.tensors.insert(names::part(prefix, names::RUNNING[0]), Tensor::f32(vec![c], st.mean.clone()));
+            w.tensors.insert(names::part(prefix, names::RUNNING[1]), Tensor::f32(vec![c], st.var.clone()));
             w.tensors.insert(
-                names::part(&prefix, names::BATCHES_TRACKED),
+                names::part(prefix, names::BATCHES_TRACKED),
                 Tensor { shape: vec![], data: TensorData::I64(vec![st.batches]) },
             );
         }
