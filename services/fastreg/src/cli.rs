@@ -112,7 +112,7 @@ pub enum Command {
 
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {
-    /// Output folder; files go to OUT/<split>/m{map}v{vehicles}p{pedestrians}s{seed}.hdf5.
+    /// Output folder; files go to `OUT/<split>/m{map}v{vehicles}p{pedestrians}s{seed}.hdf5`.
     #[arg(long)]
     pub out: PathBuf,
     /// train, val, test, or all (the default set: 140 / 30 / 30 snippets).
@@ -192,7 +192,7 @@ pub enum FleetCommand {
     /// Start every process of FILE and supervise them until Ctrl-C.
     Up {
         file: PathBuf,
-        /// Write each process's log to DIR/<name>.log.
+        /// Write each process's log to `DIR/<name>.log`.
         #[arg(long)]
         logs: Option<PathBuf>,
     },

@@ -6,7 +6,7 @@
 //! |---|---|---|---|
 //! | [`Level::Avx512`] | [`Avx512`] | 16 | x86-64 with AVX-512 F/DQ/VL/BW |
 //! | [`Level::Avx2`] | [`Avx2`] | 8 | x86-64 with AVX2 + FMA |
-//! | [`Level::Neon`] | [`Neon`] | 4 | aarch64 |
+//! | [`Level::Neon`] | `Neon` | 4 | aarch64 |
 //! | [`Level::Scalar`] | [`Scalar`] | 1 | everywhere |
 //!
 //! A token (`Avx2`, …) exists only where its instructions may run: the level is checked when

@@ -1,7 +1,7 @@
 //! Pair tracking: what the fleet knows about a pair of agents from one frame to the next.
 //!
 //! A pair is registered globally (FastReg, prior-free) once; later frames start from the track's
-//! prediction (the two agents' own lidar odometry, [`odometry`]) and refine it by ICP on the voxelised clouds ([`refine`]), which costs
+//! prediction (the two agents' own lidar odometry, [`odometry`]) and refine it by ICP on the voxelised clouds ([`refine`](mod@refine)), which costs
 //! a few milliseconds instead of two encodings and a cross attention. Every estimate, global or
 //! tracked, is verified against the clouds and given a calibrated confidence ([`confidence`]); below
 //! the threshold it is published as "no registration" with its reason, never as a pose. Global

@@ -9,7 +9,7 @@
 //! max's winners, so its BN sums come from the winners alone and each chunk scatters its own; each chunk
 //! then forms `dh`, the input again, its part of dW, dx, and the next layer's BN sums while dx is in
 //! cache. The expressions and each channel's summation order are those of the unfused ops in
-//! [`ops`](super::ops) (`plinear`, `batchnorm_train_act`, `segment_max` and their backward passes);
+//! [`ops`] (`plinear`, `batchnorm_train_act`, `segment_max` and their backward passes);
 //! only the chunking of the partial sums differs, and the [`Gathered`] first layer regroups its
 //! product. `tests::fused_stack_equals_the_plain_ops` checks the stack against the plain ops.
 
