@@ -20,6 +20,7 @@ use serde::{Serialize, Serializer};
 
 mod summary;
 mod throughput;
+pub mod timing;
 
 pub use summary::{BUCKETS, Summary, mean_std, summarise};
 pub use throughput::{Throughput, throughput};
