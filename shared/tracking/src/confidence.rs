@@ -186,6 +186,47 @@ pub fn pr_curve(samples: &[(f64, bool)], thresholds: &[f64]) -> Vec<PrPoint> {
         .collect()
 }
 
+/// A calibration: both kinds' models fitted on labelled samples, their precision–recall curves over
+/// the thresholds 0.01..0.99, and the lowest threshold at which both reach the precision asked for.
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    pub model: ConfidenceModel,
+    pub global_curve: Vec<PrPoint>,
+    pub tracked_curve: Vec<PrPoint>,
+    /// Samples of each kind, and those right: (global, global right, tracked, tracked right).
+    pub counts: (usize, usize, usize, usize),
+}
+
+/// Fits the global and tracked models (L2-regularised logistic regression, λ = 0.01) on `samples`
+/// (evidence, whether the estimate was right) and chooses the threshold for `precision`.
+pub fn calibrate(samples: &[(Evidence, bool)], precision: f64, provenance: String) -> Result<Calibration> {
+    let split =
+        |k: Kind| -> Vec<_> { samples.iter().filter(|s| s.0.kind == k).map(|(e, y)| (e.features(), *y)).collect() };
+    let (g, t) = (split(Kind::Global), split(Kind::Tracked));
+    let global = Logistic::fit(&g, 1e-2)?;
+    let tracked = Logistic::fit(&t, 1e-2)?;
+    let scored = |k: Kind, m: &Logistic| -> Vec<(f64, bool)> {
+        samples.iter().filter(|s| s.0.kind == k).map(|(e, y)| (m.probability(&e.features()), *y)).collect()
+    };
+    let (sg, st) = (scored(Kind::Global, &global), scored(Kind::Tracked, &tracked));
+    let grid: Vec<f64> = (1..100).map(|i| f64::from(i) / 100.0).collect();
+    let (cg, ct) = (pr_curve(&sg, &grid), pr_curve(&st, &grid));
+    // the lowest threshold at which both kinds reach the precision asked for
+    let threshold = grid
+        .iter()
+        .enumerate()
+        .find(|(i, _)| cg[*i].precision >= precision && ct[*i].precision >= precision)
+        .map(|(_, t)| *t)
+        .ok_or_else(|| Error::Invalid(format!("calibration: no threshold reaches precision {precision}")))?;
+    let right = |v: &[([f64; FEATURES], bool)]| v.iter().filter(|x| x.1).count();
+    Ok(Calibration {
+        counts: (g.len(), right(&g), t.len(), right(&t)),
+        model: ConfidenceModel { global, tracked, threshold, provenance },
+        global_curve: cg,
+        tracked_curve: ct,
+    })
+}
+
 /// The shipped calibration, `models/confidence.json`, for tests.
 #[cfg(test)]
 pub(crate) fn shipped() -> ConfidenceModel {
@@ -216,6 +257,42 @@ mod tests {
         let t = Evidence { kind: Kind::Tracked, inliers: 0, ..good };
         assert!(m.confidence(&t) > m.threshold);
         assert!(ConfidenceModel::from_json("{}").is_err());
+    }
+
+    /// Right when agreement is high (with label noise in the middle): the chosen threshold is the
+    /// lowest that reaches the precision asked for on both kinds, and one out of reach is an error.
+    #[test]
+    fn calibration_chooses_the_lowest_threshold_that_reaches_the_precision() {
+        let base = Evidence {
+            kind: Kind::Global,
+            inliers: 40,
+            agreement: 0.0,
+            rmse: 0.2,
+            moved_m: 0.1,
+            moved_deg: 0.2,
+            distance_m: 10.0,
+        };
+        let mut samples = Vec::new();
+        for kind in [Kind::Global, Kind::Tracked] {
+            for i in 0..400 {
+                let a = f64::from(i) / 400.0;
+                let right = a > 0.5 || (a > 0.4 && i % 3 == 0);
+                samples.push((Evidence { kind, agreement: a, ..base }, right));
+            }
+        }
+        let c = calibrate(&samples, 0.99, "test".into()).expect("calibration");
+        assert_eq!(c.counts.0 + c.counts.2, samples.len());
+        let at = |curve: &[PrPoint], t: f64| curve.iter().find(|p| (p.threshold - t).abs() < 1e-9).copied();
+        let t = c.model.threshold;
+        for curve in [&c.global_curve, &c.tracked_curve] {
+            assert!(at(curve, t).is_some_and(|p| p.precision >= 0.99), "{t}");
+        }
+        let below = t - 0.01;
+        assert!(
+            [&c.global_curve, &c.tracked_curve].iter().any(|curve| at(curve, below).is_none_or(|p| p.precision < 0.99)),
+            "{below} would do"
+        );
+        assert!(calibrate(&samples, 1.01, String::new()).is_err());
     }
 
     #[test]

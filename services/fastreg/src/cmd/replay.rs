@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result};
 use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
-use fastreg_tracking::confidence::{ConfidenceModel, Kind, Logistic, pr_curve};
+use fastreg_tracking::confidence::{self, ConfidenceModel};
 use fastreg_tracking::replay::{self, BUCKETS, Mode, ReplayConfig, Summary};
 
 use crate::cli::{CalibrateArgs, ReplayArgs, SceneArgs};
@@ -114,26 +114,22 @@ pub fn calibrate(a: &CalibrateArgs) -> Result<()> {
             samples.iter().map(|(e, y)| serde_json::json!({ "evidence": e, "right": y }).to_string() + "\n").collect();
         std::fs::write(p, lines).with_context(|| format!("writing {}", p.display()))?;
     }
-    let split =
-        |k: Kind| -> Vec<_> { samples.iter().filter(|s| s.0.kind == k).map(|(e, y)| (e.features(), *y)).collect() };
-    let (g, t) = (split(Kind::Global), split(Kind::Tracked));
-    let global = Logistic::fit(&g, 1e-2).context("fitting the global model")?;
-    let tracked = Logistic::fit(&t, 1e-2).context("fitting the tracked model")?;
-    let scored = |k: Kind, m: &Logistic| -> Vec<(f64, bool)> {
-        samples.iter().filter(|s| s.0.kind == k).map(|(e, y)| (m.probability(&e.features()), *y)).collect()
+    let provenance = |(g, gr, t, tr): (usize, usize, usize, usize)| {
+        format!(
+            "fastreg fleet calibrate --maps {} --seeds {} --agents {} --frames {} --every {} --precision {}: {g} global samples ({gr} right), {t} tracked ({tr} right)",
+            a.scene.maps.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(","),
+            a.scene.seeds.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(","),
+            a.scene.agents,
+            a.scene.frames,
+            a.every,
+            a.precision,
+        )
     };
-    let (sg, st) = (scored(Kind::Global, &global), scored(Kind::Tracked, &tracked));
-    let grid: Vec<f64> = (1..100).map(|i| f64::from(i) / 100.0).collect();
-    let (cg, ct) = (pr_curve(&sg, &grid), pr_curve(&st, &grid));
-    // the lowest threshold at which both kinds reach the precision asked for
-    let threshold = grid
-        .iter()
-        .enumerate()
-        .find(|(i, _)| cg[*i].precision >= a.precision && ct[*i].precision >= a.precision)
-        .map(|(_, t)| *t)
-        .context("no threshold reaches the precision asked for")?;
+    let mut cal = confidence::calibrate(&samples, a.precision, String::new()).context("calibration")?;
+    cal.model.provenance = provenance(cal.counts);
+    let (cg, ct, threshold) = (&cal.global_curve, &cal.tracked_curve, cal.model.threshold);
     println!("kind     threshold  published  right  precision  recall");
-    for (name, c) in [("global", &cg), ("tracked", &ct)] {
+    for (name, c) in [("global", cg), ("tracked", ct)] {
         for p in c.iter().filter(|p| {
             [0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99].iter().any(|t| (t - p.threshold).abs() < 1e-9)
                 || (p.threshold - threshold).abs() < 1e-9
@@ -145,24 +141,7 @@ pub fn calibrate(a: &CalibrateArgs) -> Result<()> {
             );
         }
     }
-    let model = ConfidenceModel {
-        global,
-        tracked,
-        threshold,
-        provenance: format!(
-            "fastreg fleet calibrate --maps {} --seeds {} --agents {} --frames {} --every {} --precision {}: {} global samples ({} right), {} tracked ({} right)",
-            a.scene.maps.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(","),
-            a.scene.seeds.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(","),
-            a.scene.agents,
-            a.scene.frames,
-            a.every,
-            a.precision,
-            g.len(),
-            g.iter().filter(|x| x.1).count(),
-            t.len(),
-            t.iter().filter(|x| x.1).count()
-        ),
-    };
+    let model = cal.model.clone();
     if let Some(out) = &a.out {
         std::fs::write(out, model.to_json() + "\n").with_context(|| format!("writing {}", out.display()))?;
         println!("wrote {}", out.display());
@@ -180,8 +159,8 @@ pub fn calibrate(a: &CalibrateArgs) -> Result<()> {
                     xlabel: "threshold",
                     ylabel: "precision",
                     series: vec![
-                        ("global".into(), series(&cg, |p| p.precision)),
-                        ("tracked".into(), series(&ct, |p| p.precision)),
+                        ("global".into(), series(cg, |p| p.precision)),
+                        ("tracked".into(), series(ct, |p| p.precision)),
                     ],
                 },
                 crate::plot::LinePanel {
@@ -189,8 +168,8 @@ pub fn calibrate(a: &CalibrateArgs) -> Result<()> {
                     xlabel: "threshold",
                     ylabel: "recall",
                     series: vec![
-                        ("global".into(), series(&cg, |p| p.recall)),
-                        ("tracked".into(), series(&ct, |p| p.recall)),
+                        ("global".into(), series(cg, |p| p.recall)),
+                        ("tracked".into(), series(ct, |p| p.recall)),
                     ],
                 },
             ],
