@@ -297,13 +297,14 @@ impl Weights {
 pub const SHIPPED: &str = "fastreg-sim.safetensors";
 
 /// The shipped model of an install or a build, found from the executable's place: `ROOT/models/`
-/// or `ROOT/share/fastreg/models/` for an executable at `ROOT/bin/x`, `ROOT/target/release/x` or
-/// `ROOT/target/<triple>/release/x` (the first of its 4 nearest ancestors that has one).
+/// (a checkout) or `ROOT/share/fastreg/` (an install, as `deploy/systemd` lays it out) for an
+/// executable at `ROOT/bin/x`, `ROOT/target/release/x` or `ROOT/target/<triple>/release/x` (the
+/// first of its 4 nearest ancestors that has one).
 pub fn shipped_beside(exe: &Path) -> Option<std::path::PathBuf> {
     exe.ancestors()
         .skip(1)
         .take(4)
-        .flat_map(|root| [root.join("models").join(SHIPPED), root.join("share/fastreg/models").join(SHIPPED)])
+        .flat_map(|root| [root.join("models").join(SHIPPED), root.join("share/fastreg").join(SHIPPED)])
         .find(|p| p.is_file())
 }
 
@@ -320,7 +321,7 @@ pub fn resolve(flag: Option<&Path>) -> Result<std::path::PathBuf> {
         return Ok(p);
     }
     Err(Error::Input(format!(
-        "no weights: pass --weights FILE (.safetensors or .pth), set FASTREG_WEIGHTS, or install {SHIPPED} in ROOT/models beside ROOT/bin"
+        "no weights: pass --weights FILE (.safetensors or .pth), set FASTREG_WEIGHTS, or install {SHIPPED} as ROOT/share/fastreg/{SHIPPED} beside ROOT/bin"
     )))
 }
 
@@ -454,6 +455,10 @@ mod tests {
             assert_eq!(shipped_beside(&root.join(exe)), Some(models.join(SHIPPED)), "{exe}");
         }
         assert_eq!(shipped_beside(&root.join("a/b/c/d/e/fastreg")), None, "too far from the root");
+        let share = root.join("usr/share/fastreg");
+        std::fs::create_dir_all(&share).expect("share");
+        std::fs::write(share.join(SHIPPED), b"x").expect("installed model");
+        assert_eq!(shipped_beside(&root.join("usr/bin/fastreg-encoder")), Some(share.join(SHIPPED)), "an install");
         std::fs::remove_dir_all(&root).expect("remove");
     }
 
