@@ -105,7 +105,12 @@ impl LinkConfig {
 
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut c: Self = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        Self::from_toml(path, &text)
+    }
+
+    /// A link configuration's text; `path` names it in errors and anchors its relative paths.
+    pub fn from_toml(path: &Path, text: &str) -> Result<Self> {
+        let mut c: Self = toml::from_str(text).with_context(|| format!("{}", path.display()))?;
         let dir = path.parent().unwrap_or(Path::new("."));
         if let Some(t) = &mut c.tls {
             for p in [&mut t.ca, &mut t.cert, &mut t.key] {

@@ -58,7 +58,12 @@ pub enum Restart {
 impl FleetFile {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut f: Self = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        Self::from_toml(path, &text)
+    }
+
+    /// A fleet description's text; `path` names it in errors and anchors its relative paths.
+    pub fn from_toml(path: &Path, text: &str) -> Result<Self> {
+        let mut f: Self = toml::from_str(text).with_context(|| format!("{}", path.display()))?;
         if let Some(w) = &f.weights
             && w.is_relative()
         {

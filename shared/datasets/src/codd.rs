@@ -166,8 +166,20 @@ impl std::fmt::Debug for CoddFile {
 
 impl CoddFile {
     pub fn open(path: &Path) -> Result<Self> {
+        let file = hdf5_pure::File::open_streaming(path)
+            .map_err(|e| Error::File { path: path.into(), what: format!("not a readable HDF5 file: {e}") })?;
+        Self::from_file(path, file)
+    }
+
+    /// A snippet's bytes in memory (`path` names it in errors).
+    pub fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Self> {
+        let file = hdf5_pure::File::from_bytes(bytes)
+            .map_err(|e| Error::File { path: path.into(), what: format!("not a readable HDF5 file: {e}") })?;
+        Self::from_file(path, file)
+    }
+
+    fn from_file(path: &Path, file: hdf5_pure::File) -> Result<Self> {
         let bad = |what: String| Error::File { path: path.into(), what };
-        let file = hdf5_pure::File::open_streaming(path).map_err(|e| bad(format!("not a readable HDF5 file: {e}")))?;
         let pc = file.dataset("point_cloud").map_err(|e| bad(format!("no `point_cloud` dataset: {e}")))?;
         let shape = pc.shape().map_err(|e| bad(format!("point_cloud: {e}")))?;
         let es = pc.element_size().map_err(|e| bad(format!("point_cloud: {e}")))?;

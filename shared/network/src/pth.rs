@@ -357,10 +357,18 @@ fn reduce(f: Val, args: Val) -> std::result::Result<Val, String> {
 /// Reads every tensor of a `.pth` state dict, in file order. A checkpoint whose top level holds the
 /// state dict under `state_dict` or `model` is accepted too.
 pub fn read_pth(path: &Path) -> Result<Vec<(String, Tensor)>> {
-    let bad = |what: String| Error::file(path, what);
     let f = std::fs::File::open(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
-    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(f))
-        .map_err(|e| bad(format!("not a PyTorch zip checkpoint ({e})")))?;
+    read_pth_from(path, std::io::BufReader::new(f))
+}
+
+/// [`read_pth`] of a checkpoint's bytes in memory (`path` names it in errors).
+pub fn read_pth_bytes(path: &Path, bytes: &[u8]) -> Result<Vec<(String, Tensor)>> {
+    read_pth_from(path, std::io::Cursor::new(bytes))
+}
+
+fn read_pth_from<R: std::io::Read + std::io::Seek>(path: &Path, reader: R) -> Result<Vec<(String, Tensor)>> {
+    let bad = |what: String| Error::file(path, what);
+    let mut zip = zip::ZipArchive::new(reader).map_err(|e| bad(format!("not a PyTorch zip checkpoint ({e})")))?;
     let pkl = zip
         .file_names()
         .filter_map(|n| n.ok().map(|n| n.to_string()))

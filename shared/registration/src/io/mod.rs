@@ -56,13 +56,19 @@ pub(crate) const INTENSITY_NAMES: [&str; 6] =
 pub fn read(path: impl AsRef<Path>) -> Result<(PointCloud, ReadInfo)> {
     let path = path.as_ref();
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    read_bytes(path, &bytes)
+}
+
+/// [`read`] of a file's bytes already in memory; `path` chooses the format and names the file in
+/// errors.
+pub fn read_bytes(path: &Path, bytes: &[u8]) -> Result<(PointCloud, ReadInfo)> {
     let ext = path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
     let (mut cloud, mut info) = match ext.as_deref() {
-        Some("bin") => kitti::parse(path, &bytes)?,
-        Some("pcd") => pcd::parse(path, &bytes)?,
-        Some("ply") => ply::parse(path, &bytes)?,
-        _ if bytes.starts_with(b"ply") => ply::parse(path, &bytes)?,
-        _ if bytes.starts_with(b"# .PCD") || bytes.starts_with(b"VERSION") => pcd::parse(path, &bytes)?,
+        Some("bin") => kitti::parse(path, bytes)?,
+        Some("pcd") => pcd::parse(path, bytes)?,
+        Some("ply") => ply::parse(path, bytes)?,
+        _ if bytes.starts_with(b"ply") => ply::parse(path, bytes)?,
+        _ if bytes.starts_with(b"# .PCD") || bytes.starts_with(b"VERSION") => pcd::parse(path, bytes)?,
         _ => {
             return Err(Error::format(path, "unknown point-cloud format: expected a .bin (KITTI), .pcd or .ply file"));
         }

@@ -1,0 +1,70 @@
+//! The fuzz corpora and every crash reproducer, through the same harnesses as the cargo-fuzz
+//! targets (`fuzz/targets.rs`): no input may panic. `fuzz/corpus/<target>/` holds each target's
+//! corpus (seeds and what fuzzing kept); `fuzz/regressions/<target>/` the inputs that once crashed.
+
+use std::path::{Path, PathBuf};
+
+#[path = "../fuzz/targets.rs"]
+mod targets;
+
+fn fuzz_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz")
+}
+
+fn inputs(kind: &str, target: &str) -> Vec<PathBuf> {
+    let dir = fuzz_dir().join(kind).join(target);
+    let mut v: Vec<PathBuf> =
+        std::fs::read_dir(&dir).into_iter().flatten().flatten().map(|e| e.path()).filter(|p| p.is_file()).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn every_corpus_input_and_crash_reproducer_returns_without_a_panic() {
+    for (name, harness) in targets::TARGETS {
+        let corpus = inputs("corpus", name);
+        assert!(!corpus.is_empty(), "fuzz/corpus/{name} has no inputs");
+        for p in corpus.iter().chain(&inputs("regressions", name)) {
+            let data = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            let run = std::panic::catch_unwind(|| harness(&data));
+            assert!(run.is_ok(), "{name}: {} panicked", p.display());
+        }
+    }
+}
+
+/// The hand-made seeds are valid inputs, so that fuzzing starts inside each format.
+#[test]
+fn the_seeds_parse() {
+    let c = fuzz_dir().join("corpus");
+    let read = |p: &str| std::fs::read(c.join(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
+    let cloud = |p: &str| {
+        let name = Path::new(p).file_name().map(PathBuf::from).unwrap_or_default();
+        fastreg_registration::io::read_bytes(&name, &read(p)).unwrap_or_else(|e| panic!("{p}: {e}")).0.len()
+    };
+    assert_eq!(cloud("kitti_bin/64pts.bin"), 64);
+    for p in ["pcd/ascii3.pcd", "pcd/binary3.pcd", "pcd/compressed3.pcd", "ply/ascii3.ply"] {
+        assert_eq!(cloud(p), 3, "{p}");
+    }
+    assert_eq!(cloud("ply/be2.ply"), 2);
+    assert_eq!(cloud("ply/binary40.ply"), 40);
+    let w = fastreg_network::Weights::from_safetensors(&read("safetensors/tiny.safetensors")).expect("safetensors");
+    assert_eq!(w.tensors.len(), 2);
+    for p in ["pth/tiny.pth", "pth/nested.pth"] {
+        let t = fastreg_network::pth::read_pth_bytes(Path::new(p), &read(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
+        assert_eq!(t.len(), 3, "{p}");
+    }
+    let f = fastreg_datasets::codd::CoddFile::from_bytes(Path::new("m7"), read("codd_hdf5/m7v3p2s42.hdf5"))
+        .expect("snippet");
+    assert!(f.read_frame(0).is_ok_and(|v| v.len() == f.vehicles));
+    for p in ["link_frame/features64.bin", "link_frame/features64_f32_gt.bin", "link_frame/hello.bin"] {
+        fastreg_messages::wire::decode(&read(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
+    }
+    let text = |p: &str| String::from_utf8(read(p)).unwrap_or_default();
+    fastreg_supervisor::FleetFile::from_toml(Path::new("deploy/fleet.toml"), &text("fleet_toml/fleet.toml"))
+        .expect("fleet description");
+    fastreg_link::config::LinkConfig::from_toml(Path::new("veh-a/link.toml"), &text("fleet_toml/veh-a-link.toml"))
+        .expect("link configuration");
+    for p in ["transform/rows4x4.txt", "transform/kitti.txt", "transform/kitti12.txt"] {
+        fastreg_registration::transform::parse(&text(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
+    }
+}
