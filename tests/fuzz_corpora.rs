@@ -68,3 +68,25 @@ fn the_seeds_parse() {
         fastreg_registration::transform::parse(&text(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
     }
 }
+
+/// This process's peak resident memory (kB), Linux.
+fn peak_rss_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    s.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+}
+
+/// The HDF5 inputs that once made the reader allocate gigabytes (a chunk or frame whose declared size
+/// is far beyond the file) are refused with the limit named, before anything that size is allocated.
+#[test]
+fn hdf5_reproducers_are_refused_without_allocating_their_declared_size() {
+    let before = peak_rss_kb();
+    for p in inputs("regressions", "codd_hdf5").iter().filter(|p| p.to_string_lossy().contains("oom-")) {
+        let data = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        let r = fastreg_datasets::codd::CoddFile::from_bytes(p, data).and_then(|f| f.read_frame(0));
+        let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("beyond the file") || e.contains("limit"), "{}: {e}", p.display());
+    }
+    if let (Some(a), Some(b)) = (before, peak_rss_kb()) {
+        assert!(b.saturating_sub(a) < 512 << 10, "peak RSS grew from {a} to {b} kB");
+    }
+}

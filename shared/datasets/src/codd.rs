@@ -164,21 +164,57 @@ impl std::fmt::Debug for CoddFile {
     }
 }
 
+/// The largest frame (every vehicle's cloud) a snippet may declare: 256 MiB, 32 M points (the
+/// simulated frames are a few MiB).
+pub const MAX_FRAME_BYTES: u64 = 256 << 20;
+/// The largest chunk a snippet may declare (decompressed).
+const MAX_CHUNK_BYTES: u64 = 64 << 20;
+
+/// Whether a dataset's storage lies inside a file of `len` bytes and its chunks are of a readable
+/// size (the reader allocates a chunk's declared size before it reads it).
+fn check_storage(ds: &hdf5_pure::Dataset, len: u64) -> std::result::Result<(), String> {
+    let inside = |at: u64, n: u64| at.checked_add(n).is_some_and(|end| end <= len);
+    match ds.layout().map_err(|e| e.to_string())? {
+        hdf5_pure::Layout::Contiguous { address: Some(at), size } if !inside(at, size) => {
+            Err(format!("{size} bytes at {at}, beyond the file's {len}"))
+        }
+        hdf5_pure::Layout::Chunked { chunk_shape, .. } => {
+            let raw = chunk_shape.iter().try_fold(2u64, |a, &d| a.checked_mul(d));
+            if raw.is_none_or(|b| b > MAX_CHUNK_BYTES) {
+                return Err(format!("chunks of {chunk_shape:?} exceed the {MAX_CHUNK_BYTES}-byte limit"));
+            }
+            for c in ds.chunks().map_err(|e| e.to_string())? {
+                if !inside(c.address, c.storage_size) {
+                    return Err(format!(
+                        "a chunk of {} bytes at {}, beyond the file's {len}",
+                        c.storage_size, c.address
+                    ));
+                }
+            }
+            Ok(())
+        }
+        _ => Ok(()),
+    }
+}
+
 impl CoddFile {
     pub fn open(path: &Path) -> Result<Self> {
+        let len = std::fs::metadata(path).map_err(|e| Error::File { path: path.into(), what: e.to_string() })?.len();
         let file = hdf5_pure::File::open_streaming(path)
             .map_err(|e| Error::File { path: path.into(), what: format!("not a readable HDF5 file: {e}") })?;
-        Self::from_file(path, file)
+        Self::from_file(path, file, len)
     }
 
     /// A snippet's bytes in memory (`path` names it in errors).
     pub fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Self> {
+        let len = bytes.len() as u64;
         let file = hdf5_pure::File::from_bytes(bytes)
             .map_err(|e| Error::File { path: path.into(), what: format!("not a readable HDF5 file: {e}") })?;
-        Self::from_file(path, file)
+        Self::from_file(path, file, len)
     }
 
-    fn from_file(path: &Path, file: hdf5_pure::File) -> Result<Self> {
+    /// `len`: the file's size in bytes; the point clouds' storage must lie inside it.
+    fn from_file(path: &Path, file: hdf5_pure::File, len: u64) -> Result<Self> {
         let bad = |what: String| Error::File { path: path.into(), what };
         let pc = file.dataset("point_cloud").map_err(|e| bad(format!("no `point_cloud` dataset: {e}")))?;
         let shape = pc.shape().map_err(|e| bad(format!("point_cloud: {e}")))?;
@@ -189,6 +225,14 @@ impl CoddFile {
             )));
         }
         let (frames, vehicles, points) = (shape[0] as usize, shape[1] as usize, shape[2] as usize);
+        // a frame is read whole: its declared size is bounded before any read allocates it
+        let frame_bytes = shape[1].checked_mul(shape[2]).and_then(|n| n.checked_mul(8));
+        if frame_bytes.is_none_or(|b| b > MAX_FRAME_BYTES) {
+            return Err(bad(format!(
+                "point_cloud frames of {vehicles} × {points} points exceed the {MAX_FRAME_BYTES}-byte limit"
+            )));
+        }
+        check_storage(&pc, len).map_err(|what| bad(format!("point_cloud: {what}")))?;
         let lp = file.dataset("lidar_pose").map_err(|e| bad(format!("no `lidar_pose` dataset: {e}")))?;
         let lshape = lp.shape().map_err(|e| bad(format!("lidar_pose: {e}")))?;
         if lshape != [frames as u64, vehicles as u64, 6] || lp.element_size().ok() != Some(4) {
