@@ -6,8 +6,11 @@
 
 use std::path::Path;
 
+/// A harness: arbitrary bytes in, nothing out.
+pub type Harness = fn(&[u8]);
+
 /// The parsers, by the name of their fuzz target.
-pub const TARGETS: [(&str, fn(&[u8])); 9] = [
+pub const TARGETS: [(&str, Harness); 9] = [
     ("kitti_bin", kitti_bin),
     ("pcd", pcd),
     ("ply", ply),
