@@ -1,6 +1,7 @@
 //! The fuzz corpora and every crash reproducer, through the same harnesses as the cargo-fuzz
-//! targets (`fuzz/targets.rs`): no input may panic. `fuzz/corpus/<target>/` holds each target's
-//! corpus (seeds and what fuzzing kept); `fuzz/regressions/<target>/` the inputs that once crashed.
+//! targets (`fuzz/targets.rs`): no input may panic. `fuzz/seeds/<target>/` holds each target's
+//! hand-made seeds, `fuzz/corpus/<target>/` what fuzzing kept (minimised), and
+//! `fuzz/regressions/<target>/` the inputs that once crashed.
 
 use std::path::{Path, PathBuf};
 
@@ -22,9 +23,9 @@ fn inputs(kind: &str, target: &str) -> Vec<PathBuf> {
 #[test]
 fn every_corpus_input_and_crash_reproducer_returns_without_a_panic() {
     for (name, harness) in targets::TARGETS {
-        let corpus = inputs("corpus", name);
-        assert!(!corpus.is_empty(), "fuzz/corpus/{name} has no inputs");
-        for p in corpus.iter().chain(&inputs("regressions", name)) {
+        let seeds = inputs("seeds", name);
+        assert!(!seeds.is_empty(), "fuzz/seeds/{name} has no inputs");
+        for p in seeds.iter().chain(&inputs("corpus", name)).chain(&inputs("regressions", name)) {
             let data = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
             let run = std::panic::catch_unwind(|| harness(&data));
             assert!(run.is_ok(), "{name}: {} panicked", p.display());
@@ -35,7 +36,7 @@ fn every_corpus_input_and_crash_reproducer_returns_without_a_panic() {
 /// The hand-made seeds are valid inputs, so that fuzzing starts inside each format.
 #[test]
 fn the_seeds_parse() {
-    let c = fuzz_dir().join("corpus");
+    let c = fuzz_dir().join("seeds");
     let read = |p: &str| std::fs::read(c.join(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
     let cloud = |p: &str| {
         let name = Path::new(p).file_name().map(PathBuf::from).unwrap_or_default();
