@@ -306,14 +306,15 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     let a_link = link_pid(&link_a).expect("veh-a's link is running");
     let n0 = got.len();
     let last_remote = got.iter().filter(|m| m.source == 1).map(|m| m.source_seq).max().unwrap_or(0);
-    // first a hang of 3 s (SIGSTOP): the local pair keeps coming at the sensor's 2 Hz; then the death
-    // (SIGKILL), whose restart can be so quick that the cut alone leaves no window to count in
+    // first a hang of 6 s (SIGSTOP): the local pair keeps coming (tracked at the sensor's 2 Hz, or by
+    // its global registrations when the looping 7-frame drive has just broken its track); then the
+    // death (SIGKILL), whose restart can be so quick that the cut alone leaves no window to count in
     // SAFETY: kill(2) on a process this test started.
     unsafe {
         libc_kill(victim, SIGSTOP);
     }
     let hang = Instant::now();
-    while hang.elapsed() < Duration::from_secs(3) {
+    while hang.elapsed() < Duration::from_secs(6) {
         poll(&mut got, &mut seqs, &mut last_status);
     }
     let local_during = got[n0..].iter().filter(|m| m.source == 2).count();
