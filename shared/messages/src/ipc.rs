@@ -51,11 +51,6 @@ impl<T, E: std::fmt::Debug> OrIpc<T> for std::result::Result<T, E> {
     }
 }
 
-fn fail<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
-    let what = what.into();
-    move |e| IpcError { what, detail: format!("{e:?}") }
-}
-
 /// The iceoryx2 config of this deployment (`FASTREG_IOX2_PREFIX`, default `fastreg_`).
 pub fn config() -> Result<Config> {
     config_with_prefix(&std::env::var(PREFIX_ENV).unwrap_or_else(|_| "fastreg_".into()))
@@ -66,16 +61,16 @@ pub fn config_with_prefix(prefix: &str) -> Result<Config> {
     // the defaults, not `global_config()`: that one looks for config files relative to the working
     // directory and warns on every start when there is none
     let mut c = Config::default();
-    c.global.prefix = FileName::new(prefix.as_bytes()).map_err(fail(format!("prefix `{prefix}`")))?;
+    c.global.prefix = FileName::new(prefix.as_bytes()).or_ipc(format!("prefix `{prefix}`"))?;
     Ok(c)
 }
 
 pub fn node(name: &str, config: &Config) -> Result<Node<Svc>> {
     let node = NodeBuilder::new()
-        .name(&NodeName::new(name).map_err(fail(format!("node name `{name}`")))?)
+        .name(&NodeName::new(name).or_ipc(format!("node name `{name}`"))?)
         .config(config)
         .create::<Svc>()
-        .map_err(fail(format!("creating node `{name}`")))?;
+        .or_ipc(format!("creating node `{name}`"))?;
     owner_only(&config.global.prefix.to_string());
     Ok(node)
 }
@@ -103,12 +98,12 @@ pub fn alive_nodes(config: &Config) -> Result<usize> {
         }
         CallbackProgression::Continue
     })
-    .map_err(fail("listing the deployment's nodes"))?;
+    .or_ipc("listing the deployment's nodes")?;
     Ok(n)
 }
 
 fn name(s: &str) -> Result<ServiceName> {
-    ServiceName::new(s).map_err(fail(format!("service name `{s}`")))
+    ServiceName::new(s).or_ipc(format!("service name `{s}`"))
 }
 
 /// One agent's stream of `[T]` slices with a [`Header`]: one publisher, a few subscribers, the newest
@@ -127,7 +122,7 @@ fn agent_stream<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(fail(format!("opening {service}")))
+        .or_ipc(format!("opening {service}"))
 }
 
 /// One agent's voxelised clouds.
@@ -150,7 +145,7 @@ pub fn pairs_service(node: &Node<Svc>) -> Result<PairService> {
         .history_size(0)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(fail(format!("opening {}", crate::PAIRS_SERVICE)))
+        .or_ipc(format!("opening {}", crate::PAIRS_SERVICE))
 }
 
 pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
@@ -162,7 +157,7 @@ pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
         .history_size(0)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(fail(format!("opening {}", crate::POSES_SERVICE)))
+        .or_ipc(format!("opening {}", crate::POSES_SERVICE))
 }
 
 /// A one-publisher service whose newest message stays in history for a late subscriber.
@@ -178,7 +173,7 @@ fn newest_value_service<T: std::fmt::Debug + ZeroCopySend + 'static>(
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(fail(format!("opening {service}")))
+        .or_ipc(format!("opening {service}"))
 }
 
 /// The matcher's demand: the newest one in history for a restarted encoder.
@@ -201,7 +196,7 @@ pub fn event_service(node: &Node<Svc>, service: &str) -> Result<EventService> {
         .notifier_dropped_event(EventId::new(EV_PUB_DROPPED))
         .notifier_dead_event(EventId::new(EV_PUB_DEAD))
         .open_or_create()
-        .map_err(fail(format!("opening the event service {service}")))
+        .or_ipc(format!("opening the event service {service}"))
 }
 
 /// Agents that currently have a publish-subscribe service of `kind` (`cloud` or `features`): a scan of
@@ -216,7 +211,7 @@ pub fn list_agents(config: &Config, kind: &str) -> Result<Vec<u32>> {
         }
         CallbackProgression::Continue
     })
-    .map_err(fail("listing services"))?;
+    .or_ipc("listing services")?;
     out.sort_unstable();
     out.dedup();
     Ok(out)
@@ -232,11 +227,10 @@ pub fn wait_any(
         .iter()
         .map(|l| waitset.attach_notification(*l))
         .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(fail("attaching a listener"))?;
+        .or_ipc("attaching a listener")?;
     // an interval keeps the WaitSet valid with no listener attached (no agents yet)
-    let tick = waitset.attach_interval(timeout).map_err(fail("attaching the interval"))?;
-    let r =
-        waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).map_err(fail("waiting"))?;
+    let tick = waitset.attach_interval(timeout).or_ipc("attaching the interval")?;
+    let r = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout).or_ipc("waiting")?;
     drop(tick);
     drop(guards);
     for l in listeners {
