@@ -11,8 +11,9 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Print points, bounds and format of point-cloud files (.bin, .pcd, .ply); without files, the
-    /// CPU and the SIMD level the kernels run on (`FASTREG_SIMD` overrides it).
+    /// Print points, bounds and format of point-cloud files (.bin, .pcd, .ply); of a ROS 2 bag
+    /// (`.mcap`), its topics and their cloud layouts (`BAG.mcap:TOPIC:INDEX`: one cloud of it);
+    /// without files, the CPU and the SIMD level the kernels run on (`FASTREG_SIMD` overrides it).
     Info {
         files: Vec<PathBuf>,
         #[arg(long)]
@@ -64,6 +65,9 @@ pub enum Command {
     /// Fleet process: pose fusion (`fastreg-fusion`).
     #[command(hide = true)]
     Fusion(fastreg_fusion::Args),
+    /// Fleet process: the recorder (`fastreg-recorder`).
+    #[command(hide = true)]
+    Recorder(fastreg_recorder::Args),
     /// Fleet process: the zenoh link between vehicles (`fastreg-link`).
     #[command(hide = true)]
     Link(fastreg_link::Args),
@@ -185,6 +189,11 @@ pub struct RegisterArgs {
     pub no_refit: bool,
     #[arg(long)]
     pub json: bool,
+    /// Write the pair as a recording (MCAP) that Foxglove and rerun open: both voxelised clouds,
+    /// the keypoints, the inlier lines, the estimate and its TF (source = agent 1, target = agent 0
+    /// = ego), and the ground truth when `--gt` is given; a Foxglove layout goes beside it.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Subcommand)]
@@ -195,6 +204,10 @@ pub enum FleetCommand {
         /// Write each process's log to `DIR/<name>.log`.
         #[arg(long)]
         logs: Option<PathBuf>,
+        /// Also run a recorder: the fleet's clouds, keypoints, inliers, pair estimates, fused TF tree
+        /// and ground truth as a ROS 2 MCAP (Foxglove, rerun), with a Foxglove layout beside it.
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Replay simulated scenes offline through the matcher's pair trackers and schedule (global
     /// registrations in process): right share, precision, and cost of tracking against global.
@@ -406,6 +419,10 @@ pub struct DemoArgs {
     /// supervisor restarts it.
     #[arg(long)]
     pub kill: Option<String>,
+    /// Record the run as a ROS 2 MCAP (clouds, keypoints, inliers, pair estimates, the fused TF tree
+    /// and the ground truth) that Foxglove and rerun open; a Foxglove layout goes beside it.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]

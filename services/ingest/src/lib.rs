@@ -9,7 +9,11 @@
 //! - `kitti:ROOT:SEQ`: a KITTI odometry sequence; agent a is the car `a × --agent-offset` frames
 //!   ahead in time (the usual way to make multi-agent pairs from one drive), with ground truth;
 //! - `folder:DIR`: `.bin`/`.pcd`/`.ply` files in name order (no ground truth): `DIR/<agent>/` per
-//!   agent when such folders exist, else the files of `DIR` for every listed agent.
+//!   agent when such folders exist, else the files of `DIR` for every listed agent;
+//! - `mcap:PATH`: a ROS 2 bag (MCAP): one `sensor_msgs/PointCloud2` topic per agent (`--topics`, or
+//!   every PointCloud2 topic in name order from agent 0), frames grouped by `header.stamp` and
+//!   published at the recorded pace (`--rate-hz 0`: as fast as possible), ground truth from an
+//!   odometry, pose or TF topic (`--poses`, or any odometry or TF whose child frame is a cloud's frame).
 
 use fastreg_messages::ipc::OrIpc;
 use std::time::{Duration, Instant};
@@ -18,6 +22,7 @@ use anyhow::{Context, Result, bail};
 use fastreg_datasets::codd::{CoddFile, get_transform};
 use std::sync::mpsc::{Receiver, sync_channel};
 
+use fastreg_bag::plan::{FrameReader, Plan, PoseTopic, Selection};
 use fastreg_datasets::sim::cache::SweepCache;
 use fastreg_datasets::sim::snippet::{Drive, SnippetConfig};
 use fastreg_datasets::sim::town::Town;
@@ -28,6 +33,7 @@ use fastreg_messages::{Header, MAX_CLOUD_POINTS, Stage, WirePoint, now_ns};
 use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{PointCloud, Pose};
 use iceoryx2::prelude::*;
+use std::sync::Arc;
 
 #[derive(Debug, Clone, clap::Parser)]
 #[command(about = "Publishes voxelised agent clouds over iceoryx2")]
@@ -35,17 +41,27 @@ pub struct Args {
     /// Agents this process publishes (vehicle indices of the source).
     #[arg(long, value_delimiter = ',', default_value = "0,1,2,3")]
     pub agents: Vec<u32>,
-    /// `sim` or `codd:PATH`.
+    /// `sim`, `codd:PATH`, `kitti:ROOT:SEQ`, `folder:DIR` or `mcap:PATH`.
     #[arg(long, default_value = "sim")]
     pub source: String,
+    /// Bag: the PointCloud2 topic of each agent, as `TOPIC=AGENT` (default: every PointCloud2 topic
+    /// in name order, from agent 0). Only agents also in `--agents` are published.
+    #[arg(long, value_delimiter = ',')]
+    pub topics: Vec<String>,
+    /// Bag: ground-truth pose topics, as `TOPIC[:FRAME][=AGENT]` (`nav_msgs/Odometry`,
+    /// `geometry_msgs/PoseStamped` with `=AGENT`, or `tf2_msgs/TFMessage` with `:FRAME`; default:
+    /// any odometry or TF whose child frame is an agent's cloud frame).
+    #[arg(long, value_delimiter = ',')]
+    pub poses: Vec<String>,
     /// Simulator town (map number; 21-24 are the test towns).
     #[arg(long, default_value_t = 21)]
     pub map: u32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Frames per second; 0 publishes as fast as possible.
+    /// Frames per second; 0 publishes as fast as possible. A bag keeps its recorded pace unless 0.
     #[arg(long, default_value_t = 5.0)]
     pub rate_hz: f64,
+    /// Frames to publish (a bag: 0 publishes all of them).
     #[arg(long, default_value_t = 10)]
     pub frames: usize,
     /// Voxel size (m).
@@ -94,16 +110,92 @@ pub struct Args {
 /// indexed like `Args::agents`.
 struct Frame {
     k: usize,
-    clouds: Vec<PointCloud>,
+    /// `None`: the agent has no cloud at this instant (a bag's gap, or an unreadable message).
+    clouds: Vec<Option<PointCloud>>,
     poses: Vec<Option<Pose>>,
+    /// A bag: each agent's stamp before the frame's instant (ns; 0 for the latest), and the
+    /// frame's instant after the source's first (ns).
+    behind_ns: Vec<i64>,
+    at_ns: Option<i64>,
+    /// Why clouds are missing (an unreadable message, naming its topic and index).
+    problems: Vec<String>,
 }
 
 /// A source, opened on the reader thread: frames are read (or cast) one at a time, on demand.
 enum Opened {
-    Sim { drive: Box<Drive>, vehicles: Vec<usize>, first: usize, cache: Option<SweepCache> },
-    Kitti { seq: Box<fastreg_datasets::kitti::Sequence>, first: usize, len: usize },
-    Folder { files: Vec<Vec<std::path::PathBuf>>, first: usize, len: usize },
-    Codd { file: Box<CoddFile>, vehicles: Vec<usize>, first: usize, len: usize },
+    Sim {
+        drive: Box<Drive>,
+        vehicles: Vec<usize>,
+        first: usize,
+        cache: Option<SweepCache>,
+    },
+    Kitti {
+        seq: Box<fastreg_datasets::kitti::Sequence>,
+        first: usize,
+        len: usize,
+    },
+    Folder {
+        files: Vec<Vec<std::path::PathBuf>>,
+        first: usize,
+        len: usize,
+    },
+    Codd {
+        file: Box<CoddFile>,
+        vehicles: Vec<usize>,
+        first: usize,
+        len: usize,
+    },
+    /// `slots[i]`: the plan's agent slot of `Args::agents[i]`.
+    Bag {
+        reader: Box<std::sync::Mutex<FrameReader>>,
+        slots: Vec<usize>,
+        first: usize,
+        len: usize,
+    },
+}
+
+/// A bag's plan, and `--agents` narrowed to the agents it has.
+pub fn plan_bag(a: &Args) -> Result<(Args, Arc<Plan>)> {
+    let Some(path) = a.source.strip_prefix("mcap:") else { bail!("not a bag source: {}", a.source) };
+    let sel = Selection {
+        clouds: Selection::parse_clouds(&a.topics).map_err(|e| ConfigError(format!("--topics: {e}")))?,
+        poses: a
+            .poses
+            .iter()
+            .filter(|p| !p.is_empty())
+            .map(|p| p.parse::<PoseTopic>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| ConfigError(format!("--poses: {e}")))?,
+    };
+    let plan = Plan::build(std::path::Path::new(path), &sel).map_err(|e| ConfigError(e.to_string()))?;
+    for b in plan.bad.iter().take(10) {
+        tracing::warn!("{b}; that message is skipped");
+    }
+    if let Some(t) = &plan.truncated {
+        tracing::warn!("{t}; the frames before it are published");
+    }
+    let mut narrowed = a.clone();
+    narrowed.agents = plan.agents.iter().map(|t| t.agent).filter(|id| a.agents.contains(id)).collect();
+    if narrowed.agents.is_empty() {
+        let have: Vec<String> = plan.agents.iter().map(|t| format!("{}={}", t.topic, t.agent)).collect();
+        return Err(ConfigError(format!(
+            "{path}: none of agents {:?} has a topic (the bag's: {})",
+            a.agents,
+            have.join(", ")
+        ))
+        .into());
+    }
+    for (t, gt) in plan.agents.iter().zip(&plan.poses) {
+        tracing::info!(
+            agent = t.agent,
+            topic = %t.topic,
+            frame = %t.frame_id,
+            clouds = t.messages,
+            ground_truth = gt.as_ref().map_or("none", |g| g.0.as_str()),
+            "bag topic"
+        );
+    }
+    Ok((narrowed, Arc::new(plan)))
 }
 
 /// The simulated drive of `a` (every frame of it, also those before `--first-frame`).
@@ -164,7 +256,18 @@ pub fn precast(a: &Args, root: &std::path::Path) -> Result<std::path::PathBuf> {
     Ok(cache.dir().to_path_buf())
 }
 
-fn open_source(a: &Args) -> Result<Opened> {
+fn open_source(a: &Args, plan: Option<&Arc<Plan>>) -> Result<Opened> {
+    if let Some(plan) = plan {
+        let slots = a
+            .agents
+            .iter()
+            .map(|id| plan.agents.iter().position(|t| t.agent == *id).context("an agent without a topic"))
+            .collect::<Result<_>>()?;
+        let all = plan.frames.len().saturating_sub(a.first_frame);
+        let len = if a.frames == 0 { all } else { all.min(a.frames) };
+        let reader = Box::new(std::sync::Mutex::new(FrameReader::new(plan.clone())));
+        return Ok(Opened::Bag { reader, slots, first: a.first_frame, len });
+    }
     let need = a.agents.iter().copied().max().map_or(0, |m| m as usize + 1);
     let vehicles: Vec<usize> = a.agents.iter().map(|&v| v as usize).collect();
     if a.source == "sim" {
@@ -218,7 +321,7 @@ fn open_source(a: &Args) -> Result<Opened> {
         return Ok(Opened::Folder { files, first: a.first_frame, len });
     }
     let Some(path) = a.source.strip_prefix("codd:") else {
-        bail!("unknown source `{}`: use sim, codd:PATH, kitti:ROOT:SEQ or folder:DIR", a.source);
+        bail!("unknown source `{}`: use sim, codd:PATH, kitti:ROOT:SEQ, folder:DIR or mcap:PATH", a.source);
     };
     let f = CoddFile::open(std::path::Path::new(path))?;
     if need > f.vehicles {
@@ -232,13 +335,54 @@ impl Opened {
     fn len(&self) -> usize {
         match self {
             Opened::Sim { drive, first, .. } => drive.frames().saturating_sub(*first),
-            Opened::Kitti { len, .. } | Opened::Folder { len, .. } | Opened::Codd { len, .. } => *len,
+            Opened::Kitti { len, .. }
+            | Opened::Folder { len, .. }
+            | Opened::Codd { len, .. }
+            | Opened::Bag { len, .. } => *len,
         }
+    }
+
+    /// A bag: the time from its first frame to the first again when it repeats (ns).
+    fn span_ns(&self) -> Option<i64> {
+        let Opened::Bag { reader, first, len, .. } = self else { return None };
+        let r = reader.lock().ok()?;
+        let p = r.plan();
+        let (a, b) = (p.frames.get(*first)?.stamp_ns(), p.frames.get(first + len.checked_sub(1)?)?.stamp_ns());
+        Some(b - a + p.period_ns)
     }
 
     /// Frame `k` of the source (counted from `--first-frame`).
     fn frame(&self, k: usize, a: &Args) -> Result<Frame> {
-        let (clouds, poses) = match self {
+        if let Opened::Bag { reader, slots, first, .. } = self {
+            let mut r = reader.lock().map_err(|_| anyhow::anyhow!("the bag reader panicked"))?;
+            let got = r.frame(first + k)?;
+            let plan = r.plan();
+            let f = &plan.frames[first + k];
+            let at = f.stamp_ns();
+            let mut out = Frame {
+                k,
+                clouds: Vec::new(),
+                poses: Vec::new(),
+                behind_ns: Vec::new(),
+                at_ns: Some(at - plan.frames[*first].stamp_ns()),
+                problems: Vec::new(),
+            };
+            for &slot in slots {
+                let stamp = f.members[slot].map(|m| m.stamp_ns);
+                out.behind_ns.push(stamp.map_or(0, |s| at - s));
+                out.poses.push(stamp.and_then(|s| plan.pose(slot, s)));
+                out.clouds.push(match got[slot].clone() {
+                    None => None,
+                    Some(Ok((c, _))) => Some(c),
+                    Some(Err(e)) => {
+                        out.problems.push(e);
+                        None
+                    }
+                });
+            }
+            return Ok(out);
+        }
+        let (clouds, poses): (Vec<PointCloud>, Vec<Option<Pose>>) = match self {
             Opened::Sim { drive, vehicles, first, cache } => vehicles
                 .iter()
                 .map(|&v| sim_sweep(drive, cache.as_ref(), first + k, v))
@@ -269,25 +413,35 @@ impl Opened {
                 let poses = vehicles.iter().map(|&v| get_transform(&file.lidar_pose(first + k, v)).ok()).collect();
                 (clouds, poses)
             }
+            Opened::Bag { .. } => bail!("a bag frame is read above"),
         };
-        Ok(Frame { k, clouds, poses })
+        let n = clouds.len();
+        Ok(Frame {
+            k,
+            clouds: clouds.into_iter().map(Some).collect(),
+            poses,
+            behind_ns: vec![0; n],
+            at_ns: None,
+            problems: Vec::new(),
+        })
     }
 }
 
 /// What the reader thread sends: the source's length once, then frames in publishing order.
 enum Read {
-    Opened(usize),
+    /// The source's length in frames, and a bag's span (see `Opened::span_ns`).
+    Opened(usize, Option<i64>),
     Frame(Box<Frame>),
     Failed(usize, String),
 }
 
 /// Starts the reader thread: it opens the source and reads frames `start, start + 1, …` (mod the
 /// source's length; `--repeat` times over), at most `--buffer` frames ahead of the publisher.
-fn spawn_reader(a: &Args, start: usize) -> Result<Receiver<Read>> {
+fn spawn_reader(a: &Args, start: usize, plan: Option<Arc<Plan>>) -> Result<Receiver<Read>> {
     let (tx, rx) = sync_channel::<Read>(a.buffer.max(1));
     let a = a.clone();
     std::thread::Builder::new().name("ingest-reader".into()).spawn(move || {
-        let src = match open_source(&a) {
+        let src = match open_source(&a, plan.as_ref()) {
             Ok(s) => s,
             Err(e) => {
                 let _ = tx.send(Read::Failed(usize::MAX, format!("{e:#}")));
@@ -295,7 +449,7 @@ fn spawn_reader(a: &Args, start: usize) -> Result<Receiver<Read>> {
             }
         };
         let n = src.len();
-        if tx.send(Read::Opened(n)).is_err() || n == 0 {
+        if tx.send(Read::Opened(n, src.span_ns())).is_err() || n == 0 {
             return;
         }
         let steps = if a.repeat == 0 { usize::MAX } else { n.saturating_mul(a.repeat) };
@@ -324,6 +478,13 @@ type Ports = (
 
 pub fn run(a: &Args) -> Result<()> {
     let t0 = Instant::now();
+    let (narrowed, plan) = if a.source.starts_with("mcap:") {
+        let (n, p) = plan_bag(a)?;
+        (n, Some(p))
+    } else {
+        (a.clone(), None)
+    };
+    let a = &narrowed;
     let period = if a.rate_hz > 0.0 { 1.0 / a.rate_hz } else { 0.0 };
     let epoch_ns = a.epoch_unix_s.filter(|_| period > 0.0).map(|e| (e * 1e9) as i64);
     let period_ns = (period * 1e9) as i64;
@@ -335,10 +496,10 @@ pub fn run(a: &Args) -> Result<()> {
         })
     };
     let delay = a.start_delay_s.max(0.0);
-    let rx = spawn_reader(a, tick_at(delay))?;
-    let n_frames = match rx.recv() {
-        Ok(Read::Opened(n)) if n > 0 => n,
-        Ok(Read::Opened(_)) => {
+    let rx = spawn_reader(a, tick_at(delay), plan)?;
+    let (n_frames, span_ns) = match rx.recv() {
+        Ok(Read::Opened(n, span)) if n > 0 => (n, span),
+        Ok(Read::Opened(..)) => {
             return Err(ConfigError(format!("the source has no frames from frame {}", a.first_frame)).into());
         }
         Ok(Read::Failed(_, e)) => return Err(ConfigError(format!("loading the source: {e}")).into()),
@@ -355,7 +516,9 @@ pub fn run(a: &Args) -> Result<()> {
     }
     let largest = ahead
         .iter()
-        .filter_map(|r| if let Read::Frame(f) = r { f.clouds.iter().map(PointCloud::len).max() } else { None })
+        .filter_map(
+            |r| if let Read::Frame(f) = r { f.clouds.iter().flatten().map(PointCloud::len).max() } else { None },
+        )
         .max()
         .unwrap_or(1);
     tracing::info!(
@@ -413,11 +576,15 @@ pub fn run(a: &Args) -> Result<()> {
                         break None;
                     }
                 }
-                Some(Read::Opened(_)) => {}
+                Some(Read::Opened(..)) => {}
                 None => bail!("the source reader stopped at frame {k}"),
             }
         };
         let Some(frame) = frame else { continue };
+        for p in &frame.problems {
+            tracing::warn!(frame = k, "{p}; that agent's cloud is skipped");
+            unreadable += 1;
+        }
         let sensor_ns = if let Some(e) = epoch_ns {
             let due = e + period_ns * tick as i64;
             let wait = due - fastreg_messages::realtime_ns();
@@ -429,7 +596,13 @@ pub fn run(a: &Args) -> Result<()> {
             // the same instant on the monotonic clock the stage stamps use
             (due - (fastreg_messages::realtime_ns() - now_ns() as i64)).max(1) as u64
         } else {
-            let due = Duration::from_secs_f64(period * step as f64);
+            // a bag at its recorded pace: the frame's instant, each repeat one span later
+            let due = match (frame.at_ns, span_ns) {
+                (Some(at), Some(span)) if period > 0.0 => {
+                    Duration::from_nanos((at + span * (step / n_frames) as i64).max(0) as u64)
+                }
+                _ => Duration::from_secs_f64(period * step as f64),
+            };
             if let Some(wait) = due.checked_sub(start.elapsed()) {
                 std::thread::sleep(wait);
             }
@@ -448,8 +621,9 @@ pub fn run(a: &Args) -> Result<()> {
                 tracing::info!(agent, frame = k, "agent leaves");
             }
         }
-        for (port, (cloud, pose)) in ports.iter().zip(frame.clouds.iter().zip(&frame.poses)) {
+        for (i, (port, (cloud, pose))) in ports.iter().zip(frame.clouds.iter().zip(&frame.poses)).enumerate() {
             let Some((agent, _, publisher, _, notifier)) = port else { continue };
+            let Some(cloud) = cloud else { continue };
             let mut c = cloud.clone();
             c.retain_finite();
             let v = match voxel_downsample(&c, a.voxel) {
@@ -466,7 +640,7 @@ pub fn run(a: &Args) -> Result<()> {
             let mut sample =
                 publisher.loan_slice_uninit(v.len()).or_ipc(format!("loaning {} points for agent {agent}", v.len()))?;
             let mut h = Header { agent: *agent, seq, ..Default::default() };
-            h.stamps_ns[Stage::Sensor as usize] = sensor_ns;
+            h.stamps_ns[Stage::Sensor as usize] = sensor_ns.saturating_sub(frame.behind_ns[i].max(0) as u64);
             if let Some(p) = pose {
                 h.gt_world_from_sensor = fastreg_messages::rows_of(p);
                 h.has_gt = 1;

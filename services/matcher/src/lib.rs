@@ -173,6 +173,25 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     let notifier = pair_events.notifier_builder().create().or_ipc("notifier")?;
     let demand_svc = ipc::demand_service(&node)?;
     let demand_pub = demand_svc.publisher_builder().create().or_ipc("demand publisher")?;
+    // a global registration's inliers (recorders and viewers; nobody needs to listen)
+    let inliers_svc = ipc::inliers_service(&node)?;
+    let inliers_pub = inliers_svc
+        .publisher_builder()
+        .initial_max_slice_len(fastreg_messages::MAX_KEYPOINTS)
+        .allocation_strategy(AllocationStrategy::Static)
+        .create()
+        .or_ipc("inliers publisher")?;
+    let send_inliers = |h: fastreg_messages::InlierHeader, rows: &[([f32; 3], [f32; 3])]| {
+        let rows = &rows[..rows.len().min(fastreg_messages::MAX_KEYPOINTS)];
+        let sent = inliers_pub.loan_slice_uninit(rows.len()).map_err(|e| format!("{e:?}")).and_then(|mut s| {
+            *s.user_header_mut() = h;
+            let s = s.write_from_fn(|i| fastreg_messages::InlierRow { source: rows[i].0, target: rows[i].1 });
+            s.send().map_err(|e| format!("{e:?}"))
+        });
+        if let Err(e) = sent {
+            tracing::debug!("sending inliers failed: {e}");
+        }
+    };
     let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let mut clouds: BTreeMap<u32, CloudPorts> = BTreeMap::new();
     let mut features: BTreeMap<u32, FeaturePorts> = BTreeMap::new();
@@ -511,6 +530,15 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 let mut m = pair_msg(s, t, &hs, &ht, &o, ransac.inliers as u32, ransac.fitness);
                 m.match_ms = d.ms + verify_ms;
                 send(m, &mut n);
+                let h = fastreg_messages::InlierHeader {
+                    layout: fastreg_messages::LAYOUT_VERSION,
+                    source: s,
+                    target: t,
+                    source_seq: hs.seq,
+                    target_seq: ht.seq,
+                    ..Default::default()
+                };
+                send_inliers(h, &d.inliers);
             }
             if !registered || untrackable {
                 continue;

@@ -21,6 +21,8 @@ pub(crate) struct Job {
 pub(crate) struct Done {
     pub(crate) job: Job,
     pub(crate) ransac: std::result::Result<fastreg_registration::RegistrationResult, String>,
+    /// The RANSAC inliers as (source keypoint, target keypoint).
+    pub(crate) inliers: Vec<([f32; 3], [f32; 3])>,
     pub(crate) ms: f64,
 }
 
@@ -48,12 +50,16 @@ pub(crate) fn spawn_worker(fr: FastReg, nice: i32) -> Result<(mpsc::Sender<Job>,
         .spawn(move || {
             for job in job_rx {
                 let t0 = Instant::now();
-                let ransac = pool
-                    .install(|| fr.register_encoded(&job.es, &job.et))
-                    .map(|r| r.ransac)
-                    .map_err(|e| format!("{e:#}"));
+                let kappa = fr.cfg.ransac.max_correspondence_distance;
+                let (ransac, inliers) = match pool.install(|| fr.register_encoded(&job.es, &job.et)) {
+                    Ok(r) => {
+                        let inliers = r.inlier_pairs(&job.es.keypoints, &job.et.keypoints, kappa);
+                        (Ok(r.ransac), inliers)
+                    }
+                    Err(e) => (Err(format!("{e:#}")), Vec::new()),
+                };
                 let ms = t0.elapsed().as_secs_f64() * 1e3;
-                if done_tx.send(Done { job, ransac, ms }).is_err() {
+                if done_tx.send(Done { job, ransac, inliers, ms }).is_err() {
                     break;
                 }
             }

@@ -53,6 +53,8 @@ pub struct Scenario {
     pub log_dir: PathBuf,
     /// Seconds after the start at which the processes' warm resident set is read.
     pub warm_up_s: f64,
+    /// Record the run (`fastreg-recorder`) into this MCAP.
+    pub record: Option<PathBuf>,
 }
 
 /// What the run published, and what it cost.
@@ -133,16 +135,16 @@ impl Scenario {
             let epoch = fastreg_messages::realtime_ns() as f64 * 1e-9 + 2.0;
             ingest.extend(["--epoch-unix-s".to_string(), format!("{epoch:.3}"), "--repeat".into(), "0".into()]);
         }
-        FleetFile {
-            prefix: self.prefix.clone(),
-            weights: Some(self.weights.clone()),
-            processes: vec![
-                spec("fusion", "fastreg-fusion", s(&["--ego", "0"]), 0.0),
-                spec("matcher", "fastreg-matcher", matcher, 0.0),
-                spec("encoder", "fastreg-encoder", encoder, 0.3),
-                spec("ingest", "fastreg-ingest", ingest, 0.0),
-            ],
+        let mut processes = vec![
+            spec("fusion", "fastreg-fusion", s(&["--ego", "0"]), 0.0),
+            spec("matcher", "fastreg-matcher", matcher, 0.0),
+            spec("encoder", "fastreg-encoder", encoder, 0.3),
+            spec("ingest", "fastreg-ingest", ingest, 0.0),
+        ];
+        if let Some(out) = &self.record {
+            processes.insert(0, crate::supervisor::recorder_spec(out, 0));
         }
+        FleetFile { prefix: self.prefix.clone(), weights: Some(self.weights.clone()), processes }
     }
 
     /// Runs the fleet until ingest has published every frame (and `drain_s` more), calling

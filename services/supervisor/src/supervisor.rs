@@ -90,7 +90,7 @@ pub fn command(name: &str) -> Command {
         return Command::new(p);
     }
     match (name.strip_prefix("fastreg-"), std::env::current_exe().ok()) {
-        (Some(sub @ ("ingest" | "encoder" | "matcher" | "fusion" | "link")), Some(exe)) => {
+        (Some(sub @ ("ingest" | "encoder" | "matcher" | "fusion" | "link" | "recorder")), Some(exe)) => {
             let mut c = Command::new(exe);
             c.arg(sub);
             c
@@ -331,8 +331,12 @@ impl Drop for Supervisor {
 }
 
 /// `fastreg fleet up FILE`: runs until Ctrl-C (or until every process has finished).
-pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
-    let f = FleetFile::load(file).map_err(|e| fastreg_messages::ConfigError(format!("{e:#}")))?;
+pub fn up(file: &Path, log_dir: Option<&Path>, record: Option<&Path>) -> Result<()> {
+    let mut f = FleetFile::load(file).map_err(|e| fastreg_messages::ConfigError(format!("{e:#}")))?;
+    if let Some(out) = record {
+        let out = std::path::absolute(out).with_context(|| format!("--record {}", out.display()))?;
+        f.processes.insert(0, recorder_spec(&out, ego_of(&f)));
+    }
     catch_signals();
     let mut sup = Supervisor::start(&f, log_dir)?;
     eprintln!("fleet: {} processes up (prefix {}); Ctrl-C stops them", f.processes.len(), f.prefix);
@@ -342,7 +346,12 @@ pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
             outcome = Err(e);
             break;
         }
-        if f.processes.iter().all(|p| sup.finished(&p.name) || sup.failed(&p.name).is_some()) {
+        // the fleet is done when its processes are (the recorder then writes its summary and stops)
+        if f.processes
+            .iter()
+            .filter(|p| p.binary != "fastreg-recorder")
+            .all(|p| sup.finished(&p.name) || sup.failed(&p.name).is_some())
+        {
             break;
         }
         std::thread::sleep(Duration::from_millis(100));
@@ -367,6 +376,26 @@ pub fn up(file: &Path, log_dir: Option<&Path>) -> Result<()> {
         fastreg_messages::ipc::remove_leftovers(&f.prefix);
     }
     outcome
+}
+
+/// The recorder process of `--record OUT` (started first, so that it sees the first messages).
+pub fn recorder_spec(out: &Path, ego: u32) -> ProcessSpec {
+    ProcessSpec {
+        name: "recorder".into(),
+        binary: "fastreg-recorder".into(),
+        args: vec!["--out".into(), out.display().to_string(), "--ego".into(), ego.to_string()],
+        restart: Restart::Never,
+        start_delay_s: 0.3,
+    }
+}
+
+/// The ego agent of a fleet description: the fusion process's `--ego` (0 when not given).
+fn ego_of(f: &FleetFile) -> u32 {
+    f.processes
+        .iter()
+        .filter(|p| p.binary == "fastreg-fusion")
+        .find_map(|p| p.args.iter().skip_while(|a| *a != "--ego").nth(1).and_then(|e| e.parse().ok()))
+        .unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -394,7 +423,14 @@ mod tests {
     /// example's links agree with each other: what one vehicle exports, the other maps.
     #[test]
     fn shipped_fleet_files_and_links_are_consistent() {
-        let known = ["fastreg-ingest", "fastreg-encoder", "fastreg-matcher", "fastreg-fusion", "fastreg-link"];
+        let known = [
+            "fastreg-ingest",
+            "fastreg-encoder",
+            "fastreg-matcher",
+            "fastreg-fusion",
+            "fastreg-link",
+            "fastreg-recorder",
+        ];
         let d = deploy();
         let mut links = Vec::new();
         for f in

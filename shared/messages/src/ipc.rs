@@ -19,6 +19,7 @@ pub type PoseService = publish_subscribe::PortFactory<Svc, PoseMsg, ()>;
 pub type LinkService = publish_subscribe::PortFactory<Svc, LinkStatusMsg, ()>;
 pub type DemandService = publish_subscribe::PortFactory<Svc, DemandMsg, ()>;
 pub type EventService = event::PortFactory<Svc>;
+pub type InlierService = publish_subscribe::PortFactory<Svc, [crate::InlierRow], crate::InlierHeader>;
 
 /// Event ids on every service's event twin.
 pub const EV_DATA: usize = 1;
@@ -146,6 +147,21 @@ pub fn pairs_service(node: &Node<Svc>) -> Result<PairService> {
         .enable_safe_overflow(true)
         .open_or_create()
         .or_ipc(format!("opening {}", crate::PAIRS_SERVICE))
+}
+
+/// Global registrations' inliers, for recorders and viewers: a short queue (a slow reader loses the
+/// oldest, never blocks the matcher).
+pub fn inliers_service(node: &Node<Svc>) -> Result<InlierService> {
+    node.service_builder(&name(crate::INLIERS_SERVICE)?)
+        .publish_subscribe::<[crate::InlierRow]>()
+        .user_header::<crate::InlierHeader>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(16)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .or_ipc(format!("opening {}", crate::INLIERS_SERVICE))
 }
 
 pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {

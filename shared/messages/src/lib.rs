@@ -200,6 +200,30 @@ impl Default for PairMsg {
     }
 }
 
+/// The header of a global registration's RANSAC inliers (matcher → recorder), the slice holding one
+/// [`InlierRow`] per inlier.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("fastreg::InlierHeader")]
+pub struct InlierHeader {
+    pub layout: u32,
+    pub source: u32,
+    pub target: u32,
+    pub _pad: u32,
+    pub source_seq: u64,
+    pub target_seq: u64,
+}
+
+/// One inlier correspondence: a source keypoint and the target keypoint matched to it, each in its
+/// sensor frame (m).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("fastreg::InlierRow")]
+pub struct InlierRow {
+    pub source: [f32; 3],
+    pub target: [f32; 3],
+}
+
 /// One agent's fused pose in the ego frame (fusion → consumers).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -433,6 +457,7 @@ pub const PAIRS_SERVICE: &str = "fastreg/pairs";
 pub const POSES_SERVICE: &str = "fastreg/poses";
 pub const LINK_SERVICE: &str = "fastreg/link";
 pub const DEMAND_SERVICE: &str = "fastreg/demand";
+pub const INLIERS_SERVICE: &str = "fastreg/pairs/inliers";
 
 /// The agent id in an agent service name `fastreg/agent/<id>/<kind>`.
 pub fn agent_of(service: &str, kind: &str) -> Option<u32> {

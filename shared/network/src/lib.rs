@@ -27,5 +27,5 @@ pub use model::{
     Centres, DEFAULT_CENTRES, DEFAULT_KEYPOINTS, MAX_KEYPOINTS, MIN_KEYPOINTS, Network, check_centres, check_keypoints,
     parse_density,
 };
-pub use pipeline::{EncodedCloud, FastReg, PairResult, StageTimes};
+pub use pipeline::{EncodedCloud, FastReg, KeptPair, PairResult, StageTimes};
 pub use weights::Weights;

@@ -367,17 +367,12 @@ impl FastReg {
 
     /// The whole pipeline from raw clouds; `with_icp` refines on the voxelised clouds.
     pub fn register(&self, src: &PointCloud, tgt: &PointCloud, with_icp: bool) -> Result<PairResult> {
-        Ok(self.register_keeping_voxels(src, tgt, with_icp)?.0)
+        Ok(self.register_keeping_voxels(src, tgt, with_icp)?.result)
     }
 
     /// [`register`](Self::register), also returning the two voxelised clouds (for evaluation: the
-    /// overlap ratio is measured on them), so callers do not voxelise again.
-    pub fn register_keeping_voxels(
-        &self,
-        src: &PointCloud,
-        tgt: &PointCloud,
-        with_icp: bool,
-    ) -> Result<(PairResult, PointCloud, PointCloud)> {
+    /// overlap ratio is measured on them) and their keypoints, so callers do not voxelise again.
+    pub fn register_keeping_voxels(&self, src: &PointCloud, tgt: &PointCloud, with_icp: bool) -> Result<KeptPair> {
         fastreg_registration::pool::in_pool(|| {
             let wall = Instant::now();
             // The two clouds are independent until cross attention: prepare and encode them side by side.
@@ -403,7 +398,42 @@ impl FastReg {
                 r.icp = Some(res);
             }
             r.wall_ms = ms(wall);
-            Ok((r, vs, vt))
+            Ok(KeptPair {
+                result: r,
+                source_voxels: vs,
+                target_voxels: vt,
+                source_keypoints: es.keypoints,
+                target_keypoints: et.keypoints,
+            })
         })
+    }
+}
+
+/// A pair's result with what the pipeline made on the way: both voxelised clouds and keypoints.
+#[derive(Clone, Debug)]
+pub struct KeptPair {
+    pub result: PairResult,
+    pub source_voxels: PointCloud,
+    pub target_voxels: PointCloud,
+    pub source_keypoints: Vec<[f32; 3]>,
+    pub target_keypoints: Vec<[f32; 3]>,
+}
+
+impl PairResult {
+    /// The RANSAC inliers as (source keypoint, target keypoint): the matches within `kappa` (m)
+    /// under the RANSAC estimate (semantics §4).
+    pub fn inlier_pairs(&self, source: &[[f32; 3]], target: &[[f32; 3]], kappa: f64) -> Vec<([f32; 3], [f32; 3])> {
+        let t = &self.ransac.target_from_source;
+        self.matches
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &j)| {
+                let (s, q) = (source.get(i)?, target.get(j as usize)?);
+                let p = t * nalgebra::Point3::new(f64::from(s[0]), f64::from(s[1]), f64::from(s[2]));
+                let d2 =
+                    (p.x - f64::from(q[0])).powi(2) + (p.y - f64::from(q[1])).powi(2) + (p.z - f64::from(q[2])).powi(2);
+                (d2 <= kappa * kappa).then_some((*s, *q))
+            })
+            .collect()
     }
 }

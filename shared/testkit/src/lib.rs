@@ -39,3 +39,24 @@ pub fn reference_or_skip() -> Option<PathBuf> {
     }
     dir
 }
+
+/// `../shared/tools/ros2bag.py` (an independent ROS 2 bag writer and reader, in Python) when the
+/// reference folder and the Python packages it needs (`rosbags`, `mcap`, `mcap-ros2-support`) are
+/// there; `None` with a note otherwise. Under CI (`CI` set) a missing one is a failure.
+pub fn ros2bag_or_skip() -> Option<PathBuf> {
+    let tool = reference_or_skip()?.join("tools/ros2bag.py");
+    let ok = tool.is_file()
+        && std::process::Command::new("python3")
+            .args(["-c", "import rosbags, mcap, mcap_ros2, numpy"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "the bag tests need python3 with rosbags, mcap, mcap-ros2-support and numpy (pip install rosbags mcap mcap-ros2-support numpy)"
+        );
+        eprintln!("skipped: python3 with rosbags, mcap and mcap-ros2-support is not installed");
+        return None;
+    }
+    Some(tool)
+}

@@ -1,7 +1,6 @@
 //! `fastreg bench`: prints the per-stage times `fastreg_eval::timing` measures.
 
 use anyhow::Result;
-use fastreg_registration::io;
 use serde_json::json;
 
 use super::register::load;
@@ -10,8 +9,8 @@ use crate::cli::BenchArgs;
 pub fn run(a: &BenchArgs) -> Result<()> {
     let mut fr = load(a.pipeline.weights.as_deref(), a.pipeline.keypoints)?;
     fr.cfg.matching = a.pipeline.matching;
-    let (src, _) = io::read(&a.source)?;
-    let (tgt, _) = io::read(&a.target)?;
+    let src = super::read_cloud(&a.source)?;
+    let tgt = super::read_cloud(&a.target)?;
     let b = fastreg_eval::timing::bench_pair(&fr, &src, &tgt, a.iterations)?;
     if a.json {
         let enc: serde_json::Map<String, serde_json::Value> =

@@ -60,6 +60,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         keep_clouds: true,
         log_dir: log_dir.clone(),
         warm_up_s: 5.0,
+        record: a.record.as_deref().map(std::path::absolute).transpose()?,
     };
     println!(
         "fastreg demo: {} agents on simulated town {} (agent {last_agent} joins at frame {}{}), {} frames at {} Hz, weights {}",

@@ -6,7 +6,6 @@ use std::path::Path;
 use anyhow::Result;
 use fastreg_network::Centres;
 use fastreg_network::weights::{Tensor, Weights};
-use fastreg_registration::io;
 
 use super::register::load;
 use super::weights_path;
@@ -14,7 +13,7 @@ use super::weights_path;
 pub fn run(cloud: &Path, weights: Option<&Path>, keypoints: Centres, out: &Path) -> Result<()> {
     super::not_an_input(out, &[cloud, &weights_path(weights)?])?;
     let fr = load(weights, keypoints)?;
-    let (c, _) = io::read(cloud)?;
+    let c = super::read_cloud(cloud)?;
     let v = fr.prepare(&c)?;
     let e = fr.encode(&v)?;
     let mut w = Weights::default();

@@ -73,6 +73,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
             keep_clouds: false,
             log_dir: log_dir.clone(),
             warm_up_s: (a.seconds / 4.0).min(30.0),
+            record: None,
         };
         let t = Instant::now();
         let out = scenario.run(&mut |_, _| {})?;

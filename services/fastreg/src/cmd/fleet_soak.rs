@@ -76,6 +76,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         keep_clouds: false,
         log_dir: log_dir.clone(),
         warm_up_s: a.kill_every_s.min(30.0),
+        record: None,
     };
     println!(
         "fastreg fleet soak: {} agents at {} Hz for {} s on town {}, a SIGKILL every {} s",

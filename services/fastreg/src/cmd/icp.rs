@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use fastreg_registration::icp::{IcpConfig, IcpMethod, icp};
 use fastreg_registration::metrics::{rotation_error_deg, translation_error};
 use fastreg_registration::voxel::voxel_downsample;
-use fastreg_registration::{KdIndex, Pose, io, transform};
+use fastreg_registration::{KdIndex, Pose, transform};
 use serde_json::json;
 
 use super::{parse_pose, pose_json};
@@ -13,8 +13,8 @@ use crate::cli::{IcpArgs, IcpMethodArg};
 pub fn run(a: &IcpArgs) -> Result<()> {
     let init = a.init.as_deref().map(parse_pose).transpose()?.unwrap_or_else(Pose::identity);
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
-    let (src, _) = io::read(&a.source)?;
-    let (tgt, _) = io::read(&a.target)?;
+    let src = super::read_cloud(&a.source)?;
+    let tgt = super::read_cloud(&a.target)?;
     // within the search's range before anything else (voxel keys of 1e30 are meaningless)
     src.check_registrable(1).with_context(|| format!("source {}", a.source.display()))?;
     tgt.check_registrable(1).with_context(|| format!("target {}", a.target.display()))?;

@@ -67,13 +67,58 @@ pub fn run(files: &[PathBuf], as_json: bool) -> Result<()> {
     let mut out = Vec::new();
     let mut failed = 0;
     for f in files {
-        match io::read(f) {
+        let arg = f.to_string_lossy();
+        let bag = fastreg_bag::CloudRef::parse(&arg);
+        if let Some(Ok(r)) = &bag
+            && r.topic.is_none()
+            && arg.ends_with(".mcap")
+        {
+            match fastreg_bag::read::describe(f) {
+                Ok(topics) => bag_info(f, &topics, as_json, &mut out),
+                Err(e) => {
+                    failed += 1;
+                    if as_json {
+                        out.push(json!({"file": f, "error": e.to_string()}));
+                    } else {
+                        eprintln!("fastreg: error: {e}");
+                    }
+                }
+            }
+            continue;
+        }
+        let read = match bag {
+            Some(r) => r.map_err(anyhow::Error::msg).and_then(|r| Ok(r.read()?)).map(|(c, i)| {
+                let mut fields = vec!["x".to_string(), "y".into(), "z".into()];
+                fields.extend(i.intensity_field.clone());
+                let shown = Shown {
+                    format: "ros2/PointCloud2".into(),
+                    points_in_file: i.points_in_message,
+                    dropped_non_finite: i.dropped_non_finite,
+                    has_intensity: i.intensity_field.is_some(),
+                    fields,
+                };
+                (c, shown)
+            }),
+            None => io::read(f)
+                .map(|(c, i)| {
+                    let shown = Shown {
+                        format: i.format.to_string(),
+                        points_in_file: i.points_in_file,
+                        dropped_non_finite: i.dropped_non_finite,
+                        has_intensity: i.has_intensity,
+                        fields: i.fields,
+                    };
+                    (c, shown)
+                })
+                .map_err(anyhow::Error::from),
+        };
+        match read {
             Ok((cloud, info)) => {
                 let b = cloud.bounds();
                 if as_json {
                     out.push(json!({
                         "file": f,
-                        "format": info.format.to_string(),
+                        "format": info.format,
                         "points": cloud.len(),
                         "points_in_file": info.points_in_file,
                         "dropped_non_finite": info.dropped_non_finite,
@@ -114,4 +159,56 @@ pub fn run(files: &[PathBuf], as_json: bool) -> Result<()> {
         bail!("{failed} of {} files could not be read", files.len());
     }
     Ok(())
+}
+
+/// What `info` prints of one cloud (the fields it read, for a bag's message).
+struct Shown {
+    format: String,
+    points_in_file: usize,
+    dropped_non_finite: usize,
+    has_intensity: bool,
+    fields: Vec<String>,
+}
+
+/// A bag's topics: type, encoding, messages, span, and each cloud topic's layout.
+fn bag_info(
+    f: &std::path::Path,
+    topics: &[fastreg_bag::read::TopicSummary],
+    as_json: bool,
+    out: &mut Vec<serde_json::Value>,
+) {
+    let secs = |t: &fastreg_bag::read::TopicSummary| t.span_ns.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-9);
+    if as_json {
+        let v: Vec<serde_json::Value> = topics
+            .iter()
+            .map(|t| {
+                json!({
+                    "topic": &*t.topic.channel.topic,
+                    "type": &*t.topic.channel.schema,
+                    "encoding": &*t.topic.channel.message_encoding,
+                    "messages": t.topic.messages,
+                    "seconds": secs(t),
+                    "layout": t.layout,
+                })
+            })
+            .collect();
+        out.push(json!({"file": f, "format": "mcap", "topics": v}));
+        return;
+    }
+    println!("{}", f.display());
+    println!("  format   mcap, {} topics", topics.len());
+    for t in topics {
+        let c = &t.topic.channel;
+        println!(
+            "  {}  {}  {}  {} messages over {:.2} s",
+            c.topic,
+            c.schema,
+            c.message_encoding,
+            t.topic.messages,
+            secs(t)
+        );
+        if let Some(l) = &t.layout {
+            println!("      {l}");
+        }
+    }
 }

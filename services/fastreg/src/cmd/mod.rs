@@ -42,8 +42,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => eval::run(&a),
         Command::Demo(a) => demo::run(&a),
         Command::Stats(a) => stats::run(&a),
-        Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs } } => {
-            fastreg_supervisor::up(&file, logs.as_deref())
+        Command::Fleet { command: crate::cli::FleetCommand::Up { file, logs, record } } => {
+            fastreg_supervisor::up(&file, logs.as_deref(), record.as_deref())
         }
         Command::Fleet { command: crate::cli::FleetCommand::Replay(a) } => replay::replay(&a),
         Command::Fleet { command: crate::cli::FleetCommand::Calibrate(a) } => replay::calibrate(&a),
@@ -53,6 +53,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Encoder(a) => service(|| fastreg_encoder::run(&a)),
         Command::Matcher(a) => service(|| fastreg_matcher::run(&a)),
         Command::Fusion(a) => service(|| fastreg_fusion::run(&a)),
+        Command::Recorder(a) => service(|| fastreg_recorder::run(&a)),
         Command::Link(a) => service(|| fastreg_link::run(&a)),
         Command::LinkCerts { out, vehicles, days } => {
             for f in fastreg_link::certs::make(&out, &vehicles, days)? {
@@ -104,4 +105,14 @@ pub fn not_an_input(out: &Path, inputs: &[&Path]) -> Result<()> {
 /// The weights to use: the flag, else `FASTREG_WEIGHTS`, else the shipped model.
 pub fn weights_path(flag: Option<&Path>) -> Result<PathBuf> {
     Ok(fastreg_network::weights::resolve(flag)?)
+}
+
+/// A cloud named on the command line: a point-cloud file (`.bin`, `.pcd`, `.ply`) or a message of a
+/// ROS 2 bag (`BAG.mcap[:TOPIC[:INDEX]]`).
+pub fn read_cloud(path: &Path) -> Result<fastreg_registration::PointCloud> {
+    let arg = path.to_string_lossy();
+    match fastreg_bag::CloudRef::parse(&arg) {
+        Some(r) => Ok(r.map_err(anyhow::Error::msg)?.read()?.0),
+        None => Ok(fastreg_registration::io::read(path)?.0),
+    }
 }

@@ -6,7 +6,7 @@ use anyhow::Result;
 use fastreg_network::pipeline::FastRegConfig;
 use fastreg_network::{Centres, FastReg, Network};
 use fastreg_registration::metrics::{OVERLAP_GAMMA, is_success, overlap_ratio, rotation_error_deg, translation_error};
-use fastreg_registration::{io, transform};
+use fastreg_registration::{Pose, transform};
 use serde_json::json;
 
 use super::{parse_pose, pose_json, weights_path};
@@ -25,9 +25,17 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     fr.cfg.ransac.seed = a.seed;
     fr.cfg.ransac.refit = !a.no_refit;
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
-    let (src, _) = io::read(&a.source)?;
-    let (tgt, _) = io::read(&a.target)?;
-    let (r, vs, vt) = fr.register_keeping_voxels(&src, &tgt, a.icp)?;
+    let src = super::read_cloud(&a.source)?;
+    let tgt = super::read_cloud(&a.target)?;
+    if let Some(out) = &a.record {
+        super::not_an_input(out, &[&a.source, &a.target])?;
+    }
+    let kept = fr.register_keeping_voxels(&src, &tgt, a.icp)?;
+    if let Some(out) = &a.record {
+        record(out, &kept, gt.as_ref(), fr.cfg.ransac.max_correspondence_distance)?;
+        eprintln!("recorded {} (layout {})", out.display(), fastreg_bag::record::layout_path(out).display());
+    }
+    let (r, vs, vt) = (&kept.result, &kept.source_voxels, &kept.target_voxels);
     let t = &r.times;
     let errs = gt.map(|g| {
         let (te, re) = (translation_error(&r.target_from_source, &g), rotation_error_deg(&r.target_from_source, &g));
@@ -81,5 +89,41 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
             );
         }
     }
+    Ok(())
+}
+
+/// The pair as a recording: target = agent 0 = ego, source = agent 1, stamped now.
+fn record(out: &Path, kept: &fastreg_network::KeptPair, gt: Option<&Pose>, kappa: f64) -> Result<()> {
+    use fastreg_bag::record::agent_frame;
+    use fastreg_bag::ros::{Header, PairEstimate};
+    let r = &kept.result;
+    let t = fastreg_messages::realtime_ns();
+    let mut rec = fastreg_bag::Recorder::create(out)?;
+    rec.cloud(0, t, &kept.target_voxels)?;
+    rec.cloud(1, t, &kept.source_voxels)?;
+    rec.keypoints(0, t, &kept.target_keypoints)?;
+    rec.keypoints(1, t, &kept.source_keypoints)?;
+    let inliers = r.inlier_pairs(&kept.source_keypoints, &kept.target_keypoints, kappa);
+    rec.inliers(1, 0, t, &inliers, gt.unwrap_or(&r.target_from_source))?;
+    // the calibrated confidence needs the fleet's verification on the clouds; a lone pair has none
+    let status = if r.ransac.converged { "registered" } else { "unknown" };
+    rec.pair(&PairEstimate {
+        header: Header { stamp_ns: t, frame_id: agent_frame(0) },
+        frame: 0,
+        source_agent: 1,
+        target_agent: 0,
+        status: status.into(),
+        reason: if r.ransac.converged { String::new() } else { "ransac did not converge".into() },
+        confidence: f64::NAN,
+        inliers: r.ransac.inliers as u32,
+        target_from_source: r.target_from_source,
+        ground_truth: gt.copied(),
+    })?;
+    rec.ego(0, t)?;
+    rec.transform(t, 1, &r.target_from_source)?;
+    if let Some(g) = gt {
+        rec.ground_truth(t, &[(0, Pose::identity()), (1, *g)])?;
+    }
+    rec.finish()?;
     Ok(())
 }

@@ -1,0 +1,14 @@
+//! `fastreg-recorder`: a thin main; the logic is `fastreg_recorder::run`, testable in-process.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    fastreg_messages::log::init();
+    match fastreg_recorder::run(&fastreg_recorder::Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("fastreg-recorder: {e:#}");
+            std::process::ExitCode::from(fastreg_messages::exit_status(e.as_ref()))
+        }
+    }
+}

@@ -1,0 +1,221 @@
+//! Bags written by an independent writer (`ros2bag.py`: the Python `rosbags` library; recompressed
+//! by the Python `mcap` library) from the real scans, in every field layout, read back here.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use fastreg_bag::plan::{FrameReader, Plan, PoseTopic, Selection};
+use fastreg_bag::read::{Messages, topics};
+use fastreg_registration::io;
+
+/// Rewrites a bag with the Python `mcap` writer: `zstd`, `lz4` or `none` chunk compression, or
+/// `unchunked` (no chunks, no index, no summary).
+const REWRITE: &str = r#"
+import sys
+from mcap.reader import make_reader
+from mcap.writer import Writer, CompressionType, IndexType
+src, dst, mode = sys.argv[1:4]
+with open(src, "rb") as f, open(dst, "wb") as o:
+    if mode == "unchunked":
+        w = Writer(o, use_chunking=False, index_types=IndexType.NONE, use_summary_offsets=False, use_statistics=False)
+    else:
+        w = Writer(o, chunk_size=1 << 20, compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[mode])
+    w.start(profile="ros2")
+    schemas, channels = {}, {}
+    for schema, channel, message in make_reader(f).iter_messages():
+        if schema.id not in schemas:
+            schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+        if channel.id not in channels:
+            channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
+        w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
+    w.finish()
+"#;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fastreg-bag-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+fn run(cmd: &mut Command) {
+    let out = cmd.output().expect("python3 runs");
+    assert!(out.status.success(), "{cmd:?}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// A two-vehicle bag of real scans: `/veh_a/lidar` = 000000, 000001; `/veh_b/lidar` = 000005,
+/// 000004; odometry for veh_b from `poses`.
+fn write_bag(tool: &Path, real: &Path, dir: &Path, layout: &str, nan_rows: f64) -> PathBuf {
+    let kitti = real.join("kitti-ppp");
+    let f = |n: &str| kitti.join(format!("{n}.bin")).display().to_string();
+    let poses = dir.join("b.txt");
+    std::fs::write(&poses, "1 0 0 10 0 1 0 0 0 0 1 0\n1 0 0 11 0 1 0 0 0 0 1 0\n").expect("poses");
+    let out = dir.join(layout);
+    run(Command::new("python3").arg(tool).args(["write"]).arg(&out).args([
+        "--topic",
+        &format!("/veh_a/lidar={},{}", f("000000"), f("000001")),
+        "--topic",
+        &format!("/veh_b/lidar={},{}", f("000005"), f("000004")),
+        "--layout",
+        layout,
+        "--nan-rows",
+        &nan_rows.to_string(),
+        "--odom",
+        &format!("/veh_b/odom={}", poses.display()),
+    ]));
+    out.join(format!("{layout}.mcap"))
+}
+
+#[test]
+fn every_layout_reads_as_the_scans_with_ground_truth() {
+    let Some(tool) = fastreg_testkit::ros2bag_or_skip() else { return };
+    let real = tool.parent().and_then(Path::parent).expect("reference").join("data/real");
+    let dir = tmp("layouts");
+    let scan = |n: &str| io::read(real.join(format!("kitti-ppp/{n}.bin"))).expect("scan").0;
+    let (a0, b0) = (scan("000000"), scan("000005"));
+    for (layout, nan) in [("plain", 0.0), ("f64", 0.0), ("padded", 0.02)] {
+        let bag = write_bag(&tool, &real, &dir, layout, nan);
+        let plan = Plan::build(&bag, &Selection::default()).expect("plan");
+        assert_eq!(plan.agents.iter().map(|a| a.topic.as_str()).collect::<Vec<_>>(), ["/veh_a/lidar", "/veh_b/lidar"]);
+        assert_eq!(plan.agents.iter().map(|a| a.agent).collect::<Vec<_>>(), [0, 1]);
+        assert_eq!(plan.frames.len(), 2, "{layout}");
+        assert_eq!(plan.period_ns, 100_000_000);
+        assert!(plan.bad.is_empty() && plan.truncated.is_none());
+        // veh_b's odometry (child frame veh_b/lidar) is its ground truth; veh_a has none
+        assert!(plan.poses[0].is_none());
+        let gt = plan.pose(1, plan.frames[1].stamp_ns()).expect("veh_b ground truth");
+        assert!((gt.translation.x - 11.0).abs() < 1e-9, "{gt:?}");
+        let mut r = FrameReader::new(std::sync::Arc::new(plan));
+        let f0 = r.frame(0).expect("frame 0");
+        let (a, ai) = f0[0].clone().expect("veh_a in frame 0").expect("veh_a decodes");
+        let (b, bi) = f0[1].clone().expect("veh_b in frame 0").expect("veh_b decodes");
+        assert_eq!(ai.points_in_message, a0.len());
+        if nan == 0.0 {
+            assert_eq!(ai.dropped_non_finite, 0);
+            assert_eq!(a.len(), a0.len());
+            assert_eq!(b.len(), b0.len());
+            for (p, q) in a.points.iter().zip(&a0.points).chain(b.points.iter().zip(&b0.points)) {
+                assert_eq!((p.x, p.y, p.z), (q.x, q.y, q.z), "{layout}");
+            }
+        } else {
+            // the NaN rows are dropped and counted, the other rows are the scan's
+            assert!(bi.dropped_non_finite > b0.len() / 100, "{bi:?}");
+            assert_eq!(b.len() + bi.dropped_non_finite, b0.len());
+        }
+        // frames read in order, and again from the start
+        assert!(r.frame(1).expect("frame 1").iter().all(|c| c.as_ref().is_some_and(|c| c.is_ok())));
+        assert_eq!(r.frame(0).expect("frame 0 again")[0].clone().expect("a").expect("a").0.len(), a.len());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn compressed_chunked_and_unindexed_bags_read_alike() {
+    let Some(tool) = fastreg_testkit::ros2bag_or_skip() else { return };
+    let real = tool.parent().and_then(Path::parent).expect("reference").join("data/real");
+    let dir = tmp("compression");
+    let bag = write_bag(&tool, &real, &dir, "plain", 0.0);
+    let reference: Vec<(String, Vec<u8>)> = Messages::open(&bag, None)
+        .expect("open")
+        .map(|m| m.map(|m| (m.channel.topic.to_string(), m.data)))
+        .collect::<Result<_, _>>()
+        .expect("reads");
+    assert_eq!(reference.len(), 6);
+    for mode in ["zstd", "lz4", "none", "unchunked"] {
+        let out = dir.join(format!("{mode}.mcap"));
+        run(Command::new("python3").args(["-c", REWRITE]).arg(&bag).arg(&out).arg(mode));
+        let got: Vec<(String, Vec<u8>)> = Messages::open(&out, None)
+            .expect("open")
+            .map(|m| m.map(|m| (m.channel.topic.to_string(), m.data)))
+            .collect::<Result<_, _>>()
+            .unwrap_or_else(|e| panic!("{mode}: {e}"));
+        assert!(got == reference, "{mode}: the messages differ");
+        if mode == "zstd" {
+            let small = std::fs::metadata(&out).expect("size").len();
+            assert!(small < std::fs::metadata(&bag).expect("size").len(), "zstd did not compress");
+        }
+        let t = topics(&out).expect("topics");
+        assert_eq!(t.iter().map(|t| t.messages).collect::<Vec<_>>(), [2, 2, 2], "{mode}: {t:?}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_bags_say_what_and_where() {
+    let Some(tool) = fastreg_testkit::ros2bag_or_skip() else { return };
+    let real = tool.parent().and_then(Path::parent).expect("reference").join("data/real");
+    let dir = tmp("bad");
+    let bag = write_bag(&tool, &real, &dir, "plain", 0.0);
+    let bytes = std::fs::read(&bag).expect("bag");
+    // truncated in the middle of veh_b's second cloud: the frames before it still plan
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 3 / 4]).expect("write");
+    let plan = Plan::build(&cut, &Selection::default()).expect("a truncated bag plans up to the cut");
+    let why = plan.truncated.clone().expect("truncation reported");
+    assert!(why.contains("truncated") && why.contains("after message") && why.contains("cut.mcap"), "{why}");
+    assert!(!plan.frames.is_empty());
+    let err = Messages::open(&cut, None).expect("open").find_map(Result::err).expect("an error at the cut");
+    assert!(err.to_string().contains("truncated"), "{err}");
+    // not a bag at all
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"this is no mcap file at all").expect("write");
+    let e = Plan::build(&junk, &Selection::default()).expect_err("junk");
+    assert!(e.to_string().contains("junk.mcap"), "{e}");
+    // a topic that is not in the bag, and one that is not a cloud
+    let sel = Selection { clouds: vec![("/veh_c/lidar".into(), 2)], poses: vec![] };
+    let e = Plan::build(&bag, &sel).expect_err("missing topic").to_string();
+    assert!(e.contains("/veh_c/lidar is not in the bag") && e.contains("/veh_a/lidar"), "{e}");
+    let sel = Selection { clouds: vec![("/veh_b/odom".into(), 0)], poses: vec![] };
+    let e = Plan::build(&bag, &sel).expect_err("odometry as a cloud").to_string();
+    assert!(e.contains("nav_msgs/msg/Odometry"), "{e}");
+    let sel = Selection { clouds: vec![], poses: vec!["/veh_a/lidar=0".parse::<PoseTopic>().expect("parses")] };
+    let e = Plan::build(&bag, &sel).expect_err("a cloud as poses").to_string();
+    assert!(e.contains("pose topic /veh_a/lidar"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_bad_cloud_names_its_topic_and_index_and_the_other_agents_go_on() {
+    use fastreg_bag::ros::{Header, PointCloud2};
+    use fastreg_registration::{Point, PointCloud};
+    let dir = tmp("badcloud");
+    let path = dir.join("x.mcap");
+    let mut rec = fastreg_bag::Recorder::create(&path).expect("create");
+    let c = PointCloud::new((0..100).map(|i| Point::new(i as f32, 1.0, 2.0, 0.0)).collect());
+    for k in 0..2i64 {
+        let t = 1_700_000_000_000_000_000 + k * 100_000_000;
+        rec.cloud(0, t, &c).expect("cloud");
+        if k == 0 {
+            rec.cloud(1, t, &c).expect("cloud");
+        } else {
+            // width says 200 points, data holds 100
+            let bytes = fastreg_bag::cloud::encode_cloud(Header { stamp_ns: t, frame_id: "agent_1".into() }, &c);
+            let mut m = PointCloud2::decode(&bytes).expect("decodes");
+            m.width = 200;
+            m.row_step = 200 * 16;
+            rec.write("/fastreg/agent_1/cloud", fastreg_bag::POINT_CLOUD2, t, &m.encode()).expect("write");
+        }
+    }
+    rec.finish().expect("finish");
+    let plan = Plan::build(&path, &Selection::default()).expect("plan");
+    assert_eq!(plan.frames.len(), 2);
+    let mut r = FrameReader::new(std::sync::Arc::new(plan));
+    let f1 = r.frame(1).expect("frame 1");
+    assert_eq!(f1[0].clone().expect("agent 0").expect("agent 0 decodes").0.len(), 100);
+    let e = f1[1].clone().expect("agent 1 is in the frame").expect_err("agent 1's cloud is malformed");
+    assert!(e.contains("/fastreg/agent_1/cloud, message 1") && e.contains("data has 1600 bytes"), "{e}");
+
+    // a channel in an encoding other than CDR
+    let other = dir.join("json.mcap");
+    let mut w = mcap::WriteOptions::new()
+        .create(std::io::BufWriter::new(std::fs::File::create(&other).expect("file")))
+        .expect("writer");
+    let s = w.add_schema(fastreg_bag::POINT_CLOUD2, "ros2msg", b"").expect("schema");
+    let ch = w.add_channel(s, "/lidar", "json", &Default::default()).expect("channel");
+    let h = mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: 0, publish_time: 0 };
+    w.write_to_known_channel(&h, b"{}").expect("message");
+    w.finish().expect("finish");
+    let e = Plan::build(&other, &Selection::default()).expect_err("json").to_string();
+    assert!(e.contains("/lidar") && e.contains("`json`"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
