@@ -67,13 +67,20 @@ fn mcap_err(path: &Path, e: mcap::McapError) -> Error {
 impl Recorder {
     /// Creates `path` (zstd-compressed chunks, indexed) and its layout, `<path without .mcap>.layout.json`.
     pub fn create(path: &Path) -> Result<Self, Error> {
+        Self::with_chunk_size(path, None)
+    }
+
+    /// [`create`](Self::create) with chunks of about `bytes` (the writer's default when `None`).
+    pub fn with_chunk_size(path: &Path, bytes: Option<u64>) -> Result<Self, Error> {
         let file = File::create(path).map_err(|e| Error::io(path, e))?;
-        let w = mcap::WriteOptions::new()
+        let mut options = mcap::WriteOptions::new()
             .profile("ros2")
             .library(concat!("fastreg ", env!("CARGO_PKG_VERSION")))
-            .compression(Some(mcap::Compression::Zstd))
-            .create(BufWriter::with_capacity(1 << 20, file))
-            .map_err(|e| mcap_err(path, e))?;
+            .compression(Some(mcap::Compression::Zstd));
+        if bytes.is_some() {
+            options = options.chunk_size(bytes);
+        }
+        let w = options.create(BufWriter::with_capacity(1 << 20, file)).map_err(|e| mcap_err(path, e))?;
         let layout = layout_path(path);
         std::fs::write(&layout, foxglove_layout()).map_err(|e| Error::io(&layout, e))?;
         Ok(Self {
