@@ -10,7 +10,7 @@ use std::path::Path;
 pub type Harness = fn(&[u8]);
 
 /// The parsers, by the name of their fuzz target.
-pub const TARGETS: [(&str, Harness); 9] = [
+pub const TARGETS: [(&str, Harness); 11] = [
     ("kitti_bin", kitti_bin),
     ("pcd", pcd),
     ("ply", ply),
@@ -20,6 +20,8 @@ pub const TARGETS: [(&str, Harness); 9] = [
     ("link_frame", link_frame),
     ("fleet_toml", fleet_toml),
     ("transform", transform),
+    ("ros2_bag", ros2_bag),
+    ("ros2_cdr", ros2_cdr),
 ];
 
 fn cloud(name: &str, data: &[u8]) {
@@ -74,5 +76,36 @@ pub fn fleet_toml(data: &[u8]) {
 pub fn transform(data: &[u8]) {
     if let Ok(text) = std::str::from_utf8(data) {
         let _ = fastreg_registration::transform::parse(text);
+    }
+}
+
+/// A ROS 2 bag (MCAP): every record read front to back, each message decoded as its schema says.
+pub fn ros2_bag(data: &[u8]) {
+    let m = fastreg_bag::read::Messages::from_bytes(Path::new("fuzz.mcap"), data.to_vec(), None);
+    for msg in m.take(256) {
+        let Ok(msg) = msg else { break };
+        message(&msg.channel.schema, &msg.data);
+    }
+}
+
+/// One ROS 2 message in CDR; the first byte picks the type (PointCloud2, Odometry, PoseStamped, TF).
+pub fn ros2_cdr(data: &[u8]) {
+    let Some((&kind, body)) = data.split_first() else { return };
+    let schema = [
+        "sensor_msgs/msg/PointCloud2",
+        "nav_msgs/msg/Odometry",
+        "geometry_msgs/msg/PoseStamped",
+        "tf2_msgs/msg/TFMessage",
+    ];
+    message(schema[kind as usize % schema.len()], body);
+}
+
+fn message(schema: &str, data: &[u8]) {
+    if schema == fastreg_bag::POINT_CLOUD2 {
+        if let Ok(c) = fastreg_bag::ros::PointCloud2::decode(data) {
+            let _ = c.to_cloud();
+        }
+    } else if let Some(t) = fastreg_bag::ros::PoseType::of_schema(schema) {
+        let _ = t.decode(data);
     }
 }

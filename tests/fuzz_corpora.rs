@@ -68,6 +68,33 @@ fn the_seeds_parse() {
     for p in ["transform/rows4x4.txt", "transform/kitti.txt", "transform/kitti12.txt"] {
         fastreg_registration::transform::parse(&text(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
     }
+    // bags from independent writers (rosbags, and the Python mcap writer's zstd, lz4 and unchunked)
+    for p in ["ros2_bag/rosbags-padded.mcap", "ros2_bag/zstd.mcap", "ros2_bag/lz4.mcap", "ros2_bag/unchunked.mcap"] {
+        let m = fastreg_bag::read::Messages::from_bytes(Path::new(p), read(p), None);
+        let msgs: Vec<_> = m.collect::<Result<_, _>>().unwrap_or_else(|e| panic!("{p}: {e}"));
+        assert_eq!(msgs.len(), 4, "{p}");
+        let cloud = msgs.iter().find(|m| &*m.channel.schema == fastreg_bag::POINT_CLOUD2).expect("a cloud");
+        let (c, info) = fastreg_bag::ros::PointCloud2::decode(&cloud.data).expect("cdr").to_cloud().expect("layout");
+        assert_eq!(info.points_in_message, 64, "{p}");
+        assert_eq!(c.len() + info.dropped_non_finite, 64, "{p}");
+    }
+    let cdr = |p: &str| {
+        let d = read(p);
+        d.split_first().map(|(_, body)| body.to_vec()).unwrap_or_default()
+    };
+    let (c, _) = fastreg_bag::ros::PointCloud2::decode(&cdr("ros2_cdr/pointcloud2.bin"))
+        .expect("cdr")
+        .to_cloud()
+        .expect("layout");
+    assert!(c.len() > 32);
+    for (p, t, n) in [
+        ("ros2_cdr/odometry.bin", "nav_msgs/msg/Odometry", 1),
+        ("ros2_cdr/posestamped.bin", "geometry_msgs/msg/PoseStamped", 1),
+        ("ros2_cdr/tfmessage.bin", "tf2_msgs/msg/TFMessage", 2),
+    ] {
+        let poses = fastreg_bag::ros::PoseType::of_schema(t).expect("pose type").decode(&cdr(p));
+        assert_eq!(poses.unwrap_or_else(|e| panic!("{p}: {e}")).len(), n, "{p}");
+    }
 }
 
 /// This process's peak resident memory (kB), Linux.

@@ -42,7 +42,7 @@ pub struct Message {
 /// of some topics (the others are skipped without being copied).
 pub struct Messages {
     path: PathBuf,
-    file: BufReader<File>,
+    file: Box<dyn Read + Send>,
     reader: LinearReader,
     schemas: HashMap<u16, (Arc<str>, Arc<str>)>,
     channels: HashMap<u16, Channel>,
@@ -64,10 +64,19 @@ impl Messages {
     /// Opens `path`; `topics` limits the messages yielded (channels are known either way).
     pub fn open(path: &Path, topics: Option<&[String]>) -> Result<Self, Error> {
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        Ok(Self::over(path, Box::new(BufReader::with_capacity(1 << 20, file)), topics))
+    }
+
+    /// A bag already in memory; `name` names it in errors.
+    pub fn from_bytes(name: &Path, bytes: Vec<u8>, topics: Option<&[String]>) -> Self {
+        Self::over(name, Box::new(std::io::Cursor::new(bytes)), topics)
+    }
+
+    fn over(path: &Path, file: Box<dyn Read + Send>, topics: Option<&[String]>) -> Self {
         let options = LinearReaderOptions::default().with_record_length_limit(RECORD_LIMIT);
-        Ok(Self {
+        Self {
             path: path.to_path_buf(),
-            file: BufReader::with_capacity(1 << 20, file),
+            file,
             reader: LinearReader::new_with_options(options),
             schemas: HashMap::new(),
             channels: HashMap::new(),
@@ -76,7 +85,7 @@ impl Messages {
             last: None,
             offset: 0,
             failed: false,
-        })
+        }
     }
 
     /// The channels seen so far (all of them once the stream has ended).

@@ -219,3 +219,58 @@ fn a_bad_cloud_names_its_topic_and_index_and_the_other_agents_go_on() {
     assert!(e.contains("/lidar") && e.contains("`json`"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Ground truth from a TF topic (a named child frame, or the cloud's own frame by default) and from a
+/// PoseStamped topic named for an agent, interpolated to the clouds' stamps.
+#[test]
+fn tf_and_pose_stamped_topics_give_ground_truth() {
+    use fastreg_bag::cdr::Writer;
+    use fastreg_bag::ros::{Header, encode_tf};
+    use fastreg_registration::{Point, PointCloud, Pose};
+    let dir = tmp("poses");
+    let path = dir.join("p.mcap");
+    let mut rec = fastreg_bag::Recorder::create(&path).expect("create");
+    let c = PointCloud::new((0..10).map(|i| Point::new(i as f32, 0.0, 0.0, 0.0)).collect());
+    let t0 = 1_700_000_000_000_000_000i64;
+    let at = |x: f64| Pose::translation(x, 0.0, 0.0);
+    for k in 0..3i64 {
+        let t = t0 + k * 100_000_000;
+        for (topic, frame) in [("/veh_a/points", "veh_a/lidar"), ("/veh_b/points", "veh_b/lidar")] {
+            let bytes =
+                fastreg_bag::cloud::encode_cloud(Header { stamp_ns: t + 50_000_000, frame_id: frame.into() }, &c);
+            rec.write(topic, fastreg_bag::POINT_CLOUD2, t + 50_000_000, &bytes).expect("cloud");
+        }
+        // TF at the whole 100 ms: veh_a moves 1 m per step, an unrelated frame beside it
+        let h = Header { stamp_ns: t, frame_id: "map".into() };
+        let tf = encode_tf(&[(h.clone(), "veh_a/lidar".into(), at(k as f64)), (h, "elsewhere".into(), at(99.0))]);
+        rec.write("/tf", "tf2_msgs/msg/TFMessage", t, &tf).expect("tf");
+        // PoseStamped of veh_b: 10 m + 2 m per step
+        let mut w = Writer::new();
+        Header { stamp_ns: t, frame_id: "map".into() }.write(&mut w);
+        for v in [10.0 + 2.0 * k as f64, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] {
+            w.f64(v);
+        }
+        rec.write("/veh_b/pose", "geometry_msgs/msg/PoseStamped", t, &w.finish()).expect("pose");
+    }
+    rec.finish().expect("finish");
+    // named: a TF child frame for agent 0, the PoseStamped for agent 1
+    let sel = Selection {
+        clouds: vec![],
+        poses: ["/tf:veh_a/lidar=0", "/veh_b/pose=1"].iter().map(|p| p.parse().expect("parses")).collect(),
+    };
+    let plan = Plan::build(&path, &sel).expect("plan");
+    assert_eq!(plan.frames.len(), 3);
+    let s = plan.frames[0].stamp_ns();
+    let a = plan.pose(0, s).expect("agent 0 from /tf");
+    let b = plan.pose(1, s).expect("agent 1 from /veh_b/pose");
+    // halfway between the samples at 0 and 100 ms
+    assert!((a.translation.x - 0.5).abs() < 1e-9, "{a:?}");
+    assert!((b.translation.x - 11.0).abs() < 1e-9, "{b:?}");
+    // by default: /tf by the cloud's frame for agent 0; a PoseStamped has no child frame to match
+    let plan = Plan::build(&path, &Selection::default()).expect("plan");
+    assert!((plan.pose(0, s).expect("agent 0").translation.x - 0.5).abs() < 1e-9);
+    assert!(plan.pose(1, s).is_none());
+    // after the last sample by more than the extrapolation bound: none
+    assert!(plan.pose(0, t0 + 300_000_000).is_none());
+    std::fs::remove_dir_all(&dir).ok();
+}
