@@ -3,6 +3,8 @@
 
 mod common;
 
+use std::path::PathBuf;
+
 use common::run;
 
 /// The demo as shipped (5 Hz, the default density), shortened: agent 3 joins at frame 5, agent 2
@@ -318,11 +320,14 @@ restart = "never"
     );
     let file = d.join("fleet.toml");
     std::fs::write(&file, fleet).expect("fleet file");
-    let config = ipc::config_with_prefix(&prefix).expect("config");
+    // the deployment's token, given to `fleet up`, so that this test's node joins it first
+    let token = ipc::new_token();
+    let config = ipc::deployment(&prefix, Some(&token)).expect("config");
     let node = ipc::node("folder_test", &config).expect("node");
     let svc = ipc::pairs_service(&node).expect("pairs");
     let sub = svc.subscriber_builder().create().expect("subscriber");
     let mut up = std::process::Command::new(common::bin("fastreg"))
+        .env(ipc::TOKEN_ENV, &token)
         .args(["fleet", "up"])
         .arg(&file)
         .arg("--logs")
@@ -446,4 +451,202 @@ fn soak_survives_a_kill_every_15_s() {
     assert!(text.contains("agents lost (no pose in the last 10 s): 0"), "{text}");
     assert!(text.contains("left in /dev/shm and /tmp/iceoryx2 after the stop: 0"), "{text}");
     let _ = std::fs::remove_dir_all(&cache);
+}
+
+/// The pids of `parent`'s children whose command line holds `word`.
+fn children_named(parent: u32, word: &str) -> Vec<i32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        // pid (comm) state ppid …: the fields after the last ')'
+        let ppid =
+            stat.rsplit_once(')').and_then(|(_, r)| r.split_whitespace().nth(1)).and_then(|p| p.parse::<u32>().ok());
+        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        if ppid == Some(parent) && String::from_utf8_lossy(&cmd).split('\0').any(|a| a == word) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// Files of the deployment `prefix` in `/dev/shm` and `/tmp/iceoryx2`.
+fn deployment_files(prefix: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut walk = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
+    while let Some(d) = walk.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                walk.push(e.path());
+            } else if name.starts_with(prefix) {
+                out.push(e.path().display().to_string());
+            }
+        }
+    }
+    out
+}
+
+/// `kill -9` of a process that is not restarted (ingest), then of the supervisor itself: the other
+/// processes stop on the supervisor's death, the last one out removes what the killed ones left, and
+/// no file of the deployment remains.
+#[test]
+fn kill_9_of_a_process_and_of_the_supervisor_leaves_no_files() {
+    use std::time::{Duration, Instant};
+    let d = common::temp_dir("kill9");
+    let prefix = format!("knine{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
+    let fleet = format!(
+        r#"prefix = "{prefix}"
+weights = "{}"
+
+[[process]]
+name = "fusion"
+binary = "fastreg-fusion"
+args = ["--ego", "0"]
+
+[[process]]
+name = "matcher"
+binary = "fastreg-matcher"
+args = ["--ego", "0"]
+
+[[process]]
+name = "encoder"
+binary = "fastreg-encoder"
+start_delay_s = 0.3
+
+[[process]]
+name = "ingest"
+binary = "fastreg-ingest"
+args = ["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0", "--start-delay-s", "0.5"]
+restart = "never"
+"#,
+        fastreg_testkit::shipped_weights().display()
+    );
+    let file = d.join("fleet.toml");
+    std::fs::write(&file, fleet).expect("fleet file");
+    let mut up = std::process::Command::new(common::bin("fastreg"))
+        .args(["fleet", "up"])
+        .arg(&file)
+        .arg("--logs")
+        .arg(d.join("logs"))
+        .spawn()
+        .expect("fleet up");
+    let t = Instant::now();
+    let ingest = loop {
+        if let Some(&p) = children_named(up.id(), "ingest").first()
+            && t.elapsed() > Duration::from_secs(6)
+        {
+            break p;
+        }
+        assert!(t.elapsed() < Duration::from_secs(60), "no ingest child");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(!deployment_files(&prefix).is_empty(), "the running fleet has files");
+    // SAFETY: kill(2) on our child and grandchild.
+    unsafe {
+        libc_kill(ingest, 9);
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    unsafe {
+        libc_kill(up.id() as i32, 9);
+    }
+    let _ = up.wait();
+    let t = Instant::now();
+    let mut left = deployment_files(&prefix);
+    while !left.is_empty() && t.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(250));
+        left = deployment_files(&prefix);
+    }
+    assert!(left.is_empty(), "left after the fleet died: {left:?} (logs in {})", d.join("logs").display());
+}
+
+/// A process started by hand with the fleet's prefix (a stray `fastreg matcher`) lands beside the
+/// fleet, not in it: it takes none of the fleet's publisher slots, and after a `kill -9` of the
+/// fleet's matcher the restarted one opens its ports and pairs flow again.
+#[test]
+fn a_stray_process_with_the_prefix_cannot_take_the_fleets_slots() {
+    use fastreg_messages::ipc;
+    use std::time::{Duration, Instant};
+    let d = common::temp_dir("stray");
+    let prefix = format!("stray{}_", std::process::id());
+    let _leftovers = common::Leftovers(vec![prefix.clone()]);
+    let fleet = format!(
+        r#"prefix = "{prefix}"
+weights = "{}"
+
+[[process]]
+name = "matcher"
+binary = "fastreg-matcher"
+args = ["--ego", "0"]
+
+[[process]]
+name = "encoder"
+binary = "fastreg-encoder"
+start_delay_s = 0.3
+
+[[process]]
+name = "ingest"
+binary = "fastreg-ingest"
+args = ["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0", "--start-delay-s", "0.5"]
+"#,
+        fastreg_testkit::shipped_weights().display()
+    );
+    let file = d.join("fleet.toml");
+    std::fs::write(&file, fleet).expect("fleet file");
+    let token = ipc::new_token();
+    let config = ipc::deployment(&prefix, Some(&token)).expect("config");
+    let node = ipc::node("stray_test", &config).expect("node");
+    let svc = ipc::pairs_service(&node).expect("pairs");
+    let sub = svc.subscriber_builder().create().expect("subscriber");
+    let mut up = std::process::Command::new(common::bin("fastreg"))
+        .env(ipc::TOKEN_ENV, &token)
+        .args(["fleet", "up"])
+        .arg(&file)
+        .arg("--logs")
+        .arg(d.join("logs"))
+        .spawn()
+        .expect("fleet up");
+    // two strays with the fleet's prefix: a matcher (the pairs' publisher) and another one
+    let stray = |name: &str| {
+        std::process::Command::new(common::bin("fastreg"))
+            .args(["matcher", "--ego", "0"])
+            .env(ipc::PREFIX_ENV, &prefix)
+            .env_remove(ipc::TOKEN_ENV)
+            .stderr(std::fs::File::create(d.join(format!("{name}.log"))).expect("log"))
+            .spawn()
+            .expect("stray")
+    };
+    let mut strays = vec![stray("stray-1"), stray("stray-2")];
+    let pairs_within = |secs: u64| {
+        let t = Instant::now();
+        let mut n = 0;
+        while t.elapsed() < Duration::from_secs(secs) && n < 3 {
+            while let Ok(Some(_)) = sub.receive() {
+                n += 1;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        n
+    };
+    assert!(pairs_within(60) >= 3, "no pairs from the fleet; logs in {}", d.join("logs").display());
+    let matcher = children_named(up.id(), "matcher");
+    assert_eq!(matcher.len(), 1, "{matcher:?}");
+    // SAFETY: kill(2) on our grandchild.
+    unsafe {
+        libc_kill(matcher[0], 9);
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    while let Ok(Some(_)) = sub.receive() {}
+    assert!(pairs_within(60) >= 3, "no pairs after the restart; logs in {}", d.join("logs").display());
+    let log = std::fs::read_to_string(d.join("logs/matcher.log")).unwrap_or_default();
+    assert!(!log.contains("ExceedsMaxSupported"), "{log}");
+    for s in &mut strays {
+        let _ = s.kill();
+        let _ = s.wait();
+    }
+    unsafe {
+        libc_kill(up.id() as i32, 2);
+    }
+    let _ = up.wait();
 }

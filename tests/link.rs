@@ -85,8 +85,10 @@ restart = "never"
 struct Fleet(Child);
 
 impl Fleet {
-    fn up(file: &Path, logs: &Path) -> Self {
+    /// `token`: the deployment's, so that the test's own nodes join it before it starts.
+    fn up(file: &Path, logs: &Path, token: &str) -> Self {
         let c = Command::new(common::bin("fastreg"))
+            .env(fastreg_messages::ipc::TOKEN_ENV, token)
             .args(["fleet", "up"])
             .arg(file)
             .arg("--logs")
@@ -175,7 +177,8 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     write(&fleet_a, &fleet_toml(&prefix_a, Some(0), "0,2", &link_a));
     write(&fleet_b, &fleet_toml(&prefix_b, None, "1", &link_b));
 
-    let config = ipc::config_with_prefix(&prefix_a).expect("config");
+    let (token_a, token_b) = (ipc::new_token(), ipc::new_token());
+    let config = ipc::deployment(&prefix_a, Some(&token_a)).expect("config");
     let node = ipc::node("link_test", &config).expect("node");
     let pairs_svc = ipc::pairs_service(&node).expect("pairs");
     let pairs = pairs_svc.subscriber_builder().create().expect("subscriber");
@@ -184,7 +187,7 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     let remote_svc = ipc::features_service(&node, 1).expect("features");
     let remote = remote_svc.subscriber_builder().create().expect("subscriber");
     // what veh-b's encoder published, on veh-b's bus
-    let config_b = ipc::config_with_prefix(&prefix_b).expect("config");
+    let config_b = ipc::deployment(&prefix_b, Some(&token_b)).expect("config");
     let node_b = ipc::node("link_test_b", &config_b).expect("node");
     let source_svc = ipc::features_service(&node_b, 1).expect("features");
     let source = source_svc.subscriber_builder().create().expect("subscriber");
@@ -193,8 +196,8 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     let mut sent_by_b: std::collections::BTreeMap<u64, Rows> = Default::default();
     let mut arrived_at_a: std::collections::BTreeMap<u64, Rows> = Default::default();
 
-    let mut a = Fleet::up(&fleet_a, &root.join("logs-a"));
-    let mut b = Fleet::up(&fleet_b, &root.join("logs-b"));
+    let mut a = Fleet::up(&fleet_a, &root.join("logs-a"), &token_a);
+    let mut b = Fleet::up(&fleet_b, &root.join("logs-b"), &token_b);
     let logs = format!("logs in {}", root.display());
     let mut got: Vec<PairMsg> = Vec::new();
     let mut seqs = Vec::new();

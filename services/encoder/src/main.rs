@@ -4,7 +4,9 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     fastreg_messages::log::init();
-    match fastreg_encoder::run(&fastreg_encoder::Args::parse()) {
+    let r = fastreg_encoder::run(&fastreg_encoder::Args::parse());
+    fastreg_messages::ipc::leave();
+    match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("fastreg-encoder: {e:#}");

@@ -4,7 +4,9 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     fastreg_messages::log::init();
-    match fastreg_fusion::run(&fastreg_fusion::Args::parse()) {
+    let r = fastreg_fusion::run(&fastreg_fusion::Args::parse());
+    fastreg_messages::ipc::leave();
+    match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("fastreg-fusion: {e:#}");

@@ -555,7 +555,13 @@ pub fn run(a: &Args) -> Result<()> {
         ports.push(if late.contains_key(&agent) { None } else { Some(open(agent)?) });
     }
     let remaining = delay - t0.elapsed().as_secs_f64();
-    std::thread::sleep(Duration::from_secs_f64(remaining.max(0.0)));
+    // sleeps end early on SIGINT/SIGTERM (iceoryx2's handler), and ingest then stops cleanly, its
+    // ports and shared memory released
+    let pause = |d: Duration| -> bool { d.is_zero() || node.wait(d).is_ok() };
+    if !pause(Duration::from_secs_f64(remaining.max(0.0))) {
+        tracing::info!("termination requested before the first frame");
+        return Ok(());
+    }
     let start = Instant::now();
     let start_ns = now_ns();
     let first_tick = tick_at(0.0);
@@ -592,7 +598,10 @@ pub fn run(a: &Args) -> Result<()> {
                 skipped += 1;
                 continue; // this sweep's time has passed
             }
-            std::thread::sleep(Duration::from_nanos(wait as u64));
+            if !pause(Duration::from_nanos(wait as u64)) {
+                tracing::info!(published, "termination requested");
+                return Ok(());
+            }
             // the same instant on the monotonic clock the stage stamps use
             (due - (fastreg_messages::realtime_ns() - now_ns() as i64)).max(1) as u64
         } else {
@@ -603,8 +612,11 @@ pub fn run(a: &Args) -> Result<()> {
                 }
                 _ => Duration::from_secs_f64(period * step as f64),
             };
-            if let Some(wait) = due.checked_sub(start.elapsed()) {
-                std::thread::sleep(wait);
+            if let Some(wait) = due.checked_sub(start.elapsed())
+                && !pause(wait)
+            {
+                tracing::info!(published, "termination requested");
+                return Ok(());
             }
             start_ns + due.as_nanos() as u64
         };
@@ -660,7 +672,7 @@ pub fn run(a: &Args) -> Result<()> {
     }
     tracing::info!(frames = n_frames, published, skipped, unreadable, "done");
     // keep the publishers a moment so late subscribers can take the last frame from history
-    std::thread::sleep(Duration::from_millis(500));
+    pause(Duration::from_millis(500));
     Ok(())
 }
 

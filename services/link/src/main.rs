@@ -4,7 +4,9 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     fastreg_messages::log::init();
-    match fastreg_link::run(&fastreg_link::Args::parse()) {
+    let r = fastreg_link::run(&fastreg_link::Args::parse());
+    fastreg_messages::ipc::leave();
+    match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("fastreg-link: {e:#}");

@@ -158,6 +158,7 @@ impl Scenario {
         // SAFETY: set before this process starts threads of its own; nothing reads it concurrently.
         unsafe {
             std::env::set_var(ipc::PREFIX_ENV, &self.prefix);
+            std::env::set_var(ipc::TOKEN_ENV, ipc::new_token());
         }
         let config = ipc::config()?;
         let node = ipc::node("demo", &config)?;
@@ -269,6 +270,9 @@ impl Scenario {
         drop(sup);
         drop((cloud_subs, feature_subs));
         drop((pairs, poses, pairs_svc, poses_svc, node));
+        if let Ok(c) = ipc::config() {
+            ipc::remove_dead_nodes(&c);
+        }
         ipc::remove_leftovers(&self.prefix);
         Ok(out)
     }

@@ -179,6 +179,9 @@ pub fn backoff(failures: u32) -> Duration {
 #[allow(missing_debug_implementations)] // holds child processes
 pub struct Supervisor {
     procs: Vec<Running>,
+    /// The deployment's token ([`fastreg_messages::ipc::TOKEN_ENV`]): this process's own when it has
+    /// one (a watcher that joined first), else a fresh one.
+    pub token: String,
     env: Vec<(String, String)>,
     log_dir: Option<PathBuf>,
 }
@@ -186,11 +189,17 @@ pub struct Supervisor {
 impl Supervisor {
     /// Starts every process in order.
     pub fn start(f: &FleetFile, log_dir: Option<&Path>) -> Result<Self> {
-        let mut env = vec![(fastreg_messages::ipc::PREFIX_ENV.to_string(), f.prefix.clone())];
+        use fastreg_messages::ipc;
+        let token = std::env::var(ipc::TOKEN_ENV).unwrap_or_else(|_| ipc::new_token());
+        ipc::deployment(&f.prefix, Some(&token))?;
+        ipc::write_token(&f.prefix, &token)
+            .with_context(|| format!("writing {}", ipc::token_file(&f.prefix).display()))?;
+        let mut env =
+            vec![(ipc::PREFIX_ENV.to_string(), f.prefix.clone()), (ipc::TOKEN_ENV.to_string(), token.clone())];
         if let Some(w) = &f.weights {
             env.push(("FASTREG_WEIGHTS".into(), w.display().to_string()));
         }
-        let mut s = Self { procs: Vec::new(), env, log_dir: log_dir.map(Path::to_path_buf) };
+        let mut s = Self { procs: Vec::new(), token, env, log_dir: log_dir.map(Path::to_path_buf) };
         if let Some(d) = &s.log_dir {
             std::fs::create_dir_all(d)?;
         }
@@ -368,12 +377,12 @@ pub fn up(file: &Path, log_dir: Option<&Path>, record: Option<&Path>) -> Result<
         }
     }
     drop(sup);
-    // the deployment's last files, once no process of it is left
-    if fastreg_messages::ipc::config_with_prefix(&f.prefix)
-        .and_then(|c| fastreg_messages::ipc::alive_nodes(&c))
-        .is_ok_and(|n| n == 0)
-    {
-        fastreg_messages::ipc::remove_leftovers(&f.prefix);
+    // what killed processes left, then the deployment's last files, once no process of it is left
+    if let Ok(c) = fastreg_messages::ipc::observe(&f.prefix) {
+        fastreg_messages::ipc::remove_dead_nodes(&c);
+        if fastreg_messages::ipc::alive_nodes(&c).is_ok_and(|n| n == 0) {
+            fastreg_messages::ipc::remove_leftovers(&f.prefix);
+        }
     }
     outcome
 }

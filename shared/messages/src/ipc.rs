@@ -31,6 +31,13 @@ pub const EV_PUB_DEAD: usize = 12;
 /// never see each other (tests and parallel fleets).
 pub const PREFIX_ENV: &str = "FASTREG_IOX2_PREFIX";
 
+/// The deployment's token: the supervisor draws one at random when it starts a fleet and gives it
+/// to its processes only, and they join `<prefix><token>_`. A process started by hand with the
+/// fleet's prefix (a stray `fastreg matcher`, a stale restart script) lands beside the fleet, not in
+/// it, so it can neither take a publisher slot nor publish into it. Observers (`fastreg stats`)
+/// read the token from the deployment's token file ([`observe`]).
+pub const TOKEN_ENV: &str = "FASTREG_IOX2_TOKEN";
+
 #[derive(Debug, thiserror::Error)]
 #[error("{what}: {detail}")]
 pub struct IpcError {
@@ -48,13 +55,78 @@ pub trait OrIpc<T> {
 
 impl<T, E: std::fmt::Debug> OrIpc<T> for std::result::Result<T, E> {
     fn or_ipc(self, what: impl Into<String>) -> Result<T> {
-        self.map_err(|e| IpcError { what: what.into(), detail: format!("{e:?}") })
+        self.map_err(|e| {
+            let mut detail = format!("{e:?}");
+            if detail.contains("ExceedsMaxSupported") {
+                detail.push_str(
+                    ": every slot of this service is taken (its limits fit the fleet's processes, a recorder and two \
+                     `fastreg stats` readers); close a reader, or stop the process of this deployment that holds it",
+                );
+            }
+            IpcError { what: what.into(), detail }
+        })
     }
 }
 
-/// The iceoryx2 config of this deployment (`FASTREG_IOX2_PREFIX`, default `fastreg_`).
+/// This process's deployment prefix (`FASTREG_IOX2_PREFIX`, default `fastreg_`), without the token.
+pub fn prefix() -> String {
+    std::env::var(PREFIX_ENV).unwrap_or_else(|_| "fastreg_".into())
+}
+
+/// The iceoryx2 config of this process's deployment: the prefix, and the token when the supervisor
+/// gave one ([`TOKEN_ENV`]).
 pub fn config() -> Result<Config> {
-    config_with_prefix(&std::env::var(PREFIX_ENV).unwrap_or_else(|_| "fastreg_".into()))
+    deployment(&prefix(), std::env::var(TOKEN_ENV).ok().as_deref())
+}
+
+/// The iceoryx2 config of the deployment `prefix` with its `token` (`<prefix><token>_`).
+pub fn deployment(prefix: &str, token: Option<&str>) -> Result<Config> {
+    match token {
+        None => config_with_prefix(prefix),
+        Some(t) if !t.is_empty() && t.len() <= 32 && t.bytes().all(|b| b.is_ascii_hexdigit()) => {
+            config_with_prefix(&format!("{prefix}{t}_"))
+        }
+        Some(t) => Err(IpcError { what: TOKEN_ENV.into(), detail: format!("`{t}` is not 1 to 32 hex digits") }),
+    }
+}
+
+/// A fresh random token (16 hex digits).
+pub fn new_token() -> String {
+    use std::io::Read;
+    let mut b = [0u8; 8];
+    let random = std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut b)).is_ok();
+    if !random {
+        // no urandom: the clock and pid still keep two deployments apart
+        let x = now_ns_for_token() ^ (u64::from(std::process::id()) << 40);
+        b = x.to_le_bytes();
+    }
+    b.iter().map(|v| format!("{v:02x}")).collect()
+}
+
+fn now_ns_for_token() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The token file of the deployment `prefix` (the owner's alone; removed with the deployment).
+pub fn token_file(prefix: &str) -> std::path::PathBuf {
+    std::path::PathBuf::from(format!("/dev/shm/{prefix}fleet.token"))
+}
+
+/// Writes the deployment's token file, readable by its owner only.
+pub fn write_token(prefix: &str, token: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let path = token_file(prefix);
+    let _ = std::fs::remove_file(&path);
+    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(&path)?;
+    f.write_all(token.as_bytes())
+}
+
+/// The config an observer of the running deployment `prefix` joins: with the token of its token
+/// file when a supervisor wrote one, else the bare prefix.
+pub fn observe(prefix: &str) -> Result<Config> {
+    let token = std::fs::read_to_string(token_file(prefix)).ok().map(|t| t.trim().to_string());
+    deployment(prefix, token.as_deref().filter(|t| !t.is_empty()))
 }
 
 /// The iceoryx2 config of the deployment named `prefix`.
@@ -117,7 +189,7 @@ fn agent_stream<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
         .publish_subscribe::<[T]>()
         .user_header::<Header>()
         .max_publishers(1)
-        .max_subscribers(6)
+        .max_subscribers(8)
         .subscriber_max_buffer_size(2)
         .subscriber_max_borrowed_samples(2)
         .history_size(1)
@@ -141,7 +213,8 @@ pub fn pairs_service(node: &Node<Svc>) -> Result<PairService> {
     node.service_builder(&name(crate::PAIRS_SERVICE)?)
         .publish_subscribe::<PairMsg>()
         .max_publishers(2)
-        .max_subscribers(4)
+        // fusion, a recorder, the demo's watcher, two `fastreg stats`, one consumer
+        .max_subscribers(6)
         .subscriber_max_buffer_size(256)
         .history_size(0)
         .enable_safe_overflow(true)
@@ -168,7 +241,8 @@ pub fn poses_service(node: &Node<Svc>) -> Result<PoseService> {
     node.service_builder(&name(crate::POSES_SERVICE)?)
         .publish_subscribe::<PoseMsg>()
         .max_publishers(1)
-        .max_subscribers(4)
+        // a recorder, the demo's watcher, two `fastreg stats`, two consumers
+        .max_subscribers(6)
         .subscriber_max_buffer_size(256)
         .history_size(0)
         .enable_safe_overflow(true)
@@ -257,18 +331,42 @@ pub fn wait_any(
 }
 
 /// Removes what a finished deployment leaves in `/dev/shm` (iceoryx2 keeps one small
-/// `<prefix>…global_mgmt` file per prefix forever, notes §7). Call only after every process of the
+/// `<prefix>…global_mgmt` file per prefix forever, notes §7) and its token file. Call only after every process of the
 /// deployment has stopped.
 pub fn remove_leftovers(prefix: &str) {
     if let Ok(dir) = std::fs::read_dir("/dev/shm") {
         for e in dir.flatten() {
             let name = e.file_name();
             let name = name.to_string_lossy();
-            if name.starts_with(prefix) && name.ends_with("global_mgmt") {
+            if name.starts_with(prefix) && (name.ends_with("global_mgmt") || name.ends_with("fleet.token")) {
                 let _ = std::fs::remove_file(e.path());
             }
         }
     }
+}
+
+/// What a fleet process does as it exits, its node dropped: when no process of the deployment is
+/// left alive (the last one out, also when the supervisor was killed and its children stopped on
+/// its death), the deployment's last files go too ([`remove_leftovers`]).
+pub fn leave() {
+    let Ok(c) = config() else { return };
+    remove_dead_nodes(&c);
+    if alive_nodes(&c).is_ok_and(|n| n == 0) {
+        remove_leftovers(&prefix());
+    }
+}
+
+/// Removes what processes of the deployment killed with SIGKILL left (their nodes, ports and
+/// segments), as iceoryx2 does for a process that creates a node; returns how many nodes.
+pub fn remove_dead_nodes(config: &Config) -> usize {
+    let mut dead = Vec::new();
+    let _ = Node::<Svc>::list(config, |state| {
+        if let NodeState::Dead(d) = state {
+            dead.push(d);
+        }
+        CallbackProgression::Continue
+    });
+    dead.into_iter().filter(|d| d.clone().blocking_remove_stale_resources(Duration::from_millis(500)).is_ok()).count()
 }
 
 /// Brings a process's per-agent ports in line with a discovery scan: opens every newly listed agent

@@ -69,7 +69,9 @@ pub fn run(cli: Cli) -> Result<()> {
 /// are not installed beside `fastreg`).
 fn service(f: impl FnOnce() -> Result<()>) -> Result<()> {
     fastreg_messages::log::init();
-    if let Err(e) = f() {
+    let r = f();
+    fastreg_messages::ipc::leave();
+    if let Err(e) = r {
         // the exit status tells the supervisor whether a restart can help (`EX_CONFIG`: no)
         eprintln!("fastreg: error: {e:#}");
         std::process::exit(i32::from(fastreg_messages::exit_status(e.as_ref())));

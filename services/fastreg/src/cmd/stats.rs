@@ -95,16 +95,26 @@ pub fn link_table(l: &fastreg_messages::LinkStatusMsg) -> String {
 }
 
 pub fn run(a: &StatsArgs) -> Result<()> {
-    let config = match &a.prefix {
-        Some(p) => ipc::config_with_prefix(p)?,
-        None => ipc::config()?,
-    };
-    let prefix = config.global.prefix.to_string();
+    // the running deployment's token comes from its token file (the supervisor's processes only
+    // get it in their environment)
+    let prefix = a.prefix.clone().unwrap_or_else(ipc::prefix);
     let no_fleet = format!(
         "no fleet is running under the iceoryx2 prefix `{prefix}` (start one with `fastreg fleet up` or `fastreg demo --prefix`)"
     );
+    let mut config = ipc::observe(&prefix)?;
     if ipc::alive_nodes(&config)? == 0 {
         eprintln!("stats: {no_fleet}; waiting for one");
+        // a fleet that starts later has a token of its own: wait for its token file (or a bare one)
+        catch_signals();
+        let wait = Instant::now();
+        let limit = if a.duration_s > 0.0 { a.duration_s } else { 15.0 };
+        while !stop_requested() && wait.elapsed().as_secs_f64() < limit {
+            config = ipc::observe(&prefix)?;
+            if ipc::alive_nodes(&config)? > 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
     }
     let node = ipc::node("stats", &config)?;
     let pairs_svc = ipc::pairs_service(&node)?;
