@@ -47,3 +47,37 @@ impl Drop for Leftovers {
         }
     }
 }
+
+/// The pids of `parent`'s children whose command line holds `word`.
+pub fn children_named(parent: u32, word: &str) -> Vec<i32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        // pid (comm) state ppid …: the fields after the last ')'
+        let ppid =
+            stat.rsplit_once(')').and_then(|(_, r)| r.split_whitespace().nth(1)).and_then(|p| p.parse::<u32>().ok());
+        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        if ppid == Some(parent) && String::from_utf8_lossy(&cmd).split('\0').any(|a| a == word) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// Files of the deployment `prefix` in `/dev/shm` and `/tmp/iceoryx2`.
+pub fn deployment_files(prefix: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut walk = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
+    while let Some(d) = walk.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                walk.push(e.path());
+            } else if name.starts_with(prefix) {
+                out.push(e.path().display().to_string());
+            }
+        }
+    }
+    out
+}

@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::path::PathBuf;
-
 use common::run;
 
 /// The demo as shipped (5 Hz, the default density), shortened: agent 3 joins at frame 5, agent 2
@@ -453,40 +451,6 @@ fn soak_survives_a_kill_every_15_s() {
     let _ = std::fs::remove_dir_all(&cache);
 }
 
-/// The pids of `parent`'s children whose command line holds `word`.
-fn children_named(parent: u32, word: &str) -> Vec<i32> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
-        // pid (comm) state ppid …: the fields after the last ')'
-        let ppid =
-            stat.rsplit_once(')').and_then(|(_, r)| r.split_whitespace().nth(1)).and_then(|p| p.parse::<u32>().ok());
-        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
-        if ppid == Some(parent) && String::from_utf8_lossy(&cmd).split('\0').any(|a| a == word) {
-            out.push(pid);
-        }
-    }
-    out
-}
-
-/// Files of the deployment `prefix` in `/dev/shm` and `/tmp/iceoryx2`.
-fn deployment_files(prefix: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut walk = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
-    while let Some(d) = walk.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if e.file_type().is_ok_and(|t| t.is_dir()) {
-                walk.push(e.path());
-            } else if name.starts_with(prefix) {
-                out.push(e.path().display().to_string());
-            }
-        }
-    }
-    out
-}
-
 /// `kill -9` of a process that is not restarted (ingest), then of the supervisor itself: the other
 /// processes stop on the supervisor's death, the last one out removes what the killed ones left, and
 /// no file of the deployment remains.
@@ -534,7 +498,7 @@ restart = "never"
         .expect("fleet up");
     let t = Instant::now();
     let ingest = loop {
-        if let Some(&p) = children_named(up.id(), "ingest").first()
+        if let Some(&p) = common::children_named(up.id(), "ingest").first()
             && t.elapsed() > Duration::from_secs(6)
         {
             break p;
@@ -542,7 +506,7 @@ restart = "never"
         assert!(t.elapsed() < Duration::from_secs(60), "no ingest child");
         std::thread::sleep(Duration::from_millis(200));
     };
-    assert!(!deployment_files(&prefix).is_empty(), "the running fleet has files");
+    assert!(!common::deployment_files(&prefix).is_empty(), "the running fleet has files");
     // SAFETY: kill(2) on our child and grandchild.
     unsafe {
         libc_kill(ingest, 9);
@@ -553,10 +517,10 @@ restart = "never"
     }
     let _ = up.wait();
     let t = Instant::now();
-    let mut left = deployment_files(&prefix);
+    let mut left = common::deployment_files(&prefix);
     while !left.is_empty() && t.elapsed() < Duration::from_secs(15) {
         std::thread::sleep(Duration::from_millis(250));
-        left = deployment_files(&prefix);
+        left = common::deployment_files(&prefix);
     }
     assert!(left.is_empty(), "left after the fleet died: {left:?} (logs in {})", d.join("logs").display());
 }
@@ -630,7 +594,7 @@ args = ["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0",
         n
     };
     assert!(pairs_within(60) >= 3, "no pairs from the fleet; logs in {}", d.join("logs").display());
-    let matcher = children_named(up.id(), "matcher");
+    let matcher = common::children_named(up.id(), "matcher");
     assert_eq!(matcher.len(), 1, "{matcher:?}");
     // SAFETY: kill(2) on our grandchild.
     unsafe {

@@ -380,3 +380,202 @@ unsafe extern "C" {
 const SIGINT: i32 = 2;
 const SIGKILL: i32 = 9;
 const SIGSTOP: i32 = 19;
+
+/// A link configuration exporting `export` and mapping the peer's `remote` agents to the same ids.
+fn chaos_link_toml(
+    me: &str,
+    export: &str,
+    peer: &str,
+    remote: &[u32],
+    certs: &Path,
+    listen: u16,
+    connect: Option<u16>,
+) -> String {
+    let connect = connect.map(|p| format!("\"tls/127.0.0.1:{p}\"")).unwrap_or_default();
+    let agents: Vec<String> = remote.iter().map(|r| format!("{{ remote = {r}, local = {r} }}")).collect();
+    format!(
+        "vehicle = \"{me}\"\nexport = [{export}]\nmax_age_ms = 1500\nhello_ms = 300\nlisten = [\"tls/127.0.0.1:{listen}\"]\nconnect = [{connect}]\n[tls]\nca = \"{c}/ca.pem\"\ncert = \"{c}/{me}.pem\"\nkey = \"{c}/{me}.key\"\n[[peer]]\nname = \"{peer}\"\nagents = [{}]\n",
+        agents.join(", "),
+        c = certs.display()
+    )
+}
+
+/// A vehicle's fleet for the chaos run: every process restarts (ingest on the shared sensor clock
+/// resumes at the current frame).
+fn chaos_fleet_toml(prefix: &str, ego: Option<u32>, agents: &str, link: &Path, weights: &Path) -> String {
+    let mut s = format!("prefix = \"{prefix}\"\nweights = \"{}\"\n", weights.display());
+    if let Some(e) = ego {
+        s += &format!("[[process]]\nname = \"matcher\"\nbinary = \"fastreg-matcher\"\nargs = [\"--ego\", \"{e}\"]\n");
+    }
+    s += &format!(
+        "[[process]]\nname = \"encoder\"\nbinary = \"fastreg-encoder\"\nstart_delay_s = 0.3\n[[process]]\nname = \"link\"\nbinary = \"fastreg-link\"\nargs = [\"--config\", \"{}\"]\nrestart = \"always\"\n[[process]]\nname = \"ingest\"\nbinary = \"fastreg-ingest\"\nargs = [\"--agents\", \"{agents}\", \"--vehicles\", \"4\", \"--source\", \"sim\", \"--map\", \"21\", \"--seed\", \"3\", \"--rate-hz\", \"2\", \"--frames\", \"60\", \"--repeat\", \"0\", \"--epoch-unix-s\", \"0\", \"--start-delay-s\", \"0\"]\n",
+        link.display()
+    );
+    s
+}
+
+fn rss_kb(pid: i32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Chaos across the link: two vehicles (veh-a: the ego's matcher, agents 0 and 2; veh-b: agents 1
+/// and 3 over the link), and every `FASTREG_CHAOS_KILL_S` seconds (default 15) a `kill -9` of a
+/// process drawn at random from both fleets: encoder, matcher, ingest or link. Each kill is
+/// recovered (a remote pair sensed after it arrives), no agent is lost, and nothing of either
+/// deployment is left after the stop. `FASTREG_CHAOS_S` sets the length (default 60 s); the table
+/// it prints (`-- --nocapture`) is the one in `docs/RESULTS.md`.
+#[test]
+fn two_vehicles_recover_from_kills_of_any_process_including_the_links() {
+    let secs: f64 = std::env::var("FASTREG_CHAOS_S").ok().and_then(|s| s.parse().ok()).unwrap_or(60.0);
+    let every: f64 = std::env::var("FASTREG_CHAOS_KILL_S").ok().and_then(|s| s.parse().ok()).unwrap_or(15.0);
+    let root = common::temp_dir("chaos");
+    let certs = root.join("certs");
+    let out =
+        common::run("fastreg", &["link-certs", "--out", &certs.display().to_string(), "--vehicles", "veh-a,veh-b"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (pa, pb) = (free_port(), free_port());
+    let (link_a, link_b) = (root.join("link-a.toml"), root.join("link-b.toml"));
+    write(&link_a, &chaos_link_toml("veh-a", "0", "veh-b", &[1, 3], &certs, pa, Some(pb)));
+    write(&link_b, &chaos_link_toml("veh-b", "1, 3", "veh-a", &[0], &certs, pb, None));
+    let pid = std::process::id();
+    let (prefix_a, prefix_b) = (format!("cha{pid}_"), format!("chb{pid}_"));
+    let _leftovers = common::Leftovers(vec![prefix_a.clone(), prefix_b.clone()]);
+    let weights = fastreg_testkit::shipped_weights();
+    let (fleet_a, fleet_b) = (root.join("fleet-a.toml"), root.join("fleet-b.toml"));
+    write(&fleet_a, &chaos_fleet_toml(&prefix_a, Some(0), "0,2", &link_a, &weights));
+    write(&fleet_b, &chaos_fleet_toml(&prefix_b, None, "1,3", &link_b, &weights));
+    let (token_a, token_b) = (ipc::new_token(), ipc::new_token());
+    let config = ipc::deployment(&prefix_a, Some(&token_a)).expect("config");
+    let node = ipc::node("chaos_test", &config).expect("node");
+    let pairs_svc = ipc::pairs_service(&node).expect("pairs");
+    let pairs = pairs_svc.subscriber_builder().create().expect("subscriber");
+    // the remote agents' features as they arrive on veh-a's bus (agent 3 may be out of the ego's
+    // range, so without pairs)
+    let remote_svc: Vec<_> = [1, 3].iter().map(|&r| ipc::features_service(&node, r).expect("features")).collect();
+    let remote: Vec<_> = remote_svc.iter().map(|s| s.subscriber_builder().create().expect("subscriber")).collect();
+    let mut a = Fleet::up(&fleet_a, &root.join("logs-a"), &token_a);
+    let mut b = Fleet::up(&fleet_b, &root.join("logs-b"), &token_b);
+    let logs = format!("logs in {}", root.display());
+    let mut got: Vec<PairMsg> = Vec::new();
+    let mut heard: std::collections::BTreeMap<u32, u64> = Default::default();
+    let poll = |got: &mut Vec<PairMsg>, heard: &mut std::collections::BTreeMap<u32, u64>| {
+        while let Ok(Some(s)) = pairs.receive() {
+            got.push(*s);
+        }
+        for (r, sub) in [1, 3].iter().zip(&remote) {
+            while let Ok(Some(s)) = sub.receive() {
+                heard.insert(*r, s.user_header().stamps_ns[fastreg_messages::Stage::Sensor as usize]);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let sensed = |m: &PairMsg| m.stamps_ns[fastreg_messages::Stage::Sensor as usize];
+    let remote_after = |got: &[PairMsg], t: u64| got.iter().any(|m| (m.source == 1 || m.source == 3) && sensed(m) > t);
+    // warm: remote pairs flow
+    let t = Instant::now();
+    while !remote_after(&got, 0) && t.elapsed() < Duration::from_secs(120) {
+        poll(&mut got, &mut heard);
+    }
+    assert!(remote_after(&got, 0), "no remote pair before the chaos; {logs}");
+    let names = ["encoder", "matcher", "ingest", "link"];
+    let pids = |fleet: &Fleet, name: &str| common::children_named(fleet.0.id(), name);
+    let rss_of = |a: &Fleet, b: &Fleet| -> Vec<(String, u64)> {
+        let mut v = Vec::new();
+        for (tag, f) in [("veh-a", a), ("veh-b", b)] {
+            for n in names {
+                if let Some(&p) = pids(f, n).first()
+                    && let Some(kb) = rss_kb(p)
+                {
+                    v.push((format!("{tag} {n}"), kb));
+                }
+            }
+        }
+        v
+    };
+    let rss_start = rss_of(&a, &b);
+    // (process, seconds into the run, seconds to recovery)
+    let mut kills: Vec<(String, f64, Option<f64>)> = Vec::new();
+    // seeded (`FASTREG_CHAOS_SEED`, default 42: ingest, a link, the matcher in the first kills)
+    let seed: u64 = std::env::var("FASTREG_CHAOS_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(42);
+    let mut rng = seed.max(1);
+    let start = Instant::now();
+    let mut next_kill = every;
+    while start.elapsed().as_secs_f64() < secs {
+        poll(&mut got, &mut heard);
+        if start.elapsed().as_secs_f64() < next_kill {
+            continue;
+        }
+        next_kill += every;
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        let (tag, fleet) = if rng % 2 == 0 { ("veh-a", &a) } else { ("veh-b", &b) };
+        let pool: Vec<&str> = names.iter().copied().filter(|n| tag == "veh-a" || *n != "matcher").collect();
+        let name = pool[(rng >> 8) as usize % pool.len()];
+        let Some(&victim) = pids(fleet, name).first() else { continue };
+        let at = fastreg_messages::now_ns();
+        // SAFETY: kill(2) on a process of a fleet this test started.
+        unsafe {
+            libc_kill(victim, SIGKILL);
+        }
+        kills.push((format!("{tag} {name}"), start.elapsed().as_secs_f64(), None));
+        let k = kills.len() - 1;
+        let t = Instant::now();
+        while !remote_after(&got, at) && t.elapsed() < Duration::from_secs(40) {
+            poll(&mut got, &mut heard);
+        }
+        // recovery: from the kill to the arrival of the first remote pair sensed after it
+        if remote_after(&got, at) {
+            kills[k].2 = Some(t.elapsed().as_secs_f64());
+        }
+    }
+    let rss_end = rss_of(&a, &b);
+    // no agent lost: the local agent is still registered against the ego, and both remote agents'
+    // features still cross the link
+    let tail = fastreg_messages::now_ns().saturating_sub(10_000_000_000);
+    let t = Instant::now();
+    let lost = |got: &[PairMsg], heard: &std::collections::BTreeMap<u32, u64>| -> Vec<u32> {
+        let mut v = Vec::new();
+        if !got.iter().any(|m| m.source == 2 && sensed(m) > tail) {
+            v.push(2);
+        }
+        v.extend([1, 3].into_iter().filter(|r| heard.get(r).is_none_or(|&s| s <= tail)));
+        v
+    };
+    while !lost(&got, &heard).is_empty() && t.elapsed() < Duration::from_secs(30) {
+        poll(&mut got, &mut heard);
+    }
+    let lost = lost(&got, &heard);
+    for f in [&mut a, &mut b] {
+        let st = f.stop();
+        assert!(st.success(), "supervisor stops cleanly: {st}");
+    }
+    drop((remote, remote_svc, pairs, pairs_svc, node));
+    for (p, t) in [(&prefix_a, &token_a), (&prefix_b, &token_b)] {
+        ipc::tidy(&ipc::deployment(p, Some(t)).expect("config"), p);
+    }
+    let t = Instant::now();
+    let mut left = [common::deployment_files(&prefix_a), common::deployment_files(&prefix_b)].concat();
+    while !left.is_empty() && t.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(200));
+        left = [common::deployment_files(&prefix_a), common::deployment_files(&prefix_b)].concat();
+    }
+    println!("two-vehicle chaos: {secs:.0} s, a kill every {every:.0} s, seed {seed}");
+    println!("| killed | at (s) | recovery (s) |\n|---|---|---|");
+    for (n, at, r) in &kills {
+        println!("| {n} | {at:.0} | {} |", r.map_or("not recovered".into(), |r| format!("{r:.2}")));
+    }
+    println!("resident memory (MB), start → end:");
+    for (n, kb) in &rss_start {
+        let end =
+            rss_end.iter().find(|(m, _)| m == n).map_or("-".into(), |(_, e)| format!("{:.0}", *e as f64 / 1024.0));
+        println!("  {n}: {:.0} → {end}", *kb as f64 / 1024.0);
+    }
+    println!("agents lost: {lost:?}; files left: {}", left.len());
+    assert!(!kills.is_empty());
+    assert!(kills.iter().all(|k| k.2.is_some()), "every kill recovered: {kills:?}; {logs}");
+    assert!(lost.is_empty(), "agents lost: {lost:?}; {logs}");
+    assert!(left.is_empty(), "left after the stop: {left:?}");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -379,10 +379,7 @@ pub fn up(file: &Path, log_dir: Option<&Path>, record: Option<&Path>) -> Result<
     drop(sup);
     // what killed processes left, then the deployment's last files, once no process of it is left
     if let Ok(c) = fastreg_messages::ipc::observe(&f.prefix) {
-        fastreg_messages::ipc::remove_dead_nodes(&c);
-        if fastreg_messages::ipc::alive_nodes(&c).is_ok_and(|n| n == 0) {
-            fastreg_messages::ipc::remove_leftovers(&f.prefix);
-        }
+        fastreg_messages::ipc::tidy(&c, &f.prefix);
     }
     outcome
 }

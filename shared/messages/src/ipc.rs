@@ -349,10 +349,17 @@ pub fn remove_leftovers(prefix: &str) {
 /// left alive (the last one out, also when the supervisor was killed and its children stopped on
 /// its death), the deployment's last files go too ([`remove_leftovers`]).
 pub fn leave() {
-    let Ok(c) = config() else { return };
-    remove_dead_nodes(&c);
-    if alive_nodes(&c).is_ok_and(|n| n == 0) {
-        remove_leftovers(&prefix());
+    if let Ok(c) = config() {
+        tidy(&c, &prefix());
+    }
+}
+
+/// Removes what dead processes of the deployment (`config`, named `prefix`) left and, when no
+/// process of it is alive, its last files: what every process and observer does as it leaves.
+pub fn tidy(config: &Config, prefix: &str) {
+    remove_dead_nodes(config);
+    if alive_nodes(config).is_ok_and(|n| n == 0) {
+        remove_leftovers(prefix);
     }
 }
 

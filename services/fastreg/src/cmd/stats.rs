@@ -173,9 +173,7 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     }
     if all.is_empty() {
         drop((pairs, poses, link, pairs_svc, poses_svc, link_svc, node));
-        if ipc::alive_nodes(&config).is_ok_and(|n| n == 0) {
-            ipc::remove_leftovers(&prefix);
-        }
+        ipc::tidy(&config, &prefix);
         anyhow::bail!("{no_fleet}: no message arrived in {:.0} s", start.elapsed().as_secs_f64());
     }
     println!("{}\nsensor → pair estimate, per source agent:\n{}", latency_table(&all), per_agent(&e2e));
@@ -195,9 +193,7 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     }
     // a stats reader that outlived the fleet leaves nothing behind
     drop((pairs, poses, link, pairs_svc, poses_svc, link_svc, node));
-    if ipc::alive_nodes(&config).is_ok_and(|n| n == 0) {
-        ipc::remove_leftovers(&prefix);
-    }
+    ipc::tidy(&config, &prefix);
     Ok(())
 }
 
