@@ -510,7 +510,7 @@ fn two_vehicles_recover_from_kills_of_any_process_including_the_links() {
         rng ^= rng << 13;
         rng ^= rng >> 7;
         rng ^= rng << 17;
-        let (tag, fleet) = if rng % 2 == 0 { ("veh-a", &a) } else { ("veh-b", &b) };
+        let (tag, fleet) = if rng.is_multiple_of(2) { ("veh-a", &a) } else { ("veh-b", &b) };
         let pool: Vec<&str> = names.iter().copied().filter(|n| tag == "veh-a" || *n != "matcher").collect();
         let name = pool[(rng >> 8) as usize % pool.len()];
         let Some(&victim) = pids(fleet, name).first() else { continue };
