@@ -140,6 +140,11 @@ impl PointCloud2<'_> {
             ));
         }
         let big = self.is_bigendian;
+        if w == 0 || h == 0 {
+            // no points, however many empty rows the header claims
+            let info = CloudInfo { points_in_message: 0, dropped_non_finite: 0, intensity_field: None };
+            return Ok((PointCloud::new(Vec::new()), info));
+        }
         let mut points = Vec::with_capacity(w * h);
         let mut dropped = 0;
         for r in 0..h {
@@ -251,6 +256,11 @@ mod tests {
             .to_cloud()
             .expect_err("datatype 9");
         assert!(e.contains("unknown datatype 9"), "{e}");
+        // four billion empty rows are no work (width 0, row_step 0)
+        let mut m = pc2(f(), 16, 0, false, &[]);
+        m.height = u32::MAX;
+        m.row_step = 0;
+        assert_eq!(m.to_cloud().expect("empty").0.len(), 0);
         // a huge width does not overflow or allocate
         let mut m = pc2(f(), 16, 3, false, &data);
         m.width = u32::MAX;

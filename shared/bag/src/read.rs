@@ -8,14 +8,13 @@ use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::Error;
 
 /// No single record (a message, a schema) may claim more than this; a corrupt length is refused
 /// before anything is allocated for it.
-pub const RECORD_LIMIT: usize = 1 << 30;
+pub const RECORD_LIMIT: usize = 256 << 20;
 
 /// A channel of the bag.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -51,6 +50,8 @@ pub struct Messages {
     /// The last message read, for errors: topic and index.
     last: Option<(Arc<str>, u64)>,
     offset: u64,
+    /// The bag's length: a read past it is a truncated bag, refused before anything is allocated.
+    len: u64,
     failed: bool,
 }
 
@@ -64,15 +65,17 @@ impl Messages {
     /// Opens `path`; `topics` limits the messages yielded (channels are known either way).
     pub fn open(path: &Path, topics: Option<&[String]>) -> Result<Self, Error> {
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        Ok(Self::over(path, Box::new(BufReader::with_capacity(1 << 20, file)), topics))
+        let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+        Ok(Self::over(path, Box::new(BufReader::with_capacity(1 << 20, file)), len, topics))
     }
 
     /// A bag already in memory; `name` names it in errors.
     pub fn from_bytes(name: &Path, bytes: Vec<u8>, topics: Option<&[String]>) -> Self {
-        Self::over(name, Box::new(std::io::Cursor::new(bytes)), topics)
+        let len = bytes.len() as u64;
+        Self::over(name, Box::new(std::io::Cursor::new(bytes)), len, topics)
     }
 
-    fn over(path: &Path, file: Box<dyn Read + Send>, topics: Option<&[String]>) -> Self {
+    fn over(path: &Path, file: Box<dyn Read + Send>, len: u64, topics: Option<&[String]>) -> Self {
         let options = LinearReaderOptions::default().with_record_length_limit(RECORD_LIMIT);
         Self {
             path: path.to_path_buf(),
@@ -84,6 +87,7 @@ impl Messages {
             topics: topics.map(<[String]>::to_vec),
             last: None,
             offset: 0,
+            len,
             failed: false,
         }
     }
@@ -116,6 +120,16 @@ impl Messages {
             };
             let (opcode, data) = match event {
                 LinearReadEvent::ReadRequest(n) => {
+                    // the reader asks for what a record header declares, before it is checked
+                    if n > RECORD_LIMIT {
+                        return Err(format!("a record claims {n} bytes (the limit is {RECORD_LIMIT})"));
+                    }
+                    if n as u64 > self.len.saturating_sub(self.offset) {
+                        return Err(format!(
+                            "the bag is truncated: a record needs {n} more bytes, {} are left",
+                            self.len.saturating_sub(self.offset)
+                        ));
+                    }
                     let got = self.file.read(self.reader.insert(n));
                     let got = match got {
                         Ok(g) => g,
@@ -127,61 +141,112 @@ impl Messages {
                 }
                 LinearReadEvent::Record { opcode, data } => (opcode, data),
             };
-            // a message of a topic not asked for is neither parsed nor copied
-            if opcode == mcap::records::op::MESSAGE && data.len() >= 2 {
-                let id = u16::from_le_bytes([data[0], data[1]]);
-                let wanted = match (&self.topics, self.channels.get(&id)) {
-                    (Some(t), Some(c)) => t.iter().any(|t| **t == *c.topic),
-                    _ => true,
-                };
-                if !wanted {
-                    *self.counts.entry(id).or_default() += 1;
-                    continue;
+            // only the three record types used here are parsed, by hand, every length checked
+            // against the record (the `mcap` crate's own parser reserves a string's declared
+            // length before looking at the bytes: a 4 GB allocation from a 30-byte record)
+            match opcode {
+                mcap::records::op::SCHEMA => {
+                    let mut r = Fields::new(data);
+                    let id = r.u16()?;
+                    let name = r.string()?;
+                    let encoding = r.string()?;
+                    self.schemas.insert(id, (name.into(), encoding.into()));
                 }
-            }
-            let record = match mcap::parse_record(opcode, data) {
-                Ok(r) => r,
-                Err(e) => return Err(format!("a corrupt record (opcode {opcode:#04x}): {e}")),
-            };
-            match record {
-                Record::Schema { header, .. } => {
-                    self.schemas.insert(header.id, (header.name.as_str().into(), header.encoding.as_str().into()));
-                }
-                Record::Channel(c) => {
-                    let (schema, schema_encoding) = if c.schema_id == 0 {
+                mcap::records::op::CHANNEL => {
+                    let mut r = Fields::new(data);
+                    let (id, schema_id) = (r.u16()?, r.u16()?);
+                    let topic = r.string()?;
+                    let message_encoding = r.string()?;
+                    let (schema, schema_encoding) = if schema_id == 0 {
                         (Arc::from(""), Arc::from(""))
                     } else {
-                        match self.schemas.get(&c.schema_id) {
+                        match self.schemas.get(&schema_id) {
                             Some(s) => s.clone(),
                             None => {
                                 return Err(format!(
-                                    "channel {} names schema {}, which the bag does not define before it",
-                                    c.topic, c.schema_id
+                                    "channel {topic} names schema {schema_id}, which the bag does not define before it"
                                 ));
                             }
                         }
                     };
                     let ch = Channel {
-                        topic: c.topic.as_str().into(),
+                        topic: topic.into(),
                         schema,
                         schema_encoding,
-                        message_encoding: c.message_encoding.as_str().into(),
+                        message_encoding: message_encoding.into(),
                     };
-                    self.channels.insert(c.id, ch);
+                    self.channels.insert(id, ch);
                 }
-                Record::Message { header, data } => {
-                    let Some(channel) = self.channels.get(&header.channel_id).cloned() else {
-                        return Err(format!("a message on channel {}, which is not defined", header.channel_id));
+                mcap::records::op::MESSAGE => {
+                    let mut r = Fields::new(data);
+                    let channel_id = r.u16()?;
+                    let _sequence = r.u32()?;
+                    let log_time = r.u64()?;
+                    let _publish_time = r.u64()?;
+                    let Some(channel) = self.channels.get(&channel_id).cloned() else {
+                        return Err(format!("a message on channel {channel_id}, which is not defined"));
                     };
-                    let n = self.counts.entry(header.channel_id).or_default();
+                    let n = self.counts.entry(channel_id).or_default();
                     let index = *n;
                     *n += 1;
+                    // a message of a topic not asked for is counted, not copied
+                    let wanted = self.topics.as_ref().is_none_or(|t| t.iter().any(|t| **t == *channel.topic));
+                    if !wanted {
+                        continue;
+                    }
                     self.last = Some((channel.topic.clone(), index));
-                    return Ok(Some(Message { channel, index, log_time_ns: header.log_time, data: data.into_owned() }));
+                    return Ok(Some(Message { channel, index, log_time_ns: log_time, data: r.rest().to_vec() }));
                 }
                 _ => {}
             }
         }
+    }
+}
+
+/// Little-endian fields of one MCAP record, each read checked against what the record holds.
+struct Fields<'a> {
+    b: &'a [u8],
+}
+
+impl<'a> Fields<'a> {
+    fn new(b: &'a [u8]) -> Self {
+        Self { b }
+    }
+
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], String> {
+        if n > self.b.len() {
+            return Err(format!("a corrupt record: {what} claims {n} bytes, {} are left", self.b.len()));
+        }
+        let (h, t) = self.b.split_at(n);
+        self.b = t;
+        Ok(h)
+    }
+
+    fn u16(&mut self) -> Result<u16, String> {
+        let b = self.take(2, "a u16")?;
+        Ok(u16::from_le_bytes([b[0], b[1]]))
+    }
+
+    fn u32(&mut self) -> Result<u32, String> {
+        let mut a = [0u8; 4];
+        a.copy_from_slice(self.take(4, "a u32")?);
+        Ok(u32::from_le_bytes(a))
+    }
+
+    fn u64(&mut self) -> Result<u64, String> {
+        let mut a = [0u8; 8];
+        a.copy_from_slice(self.take(8, "a u64")?);
+        Ok(u64::from_le_bytes(a))
+    }
+
+    fn string(&mut self) -> Result<String, String> {
+        let n = self.u32()? as usize;
+        let b = self.take(n, "a string")?;
+        String::from_utf8(b.to_vec()).map_err(|_| "a corrupt record: a string that is not UTF-8".to_string())
+    }
+
+    fn rest(&self) -> &'a [u8] {
+        self.b
     }
 }
 

@@ -145,6 +145,13 @@ pub fn node(name: &str, config: &Config) -> Result<Node<Svc>> {
         .create::<Svc>()
         .or_ipc(format!("creating node `{name}`"))?;
     owner_only(&config.global.prefix.to_string());
+    // a deployment without a supervisor (systemd units) gets its token file from its first process
+    if let Ok(token) = std::env::var(TOKEN_ENV) {
+        let p = prefix();
+        if !token_file(&p).exists() && config.global.prefix.to_string() == format!("{p}{token}_") {
+            let _ = write_token(&p, &token);
+        }
+    }
     Ok(node)
 }
 
