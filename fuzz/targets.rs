@@ -81,7 +81,10 @@ pub fn transform(data: &[u8]) {
 
 /// A ROS 2 bag (MCAP): every record read front to back, each message decoded as its schema says.
 pub fn ros2_bag(data: &[u8]) {
-    let m = fastreg_bag::read::Messages::from_bytes(Path::new("fuzz.mcap"), data.to_vec(), None);
+    // 16 MiB per record or chunk: the production limit (256 MiB) scales a decompression bomb's
+    // cost, not its outcome (refused once the limit is passed)
+    let m = fastreg_bag::read::Messages::from_bytes(Path::new("fuzz.mcap"), data.to_vec(), None)
+        .with_record_limit(16 << 20);
     for msg in m.take(256) {
         let Ok(msg) = msg else { break };
         message(&msg.channel.schema, &msg.data);

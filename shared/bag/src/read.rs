@@ -1,6 +1,12 @@
 //! Reading a bag front to back, one record at a time: chunks are decompressed (zstd, lz4) one at a
 //! time as the reader reaches them, so memory holds one chunk, whatever the bag's size. Bags
 //! without a summary or index (a recorder that was killed) read the same way.
+//!
+//! The `mcap` crate frames the file's top-level records (its sans-io `LinearReader`); the records
+//! used here (chunks, schemas, channels, messages) are parsed and decompressed here, every length
+//! checked against the bytes present. The crate's own record parser reserves a string's declared
+//! length before it reads it (4 GB for a 30-byte record), and its chunk decompression loops forever
+//! on a chunk whose data ends before its declared size (both found by the `ros2_bag` fuzz target).
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -8,12 +14,14 @@ use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use mcap::records::op;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::Error;
 
-/// No single record (a message, a schema) may claim more than this; a corrupt length is refused
-/// before anything is allocated for it.
+/// No single record (a message, a schema) nor a chunk's decompressed records may claim more than
+/// this; a corrupt length is refused before anything is allocated for it, and a decompression
+/// bomb after at most this much output.
 pub const RECORD_LIMIT: usize = 256 << 20;
 
 /// A channel of the bag.
@@ -37,21 +45,133 @@ pub struct Message {
     pub data: Vec<u8>,
 }
 
-/// The messages of a bag in file order (rosbag2 writes them in receive order), optionally only those
-/// of some topics (the others are skipped without being copied).
-pub struct Messages {
-    path: PathBuf,
-    file: Box<dyn Read + Send>,
-    reader: LinearReader,
+/// What the records read so far define: schemas, channels, per-topic counts.
+#[derive(Default)]
+struct State {
     schemas: HashMap<u16, (Arc<str>, Arc<str>)>,
     channels: HashMap<u16, Channel>,
     counts: HashMap<u16, u64>,
     topics: Option<Vec<String>>,
     /// The last message read, for errors: topic and index.
     last: Option<(Arc<str>, u64)>,
+}
+
+impl State {
+    /// A schema, channel or message record; a message of a wanted topic is returned.
+    fn record(&mut self, opcode: u8, data: &[u8]) -> Result<Option<Message>, String> {
+        let mut r = Fields::new(data);
+        match opcode {
+            op::SCHEMA => {
+                let id = r.u16()?;
+                let name = r.string()?;
+                let encoding = r.string()?;
+                self.schemas.insert(id, (name.into(), encoding.into()));
+            }
+            op::CHANNEL => {
+                let (id, schema_id) = (r.u16()?, r.u16()?);
+                let topic = r.string()?;
+                let message_encoding = r.string()?;
+                let (schema, schema_encoding) = if schema_id == 0 {
+                    (Arc::from(""), Arc::from(""))
+                } else {
+                    match self.schemas.get(&schema_id) {
+                        Some(s) => s.clone(),
+                        None => {
+                            return Err(format!(
+                                "channel {topic} names schema {schema_id}, which the bag does not define before it"
+                            ));
+                        }
+                    }
+                };
+                let ch =
+                    Channel { topic: topic.into(), schema, schema_encoding, message_encoding: message_encoding.into() };
+                self.channels.insert(id, ch);
+            }
+            op::MESSAGE => {
+                let channel_id = r.u16()?;
+                let _sequence = r.u32()?;
+                let log_time = r.u64()?;
+                let _publish_time = r.u64()?;
+                let Some(channel) = self.channels.get(&channel_id).cloned() else {
+                    return Err(format!("a message on channel {channel_id}, which is not defined"));
+                };
+                let n = self.counts.entry(channel_id).or_default();
+                let index = *n;
+                *n += 1;
+                // a message of a topic not asked for is counted, not copied
+                if self.topics.as_ref().is_some_and(|t| !t.iter().any(|t| **t == *channel.topic)) {
+                    return Ok(None);
+                }
+                self.last = Some((channel.topic.clone(), index));
+                return Ok(Some(Message { channel, index, log_time_ns: log_time, data: r.rest().to_vec() }));
+            }
+            _ => {}
+        }
+        Ok(None)
+    }
+}
+
+/// A chunk record's records, decompressed (at most `limit` bytes) and checked against its CRC.
+fn unchunk(data: &[u8], limit: usize) -> Result<Vec<u8>, String> {
+    let mut r = Fields::new(data);
+    let (_start, _end) = (r.u64()?, r.u64()?);
+    let size = r.u64()?;
+    let crc = r.u32()?;
+    let compression = r.string()?;
+    let compressed = r.u64()?;
+    let records = r.take(usize::try_from(compressed).unwrap_or(usize::MAX), "the chunk's records")?;
+    if size > limit as u64 {
+        return Err(format!("a chunk declares {size} bytes of records (the limit is {limit})"));
+    }
+    let size = size as usize;
+    let read_all = |mut d: Box<dyn Read + '_>| -> Result<Vec<u8>, String> {
+        let mut out = Vec::with_capacity(size.min(records.len().saturating_mul(64)));
+        // one byte more than declared tells a chunk that holds more than it says
+        d.by_ref()
+            .take(size as u64 + 1)
+            .read_to_end(&mut out)
+            .map_err(|e| format!("a corrupt {compression} chunk: {e}"))?;
+        Ok(out)
+    };
+    let out = match compression.as_str() {
+        "" => records.to_vec(),
+        "zstd" => {
+            read_all(Box::new(zstd::stream::read::Decoder::with_buffer(records).map_err(|e| format!("zstd: {e}"))?))?
+        }
+        "lz4" => read_all(Box::new(lz4::Decoder::new(records).map_err(|e| format!("lz4: {e}"))?))?,
+        other => return Err(format!("chunk compression `{other}` is not supported (zstd, lz4 or none)")),
+    };
+    if out.len() != size {
+        return Err(format!("a chunk declares {size} bytes of records and holds {}", out.len()));
+    }
+    if crc != 0 && crc32fast::hash(&out) != crc {
+        return Err("a chunk whose records do not match its CRC".into());
+    }
+    Ok(out)
+}
+
+/// The record at `pos` of a chunk's records: opcode, body, and where the next one starts.
+fn inner_record(buf: &[u8], pos: usize) -> Result<(u8, &[u8], usize), String> {
+    let mut r = Fields::new(&buf[pos..]);
+    let opcode = r.take(1, "a record's opcode")?[0];
+    let len = r.u64()?;
+    let body = r.take(usize::try_from(len).unwrap_or(usize::MAX), "a record in a chunk")?;
+    Ok((opcode, body, pos + 9 + body.len()))
+}
+
+/// The messages of a bag in file order (rosbag2 writes them in receive order), optionally only those
+/// of some topics (the others are skipped without being copied).
+pub struct Messages {
+    path: PathBuf,
+    file: Box<dyn Read + Send>,
+    reader: LinearReader,
+    state: State,
+    /// The chunk being read: its records and the position of the next.
+    chunk: Option<(Vec<u8>, usize)>,
     offset: u64,
     /// The bag's length: a read past it is a truncated bag, refused before anything is allocated.
     len: u64,
+    limit: usize,
     failed: bool,
 }
 
@@ -59,6 +179,11 @@ impl std::fmt::Debug for Messages {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Messages").field("path", &self.path).field("offset", &self.offset).finish_non_exhaustive()
     }
+}
+
+fn reader_options() -> LinearReaderOptions {
+    // chunks come whole and are decompressed here ([`unchunk`])
+    LinearReaderOptions::default().with_emit_chunks(true)
 }
 
 impl Messages {
@@ -76,31 +201,35 @@ impl Messages {
     }
 
     fn over(path: &Path, file: Box<dyn Read + Send>, len: u64, topics: Option<&[String]>) -> Self {
-        let options = LinearReaderOptions::default().with_record_length_limit(RECORD_LIMIT);
         Self {
             path: path.to_path_buf(),
             file,
-            reader: LinearReader::new_with_options(options),
-            schemas: HashMap::new(),
-            channels: HashMap::new(),
-            counts: HashMap::new(),
-            topics: topics.map(<[String]>::to_vec),
-            last: None,
+            reader: LinearReader::new_with_options(reader_options()),
+            state: State { topics: topics.map(<[String]>::to_vec), ..Default::default() },
+            chunk: None,
             offset: 0,
             len,
+            limit: RECORD_LIMIT,
             failed: false,
         }
     }
 
+    /// A lower record limit than [`RECORD_LIMIT`] (a process with less memory to give, the fuzz
+    /// harness).
+    pub fn with_record_limit(mut self, bytes: usize) -> Self {
+        self.limit = bytes.min(RECORD_LIMIT);
+        self
+    }
+
     /// The channels seen so far (all of them once the stream has ended).
     pub fn channels(&self) -> impl Iterator<Item = (&Channel, u64)> {
-        self.channels.iter().map(|(id, c)| (c, self.counts.get(id).copied().unwrap_or(0)))
+        self.state.channels.iter().map(|(id, c)| (c, self.state.counts.get(id).copied().unwrap_or(0)))
     }
 
     fn next_message(&mut self) -> Result<Option<Message>, Error> {
         self.next_inner().map_err(|what| {
             self.failed = true;
-            let after = match &self.last {
+            let after = match &self.state.last {
                 Some((t, i)) => format!("after message {i} of {t}"),
                 None => "before the first message".into(),
             };
@@ -110,6 +239,18 @@ impl Messages {
 
     fn next_inner(&mut self) -> Result<Option<Message>, String> {
         loop {
+            // the records of the chunk being read first
+            if let Some((buf, pos)) = self.chunk.take() {
+                if pos < buf.len() {
+                    let (opcode, body, next) = inner_record(&buf, pos)?;
+                    let m = self.state.record(opcode, body)?;
+                    self.chunk = Some((buf, next));
+                    if m.is_some() {
+                        return Ok(m);
+                    }
+                }
+                continue;
+            }
             let Some(event) = self.reader.next_event() else { return Ok(None) };
             let event = match event {
                 Ok(e) => e,
@@ -118,11 +259,11 @@ impl Messages {
                 }
                 Err(e) => return Err(format!("not a readable MCAP bag: {e}")),
             };
-            let (opcode, data) = match event {
+            match event {
                 LinearReadEvent::ReadRequest(n) => {
                     // the reader asks for what a record header declares, before it is checked
-                    if n > RECORD_LIMIT {
-                        return Err(format!("a record claims {n} bytes (the limit is {RECORD_LIMIT})"));
+                    if n > self.limit {
+                        return Err(format!("a record claims {n} bytes (the limit is {})", self.limit));
                     }
                     if n as u64 > self.len.saturating_sub(self.offset) {
                         return Err(format!(
@@ -130,74 +271,21 @@ impl Messages {
                             self.len.saturating_sub(self.offset)
                         ));
                     }
-                    let got = self.file.read(self.reader.insert(n));
-                    let got = match got {
+                    let got = match self.file.read(self.reader.insert(n)) {
                         Ok(g) => g,
                         Err(e) => return Err(format!("reading: {e}")),
                     };
                     self.offset += got as u64;
                     self.reader.notify_read(got);
-                    continue;
                 }
-                LinearReadEvent::Record { opcode, data } => (opcode, data),
-            };
-            // only the three record types used here are parsed, by hand, every length checked
-            // against the record (the `mcap` crate's own parser reserves a string's declared
-            // length before looking at the bytes: a 4 GB allocation from a 30-byte record)
-            match opcode {
-                mcap::records::op::SCHEMA => {
-                    let mut r = Fields::new(data);
-                    let id = r.u16()?;
-                    let name = r.string()?;
-                    let encoding = r.string()?;
-                    self.schemas.insert(id, (name.into(), encoding.into()));
+                LinearReadEvent::Record { opcode: op::CHUNK, data } => {
+                    self.chunk = Some((unchunk(data, self.limit)?, 0));
                 }
-                mcap::records::op::CHANNEL => {
-                    let mut r = Fields::new(data);
-                    let (id, schema_id) = (r.u16()?, r.u16()?);
-                    let topic = r.string()?;
-                    let message_encoding = r.string()?;
-                    let (schema, schema_encoding) = if schema_id == 0 {
-                        (Arc::from(""), Arc::from(""))
-                    } else {
-                        match self.schemas.get(&schema_id) {
-                            Some(s) => s.clone(),
-                            None => {
-                                return Err(format!(
-                                    "channel {topic} names schema {schema_id}, which the bag does not define before it"
-                                ));
-                            }
-                        }
-                    };
-                    let ch = Channel {
-                        topic: topic.into(),
-                        schema,
-                        schema_encoding,
-                        message_encoding: message_encoding.into(),
-                    };
-                    self.channels.insert(id, ch);
-                }
-                mcap::records::op::MESSAGE => {
-                    let mut r = Fields::new(data);
-                    let channel_id = r.u16()?;
-                    let _sequence = r.u32()?;
-                    let log_time = r.u64()?;
-                    let _publish_time = r.u64()?;
-                    let Some(channel) = self.channels.get(&channel_id).cloned() else {
-                        return Err(format!("a message on channel {channel_id}, which is not defined"));
-                    };
-                    let n = self.counts.entry(channel_id).or_default();
-                    let index = *n;
-                    *n += 1;
-                    // a message of a topic not asked for is counted, not copied
-                    let wanted = self.topics.as_ref().is_none_or(|t| t.iter().any(|t| **t == *channel.topic));
-                    if !wanted {
-                        continue;
+                LinearReadEvent::Record { opcode, data } => {
+                    if let Some(m) = self.state.record(opcode, data)? {
+                        return Ok(Some(m));
                     }
-                    self.last = Some((channel.topic.clone(), index));
-                    return Ok(Some(Message { channel, index, log_time_ns: log_time, data: r.rest().to_vec() }));
                 }
-                _ => {}
             }
         }
     }
