@@ -181,9 +181,10 @@ impl std::fmt::Debug for Messages {
     }
 }
 
-fn reader_options() -> LinearReaderOptions {
-    // chunks come whole and are decompressed here ([`unchunk`])
-    LinearReaderOptions::default().with_emit_chunks(true)
+fn reader_options(limit: usize) -> LinearReaderOptions {
+    // chunks come whole and are decompressed here ([`unchunk`]); the record limit also keeps the
+    // reader's own `opcode + length + len` from overflowing (a length near 2⁶⁴ panicked in it)
+    LinearReaderOptions::default().with_emit_chunks(true).with_record_length_limit(limit)
 }
 
 impl Messages {
@@ -204,7 +205,7 @@ impl Messages {
         Self {
             path: path.to_path_buf(),
             file,
-            reader: LinearReader::new_with_options(reader_options()),
+            reader: LinearReader::new_with_options(reader_options(RECORD_LIMIT)),
             state: State { topics: topics.map(<[String]>::to_vec), ..Default::default() },
             chunk: None,
             offset: 0,
@@ -215,9 +216,10 @@ impl Messages {
     }
 
     /// A lower record limit than [`RECORD_LIMIT`] (a process with less memory to give, the fuzz
-    /// harness).
+    /// harness); before the first read.
     pub fn with_record_limit(mut self, bytes: usize) -> Self {
         self.limit = bytes.min(RECORD_LIMIT);
+        self.reader = LinearReader::new_with_options(reader_options(self.limit));
         self
     }
 
