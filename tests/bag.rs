@@ -140,15 +140,8 @@ restart = "never"
         std::fs::write(&file, fleet).expect("fleet file");
         let rec = d.join(format!("{layout}-rec.mcap"));
         let logs = d.join(format!("{layout}-logs"));
-        let mut up = Command::new(common::bin("fastreg"))
-            .args(["fleet", "up"])
-            .arg(&file)
-            .arg("--logs")
-            .arg(&logs)
-            .arg("--record")
-            .arg(&rec)
-            .spawn()
-            .expect("fleet up");
+        let token = fastreg_messages::ipc::new_token();
+        let mut up = common::fleet_up(&file, &logs, &token, &["--record".as_ref(), rec.as_os_str()]);
         let t = std::time::Instant::now();
         let status = loop {
             if let Some(s) = up.try_wait().expect("wait") {

@@ -81,3 +81,22 @@ pub fn deployment_files(prefix: &str) -> Vec<String> {
     }
     out
 }
+
+/// `fastreg fleet up FILE --logs LOGS [EXTRA…]` with the deployment's `token`, so that the test's
+/// own nodes (opened with `ipc::deployment(prefix, Some(token))`) join the fleet before it starts.
+pub fn fleet_up(
+    file: &std::path::Path,
+    logs: &std::path::Path,
+    token: &str,
+    extra: &[&std::ffi::OsStr],
+) -> std::process::Child {
+    Command::new(bin("fastreg"))
+        .env(fastreg_messages::ipc::TOKEN_ENV, token)
+        .args(["fleet", "up"])
+        .arg(file)
+        .arg("--logs")
+        .arg(logs)
+        .args(extra)
+        .spawn()
+        .expect("fleet up")
+}

@@ -324,14 +324,7 @@ restart = "never"
     let node = ipc::node("folder_test", &config).expect("node");
     let svc = ipc::pairs_service(&node).expect("pairs");
     let sub = svc.subscriber_builder().create().expect("subscriber");
-    let mut up = std::process::Command::new(common::bin("fastreg"))
-        .env(ipc::TOKEN_ENV, &token)
-        .args(["fleet", "up"])
-        .arg(&file)
-        .arg("--logs")
-        .arg(d.join("logs"))
-        .spawn()
-        .expect("fleet up");
+    let mut up = common::fleet_up(&file, &d.join("logs"), &token, &[]);
     let t = Instant::now();
     let mut got = None;
     while got.is_none() && t.elapsed() < Duration::from_secs(60) {
@@ -489,13 +482,7 @@ restart = "never"
     );
     let file = d.join("fleet.toml");
     std::fs::write(&file, fleet).expect("fleet file");
-    let mut up = std::process::Command::new(common::bin("fastreg"))
-        .args(["fleet", "up"])
-        .arg(&file)
-        .arg("--logs")
-        .arg(d.join("logs"))
-        .spawn()
-        .expect("fleet up");
+    let mut up = common::fleet_up(&file, &d.join("logs"), &fastreg_messages::ipc::new_token(), &[]);
     let t = Instant::now();
     let ingest = loop {
         if let Some(&p) = common::children_named(up.id(), "ingest").first()
@@ -563,14 +550,7 @@ args = ["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0",
     let node = ipc::node("stray_test", &config).expect("node");
     let svc = ipc::pairs_service(&node).expect("pairs");
     let sub = svc.subscriber_builder().create().expect("subscriber");
-    let mut up = std::process::Command::new(common::bin("fastreg"))
-        .env(ipc::TOKEN_ENV, &token)
-        .args(["fleet", "up"])
-        .arg(&file)
-        .arg("--logs")
-        .arg(d.join("logs"))
-        .spawn()
-        .expect("fleet up");
+    let mut up = common::fleet_up(&file, &d.join("logs"), &token, &[]);
     // two strays with the fleet's prefix: a matcher (the pairs' publisher) and another one
     let stray = |name: &str| {
         std::process::Command::new(common::bin("fastreg"))

@@ -16,24 +16,6 @@ use fastreg_bag::{FrameReader, Plan, Selection};
 
 const FRAMES: usize = 100;
 
-const REWRITE: &str = r#"
-import sys
-from mcap.reader import make_reader
-from mcap.writer import Writer, CompressionType
-src, dst, mode = sys.argv[1:4]
-with open(src, "rb") as f, open(dst, "wb") as o:
-    w = Writer(o, chunk_size=4 << 20, compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[mode])
-    w.start(profile="ros2")
-    schemas, channels = {}, {}
-    for schema, channel, message in make_reader(f).iter_messages():
-        if schema.id not in schemas:
-            schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-        if channel.id not in channels:
-            channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
-        w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
-    w.finish()
-"#;
-
 fn python(args: &[&str]) {
     let out = Command::new("python3").args(args).output().expect("python3");
     assert!(out.status.success(), "python3 {args:?}: {}", String::from_utf8_lossy(&out.stderr));
@@ -54,7 +36,7 @@ fn make_bags(tool: &Path, real: &Path, dir: &Path) -> Vec<(String, PathBuf)> {
     let plain = bags[0].1.display().to_string();
     for mode in ["zstd", "lz4"] {
         let out = dir.join(format!("plain-{mode}.mcap"));
-        python(&["-c", REWRITE, &plain, &out.display().to_string(), mode]);
+        fastreg_testkit::rewrite_bag(Path::new(&plain), &out, mode, 4 << 20);
         bags.push((format!("plain, {mode} chunks"), out));
     }
     bags

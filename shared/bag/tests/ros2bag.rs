@@ -8,29 +8,6 @@ use fastreg_bag::plan::{FrameReader, Plan, PoseTopic, Selection};
 use fastreg_bag::read::{Messages, topics};
 use fastreg_registration::io;
 
-/// Rewrites a bag with the Python `mcap` writer: `zstd`, `lz4` or `none` chunk compression, or
-/// `unchunked` (no chunks, no index, no summary).
-const REWRITE: &str = r#"
-import sys
-from mcap.reader import make_reader
-from mcap.writer import Writer, CompressionType, IndexType
-src, dst, mode = sys.argv[1:4]
-with open(src, "rb") as f, open(dst, "wb") as o:
-    if mode == "unchunked":
-        w = Writer(o, use_chunking=False, index_types=IndexType.NONE, use_summary_offsets=False, use_statistics=False)
-    else:
-        w = Writer(o, chunk_size=1 << 20, compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[mode])
-    w.start(profile="ros2")
-    schemas, channels = {}, {}
-    for schema, channel, message in make_reader(f).iter_messages():
-        if schema.id not in schemas:
-            schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-        if channel.id not in channels:
-            channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
-        w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
-    w.finish()
-"#;
-
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("fastreg-bag-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -123,7 +100,7 @@ fn compressed_chunked_and_unindexed_bags_read_alike() {
     assert_eq!(reference.len(), 6);
     for mode in ["zstd", "lz4", "none", "unchunked"] {
         let out = dir.join(format!("{mode}.mcap"));
-        run(Command::new("python3").args(["-c", REWRITE]).arg(&bag).arg(&out).arg(mode));
+        fastreg_testkit::rewrite_bag(&bag, &out, mode, 1 << 20);
         let got: Vec<(String, Vec<u8>)> = Messages::open(&out, None)
             .expect("open")
             .map(|m| m.map(|m| (m.channel.topic.to_string(), m.data)))

@@ -60,3 +60,37 @@ pub fn ros2bag_or_skip() -> Option<PathBuf> {
     }
     Some(tool)
 }
+
+/// Rewrites a bag with the Python `mcap` writer (an independent writer): `zstd`, `lz4` or `none`
+/// chunk compression in chunks of about `chunk_bytes`, or `unchunked` (no chunks, index or summary).
+pub fn rewrite_bag(src: &std::path::Path, dst: &std::path::Path, mode: &str, chunk_bytes: usize) {
+    const REWRITE: &str = r#"
+import sys
+from mcap.reader import make_reader
+from mcap.writer import Writer, CompressionType, IndexType
+src, dst, mode, chunk = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+with open(src, "rb") as f, open(dst, "wb") as o:
+    if mode == "unchunked":
+        w = Writer(o, use_chunking=False, index_types=IndexType.NONE, use_summary_offsets=False, use_statistics=False)
+    else:
+        w = Writer(o, chunk_size=chunk, compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[mode])
+    w.start(profile="ros2")
+    schemas, channels = {}, {}
+    for schema, channel, message in make_reader(f).iter_messages():
+        if schema.id not in schemas:
+            schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+        if channel.id not in channels:
+            channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
+        w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
+    w.finish()
+"#;
+    let out = std::process::Command::new("python3")
+        .args(["-c", REWRITE])
+        .arg(src)
+        .arg(dst)
+        .arg(mode)
+        .arg(chunk_bytes.to_string())
+        .output()
+        .expect("python3 runs");
+    assert!(out.status.success(), "rewriting {} ({mode}): {}", src.display(), String::from_utf8_lossy(&out.stderr));
+}

@@ -75,14 +75,7 @@ pub fn run(files: &[PathBuf], as_json: bool) -> Result<()> {
         {
             match fastreg_bag::read::describe(f) {
                 Ok(topics) => bag_info(f, &topics, as_json, &mut out),
-                Err(e) => {
-                    failed += 1;
-                    if as_json {
-                        out.push(json!({"file": f, "error": e.to_string()}));
-                    } else {
-                        eprintln!("fastreg: error: {e}");
-                    }
-                }
+                Err(e) => report(f, &e.to_string(), as_json, &mut out, &mut failed),
             }
             continue;
         }
@@ -142,14 +135,7 @@ pub fn run(files: &[PathBuf], as_json: bool) -> Result<()> {
                     }
                 }
             }
-            Err(e) => {
-                failed += 1;
-                if as_json {
-                    out.push(json!({"file": f, "error": e.to_string()}));
-                } else {
-                    eprintln!("fastreg: error: {e}");
-                }
-            }
+            Err(e) => report(f, &e.to_string(), as_json, &mut out, &mut failed),
         }
     }
     if as_json {
@@ -159,6 +145,16 @@ pub fn run(files: &[PathBuf], as_json: bool) -> Result<()> {
         bail!("{failed} of {} files could not be read", files.len());
     }
     Ok(())
+}
+
+/// A file that could not be read: an error entry (JSON) or line (text), counted.
+fn report(f: &std::path::Path, e: &str, as_json: bool, out: &mut Vec<serde_json::Value>, failed: &mut usize) {
+    *failed += 1;
+    if as_json {
+        out.push(json!({"file": f, "error": e}));
+    } else {
+        eprintln!("fastreg: error: {e}");
+    }
 }
 
 /// What `info` prints of one cloud (the fields it read, for a bag's message).
