@@ -522,3 +522,41 @@ fn eval_summary_matches_its_records() {
     let (w, h) = png_size(&std::fs::read(o.join("pairs.png")).expect("pairs.png"));
     assert!(w == 1000 && h % 500 == 0 && h >= 500, "{w}×{h}");
 }
+
+/// `simulate --sensors`: each vehicle's cloud comes from its own lidar, and the assignment is
+/// written beside the snippet; a bad list is refused by name.
+#[test]
+fn simulate_with_a_sensor_mix_writes_each_vehicles_lidar() {
+    let d = temp_dir("cli-sensors");
+    let ds = d.to_str().expect("utf8");
+    let args = ["simulate", "--out", ds, "--split", "test", "--snippets", "1", "--frames", "1", "--vehicles", "3"];
+    let out = run("fastreg", &[&args[..], &["--sensors", "vlp16"]].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let dir = d.join("test");
+    let tsv = std::fs::read_dir(&dir)
+        .expect("test folder")
+        .map(|e| e.expect("entry").path())
+        .find(|p| p.to_string_lossy().ends_with(".sensors.tsv"))
+        .expect("the sensor table");
+    let text = std::fs::read_to_string(&tsv).expect("table");
+    assert_eq!(text.lines().count(), 4, "{text}");
+    assert!(text.lines().skip(1).all(|l| l.split('\t').nth(1) == Some("vlp16")), "{text}");
+    let snippet = tsv.to_string_lossy().replace(".sensors.tsv", ".hdf5");
+    let f = fastreg_datasets::codd::CoddFile::open(std::path::Path::new(&snippet)).expect("snippet");
+    let l = fastreg_datasets::sim::lidar::Sensor::Vlp16.model();
+    for c in f.read_frame(0).expect("frame 0") {
+        assert!(!c.is_empty() && c.len() <= l.rays_per_sweep, "{}", c.len());
+        // every return lies on one of the 16 lasers
+        for p in c.points.iter().step_by(101) {
+            let r = (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+            if r < 2.0 {
+                continue;
+            }
+            let el = f64::from((p.z / r).asin()).to_degrees();
+            assert!((0..16).any(|k| (l.elevation_deg(k) - el).abs() < 0.5), "elevation {el}");
+        }
+    }
+    let out = run("fastreg", &[&args[..], &["--sensors", "vlp16:0"]].concat());
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--sensors"), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -142,6 +142,12 @@ pub struct SimulateArgs {
     /// Fraction of returns dropped; CODD drops none.
     #[arg(long, default_value_t = 0.0)]
     pub dropout: f64,
+    /// Give each vehicle its own lidar: `mix` (VLP-16, HDL-32E, HDL-64E, CODD's 64, OS1-128-like,
+    /// equally likely), one name, or a weighted list (`vlp16:2,hdl64e:1`); one lidar in five sits
+    /// on a pole (4–6 m), the others on the roof (1.7–2.0 m). Each snippet's assignment is written
+    /// beside it (`*.sensors.tsv`). Default: CODD's lidar on every vehicle (the default data set).
+    #[arg(long)]
+    pub sensors: Option<String>,
     /// Rewrite files that already exist (otherwise they are kept, so an interrupted run resumes).
     #[arg(long)]
     pub overwrite: bool,

@@ -2,7 +2,8 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use fastreg_datasets::codd::{PAIR_FRAMES, write_snippet};
-use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
+use fastreg_datasets::sim::lidar::SensorMix;
+use fastreg_datasets::sim::snippet::{SnippetConfig, sensor_table, sensor_table_text, simulate};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style, parse_towns, split_maps};
 use fastreg_registration::rng::SplitMix;
@@ -16,6 +17,7 @@ fn default_count(split: &str) -> usize {
 }
 
 pub fn run(a: &SimulateArgs) -> Result<()> {
+    let mix = a.sensors.as_deref().map(SensorMix::parse).transpose().map_err(|e| anyhow::anyhow!("--sensors: {e}"))?;
     let splits: Vec<&str> = if a.split == "all" { vec!["train", "val", "test"] } else { vec![a.split.as_str()] };
     let mut jobs = Vec::new();
     for split in &splits {
@@ -63,10 +65,15 @@ pub fn run(a: &SimulateArgs) -> Result<()> {
         }
         cfg.lidar.noise_std = a.noise;
         cfg.lidar.dropout = a.dropout;
+        cfg.sensors = mix.clone();
         bar.set_message(format!("{split} map {map} ({}) {v} vehicles", map_style(map).name()));
         let snip = simulate(town, &cfg, &|_| bar.inc(1));
         let tmp = path.with_extension("hdf5.part");
         write_snippet(&tmp, &snip)?;
+        if cfg.sensors.is_some() {
+            let table = path.with_extension("sensors.tsv");
+            std::fs::write(&table, sensor_table_text(&sensor_table(&cfg, v)))?;
+        }
         std::fs::rename(&tmp, &path)?;
     }
     bar.finish_and_clear();

@@ -9,7 +9,7 @@ use nalgebra::Isometry3;
 use fastreg_registration::rng::SplitMix;
 
 use super::bvh::Bvh;
-use super::lidar::{LidarModel, Obb};
+use super::lidar::{LidarModel, Obb, Sensor, SensorMix};
 use super::mesh::{Label, V3};
 use super::town::Town;
 use crate::codd::{Snippet, get_transform};
@@ -26,6 +26,9 @@ pub struct SnippetConfig {
     /// Spawn points lie within this distance of one random waypoint (m); CODD: range / 2 = 50.
     pub spawn_radius: f64,
     pub lidar: LidarModel,
+    /// Each vehicle's own lidar, drawn from this mix (`lidar` then gives only noise and dropout);
+    /// `None`: every vehicle carries `lidar` (CODD, the default data set).
+    pub sensors: Option<SensorMix>,
     pub seed: u64,
     /// Frames whose sweeps are cast; `None` casts every frame (CODD). FastReg pairs only frames
     /// 0, 25, 50, 75, 100, so casting just those gives the same pairs ~25× faster; the other frames
@@ -47,6 +50,7 @@ impl Default for SnippetConfig {
             pedestrians: None,
             spawn_radius: 50.0,
             lidar: LidarModel::default(),
+            sensors: None,
             seed: 0,
             scan_frames: None,
             turn_smoothing_s: None,
@@ -317,19 +321,34 @@ impl<T: Borrow<Town>> Drive<T> {
             .collect()
     }
 
+    /// Vehicle `vehicle`'s sensor (`None`: the one model every vehicle carries).
+    pub fn sensor(&self, vehicle: usize) -> Option<Sensor> {
+        self.cfg.sensors.as_ref().map(|m| m.pick(self.cfg.seed, vehicle, &self.cfg.lidar).0)
+    }
+
+    /// Vehicle `vehicle`'s lidar.
+    pub fn lidar(&self, vehicle: usize) -> std::borrow::Cow<'_, LidarModel> {
+        match &self.cfg.sensors {
+            Some(m) => std::borrow::Cow::Owned(m.pick(self.cfg.seed, vehicle, &self.cfg.lidar).1),
+            None => std::borrow::Cow::Borrowed(&self.cfg.lidar),
+        }
+    }
+
     /// Vehicle `vehicle`'s sweep at `frame`; `cast: false` gives the pose and box with no points.
     pub fn sweep(&self, frame: usize, vehicle: usize, cast: bool) -> Sweep {
         let (a, p) = (&self.vehicles[vehicle], self.vtraj[frame][vehicle]);
         let gp = ground_pose(self.town.borrow(), p.0, p.1, p.2);
         let body = get_transform(&gp.map(|v| v as f32)).unwrap_or_else(|_| Isometry3::identity());
-        // CODD mount: z = 2·ext.z + max(ext.x, ext.y)·tan 25° above the vehicle origin
-        let mount = 2.0 * a.half.z + a.half.x.max(a.half.y) * 25f64.to_radians().tan();
+        let lidar = self.lidar(vehicle);
+        // CODD mount: z = 2·ext.z + max(ext.x, ext.y)·tan 25° above the vehicle origin, unless the
+        // lidar names its own height
+        let mount = lidar.mount_height_m.unwrap_or(2.0 * a.half.z + a.half.x.max(a.half.y) * 25f64.to_radians().tan());
         let lp = body * nalgebra::Point3::new(0.0, 0.0, mount);
         let lidar_pose = [lp.x as f32, lp.y as f32, lp.z as f32, gp[3] as f32, gp[4] as f32, gp[5] as f32];
         let world_from_lidar = get_transform(&lidar_pose).unwrap_or_else(|_| Isometry3::identity());
         let seed = self.cfg.seed.wrapping_mul(1_000_003).wrapping_add((frame * 64 + vehicle) as u64);
         let points = if cast {
-            self.cfg.lidar.scan(&self.bvh, &self.movers(frame), &world_from_lidar, Some(vehicle), seed)
+            lidar.scan(&self.bvh, &self.movers(frame), &world_from_lidar, Some(vehicle), seed)
         } else {
             Vec::new()
         };
@@ -347,6 +366,28 @@ impl<T: Borrow<Town>> Drive<T> {
     }
 }
 
+/// Each vehicle's lidar of a mixed snippet as `(vehicle, sensor, mount height)`, the record
+/// written beside the snippet (`*.sensors.tsv`) so that evaluation knows which sensor saw which
+/// cloud; empty without a mix.
+pub fn sensor_table(cfg: &SnippetConfig, vehicles: usize) -> Vec<(usize, Sensor, f64)> {
+    let Some(mix) = &cfg.sensors else { return Vec::new() };
+    (0..vehicles)
+        .map(|v| {
+            let (s, m) = mix.pick(cfg.seed, v, &cfg.lidar);
+            (v, s, m.mount_height_m.unwrap_or(f64::NAN))
+        })
+        .collect()
+}
+
+/// The sensor table as text: a header line, then `vehicle<TAB>sensor<TAB>mount_m` per vehicle.
+pub fn sensor_table_text(table: &[(usize, Sensor, f64)]) -> String {
+    let mut s = String::from("vehicle\tsensor\tmount_m\n");
+    for (v, sensor, h) in table {
+        s.push_str(&format!("{v}\t{sensor}\t{h:.3}\n"));
+    }
+    s
+}
+
 /// Simulates one snippet in `town`: the whole [`Drive`], every frame's sweeps cast (or those of
 /// `cfg.scan_frames`).
 pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sync)) -> Snippet {
@@ -362,4 +403,82 @@ pub fn simulate(town: &Town, cfg: &SnippetConfig, progress: &(dyn Fn(usize) + Sy
         progress(frame);
     }
     snip
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::lidar::Sensor;
+    use crate::sim::{TOWN_HALF, map_style};
+
+    /// A lidar that names its mount height sits that high above the vehicle's ground point, along
+    /// the vehicle's up axis: on the same vehicle at the same instant, a 5 m mount is 3 m above a
+    /// 2 m one.
+    #[test]
+    fn a_named_mount_height_places_the_lidar() {
+        let town = Town::generate(map_style(21), 21, TOWN_HALF);
+        let cfg = |h: f64| SnippetConfig {
+            frames: 2,
+            vehicles: Some(2),
+            pedestrians: Some(0),
+            lidar: LidarModel { mount_height_m: Some(h), ..Sensor::Vlp16.model() },
+            ..Default::default()
+        };
+        let (roof, pole) = (Drive::plan(&town, &cfg(2.0)), Drive::plan(&town, &cfg(5.0)));
+        assert_eq!(roof.sensor(0), None);
+        for v in 0..2 {
+            let (a, b) = (roof.sweep(1, v, false).lidar_pose, pole.sweep(1, v, false).lidar_pose);
+            // 3 m apart along the vehicle's up axis (tilted on a slope), the same orientation
+            let d = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
+            assert!((d - 3.0).abs() < 1e-3 && b[2] - a[2] > 2.9, "vehicle {v}: {a:?} {b:?}");
+            assert_eq!(a[3..], b[3..]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod mix_tests {
+    use super::*;
+    use crate::sim::lidar::Sensor;
+    use crate::sim::{TOWN_HALF, map_style};
+
+    /// In a mixed fleet each vehicle casts with its own sensor: a VLP-16's cloud holds at most its
+    /// 30 000 rays and only its 16 elevations; the same drive without a mix is CODD's.
+    #[test]
+    fn each_vehicle_of_a_mixed_drive_casts_with_its_own_sensor() {
+        let town = Town::generate(map_style(21), 21, TOWN_HALF);
+        let cfg = SnippetConfig {
+            frames: 1,
+            vehicles: Some(3),
+            pedestrians: Some(0),
+            sensors: Some(SensorMix::parse("vlp16:1,hdl64e:1").expect("mix")),
+            ..Default::default()
+        };
+        let d = Drive::plan(&town, &cfg);
+        let plain = Drive::plan(&town, &SnippetConfig { sensors: None, ..cfg.clone() });
+        for v in 0..3 {
+            let s = d.sensor(v).expect("a sensor");
+            let pts = d.sweep(0, v, true).points;
+            let l = s.model();
+            assert!(!pts.is_empty() && pts.len() <= l.rays_per_sweep, "{s}: {}", pts.len());
+            if s == Sensor::Vlp16 {
+                // every return lies within 0.1° of one of the 16 lasers
+                for p in pts.iter().step_by(97) {
+                    let r = (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+                    let el = f64::from((p.z / r).asin()).to_degrees();
+                    assert!((0..16).any(|c| (l.elevation_deg(c) - el).abs() < 0.1), "{el}");
+                }
+            }
+            assert!(plain.sweep(0, v, true).points.len() <= 50_000);
+        }
+        let table = sensor_table(&cfg, 3);
+        assert_eq!(
+            table.iter().map(|t| Some(t.1)).collect::<Vec<_>>(),
+            (0..3).map(|v| d.sensor(v)).collect::<Vec<_>>()
+        );
+        let text = sensor_table_text(&table);
+        assert_eq!(text.lines().count(), 4);
+        assert!(text.starts_with("vehicle\tsensor\tmount_m\n0\t"), "{text}");
+        assert!(sensor_table(&SnippetConfig::default(), 3).is_empty());
+    }
 }
