@@ -560,3 +560,24 @@ fn simulate_with_a_sensor_mix_writes_each_vehicles_lidar() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--sensors"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// `register --thin-source/--thin-target SENSOR:RINGS`: the real KITTI pair with either side thinned
+/// to 32 of its 64 rings still registers; a ring count that does not divide the sensor's is refused.
+#[test]
+fn register_thins_a_cloud_to_fewer_rings() {
+    let Some(r) = reference() else { return };
+    let k = r.join("data/real/kitti-ppp");
+    let (src, tgt, gt) =
+        (k.join("000005.bin"), k.join("000000.bin"), k.join("target_from_source_000005_to_000000.txt"));
+    let (src, tgt, gt) = (src.to_str().expect("utf8"), tgt.to_str().expect("utf8"), gt.to_str().expect("utf8"));
+    for side in ["--thin-source", "--thin-target"] {
+        let out = run("fastreg", &["register", src, tgt, "--gt", gt, "--json", side, "hdl64e:32"]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        assert_eq!(v["success"], true, "{side}: {v}");
+    }
+    let out = run("fastreg", &["register", src, tgt, "--thin-source", "hdl64e:48"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--thin-source hdl64e:48") && err.contains("64 lasers"), "{err}");
+}

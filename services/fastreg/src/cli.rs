@@ -195,6 +195,13 @@ pub struct RegisterArgs {
     pub no_refit: bool,
     #[arg(long)]
     pub json: bool,
+    /// Thin the source to fewer laser rings first, as a sparser lidar would see it: `SENSOR:RINGS`
+    /// (`hdl64e:16` for a KITTI scan; the lasers are told apart by elevation, the sensor's table).
+    #[arg(long)]
+    pub thin_source: Option<String>,
+    /// The same for the target.
+    #[arg(long)]
+    pub thin_target: Option<String>,
     /// Write the pair as a recording (MCAP) that Foxglove and rerun open: both voxelised clouds,
     /// the keypoints, the inlier lines, the estimate and its TF (source = agent 1, target = agent 0
     /// = ego), and the ground truth when `--gt` is given; a Foxglove layout goes beside it.

@@ -25,8 +25,8 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
     fr.cfg.ransac.seed = a.seed;
     fr.cfg.ransac.refit = !a.no_refit;
     let gt = a.gt.as_deref().map(parse_pose).transpose()?;
-    let src = super::read_cloud(&a.source)?;
-    let tgt = super::read_cloud(&a.target)?;
+    let src = thin(super::read_cloud(&a.source)?, a.thin_source.as_deref(), "--thin-source")?;
+    let tgt = thin(super::read_cloud(&a.target)?, a.thin_target.as_deref(), "--thin-target")?;
     if let Some(out) = &a.record {
         super::not_an_input(out, &[&a.source, &a.target])?;
     }
@@ -90,6 +90,20 @@ pub fn run(a: &RegisterArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `cloud` thinned to `SENSOR:RINGS` (`hdl64e:16`), or as it is.
+fn thin(
+    cloud: fastreg_registration::PointCloud,
+    spec: Option<&str>,
+    flag: &str,
+) -> Result<fastreg_registration::PointCloud> {
+    let Some(spec) = spec else { return Ok(cloud) };
+    let (sensor, rings) =
+        spec.split_once(':').ok_or_else(|| anyhow::anyhow!("{flag} {spec}: expected SENSOR:RINGS"))?;
+    let sensor: fastreg_datasets::sim::lidar::Sensor = sensor.parse().map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
+    let rings: usize = rings.parse().map_err(|_| anyhow::anyhow!("{flag} {spec}: `{rings}` is not a ring count"))?;
+    sensor.model().thin_to_rings(&cloud, rings).map_err(|e| anyhow::anyhow!("{flag} {spec}: {e}"))
 }
 
 /// The pair as a recording: target = agent 0 = ego, source = agent 1, stamped now.

@@ -236,6 +236,32 @@ impl LidarModel {
         self.lower_fov_deg + (self.upper_fov_deg - self.lower_fov_deg) * channel as f64 / (self.channels - 1) as f64
     }
 
+    /// The laser that most likely fired a point of this sensor (in its frame): the one of nearest
+    /// elevation.
+    pub fn laser_of(&self, p: &Point) -> usize {
+        let r = (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+        let el = if r > 0.0 { f64::from((p.z / r).asin()).to_degrees() } else { 0.0 };
+        (0..self.channels)
+            .min_by(|&a, &b| (self.elevation_deg(a) - el).abs().total_cmp(&(self.elevation_deg(b) - el).abs()))
+            .unwrap_or(0)
+    }
+
+    /// A cloud of this sensor as a sparser one of the same field of view would see it: the points
+    /// of every `channels / rings`-th laser, lasers told apart by elevation (`rings` divides
+    /// `channels`).
+    pub fn thin_to_rings(
+        &self,
+        cloud: &fastreg_registration::PointCloud,
+        rings: usize,
+    ) -> Result<fastreg_registration::PointCloud, String> {
+        if rings == 0 || rings > self.channels || !self.channels.is_multiple_of(rings) {
+            return Err(format!("{rings} rings: must divide the sensor's {} lasers", self.channels));
+        }
+        let step = self.channels / rings;
+        let kept = cloud.points.iter().filter(|p| self.laser_of(p).is_multiple_of(step)).copied().collect();
+        Ok(fastreg_registration::PointCloud::new(kept))
+    }
+
     /// One sweep from `world_from_lidar`; points in the lidar frame. Objects with `skip_id` (the ego
     /// vehicle) are not seen. Deterministic for a seed (noise and dropout only).
     pub fn scan(
@@ -378,6 +404,26 @@ mod tests {
         for bad in ["", "vlp16:0", "vlp16:x", "hdl99"] {
             assert!(SensorMix::parse(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn thinning_keeps_every_other_ring() {
+        let l = Sensor::Hdl64e.model();
+        let pose = Isometry3::translation(0.0, 0.0, 2.0);
+        let pts = fastreg_registration::PointCloud::new(l.scan(&ground_and_wall(), &[], &pose, None, 0));
+        let lasers = |c: &fastreg_registration::PointCloud| {
+            let mut v: Vec<usize> = c.points.iter().map(|p| l.laser_of(p)).collect();
+            v.sort_unstable();
+            v.dedup();
+            v
+        };
+        let all = lasers(&pts);
+        let half = l.thin_to_rings(&pts, 32).expect("32 rings");
+        let quarter = l.thin_to_rings(&pts, 16).expect("16 rings");
+        assert!(lasers(&half).iter().all(|k| k % 2 == 0) && lasers(&quarter).iter().all(|k| k % 4 == 0));
+        assert_eq!(lasers(&half).len(), all.iter().filter(|k| *k % 2 == 0).count());
+        assert!(quarter.len() < half.len() && half.len() < pts.len());
+        assert!(l.thin_to_rings(&pts, 48).is_err() && l.thin_to_rings(&pts, 0).is_err());
     }
 
     #[test]
