@@ -101,43 +101,16 @@ fn fleet_up_replays_bags_in_every_layout_and_records_poses_that_match_the_odomet
         let prefix = format!("bag{layout}{}_", std::process::id());
         let _leftovers = common::Leftovers(vec![prefix.clone()]);
         let idle = ["--idle-exit-s", "3"];
-        let fleet = format!(
-            r#"prefix = "{prefix}"
-weights = "{}"
-
-[[process]]
-name = "fusion"
-binary = "fastreg-fusion"
-args = ["--ego", "0", "{}", "{}"]
-
-[[process]]
-name = "matcher"
-binary = "fastreg-matcher"
-args = ["--ego", "0", "--global-deadline-ms", "0", "{}", "{}"]
-
-[[process]]
-name = "encoder"
-binary = "fastreg-encoder"
-args = ["{}", "{}"]
-start_delay_s = 0.3
-
-[[process]]
-name = "ingest"
-binary = "fastreg-ingest"
-args = ["--source", "mcap:{}", "--frames", "0", "--start-delay-s", "2"]
-restart = "never"
-"#,
-            fastreg_testkit::shipped_weights().display(),
-            idle[0],
-            idle[1],
-            idle[0],
-            idle[1],
-            idle[0],
-            idle[1],
-            bag.display()
-        );
+        let source = format!("mcap:{}", bag.display());
         let file = d.join(format!("{layout}.toml"));
-        std::fs::write(&file, fleet).expect("fleet file");
+        common::FleetToml::new(&prefix, &fastreg_testkit::shipped_weights())
+            .process("fusion", "fastreg-fusion", &["--ego", "0", idle[0], idle[1]])
+            .process("matcher", "fastreg-matcher", &["--ego", "0", "--global-deadline-ms", "0", idle[0], idle[1]])
+            .process("encoder", "fastreg-encoder", &idle)
+            .delay(0.3)
+            .process("ingest", "fastreg-ingest", &["--source", &source, "--frames", "0", "--start-delay-s", "2"])
+            .restart("never")
+            .write(&file);
         let rec = d.join(format!("{layout}-rec.mcap"));
         let logs = d.join(format!("{layout}-logs"));
         let token = fastreg_messages::ipc::new_token();

@@ -100,3 +100,37 @@ pub fn fleet_up(
         .spawn()
         .expect("fleet up")
 }
+
+/// A fleet description for a test: the prefix, the weights, then processes in start order.
+#[derive(Debug)]
+pub struct FleetToml(String);
+
+impl FleetToml {
+    pub fn new(prefix: &str, weights: &std::path::Path) -> Self {
+        Self(format!("prefix = {prefix:?}\nweights = {:?}\n", weights.display().to_string()))
+    }
+
+    /// A process `name` running `binary` with `args`.
+    pub fn process(mut self, name: &str, binary: &str, args: &[&str]) -> Self {
+        let args: Vec<String> = args.iter().map(|a| format!("{a:?}")).collect();
+        self.0 += &format!("\n[[process]]\nname = {name:?}\nbinary = {binary:?}\nargs = [{}]\n", args.join(", "));
+        self
+    }
+
+    /// The last process's `start_delay_s`.
+    pub fn delay(mut self, s: f64) -> Self {
+        self.0 += &format!("start_delay_s = {s:?}\n");
+        self
+    }
+
+    /// The last process's restart policy (`never`, `always`, `on-failure`).
+    pub fn restart(mut self, policy: &str) -> Self {
+        self.0 += &format!("restart = {policy:?}\n");
+        self
+    }
+
+    /// Writes the description to `path`.
+    pub fn write(&self, path: &std::path::Path) {
+        std::fs::write(path, &self.0).expect("fleet file");
+    }
+}

@@ -293,31 +293,19 @@ fn fleet_up_registers_a_real_kitti_pair_from_a_folder_source() {
     let prefix = format!("folder{}_", std::process::id());
     let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let weights = reference.join("checkpoints/fastreg-kitti-checkpoint.pth");
-    let fleet = format!(
-        r#"prefix = "{prefix}"
-weights = "{}"
-
-[[process]]
-name = "matcher"
-binary = "fastreg-matcher"
-args = ["--ego", "0", "--global-deadline-ms", "0"]
-
-[[process]]
-name = "encoder"
-binary = "fastreg-encoder"
-start_delay_s = 0.3
-
-[[process]]
-name = "ingest"
-binary = "fastreg-ingest"
-args = ["--agents", "0,1", "--source", "folder:{}", "--frames", "1", "--rate-hz", "0", "--start-delay-s", "2"]
-restart = "never"
-"#,
-        weights.display(),
-        d.join("scans").display()
-    );
+    let source = format!("folder:{}", d.join("scans").display());
     let file = d.join("fleet.toml");
-    std::fs::write(&file, fleet).expect("fleet file");
+    common::FleetToml::new(&prefix, &weights)
+        .process("matcher", "fastreg-matcher", &["--ego", "0", "--global-deadline-ms", "0"])
+        .process("encoder", "fastreg-encoder", &[])
+        .delay(0.3)
+        .process(
+            "ingest",
+            "fastreg-ingest",
+            &["--agents", "0,1", "--source", &source, "--frames", "1", "--rate-hz", "0", "--start-delay-s", "2"],
+        )
+        .restart("never")
+        .write(&file);
     // the deployment's token, given to `fleet up`, so that this test's node joins it first
     let token = ipc::new_token();
     let config = ipc::deployment(&prefix, Some(&token)).expect("config");
@@ -453,35 +441,19 @@ fn kill_9_of_a_process_and_of_the_supervisor_leaves_no_files() {
     let d = common::temp_dir("kill9");
     let prefix = format!("knine{}_", std::process::id());
     let _leftovers = common::Leftovers(vec![prefix.clone()]);
-    let fleet = format!(
-        r#"prefix = "{prefix}"
-weights = "{}"
-
-[[process]]
-name = "fusion"
-binary = "fastreg-fusion"
-args = ["--ego", "0"]
-
-[[process]]
-name = "matcher"
-binary = "fastreg-matcher"
-args = ["--ego", "0"]
-
-[[process]]
-name = "encoder"
-binary = "fastreg-encoder"
-start_delay_s = 0.3
-
-[[process]]
-name = "ingest"
-binary = "fastreg-ingest"
-args = ["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0", "--start-delay-s", "0.5"]
-restart = "never"
-"#,
-        fastreg_testkit::shipped_weights().display()
-    );
     let file = d.join("fleet.toml");
-    std::fs::write(&file, fleet).expect("fleet file");
+    common::FleetToml::new(&prefix, &fastreg_testkit::shipped_weights())
+        .process("fusion", "fastreg-fusion", &["--ego", "0"])
+        .process("matcher", "fastreg-matcher", &["--ego", "0"])
+        .process("encoder", "fastreg-encoder", &[])
+        .delay(0.3)
+        .process(
+            "ingest",
+            "fastreg-ingest",
+            &["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0", "--start-delay-s", "0.5"],
+        )
+        .restart("never")
+        .write(&file);
     let mut up = common::fleet_up(&file, &d.join("logs"), &fastreg_messages::ipc::new_token(), &[]);
     let t = Instant::now();
     let ingest = loop {
@@ -522,29 +494,17 @@ fn a_stray_process_with_the_prefix_cannot_take_the_fleets_slots() {
     let d = common::temp_dir("stray");
     let prefix = format!("stray{}_", std::process::id());
     let _leftovers = common::Leftovers(vec![prefix.clone()]);
-    let fleet = format!(
-        r#"prefix = "{prefix}"
-weights = "{}"
-
-[[process]]
-name = "matcher"
-binary = "fastreg-matcher"
-args = ["--ego", "0"]
-
-[[process]]
-name = "encoder"
-binary = "fastreg-encoder"
-start_delay_s = 0.3
-
-[[process]]
-name = "ingest"
-binary = "fastreg-ingest"
-args = ["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0", "--start-delay-s", "0.5"]
-"#,
-        fastreg_testkit::shipped_weights().display()
-    );
     let file = d.join("fleet.toml");
-    std::fs::write(&file, fleet).expect("fleet file");
+    common::FleetToml::new(&prefix, &fastreg_testkit::shipped_weights())
+        .process("matcher", "fastreg-matcher", &["--ego", "0"])
+        .process("encoder", "fastreg-encoder", &[])
+        .delay(0.3)
+        .process(
+            "ingest",
+            "fastreg-ingest",
+            &["--agents", "0,1", "--frames", "100", "--rate-hz", "2", "--repeat", "0", "--start-delay-s", "0.5"],
+        )
+        .write(&file);
     let token = ipc::new_token();
     let config = ipc::deployment(&prefix, Some(&token)).expect("config");
     let node = ipc::node("stray_test", &config).expect("node");

@@ -32,16 +32,19 @@ fn write(path: &Path, text: &str) {
     std::fs::write(path, text).expect("write");
 }
 
+/// A link configuration: `me` exports `export` (`"1"`, `"1, 3"`) and maps the peer's `remote` agents
+/// to the same ids.
 fn link_toml(
     me: &str,
-    export: u32,
+    export: &str,
     peer: &str,
-    remote: u32,
+    remote: &[u32],
     certs: &Path,
     listen: u16,
     connect: Option<u16>,
 ) -> String {
     let connect = connect.map(|p| format!("\"tls/127.0.0.1:{p}\"")).unwrap_or_default();
+    let agents: Vec<String> = remote.iter().map(|r| format!("{{ remote = {r}, local = {r} }}")).collect();
     format!(
         r#"vehicle = "{me}"
 export = [{export}]
@@ -55,8 +58,9 @@ cert = "{c}/{me}.pem"
 key = "{c}/{me}.key"
 [[peer]]
 name = "{peer}"
-agents = [{{ remote = {remote}, local = {remote} }}]
+agents = [{}]
 "#,
+        agents.join(", "),
         c = certs.display()
     )
 }
@@ -175,8 +179,8 @@ fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
     let (pa, pb) = (free_port(), free_port());
     let (link_a, link_b) = (root.join("link-a.toml"), root.join("link-b.toml"));
     // veh-a connects to veh-b (so it is veh-a's link that must reconnect after the cut)
-    write(&link_a, &link_toml("veh-a", 0, "veh-b", 1, &certs, pa, Some(pb)));
-    write(&link_b, &link_toml("veh-b", 1, "veh-a", 0, &certs, pb, None));
+    write(&link_a, &link_toml("veh-a", "0", "veh-b", &[1], &certs, pa, Some(pb)));
+    write(&link_b, &link_toml("veh-b", "1", "veh-a", &[0], &certs, pb, None));
     let pid = std::process::id();
     let (prefix_a, prefix_b) = (format!("lka{pid}_"), format!("lkb{pid}_"));
     // declared before the fleets and nodes, so dropped after them, also when the test fails
@@ -390,37 +394,44 @@ const SIGINT: i32 = 2;
 const SIGKILL: i32 = 9;
 const SIGSTOP: i32 = 19;
 
-/// A link configuration exporting `export` and mapping the peer's `remote` agents to the same ids.
-fn chaos_link_toml(
-    me: &str,
-    export: &str,
-    peer: &str,
-    remote: &[u32],
-    certs: &Path,
-    listen: u16,
-    connect: Option<u16>,
-) -> String {
-    let connect = connect.map(|p| format!("\"tls/127.0.0.1:{p}\"")).unwrap_or_default();
-    let agents: Vec<String> = remote.iter().map(|r| format!("{{ remote = {r}, local = {r} }}")).collect();
-    format!(
-        "vehicle = \"{me}\"\nexport = [{export}]\nmax_age_ms = 1500\nhello_ms = 300\nlisten = [\"tls/127.0.0.1:{listen}\"]\nconnect = [{connect}]\n[tls]\nca = \"{c}/ca.pem\"\ncert = \"{c}/{me}.pem\"\nkey = \"{c}/{me}.key\"\n[[peer]]\nname = \"{peer}\"\nagents = [{}]\n",
-        agents.join(", "),
-        c = certs.display()
-    )
-}
-
 /// A vehicle's fleet for the chaos run: every process restarts (ingest on the shared sensor clock
 /// resumes at the current frame).
-fn chaos_fleet_toml(prefix: &str, ego: Option<u32>, agents: &str, link: &Path, weights: &Path) -> String {
-    let mut s = format!("prefix = \"{prefix}\"\nweights = \"{}\"\n", weights.display());
+fn chaos_fleet(prefix: &str, ego: Option<u32>, agents: &str, link: &Path, weights: &Path) -> common::FleetToml {
+    let mut f = common::FleetToml::new(prefix, weights);
     if let Some(e) = ego {
-        s += &format!("[[process]]\nname = \"matcher\"\nbinary = \"fastreg-matcher\"\nargs = [\"--ego\", \"{e}\"]\n");
+        f = f.process("matcher", "fastreg-matcher", &["--ego", &e.to_string()]);
     }
-    s += &format!(
-        "[[process]]\nname = \"encoder\"\nbinary = \"fastreg-encoder\"\nstart_delay_s = 0.3\n[[process]]\nname = \"link\"\nbinary = \"fastreg-link\"\nargs = [\"--config\", \"{}\"]\nrestart = \"always\"\n[[process]]\nname = \"ingest\"\nbinary = \"fastreg-ingest\"\nargs = [\"--agents\", \"{agents}\", \"--vehicles\", \"4\", \"--source\", \"sim\", \"--map\", \"21\", \"--seed\", \"3\", \"--rate-hz\", \"2\", \"--frames\", \"60\", \"--repeat\", \"0\", \"--epoch-unix-s\", \"0\", \"--start-delay-s\", \"0\"]\n",
-        link.display()
-    );
-    s
+    let link = link.display().to_string();
+    f.process("encoder", "fastreg-encoder", &[])
+        .delay(0.3)
+        .process("link", "fastreg-link", &["--config", &link])
+        .restart("always")
+        .process(
+            "ingest",
+            "fastreg-ingest",
+            &[
+                "--agents",
+                agents,
+                "--vehicles",
+                "4",
+                "--source",
+                "sim",
+                "--map",
+                "21",
+                "--seed",
+                "3",
+                "--rate-hz",
+                "2",
+                "--frames",
+                "60",
+                "--repeat",
+                "0",
+                "--epoch-unix-s",
+                "0",
+                "--start-delay-s",
+                "0",
+            ],
+        )
 }
 
 fn rss_kb(pid: i32) -> Option<u64> {
@@ -446,15 +457,15 @@ fn two_vehicles_recover_from_kills_of_any_process_including_the_links() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (pa, pb) = (free_port(), free_port());
     let (link_a, link_b) = (root.join("link-a.toml"), root.join("link-b.toml"));
-    write(&link_a, &chaos_link_toml("veh-a", "0", "veh-b", &[1, 3], &certs, pa, Some(pb)));
-    write(&link_b, &chaos_link_toml("veh-b", "1, 3", "veh-a", &[0], &certs, pb, None));
+    write(&link_a, &link_toml("veh-a", "0", "veh-b", &[1, 3], &certs, pa, Some(pb)));
+    write(&link_b, &link_toml("veh-b", "1, 3", "veh-a", &[0], &certs, pb, None));
     let pid = std::process::id();
     let (prefix_a, prefix_b) = (format!("cha{pid}_"), format!("chb{pid}_"));
     let _leftovers = common::Leftovers(vec![prefix_a.clone(), prefix_b.clone()]);
     let weights = fastreg_testkit::shipped_weights();
     let (fleet_a, fleet_b) = (root.join("fleet-a.toml"), root.join("fleet-b.toml"));
-    write(&fleet_a, &chaos_fleet_toml(&prefix_a, Some(0), "0,2", &link_a, &weights));
-    write(&fleet_b, &chaos_fleet_toml(&prefix_b, None, "1,3", &link_b, &weights));
+    chaos_fleet(&prefix_a, Some(0), "0,2", &link_a, &weights).write(&fleet_a);
+    chaos_fleet(&prefix_b, None, "1,3", &link_b, &weights).write(&fleet_b);
     let (token_a, token_b) = (ipc::new_token(), ipc::new_token());
     let config = ipc::deployment(&prefix_a, Some(&token_a)).expect("config");
     let node = ipc::node("chaos_test", &config).expect("node");

@@ -97,14 +97,10 @@ pub fn new_token() -> String {
     let random = std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut b)).is_ok();
     if !random {
         // no urandom: the clock and pid still keep two deployments apart
-        let x = now_ns_for_token() ^ (u64::from(std::process::id()) << 40);
+        let x = crate::realtime_ns() as u64 ^ (u64::from(std::process::id()) << 40);
         b = x.to_le_bytes();
     }
     b.iter().map(|v| format!("{v:02x}")).collect()
-}
-
-fn now_ns_for_token() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// The token file of the deployment `prefix` (the owner's alone; removed with the deployment).

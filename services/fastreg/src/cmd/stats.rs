@@ -101,11 +101,11 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     let no_fleet = format!(
         "no fleet is running under the iceoryx2 prefix `{prefix}` (start one with `fastreg fleet up` or `fastreg demo --prefix`)"
     );
+    catch_signals();
     let mut config = ipc::observe(&prefix)?;
     if ipc::alive_nodes(&config)? == 0 {
         eprintln!("stats: {no_fleet}; waiting for one");
         // a fleet that starts later has a token of its own: wait for its token file (or a bare one)
-        catch_signals();
         let wait = Instant::now();
         let limit = if a.duration_s > 0.0 { a.duration_s } else { 15.0 };
         while !stop_requested() && wait.elapsed().as_secs_f64() < limit {
@@ -124,7 +124,6 @@ pub fn run(a: &StatsArgs) -> Result<()> {
     let link_svc = ipc::link_service(&node)?;
     let link = link_svc.subscriber_builder().create().or_ipc("link subscriber")?;
     let mut link_status: Option<fastreg_messages::LinkStatusMsg> = None;
-    catch_signals();
     let start = Instant::now();
     let t0 = fastreg_messages::now_ns();
     let mut all: Vec<[u64; STAGES]> = Vec::new();
