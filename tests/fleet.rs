@@ -66,8 +66,32 @@ fn pairs(text: &str) -> Vec<Row> {
 /// every stage's latency is reported.
 #[test]
 fn demo_registers_pairs_and_a_late_agent_joins() {
-    let text = demo(&[]);
+    let rec = common::temp_dir("demo-record").join("demo.mcap");
+    let text = demo(&["--record", rec.to_str().expect("utf8")]);
     let p = pairs(&text);
+    // the recording (`--record`): every kind of message, the pairs with the agents the table has
+    let msgs: Vec<fastreg_bag::read::Message> = fastreg_bag::read::Messages::open(&rec, None)
+        .expect("the recording")
+        .collect::<Result<_, _>>()
+        .expect("it reads to the end");
+    let count = |t: &str| msgs.iter().filter(|m| &*m.channel.topic == t).count();
+    for t in [
+        "/fastreg/agent_0/cloud",
+        "/fastreg/agent_1/keypoints",
+        "/fastreg/pairs",
+        "/fastreg/poses",
+        "/tf",
+        "/fastreg/ground_truth",
+    ] {
+        assert!(count(t) > 0, "no {t} in the recording");
+    }
+    assert!(
+        count("/fastreg/pairs") * 2 >= p.len(),
+        "{} recorded pairs, {} in the table",
+        count("/fastreg/pairs"),
+        p.len()
+    );
+    assert!(fastreg_bag::record::layout_path(&rec).is_file());
     assert!(!p.is_empty(), "{text}");
     assert!(p.iter().all(|r| r.target == 0), "ego policy: every pair targets agent 0\n{text}");
     // a track starts only from a verified global registration (published when it is in time)

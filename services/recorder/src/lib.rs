@@ -2,7 +2,7 @@
 //! keypoints, the global registrations' inliers, the pair estimates and the fused poses) and writes
 //! it as a ROS 2 MCAP that Foxglove and rerun open (`fastreg_bag::record`), with the ground-truth
 //! tree when the clouds carry one. It only listens: a slow disk loses the oldest messages (the
-//! services overflow safely), never slows the fleet. On SIGINT/SIGTERM, or after `--idle-exit-s`, it
+//! services overflow safely), and a publisher never waits for it. On SIGINT/SIGTERM, or after `--idle-exit-s`, it
 //! writes the summary and index and exits.
 
 use std::collections::{BTreeMap, BTreeSet};
