@@ -247,8 +247,11 @@ fn ingest_names_bad_messages_and_keeps_the_other_agents() {
     let prefix = format!("bagbad{}_", std::process::id());
     let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let ingest = |bag: &Path, extra: &[&str]| {
-        let mut c = Command::new(common::bin("fastreg-ingest"));
-        c.env(fastreg_messages::ipc::PREFIX_ENV, &prefix)
+        // the CLI's ingest subcommand: `cargo test` builds the bins of packages with integration
+        // tests only, and `fastreg` is one
+        let mut c = Command::new(common::bin("fastreg"));
+        c.arg("ingest")
+            .env(fastreg_messages::ipc::PREFIX_ENV, &prefix)
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .args(["--source", &format!("mcap:{}", bag.display()), "--frames", "0", "--rate-hz", "0"])
