@@ -561,21 +561,29 @@ fn simulate_with_a_sensor_mix_writes_each_vehicles_lidar() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--sensors"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
-/// `register --thin-source/--thin-target SENSOR:RINGS`: the real KITTI pair with either side thinned
-/// to 32 of its 64 rings still registers; a ring count that does not divide the sensor's is refused.
+/// `register --thin-source/--thin-target SENSOR:RINGS` with the shipped weights: every real pair
+/// registers with either side thinned by laser to 32 and to 16 rings and the other at full density
+/// (the KITTI pair's HDL-64E to 32 and 16, the HDL-32E pair to 16); a ring count that does not
+/// divide the sensor's is refused.
 #[test]
 fn register_thins_a_cloud_to_fewer_rings() {
     let Some(r) = reference() else { return };
     let k = r.join("data/real/kitti-ppp");
-    let (src, tgt, gt) =
-        (k.join("000005.bin"), k.join("000000.bin"), k.join("target_from_source_000005_to_000000.txt"));
-    let (src, tgt, gt) = (src.to_str().expect("utf8"), tgt.to_str().expect("utf8"), gt.to_str().expect("utf8"));
-    for side in ["--thin-source", "--thin-target"] {
-        let out = run("fastreg", &["register", src, tgt, "--gt", gt, "--json", side, "hdl64e:32"]);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
-        assert_eq!(v["success"], true, "{side}: {v}");
+    let h = r.join("data/real/hdl32");
+    let s = |p: std::path::PathBuf| p.to_str().expect("utf8").to_string();
+    let kitti =
+        (s(k.join("000005.bin")), s(k.join("000000.bin")), s(k.join("target_from_source_000005_to_000000.txt")));
+    let hdl = (s(h.join("source.ply")), s(h.join("target.ply")), s(h.join("T_target_source.txt")));
+    let cases = [(&kitti, "hdl64e:32"), (&kitti, "hdl64e:16"), (&hdl, "hdl32e:16")];
+    for ((src, tgt, gt), thin) in cases {
+        for side in ["--thin-source", "--thin-target"] {
+            let out = run("fastreg", &["register", src, tgt, "--gt", gt, "--json", side, thin]);
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+            assert_eq!(v["success"], true, "{src} {side} {thin}: {v}");
+        }
     }
+    let (src, tgt) = (kitti.0.as_str(), kitti.1.as_str());
     let out = run("fastreg", &["register", src, tgt, "--thin-source", "hdl64e:48"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);

@@ -463,6 +463,11 @@ pub struct EvalArgs {
     /// RANSAC seed (results are deterministic for a seed).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The cross-sensor matrix instead: DATA holds one rendering of the same snippets per sensor
+    /// (`DATA/<sensor>/<split>/`, from `fastreg simulate --sensors <sensor>` with the same towns and
+    /// seeds), and every pair is registered for every (source sensor, target sensor) of these.
+    #[arg(long, value_delimiter = ',')]
+    pub cross_sensors: Vec<String>,
     /// Skip the ICP-from-identity baseline.
     #[arg(long)]
     pub no_icp_baseline: bool,

@@ -315,6 +315,59 @@ pub fn map_png(path: &Path, p: &MapPanel, size: u32) -> Result<()> {
     Ok(())
 }
 
+/// One heat map: `values[row][column]` in [0, 1] (NaN: no pairs), rows and columns named.
+pub struct HeatPanel<'a> {
+    pub title: &'a str,
+    pub rows: &'a [String],
+    pub columns: &'a [String],
+    pub row_label: &'a str,
+    pub column_label: &'a str,
+    pub values: Vec<Vec<f64>>,
+}
+
+/// Red at `lo` and below to green at 1, each cell printed with its value.
+fn heat_colour(v: f64, lo: f64) -> RGBColor {
+    if !v.is_finite() {
+        return RGBColor(220, 220, 220);
+    }
+    let x = ((v - lo) / (1.0 - lo)).clamp(0.0, 1.0);
+    let mix = |a: f64, b: f64| (a + (b - a) * x) as u8;
+    RGBColor(mix(215.0, 60.0), mix(48.0, 170.0), mix(39.0, 80.0))
+}
+
+/// Draws heat maps side by side into a `width × height` PNG; colours span [`lo`, 1].
+pub fn heatmap_png(path: &Path, panels: &[HeatPanel], lo: f64, width: u32, height: u32) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
+    root.fill(&WHITE)?;
+    for (area, p) in root.split_evenly((1, panels.len().max(1))).iter().zip(panels) {
+        let (w, h) = area.dim_in_pixel();
+        let (left, top, right, bottom) = (110i32, 50i32, 20i32, 60i32);
+        let (nr, nc) = (p.rows.len().max(1) as i32, p.columns.len().max(1) as i32);
+        let (cw, ch) = ((w as i32 - left - right) / nc, (h as i32 - top - bottom) / nr);
+        area.draw(&Text::new(p.title, (left, 12), ("sans-serif", 20)))?;
+        for (i, row) in p.values.iter().enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                let (x, y) = (left + j as i32 * cw, top + i as i32 * ch);
+                area.draw(&Rectangle::new([(x, y), (x + cw - 2, y + ch - 2)], heat_colour(v, lo).filled()))?;
+                let label = if v.is_finite() { format!("{v:.3}") } else { "-".into() };
+                area.draw(&Text::new(label, (x + cw / 2 - 22, y + ch / 2 - 8), ("sans-serif", 17).into_font()))?;
+            }
+        }
+        for (i, name) in p.rows.iter().enumerate() {
+            area.draw(&Text::new(name.as_str(), (8, top + i as i32 * ch + ch / 2 - 8), ("sans-serif", 15)))?;
+        }
+        for (j, name) in p.columns.iter().enumerate() {
+            let at = (left + j as i32 * cw + cw / 2 - 25, top + nr * ch + 6);
+            area.draw(&Text::new(name.as_str(), at, ("sans-serif", 15)))?;
+        }
+        let desc = format!("rows: {}, columns: {}", p.row_label, p.column_label);
+        area.draw(&Text::new(desc, (left, h as i32 - 24), ("sans-serif", 14)))?;
+    }
+    root.present().with_context(|| path.display().to_string())?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

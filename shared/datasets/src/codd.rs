@@ -1,7 +1,8 @@
 //! CODD (Arnold et al., cooperative driving data set; semantics §9): HDF5 snippets of simultaneous lidar
 //! sweeps from every vehicle, read and written in CODD's layout, and the paper's pair protocol.
 //!
-//! Layout (all gzip 9, h5py's automatic chunking): `point_cloud` float16 `[frames, vehicles, 50000, 4]`
+//! Layout (all gzip 9, h5py's automatic chunking): `point_cloud` float16 `[frames, vehicles, N, 4]`, N = 50000
+//! (wider when a denser simulated lidar needs it),
 //! (x, y, z, intensity in the lidar frame, zero-padded), `lidar_pose` float32 `[frames, vehicles, 6]`
 //! (x, y, z, pitch, yaw, roll in degrees, lidar in the world), `vehicle_boundingbox` float32
 //! `[frames, vehicles, 8]`, `pedestrian_boundingbox` float32 `[frames, pedestrians, 8]`.
@@ -51,7 +52,8 @@ pub fn get_transform(p: &[f32; 6]) -> Result<Pose> {
 /// One snippet in memory, as the simulator produces it.
 #[derive(Clone, Debug, Default)]
 pub struct Snippet {
-    /// `clouds[frame][vehicle]`, lidar frame, at most [`CODD_POINTS`] each.
+    /// `clouds[frame][vehicle]`, lidar frame; the slots are [`CODD_POINTS`] wide, or as wide as the
+    /// largest cloud.
     pub clouds: Vec<Vec<Vec<Point>>>,
     /// `[frame][vehicle]`: x, y, z, pitch, yaw, roll (degrees).
     pub lidar_pose: Vec<Vec<[f32; 6]>>,
@@ -114,18 +116,22 @@ pub fn write_snippet(path: &Path, s: &Snippet) -> Result<()> {
     let frames = s.clouds.len();
     let vehicles = s.clouds.first().map_or(0, Vec::len);
     let peds = s.pedestrian_bbox.first().map_or(0, Vec::len);
-    let mut pc = Vec::with_capacity(frames * vehicles * CODD_POINTS * 8);
+    // CODD's 50 000 points per cloud, or more for a denser lidar's snippet (readers take N from the shape)
+    let width = s.clouds.iter().flatten().map(Vec::len).fold(CODD_POINTS, usize::max);
+    if (vehicles * width * 8) as u64 > MAX_FRAME_BYTES {
+        return Err(Error::Invalid(format!(
+            "frames of {vehicles} clouds of up to {width} points exceed the {MAX_FRAME_BYTES}-byte frame limit"
+        )));
+    }
+    let mut pc = Vec::with_capacity(frames * vehicles * width * 8);
     for f in &s.clouds {
         for c in f {
-            if c.len() > CODD_POINTS {
-                return Err(Error::Invalid(format!("a cloud has {} points, CODD holds {CODD_POINTS}", c.len())));
-            }
             for p in c {
                 for v in [p.x, p.y, p.z, p.intensity] {
                     pc.extend_from_slice(&half::f16::from_f32(v).to_le_bytes());
                 }
             }
-            pc.resize(pc.len() + (CODD_POINTS - c.len()) * 8, 0);
+            pc.resize(pc.len() + (width - c.len()) * 8, 0);
         }
     }
     let flat =
@@ -137,7 +143,7 @@ pub fn write_snippet(path: &Path, s: &Snippet) -> Result<()> {
         let chunks = guess_chunk(&shape, ts);
         b.create_dataset(name).with_raw_data(dt, bytes, n).with_shape(&shape).with_chunks(&chunks).with_deflate(9);
     };
-    add("point_cloud", f16_type(), pc, vec![frames as u64, vehicles as u64, CODD_POINTS as u64, 4], 2);
+    add("point_cloud", f16_type(), pc, vec![frames as u64, vehicles as u64, width as u64, 4], 2);
     add("lidar_pose", f32_type(), poses, vec![frames as u64, vehicles as u64, 6], 4);
     add("vehicle_boundingbox", f32_type(), flat(&s.vehicle_bbox), vec![frames as u64, vehicles as u64, 8], 4);
     add("pedestrian_boundingbox", f32_type(), flat(&s.pedestrian_bbox), vec![frames as u64, peds as u64, 8], 4);
@@ -360,5 +366,36 @@ mod tests {
         assert_eq!(map_of(Path::new("/x/m10v11p5s3.hdf5")), Some(10));
         assert_eq!(map_of(Path::new("m2v3p1s0.hdf5")), Some(2));
         assert_eq!(map_of(Path::new("other.hdf5")), None);
+    }
+
+    /// A denser lidar's cloud (60 000 points) widens the slots; every cloud reads back whole, the
+    /// raw pair through the split reader as well.
+    #[test]
+    fn wide_clouds_widen_the_slots_and_read_back() {
+        let dir = std::env::temp_dir().join(format!("fastreg-codd-wide-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let cloud = |n: usize, z: f32| -> Vec<Point> {
+            (0..n).map(|i| Point::new(1.0 + (i % 300) as f32 * 0.1, 1.0 + (i / 300) as f32 * 0.1, z, 0.5)).collect()
+        };
+        let s = Snippet {
+            clouds: vec![vec![cloud(60_000, 1.0), cloud(1_000, 2.0)]],
+            lidar_pose: vec![vec![[0.0; 6], [5.0, 0.0, 0.0, 0.0, 0.0, 0.0]]],
+            vehicle_bbox: vec![vec![[0.0; 8]; 2]],
+            pedestrian_bbox: vec![vec![]],
+        };
+        let path = dir.join("m1v2p0s0.hdf5");
+        write_snippet(&path, &s).expect("write");
+        let f = CoddFile::open(&path).expect("open");
+        let frame = f.read_frame(0).expect("frame");
+        assert_eq!((frame[0].len(), frame[1].len()), (60_000, 1_000));
+        let split = crate::split::Split::load(&dir).expect("split");
+        let mut r = crate::split::Reader::with_cache(&split, 0.3, usize::MAX);
+        let (src, tgt, gt) = r.raw_clouds(0).expect("raw pair");
+        assert_eq!((src.len(), tgt.len()), (60_000, 1_000));
+        assert!((gt.translation.vector.x + 5.0).abs() < 1e-4, "{gt}");
+        // the second read comes from memory, the same clouds
+        assert_eq!(r.raw_clouds(0).expect("again").0, src);
+        assert!(r.cached_bytes() > 0);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -51,6 +51,8 @@ pub struct Reader<'a> {
     voxel: f64,
     /// (file, frame, vehicle) → voxelised cloud.
     cache: HashMap<(usize, usize, usize), PointCloud>,
+    /// The same for [`Reader::raw_clouds`] (one budget for both).
+    raw: HashMap<(usize, usize, usize), PointCloud>,
     budget: usize,
     used: usize,
 }
@@ -63,7 +65,7 @@ impl<'a> Reader<'a> {
 
     /// A reader that keeps up to `budget` bytes of voxelised clouds.
     pub fn with_cache(split: &'a Split, voxel: f64, budget: usize) -> Self {
-        Self { split, open: HashMap::new(), voxel, cache: HashMap::new(), budget, used: 0 }
+        Self { split, open: HashMap::new(), voxel, cache: HashMap::new(), raw: HashMap::new(), budget, used: 0 }
     }
 
     /// Pairs in the split.
@@ -81,6 +83,53 @@ impl<'a> Reader<'a> {
         self.split.pairs.is_empty()
     }
 
+    /// The voxel size (m) of [`Reader::clouds`].
+    pub fn voxel(&self) -> f64 {
+        self.voxel
+    }
+
+    fn frame(&mut self, fi: usize, frame: usize) -> Result<Vec<PointCloud>> {
+        if !self.open.contains_key(&fi) {
+            if self.open.len() > 16 {
+                self.open.clear();
+            }
+            self.open.insert(fi, CoddFile::open(&self.split.files[fi])?);
+        }
+        self.open[&fi].read_frame(frame)
+    }
+
+    /// Pair `k`'s clouds as recorded, each in its sensor's frame (not voxelised; kept within the budget),
+    /// and `target_from_source`: what augmentation for sensor traits starts from.
+    pub fn raw_clouds(&mut self, k: usize) -> Result<(PointCloud, PointCloud, Pose)> {
+        let Some(&(fi, ref p)) = self.split.pairs.get(k) else {
+            return Err(Error::Invalid(format!("pair {k} of a split of {}", self.split.pairs.len())));
+        };
+        let (frame, source, target, gt) = (p.frame, p.source, p.target, p.target_from_source);
+        if let (Some(s), Some(t)) = (self.raw.get(&(fi, frame, source)), self.raw.get(&(fi, frame, target))) {
+            return Ok((s.clone(), t.clone(), gt));
+        }
+        let mut clouds = self.frame(fi, frame)?;
+        if source >= clouds.len() || target >= clouds.len() {
+            let path = &self.split.files[fi];
+            return Err(file_error(path, format!("frame {frame} has {} clouds, pair {source}→{target}", clouds.len())));
+        }
+        // the frame's other clouds serve its other pairs: keep what the budget allows
+        for (v, c) in clouds.iter().enumerate() {
+            let bytes = c.points.len() * std::mem::size_of::<fastreg_registration::Point>();
+            if self.used + bytes <= self.budget && !self.raw.contains_key(&(fi, frame, v)) {
+                self.raw.insert((fi, frame, v), c.clone());
+                self.used += bytes;
+            }
+        }
+        let t = std::mem::take(&mut clouds[target]);
+        let s = std::mem::take(&mut clouds[source]);
+        if s.is_empty() || t.is_empty() {
+            let path = &self.split.files[fi];
+            return Err(file_error(path, format!("frame {frame} pair {source}→{target}: empty cloud")));
+        }
+        Ok((s, t, gt))
+    }
+
     /// Pair `k`'s voxelised source and target clouds and `target_from_source`.
     pub fn clouds(&mut self, k: usize) -> Result<(PointCloud, PointCloud, Pose)> {
         let Some((fi, p)) = self.split.pairs.get(k) else {
@@ -91,14 +140,7 @@ impl<'a> Reader<'a> {
             return Ok((s.clone(), t.clone(), p.target_from_source));
         }
         let path = &self.split.files[*fi];
-        if !self.open.contains_key(fi) {
-            if self.open.len() > 16 {
-                self.open.clear();
-            }
-            self.open.insert(*fi, CoddFile::open(path)?);
-        }
-        let f = &self.open[fi];
-        let frame = f.read_frame(p.frame)?;
+        let frame = self.frame(*fi, p.frame)?;
         let s = voxel_downsample(&frame[p.source], self.voxel)?;
         let t = voxel_downsample(&frame[p.target], self.voxel)?;
         if s.is_empty() || t.is_empty() {

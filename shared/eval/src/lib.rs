@@ -18,6 +18,7 @@ use fastreg_registration::metrics::{
 use fastreg_registration::{IcpConfig, KdIndex, Pose, icp};
 use serde::{Serialize, Serializer};
 
+pub mod cross;
 mod summary;
 mod throughput;
 pub mod timing;

@@ -68,3 +68,45 @@ fn every_method_scores_every_pair_of_a_simulated_split() {
     assert_eq!(all.pairs, records.len() / methods.len());
     assert!(protocol.pair(&split, &mut reader, split.pairs.len()).is_err(), "out of range");
 }
+
+/// The cross-sensor matrix on one scene rendered with a VLP-16 and with an HDL-32E: the renderings
+/// share their pairs and truth, every pair gives one record per (source, target) sensor with the
+/// clouds' own overlap, the cells count them; a rendering of another scene is refused by name.
+#[test]
+fn the_cross_sensor_matrix_registers_every_sensor_combination() {
+    use crate::cross::{SensorSets, cross_pair, matrix};
+    use fastreg_datasets::sim::lidar::SensorMix;
+    let dir = std::env::temp_dir().join(format!("fastreg-eval-cross-{}", std::process::id()));
+    let town = Town::generate(TownStyle::Suburb, 5, 150.0);
+    let names: Vec<String> = ["vlp16", "hdl32e"].map(String::from).to_vec();
+    for (n, seed) in [("vlp16", 3), ("hdl32e", 3), ("other", 4)] {
+        let sensors = Some(SensorMix::parse(if n == "other" { "vlp16" } else { n }).expect("sensor"));
+        let cfg =
+            SnippetConfig { frames: 1, vehicles: Some(3), pedestrians: Some(0), seed, sensors, ..Default::default() };
+        let d = dir.join(n).join("test");
+        std::fs::create_dir_all(&d).expect("temp dir");
+        write_snippet(&d.join("m1v3p0s3.hdf5"), &simulate(&town, &cfg, &|_| {})).expect("snippet");
+    }
+    let sets = SensorSets::load(&dir, &names, "test").expect("renderings of one scene");
+    let fr = pipeline(&shipped(), "512".parse().expect("density"), 0).expect("shipped weights");
+    let mut readers: Vec<Reader<'_>> = sets.splits.iter().map(|s| Reader::new(s, fr.cfg.voxel)).collect();
+    let mut records = Vec::new();
+    for k in spread(sets.pairs(), 2) {
+        let rs = cross_pair(&fr, &sets, &mut readers, k).expect("pair");
+        assert_eq!(rs.len(), 4);
+        let combos: Vec<(&str, &str)> =
+            rs.iter().map(|r| (r.source_sensor.as_str(), r.target_sensor.as_str())).collect();
+        for c in [("vlp16", "vlp16"), ("vlp16", "hdl32e"), ("hdl32e", "vlp16"), ("hdl32e", "hdl32e")] {
+            assert!(combos.contains(&c), "{combos:?}");
+        }
+        assert!(rs.iter().all(|r| r.pair == k && (0.0..=1.0).contains(&r.overlap) && r.te_m.is_finite()), "{rs:?}");
+        records.extend(rs);
+    }
+    let cells = matrix(&names, &records);
+    assert_eq!(cells.len(), 4);
+    assert!(cells.iter().all(|c| c.pairs == records.len() / 4), "{cells:?}");
+    let odd = ["vlp16", "other"].map(String::from).to_vec();
+    let err = SensorSets::load(&dir, &odd, "test").expect_err("another scene").to_string();
+    assert!(err.contains("other") && (err.contains("differs") || err.contains("pairs")), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

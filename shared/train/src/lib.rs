@@ -18,6 +18,7 @@ use fastreg_network::{FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
 use fastreg_registration::rng::{SplitMix, splitmix64 as mix};
 use fastreg_registration::transform::yaw;
+use fastreg_registration::voxel::voxel_downsample;
 use fastreg_registration::{PointCloud, Pose};
 
 #[derive(Debug, thiserror::Error)]
@@ -57,16 +58,51 @@ fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
 
 /// A training pair with its random yaws applied: `p' = Rz(y)·p`, `T' = R1 · T · R0⁻¹` (semantics §5).
 fn augmented(reader: &mut Reader<'_>, arch: &Arch, cfg: &TrainConfig, epoch: usize, k: usize) -> Result<PreparedPair> {
-    let (s, t, gt) = reader.clouds(k)?;
+    let (s, t, gt) = augmented_clouds(reader, cfg, epoch, k)?;
+    let is: Vec<f32> = s.points.iter().map(|p| p.intensity).collect();
+    let it: Vec<f32> = t.points.iter().map(|p| p.intensity).collect();
+    Ok(PreparedPair::new(arch, (&s.xyz(), &is), (&t.xyz(), &it), &gt, cfg.gt_radius)?)
+}
+
+/// `target_from_source` once the source's sensor sits `dz_s` higher and the target's `dz_t`: each
+/// cloud moves by `d = (0, 0, −dz)`, so `T ← Tr(d_t) · T · Tr(−d_s)`.
+fn raised(gt: &Pose, dz_s: f64, dz_t: f64) -> Pose {
+    let lift = |dz: f64| Pose::translation(0.0, 0.0, -dz);
+    lift(dz_t) * gt * lift(dz_s).inverse()
+}
+
+/// Pair `k`'s voxelised clouds as epoch `epoch` trains on them, and their `target_from_source`.
+///
+/// With sensor-trait augmentation on, each raw cloud first goes through [`augment::sensor_traits`]
+/// (its own draw of (seed, epoch, pair, side)), then voxelisation, and the truth follows a raised
+/// sensor ([`raised`]). Then the yaws.
+pub fn augmented_clouds(
+    reader: &mut Reader<'_>,
+    cfg: &TrainConfig,
+    epoch: usize,
+    k: usize,
+) -> Result<(PointCloud, PointCloud, Pose)> {
+    let (s, t, gt) = if cfg.augment.enabled() {
+        let (s, t, gt) = reader.raw_clouds(k)?;
+        let draw = |side: u64| SplitMix::new(mix(cfg.seed ^ mix((epoch as u64) << 32 ^ k as u64) ^ 0xa06e ^ side));
+        let (s, a_s) = augment::sensor_traits(&s, &cfg.augment, &mut draw(1));
+        let (t, a_t) = augment::sensor_traits(&t, &cfg.augment, &mut draw(2));
+        let gt = raised(&gt, a_s.mount_dz_m, a_t.mount_dz_m);
+        let v = |c: &PointCloud| -> Result<PointCloud> {
+            let c = voxel_downsample(c, reader.voxel())?;
+            if c.is_empty() {
+                return Err(Error::Invalid(format!("pair {k}: a cloud is empty after augmentation")));
+            }
+            Ok(c)
+        };
+        (v(&s)?, v(&t)?, gt)
+    } else {
+        reader.clouds(k)?
+    };
     let mut r = SplitMix::new(mix(cfg.seed ^ mix((epoch as u64) << 32 ^ k as u64) ^ 0x5eed));
     let sigma = cfg.yaw_sigma_deg.to_radians();
     let (r0, r1) = (yaw(r.normal() * sigma), yaw(r.normal() * sigma));
-    let rot = |c: &PointCloud, m: &Pose| -> Vec<[f32; 3]> { c.transformed(m).xyz() };
-    let (xs, xt) = (rot(&s, &r0), rot(&t, &r1));
-    let gt = r1 * gt * r0.inverse();
-    let is: Vec<f32> = s.points.iter().map(|p| p.intensity).collect();
-    let it: Vec<f32> = t.points.iter().map(|p| p.intensity).collect();
-    Ok(PreparedPair::new(arch, (&xs, &is), (&xt, &it), &gt, cfg.gt_radius)?)
+    Ok((s.transformed(&r0), t.transformed(&r1), r1 * gt * r0.inverse()))
 }
 
 /// Re-estimates BatchNorm running statistics of `w` from `batches` training batches of `DATA/train`,
@@ -120,6 +156,7 @@ pub fn recalibrate_bn(
     Ok(out)
 }
 
+pub mod augment;
 mod run;
 mod state;
 
@@ -168,5 +205,79 @@ pub fn keep_freed_memory() {
     unsafe {
         libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
+    use fastreg_datasets::sim::town::Town;
+    use fastreg_datasets::sim::{TOWN_HALF, map_style};
+    use fastreg_network::train::config::SensorAugment;
+    use fastreg_registration::KdIndex;
+    use fastreg_registration::metrics::overlap_ratio_indexed;
+
+    /// The share of `s` within 0.3 m of `t` once moved by `t_from_s`.
+    fn overlap(s: &PointCloud, t: &PointCloud, t_from_s: &Pose) -> f64 {
+        overlap_ratio_indexed(&s.xyz(), &KdIndex::new(&t.xyz()), t_from_s, 0.3)
+    }
+
+    /// Augmented pairs keep their ground truth: raised sensors, thinned rings, a cropped field of
+    /// view, dropout and noise leave the pair overlapping under the moved `target_from_source`
+    /// about as much as the plain pair (and not at all under the plain one, for a 1–2 m mount).
+    #[test]
+    fn augmented_pairs_keep_their_ground_truth() {
+        let dir = std::env::temp_dir().join(format!("fastreg-train-aug-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let town = Town::generate(map_style(3), 3, TOWN_HALF);
+        let scfg = SnippetConfig {
+            frames: 1,
+            vehicles: Some(4),
+            pedestrians: Some(0),
+            spawn_radius: 12.0,
+            ..Default::default()
+        };
+        let snip = simulate(&town, &scfg, &|_| {});
+        fastreg_datasets::codd::write_snippet(&dir.join("m3v4p0s0.hdf5"), &snip).expect("write");
+        let split = Split::load(&dir).expect("split");
+        let mut reader = Reader::new(&split, 0.3);
+        let plain = TrainConfig::default();
+        let aug = SensorAugment {
+            thin_p: 1.0,
+            fov_crop_p: 1.0,
+            fov_crop_max: 0.3,
+            dropout_max: 0.3,
+            noise_max_m: 0.02,
+            mount_min_m: 1.0,
+            mount_max_m: 2.0,
+            ..Default::default()
+        };
+        let cfg = TrainConfig { augment: aug, ..TrainConfig::default() };
+        for k in 0..reader.len().min(3) {
+            let (s0, t0, g0) = augmented_clouds(&mut reader, &plain, 0, k).expect("plain pair");
+            let (s1, t1, g1) = augmented_clouds(&mut reader, &cfg, 0, k).expect("augmented pair");
+            assert!(s1.len() < s0.len() && t1.len() < t0.len(), "augmentation thinned nothing");
+            let (o0, o1) = (overlap(&s0, &t0, &g0), overlap(&s1, &t1, &g1));
+            assert!(o0 > 0.2, "pair {k}: plain overlap {o0}");
+            assert!(o1 > 0.5 * o0, "pair {k}: augmented overlap {o1} against {o0}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Raising the source's sensor by 1.5 m and the target's by 0.25 m: the moved truth maps the
+    /// lowered source points onto the lowered target points.
+    #[test]
+    fn raised_sensors_move_the_truth() {
+        let gt = fastreg_registration::transform::from_translation_rotvec([4.0, -2.0, 0.3], [0.02, -0.01, 0.7]);
+        let (dz_s, dz_t) = (1.5, 0.25);
+        let moved = raised(&gt, dz_s, dz_t);
+        for p in [[1.0, 2.0, 3.0], [-10.0, 4.0, -1.5], [20.0, 0.0, 0.0]] {
+            let ps = nalgebra::Point3::new(p[0], p[1], p[2]);
+            let pt = gt * ps;
+            let (ps2, pt2) = (ps - nalgebra::Vector3::z() * dz_s, pt - nalgebra::Vector3::z() * dz_t);
+            assert!((moved * ps2 - pt2).norm() < 1e-9);
+            assert!((gt * ps2 - pt2).norm() > 0.5, "the plain truth would still fit");
+        }
     }
 }

@@ -5,13 +5,14 @@ use std::fmt::Write as _;
 
 use anyhow::{Context, Result, bail};
 use fastreg_datasets::split::{Reader, Split};
+use fastreg_eval::cross::{Cell, CrossRecord, SensorSets, cross_pair, matrix};
 use fastreg_eval::{Protocol, Record, Summary, Throughput, pipeline, spread, summarise, throughput};
 use fastreg_registration::Pose;
 use fastreg_registration::metrics::translation_error;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::EvalArgs;
-use crate::plot::{EcdfPanel, ScatterPanel, ecdf_png, scatter_png};
+use crate::plot::{EcdfPanel, HeatPanel, ScatterPanel, ecdf_png, heatmap_png, scatter_png};
 
 fn table(rows: &[Summary]) -> String {
     let mut s = String::new();
@@ -80,6 +81,9 @@ fn throughput_table(rows: &[Throughput]) -> String {
 }
 
 pub fn run(a: &EvalArgs) -> Result<()> {
+    if !a.cross_sensors.is_empty() {
+        return run_cross(a);
+    }
     let dir = a.data.join(&a.split);
     let split = Split::load(&dir)?;
     let weights = super::weights_path(a.pipeline.weights.as_deref())?;
@@ -199,6 +203,114 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     }
     if records.is_empty() {
         bail!("no pairs evaluated");
+    }
+    Ok(())
+}
+
+fn cross_table(names: &[String], cells: &[Cell]) -> String {
+    let mut s = String::from(
+        "recall by source sensor (rows) and target sensor (columns): all overlaps (pairs) | overlap > 0.4 (pairs)\n",
+    );
+    let _ = write!(s, "{:<10}", "");
+    for n in names {
+        let _ = write!(s, " {n:>24}");
+    }
+    s.push('\n');
+    for (i, src) in names.iter().enumerate() {
+        let _ = write!(s, "{src:<10}");
+        for c in &cells[i * names.len()..(i + 1) * names.len()] {
+            let cell = format!("{:.3} ({}) | {:.3} ({})", c.recall, c.pairs, c.recall_above_04, c.pairs_above_04);
+            let _ = write!(s, " {cell:>24}");
+        }
+        s.push('\n');
+    }
+    s
+}
+
+fn cross_csv(records: &[CrossRecord]) -> String {
+    let mut s = String::from(
+        "pair,file,frame,source,target,distance_m,source_sensor,target_sensor,overlap,te_m,re_deg,success,inliers\n",
+    );
+    for r in records {
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{},{:.3},{},{},{:.4},{:.5},{:.5},{},{}",
+            r.pair,
+            r.file,
+            r.frame,
+            r.source,
+            r.target,
+            r.distance_m,
+            r.source_sensor,
+            r.target_sensor,
+            r.overlap,
+            r.te_m,
+            r.re_deg,
+            r.success,
+            r.inliers
+        );
+    }
+    s
+}
+
+/// `--cross-sensors`: the matrix of [`fastreg_eval::cross`].
+fn run_cross(a: &EvalArgs) -> Result<()> {
+    let names = &a.cross_sensors;
+    let sets = SensorSets::load(&a.data, names, &a.split)?;
+    let weights = super::weights_path(a.pipeline.weights.as_deref())?;
+    let mut fr = pipeline(&weights, a.pipeline.keypoints, a.seed)?;
+    fr.cfg.matching = a.pipeline.matching;
+    let chosen = spread(sets.pairs(), a.max_pairs);
+    let bar = if a.quiet || a.json { ProgressBar::hidden() } else { ProgressBar::new(chosen.len() as u64) };
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} pairs, ETA {eta} | {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let mut readers: Vec<Reader<'_>> = sets.splits.iter().map(|s| Reader::new(s, fr.cfg.voxel)).collect();
+    let mut records = Vec::new();
+    for &k in &chosen {
+        records.extend(cross_pair(&fr, &sets, &mut readers, k)?);
+        let ok = records.iter().filter(|r| r.success).count();
+        bar.set_message(format!("recall so far {:.3}", ok as f64 / records.len().max(1) as f64));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let cells = matrix(names, &records);
+    let text = cross_table(names, &cells);
+    if a.json {
+        let v = serde_json::json!({ "matrix": cells, "pairs": records });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print!("{text}");
+    }
+    if let Some(p) = &a.csv {
+        std::fs::write(p, cross_csv(&records)).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(out) = &a.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        std::fs::write(out.join("cross_pairs.csv"), cross_csv(&records))?;
+        std::fs::write(out.join("matrix.json"), serde_json::to_string_pretty(&cells)?)?;
+        std::fs::write(out.join("matrix.txt"), &text)?;
+        let grid = |f: fn(&Cell) -> f64| -> Vec<Vec<f64>> {
+            cells.chunks(names.len()).map(|row| row.iter().map(f).collect()).collect()
+        };
+        let (all, above) = (grid(|c| c.recall), grid(|c| c.recall_above_04));
+        let panel = |title, values| HeatPanel {
+            title,
+            rows: names,
+            columns: names,
+            row_label: "source sensor",
+            column_label: "target sensor",
+            values,
+        };
+        heatmap_png(
+            &out.join("matrix.png"),
+            &[panel("recall, all overlaps", all), panel("recall, overlap > 0.4", above)],
+            0.8,
+            1400,
+            560,
+        )?;
     }
     Ok(())
 }

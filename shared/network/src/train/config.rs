@@ -41,6 +41,82 @@ pub struct TrainConfig {
     pub val_pairs: usize,
     /// Stop after this many batches in total (0: no limit); a run can be resumed past it.
     pub max_batches: usize,
+    /// Per-cloud augmentation for sensor traits (all off by default, as in the official recipe).
+    pub augment: SensorAugment,
+}
+
+/// Per-cloud augmentation for the traits that tell lidars apart (semantics §5, "Sensor traits"),
+/// applied to the raw cloud in its sensor frame before voxelisation. Each cloud of a pair draws its
+/// own. All zero: off, and a run is bit for bit the official recipe.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorAugment {
+    /// Probability that a cloud keeps every second or fourth of its laser rings (rings told apart
+    /// by elevation; never fewer than `min_rings` kept).
+    pub thin_p: f64,
+    pub min_rings: usize,
+    /// Probability of a vertical field-of-view crop, and the largest share of the elevation span
+    /// cut (split at random between the top and the bottom).
+    pub fov_crop_p: f64,
+    pub fov_crop_max: f64,
+    /// Share of the points dropped at random: uniform in [0, `dropout_max`].
+    pub dropout_max: f64,
+    /// Range noise σ (m): uniform in [0, `noise_max_m`], along each point's ray.
+    pub noise_max_m: f64,
+    /// The sensor sits this much higher than recorded, uniform in [`mount_min_m`, `mount_max_m`]:
+    /// the cloud moves down by it (and the ground truth with it).
+    pub mount_min_m: f64,
+    pub mount_max_m: f64,
+}
+
+impl Default for SensorAugment {
+    fn default() -> Self {
+        Self {
+            thin_p: 0.0,
+            min_rings: 16,
+            fov_crop_p: 0.0,
+            fov_crop_max: 0.0,
+            dropout_max: 0.0,
+            noise_max_m: 0.0,
+            mount_min_m: 0.0,
+            mount_max_m: 0.0,
+        }
+    }
+}
+
+impl SensorAugment {
+    /// Whether any augmentation is on.
+    pub fn enabled(&self) -> bool {
+        self.thin_p > 0.0
+            || self.fov_crop_p > 0.0
+            || self.dropout_max > 0.0
+            || self.noise_max_m > 0.0
+            || self.mount_min_m != 0.0
+            || self.mount_max_m != 0.0
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let unit = |v: f64, n: &str| {
+            if (0.0..=1.0).contains(&v) { Ok(()) } else { Err(format!("augment.{n} must be in [0, 1], got {v}")) }
+        };
+        unit(self.thin_p, "thin_p")?;
+        unit(self.fov_crop_p, "fov_crop_p")?;
+        unit(self.fov_crop_max, "fov_crop_max")?;
+        unit(self.dropout_max, "dropout_max")?;
+        if !(self.noise_max_m >= 0.0 && self.noise_max_m.is_finite()) {
+            return Err(format!("augment.noise_max_m must be ≥ 0, got {}", self.noise_max_m));
+        }
+        if !(self.mount_min_m.is_finite() && self.mount_max_m.is_finite() && self.mount_min_m <= self.mount_max_m) {
+            return Err(format!(
+                "augment.mount_min_m ({}) must not exceed mount_max_m ({})",
+                self.mount_min_m, self.mount_max_m
+            ));
+        }
+        if self.min_rings == 0 {
+            return Err("augment.min_rings must be at least 1".into());
+        }
+        Ok(())
+    }
 }
 
 impl Default for TrainConfig {
@@ -65,6 +141,7 @@ impl Default for TrainConfig {
             checkpoint_minutes: 5.0,
             val_pairs: 200,
             max_batches: 0,
+            augment: SensorAugment::default(),
         }
     }
 }
@@ -89,7 +166,7 @@ impl TrainConfig {
         if !(0.0..1.0).contains(&self.bn_momentum) {
             return Err(format!("bn_momentum must be in [0, 1), got {}", self.bn_momentum));
         }
-        Ok(())
+        self.augment.validate()
     }
 }
 
