@@ -97,8 +97,11 @@ pub struct CrossRecord {
     pub distance_m: f64,
     pub source_sensor: String,
     pub target_sensor: String,
-    /// One-sided overlap of these two clouds (the source's points within γ of the target's).
+    /// The scene's overlap (semantics §6) in the rendering with the most target points: the same
+    /// for every combination of a pair, so that buckets hold the same pairs in every cell.
     pub overlap: f64,
+    /// The overlap of these two clouds (a sparse target leaves few source points within γ).
+    pub cloud_overlap: f64,
     pub te_m: f64,
     pub re_deg: f64,
     pub success: bool,
@@ -121,9 +124,12 @@ pub fn cross_pair(fr: &FastReg, sets: &SensorSets, readers: &mut [Reader<'_>], k
         clouds.push((s, t));
     }
     let gt = p.target_from_source;
+    let indices: Vec<KdIndex> = clouds.iter().map(|(_, t)| KdIndex::new(&t.xyz())).collect();
+    // the scene's overlap: the pair's in the rendering with the most target points
+    let densest = (0..clouds.len()).max_by_key(|&i| clouds[i].1.len()).unwrap_or(0);
+    let scene = overlap_ratio_indexed(&clouds[densest].0.xyz(), &indices[densest], &gt, OVERLAP_GAMMA);
     let mut out = Vec::new();
-    for (b, (_, t)) in clouds.iter().enumerate() {
-        let index = KdIndex::new(&t.xyz());
+    for (b, index) in indices.iter().enumerate() {
         for (a, (s, _)) in clouds.iter().enumerate() {
             let r = fr.register_encoded(&encoded[a].0, &encoded[b].1)?;
             let est = &r.target_from_source;
@@ -137,7 +143,8 @@ pub fn cross_pair(fr: &FastReg, sets: &SensorSets, readers: &mut [Reader<'_>], k
                 distance_m: p.distance,
                 source_sensor: sets.names[a].clone(),
                 target_sensor: sets.names[b].clone(),
-                overlap: overlap_ratio_indexed(&s.xyz(), &index, &gt, OVERLAP_GAMMA),
+                overlap: scene,
+                cloud_overlap: overlap_ratio_indexed(&s.xyz(), index, &gt, OVERLAP_GAMMA),
                 te_m: te,
                 re_deg: re,
                 success: is_success(te, re),
@@ -155,7 +162,7 @@ pub struct Cell {
     pub target_sensor: String,
     pub pairs: usize,
     pub recall: f64,
-    /// Pairs of overlap > 0.4 and the recall over them.
+    /// Pairs of scene overlap > 0.4 and the recall over them.
     pub pairs_above_04: usize,
     pub recall_above_04: f64,
 }

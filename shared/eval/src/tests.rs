@@ -71,7 +71,8 @@ fn every_method_scores_every_pair_of_a_simulated_split() {
 
 /// The cross-sensor matrix on one scene rendered with a VLP-16 and with an HDL-32E: the renderings
 /// share their pairs and truth, every pair gives one record per (source, target) sensor with the
-/// clouds' own overlap, the cells count them; a rendering of another scene is refused by name.
+/// clouds' own overlap and the scene's (one per pair), the cells count them; a rendering of another
+/// scene is refused by name.
 #[test]
 fn the_cross_sensor_matrix_registers_every_sensor_combination() {
     use crate::cross::{SensorSets, cross_pair, matrix};
@@ -99,7 +100,11 @@ fn the_cross_sensor_matrix_registers_every_sensor_combination() {
         for c in [("vlp16", "vlp16"), ("vlp16", "hdl32e"), ("hdl32e", "vlp16"), ("hdl32e", "hdl32e")] {
             assert!(combos.contains(&c), "{combos:?}");
         }
-        assert!(rs.iter().all(|r| r.pair == k && (0.0..=1.0).contains(&r.overlap) && r.te_m.is_finite()), "{rs:?}");
+        assert!(
+            rs.iter().all(|r| r.pair == k && (0.0..=1.0).contains(&r.cloud_overlap) && r.te_m.is_finite()),
+            "{rs:?}"
+        );
+        assert!(rs.iter().all(|r| r.overlap == rs[0].overlap), "one scene overlap per pair: {rs:?}");
         records.extend(rs);
     }
     let cells = matrix(&names, &records);

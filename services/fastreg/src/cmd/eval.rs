@@ -219,7 +219,7 @@ fn cross_table(names: &[String], cells: &[Cell]) -> String {
     for (i, src) in names.iter().enumerate() {
         let _ = write!(s, "{src:<10}");
         for c in &cells[i * names.len()..(i + 1) * names.len()] {
-            let cell = format!("{:.3} ({}) | {:.3} ({})", c.recall, c.pairs, c.recall_above_04, c.pairs_above_04);
+            let cell = format!("{} ({}) | {} ({})", r(c.recall), c.pairs, r(c.recall_above_04), c.pairs_above_04);
             let _ = write!(s, " {cell:>24}");
         }
         s.push('\n');
@@ -229,12 +229,12 @@ fn cross_table(names: &[String], cells: &[Cell]) -> String {
 
 fn cross_csv(records: &[CrossRecord]) -> String {
     let mut s = String::from(
-        "pair,file,frame,source,target,distance_m,source_sensor,target_sensor,overlap,te_m,re_deg,success,inliers\n",
+        "pair,file,frame,source,target,distance_m,source_sensor,target_sensor,overlap,cloud_overlap,te_m,re_deg,success,inliers\n",
     );
     for r in records {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{:.3},{},{},{:.4},{:.5},{:.5},{},{}",
+            "{},{},{},{},{},{:.3},{},{},{:.4},{:.4},{:.5},{:.5},{},{}",
             r.pair,
             r.file,
             r.frame,
@@ -244,6 +244,7 @@ fn cross_csv(records: &[CrossRecord]) -> String {
             r.source_sensor,
             r.target_sensor,
             r.overlap,
+            r.cloud_overlap,
             r.te_m,
             r.re_deg,
             r.success,
@@ -306,7 +307,7 @@ fn run_cross(a: &EvalArgs) -> Result<()> {
         };
         heatmap_png(
             &out.join("matrix.png"),
-            &[panel("recall, all overlaps", all), panel("recall, overlap > 0.4", above)],
+            &[panel("recall, all overlaps", all), panel("recall, scene overlap > 0.4", above)],
             0.8,
             1400,
             560,
