@@ -209,8 +209,9 @@ pub fn run(a: &EvalArgs) -> Result<()> {
 
 fn cross_table(names: &[String], cells: &[Cell]) -> String {
     let mut s = String::from(
-        "recall by source sensor (rows) and target sensor (columns): all overlaps (pairs) | overlap > 0.4 (pairs)\n",
+        "recall by source sensor (rows) and target sensor (columns): all overlaps (pairs) | scene overlap > 0.4 (pairs)\n",
     );
+    let r = |v: f64| if v.is_finite() { format!("{v:.3}") } else { "-".into() };
     let _ = write!(s, "{:<10}", "");
     for n in names {
         let _ = write!(s, " {n:>24}");
