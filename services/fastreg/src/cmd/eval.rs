@@ -214,14 +214,14 @@ fn cross_table(names: &[String], cells: &[Cell]) -> String {
     let r = |v: f64| if v.is_finite() { format!("{v:.3}") } else { "-".into() };
     let _ = write!(s, "{:<10}", "");
     for n in names {
-        let _ = write!(s, " {n:>24}");
+        let _ = write!(s, " {n:>26}");
     }
     s.push('\n');
     for (i, src) in names.iter().enumerate() {
         let _ = write!(s, "{src:<10}");
         for c in &cells[i * names.len()..(i + 1) * names.len()] {
             let cell = format!("{} ({}) | {} ({})", r(c.recall), c.pairs, r(c.recall_above_04), c.pairs_above_04);
-            let _ = write!(s, " {cell:>24}");
+            let _ = write!(s, " {cell:>26}");
         }
         s.push('\n');
     }
