@@ -589,3 +589,38 @@ fn register_thins_a_cloud_to_fewer_rings() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--thin-source hdl64e:48") && err.contains("64 lasers"), "{err}");
 }
+
+/// `eval --cross-sensors`: two renderings of one snippet (VLP-16, HDL-32E) give a 2 × 2 matrix as a
+/// table, per-pair CSV (4 rows per pair) and a heat map; the incompatible flags and a missing
+/// rendering are refused by name.
+#[test]
+fn eval_cross_sensors_writes_the_matrix() {
+    let d = temp_dir("cli-cross");
+    let root = d.to_str().expect("utf8");
+    for s in ["vlp16", "hdl32e"] {
+        let out_dir = d.join(s);
+        let args = ["simulate", "--out", out_dir.to_str().expect("utf8"), "--split", "test", "--snippets", "1"];
+        let out = run(
+            "fastreg",
+            &[&args[..], &["--frames", "26", "--vehicles", "4", "--sensors", s, "--only-pair-frames"]].concat(),
+        );
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let out_dir = d.join("out");
+    let base = ["eval", root, "--cross-sensors", "vlp16,hdl32e", "--max-pairs", "2", "--keypoints", "512", "--quiet"];
+    let out = run("fastreg", &[&base[..], &["--out", out_dir.to_str().expect("utf8")]].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(table.contains("recall by source sensor") && table.lines().count() == 4, "{table}");
+    let csv = std::fs::read_to_string(out_dir.join("cross_pairs.csv")).expect("csv");
+    assert_eq!(csv.lines().count(), 1 + 2 * 4, "{csv}");
+    assert!(csv.lines().skip(1).all(|l| l.contains(",vlp16,") || l.contains(",hdl32e,")), "{csv}");
+    assert_eq!(png_size(&std::fs::read(out_dir.join("matrix.png")).expect("png")), (1400, 560));
+    let out = run("fastreg", &[&base[..], &["--link-f16"]].concat());
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--link-f16"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = run("fastreg", &["eval", root, "--cross-sensors", "vlp16,os1-128", "--quiet"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("os1-128"), "{}", String::from_utf8_lossy(&out.stderr));
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -80,6 +80,17 @@ fn throughput_table(rows: &[Throughput]) -> String {
     s
 }
 
+/// A bar over `pairs` pairs, hidden for `--quiet` and `--json`.
+fn progress(a: &EvalArgs, pairs: usize) -> ProgressBar {
+    let bar = if a.quiet || a.json { ProgressBar::hidden() } else { ProgressBar::new(pairs as u64) };
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} pairs, ETA {eta} | {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar
+}
+
 pub fn run(a: &EvalArgs) -> Result<()> {
     if !a.cross_sensors.is_empty() {
         return run_cross(a);
@@ -99,12 +110,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let methods = protocol.methods();
     let chosen = spread(split.pairs.len(), a.max_pairs);
     let take = chosen.len();
-    let bar = if a.quiet || a.json { ProgressBar::hidden() } else { ProgressBar::new(take as u64) };
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} pairs, ETA {eta} | {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = progress(a, take);
     let mut reader = Reader::new(&split, protocol.main.cfg.voxel);
     let mut records = Vec::new();
     let mut views = Vec::new();
@@ -258,17 +264,22 @@ fn cross_csv(records: &[CrossRecord]) -> String {
 /// `--cross-sensors`: the matrix of [`fastreg_eval::cross`].
 fn run_cross(a: &EvalArgs) -> Result<()> {
     let names = &a.cross_sensors;
+    for (set, flag) in [
+        (a.weights_no_att.is_some(), "--weights-no-att"),
+        (a.link_f16, "--link-f16"),
+        (!a.also_matching.is_empty(), "--also-matching"),
+        (a.throughput, "--throughput"),
+    ] {
+        if set {
+            bail!("{flag} is not part of the cross-sensor matrix (--cross-sensors): run it without");
+        }
+    }
     let sets = SensorSets::load(&a.data, names, &a.split)?;
     let weights = super::weights_path(a.pipeline.weights.as_deref())?;
     let mut fr = pipeline(&weights, a.pipeline.keypoints, a.seed)?;
     fr.cfg.matching = a.pipeline.matching;
     let chosen = spread(sets.pairs(), a.max_pairs);
-    let bar = if a.quiet || a.json { ProgressBar::hidden() } else { ProgressBar::new(chosen.len() as u64) };
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} pairs, ETA {eta} | {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = progress(a, chosen.len());
     let mut readers: Vec<Reader<'_>> = sets.splits.iter().map(|s| Reader::new(s, fr.cfg.voxel)).collect();
     let mut records = Vec::new();
     for &k in &chosen {
