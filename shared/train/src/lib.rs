@@ -76,7 +76,7 @@ fn raised(gt: &Pose, dz_s: f64, dz_t: f64) -> Pose {
 /// With sensor-trait augmentation on, each raw cloud first goes through [`augment::sensor_traits`]
 /// (its own draw of (seed, epoch, pair, side)), then voxelisation, and the truth follows a raised
 /// sensor ([`raised`]). Then the yaws.
-pub fn augmented_clouds(
+fn augmented_clouds(
     reader: &mut Reader<'_>,
     cfg: &TrainConfig,
     epoch: usize,
