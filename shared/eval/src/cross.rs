@@ -124,13 +124,19 @@ pub fn cross_pair(fr: &FastReg, sets: &SensorSets, readers: &mut [Reader<'_>], k
         clouds.push((s, t));
     }
     let gt = p.target_from_source;
+    let sources: Vec<Vec<[f32; 3]>> = clouds.iter().map(|(s, _)| s.xyz()).collect();
     let indices: Vec<KdIndex> = clouds.iter().map(|(_, t)| KdIndex::new(&t.xyz())).collect();
+    // overlap[a][b]: source of rendering a on target of rendering b
+    let overlap: Vec<Vec<f64>> = sources
+        .iter()
+        .map(|s| indices.iter().map(|t| overlap_ratio_indexed(s, t, &gt, OVERLAP_GAMMA)).collect())
+        .collect();
     // the scene's overlap: the pair's in the rendering with the most target points
     let densest = (0..clouds.len()).max_by_key(|&i| clouds[i].1.len()).unwrap_or(0);
-    let scene = overlap_ratio_indexed(&clouds[densest].0.xyz(), &indices[densest], &gt, OVERLAP_GAMMA);
+    let scene = overlap[densest][densest];
     let mut out = Vec::new();
-    for (b, index) in indices.iter().enumerate() {
-        for (a, (s, _)) in clouds.iter().enumerate() {
+    for b in 0..clouds.len() {
+        for a in 0..clouds.len() {
             let r = fr.register_encoded(&encoded[a].0, &encoded[b].1)?;
             let est = &r.target_from_source;
             let (te, re) = (translation_error(est, &gt), rotation_error_deg(est, &gt));
@@ -144,7 +150,7 @@ pub fn cross_pair(fr: &FastReg, sets: &SensorSets, readers: &mut [Reader<'_>], k
                 source_sensor: sets.names[a].clone(),
                 target_sensor: sets.names[b].clone(),
                 overlap: scene,
-                cloud_overlap: overlap_ratio_indexed(&s.xyz(), index, &gt, OVERLAP_GAMMA),
+                cloud_overlap: overlap[a][b],
                 te_m: te,
                 re_deg: re,
                 success: is_success(te, re),
