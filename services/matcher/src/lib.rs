@@ -306,7 +306,8 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             });
         }
         // 1. tracking: every pair whose clouds are new since its last frame; the tracked pairs first,
-        // settling only their agents' clouds, then every other agent's, then the other pairs
+        // preparing only their agents' clouds (and stepping their odometry), then every other
+        // agent's, then the other pairs
         let mut order: Vec<(bool, (u32, u32))> =
             pairs.iter().map(|(k, st)| (!st.tracker.is_tracking() || a.no_tracking, *k)).collect();
         order.sort_unstable();
@@ -320,7 +321,12 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             }
             for id in [s, t] {
                 if let Some(p) = clouds.get_mut(&id) {
-                    p.settle(id, &cloud_cfg);
+                    // an agent of a tracked pair has its odometry stepped to its newest cloud
+                    if untracked {
+                        p.settle(id, &cloud_cfg);
+                    } else {
+                        p.catch_up(id, &cloud_cfg, None);
+                    }
                 }
             }
             let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
@@ -542,6 +548,12 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             }
             if !registered || untrackable {
                 continue;
+            }
+            // the new track predicts from both agents' odometry from its frames on
+            for (id, seq) in [(s, hs.seq), (t, ht.seq)] {
+                if let Some(p) = clouds.get_mut(&id) {
+                    p.catch_up(id, &cloud_cfg, Some(seq));
+                }
             }
             let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) else { continue };
             for m in carry_forward(st, (s, t), (&hs, &ht), (ps, pt), model, a.max_skew_ms) {

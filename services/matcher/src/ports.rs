@@ -25,38 +25,56 @@ pub(crate) struct CloudPorts {
     pub(crate) last_seen: Instant,
     /// The newest clouds, oldest first (a global registration verifies on the clouds of its frame).
     pub(crate) recent: Vec<(Header, Arc<TrackCloud>)>,
-    /// The agent's lidar odometry over its clouds: every pair's track predicts from it.
+    /// The agent's lidar odometry over its clouds: every pair's track predicts from it. It is
+    /// stepped only while the agent is in a tracked pair, or from a global registration's frame
+    /// when one starts a track ([`CloudPorts::catch_up`]): most of a large fleet's agents are out
+    /// of every pair's range, and their odometry would cost the matcher an ICP per agent and frame
+    /// for nothing.
     pub(crate) odometry: Odometry,
-    /// Clouds received but not yet prepared for tracking nor stepped through the odometry: an
-    /// agent's clouds are settled when a tracked pair of it needs them, so that the agents without
-    /// a track (most of a large fleet's pairs are out of range) do not delay the tracked poses.
+    /// Clouds received but not yet prepared for tracking: an agent's clouds are prepared when a
+    /// pair of it needs them, so that the agents without a track do not delay the tracked poses.
     pub(crate) pending: Vec<(Header, PointCloud)>,
 }
 
 impl CloudPorts {
-    /// Prepares the pending clouds for tracking and steps the odometry through them, in order.
+    /// Prepares the pending clouds for tracking, in order, and keeps the newest [`RECENT`].
     pub(crate) fn settle(&mut self, id: u32, cfg: &CloudConfig) {
         for (h, pc) in std::mem::take(&mut self.pending) {
             match TrackCloud::new(&pc, cfg) {
                 Ok(tc) => {
-                    let tc = Arc::new(tc);
-                    let t0 = Instant::now();
-                    match self.odometry.update(h.seq, sensor_s(&h), tc.clone()) {
-                        Ok(step) => tracing::debug!(
-                            agent = id,
-                            seq = h.seq,
-                            ms = t0.elapsed().as_secs_f64() * 1e3,
-                            ?step,
-                            "odometry"
-                        ),
-                        Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
-                    }
-                    self.recent.push((h, tc));
+                    self.recent.push((h, Arc::new(tc)));
                     if self.recent.len() > RECENT {
                         self.recent.remove(0);
                     }
                 }
                 Err(e) => tracing::warn!(agent = id, seq = h.seq, "cloud not usable for tracking: {e}"),
+            }
+        }
+    }
+
+    /// Steps the odometry through the held clouds up to the newest. It continues its chain when its
+    /// last frame is still held and not older than `from`; otherwise it starts a new chain at frame
+    /// `from` (a global registration's), or at the newest cloud without one.
+    pub(crate) fn catch_up(&mut self, id: u32, cfg: &CloudConfig, from: Option<u64>) {
+        self.settle(id, cfg);
+        let Some(newest) = self.recent.last().map(|c| c.0.seq) else { return };
+        let last = self.odometry.last_seq();
+        let start = match last {
+            Some(l) if from.is_none_or(|f| l >= f) && (l >= newest || self.recent.iter().any(|c| c.0.seq == l)) => {
+                l + 1
+            }
+            _ => {
+                self.odometry.reset();
+                from.unwrap_or(newest)
+            }
+        };
+        for (h, tc) in self.recent.iter().filter(|c| c.0.seq >= start) {
+            let t0 = Instant::now();
+            match self.odometry.update(h.seq, sensor_s(h), tc.clone()) {
+                Ok(step) => {
+                    tracing::debug!(agent = id, seq = h.seq, ms = t0.elapsed().as_secs_f64() * 1e3, ?step, "odometry")
+                }
+                Err(e) => tracing::warn!(agent = id, seq = h.seq, "odometry failed: {e}"),
             }
         }
     }

@@ -161,6 +161,20 @@ impl Odometry {
         Ok(Step::Moved { previous_from_current: r.target_from_source, agreement: r.agreement })
     }
 
+    /// The frame of the last update, if any.
+    pub fn last_seq(&self) -> Option<u64> {
+        self.last.as_ref().map(|l| l.0)
+    }
+
+    /// Forgets every frame: the next update starts a new chain (an agent whose odometry was left
+    /// idle and is resumed at a later frame).
+    pub fn reset(&mut self) {
+        self.last = None;
+        self.velocity = None;
+        self.poses.clear();
+        self.recent_agreement = None;
+    }
+
     /// `sensor(from)_from_sensor(to)`, when both frames are kept and on one chain.
     pub fn between(&self, from: u64, to: u64) -> Option<Pose> {
         let find = |s: u64| self.poses.iter().find(|p| p.0 == s);
@@ -200,6 +214,20 @@ mod tests {
         assert_eq!(odo.update(2, 0.4, c).expect("update"), Step::Started);
         assert!(odo.between(0, 2).is_none() && odo.between(3, 2).is_none());
         assert!(odo.between(2, 2).is_some_and(|p| p.translation.vector.norm() < 1e-9));
+        // an idle agent resumed later: reset forgets every frame, and the chain restarts at the
+        // frame it resumes from
+        odo.reset();
+        assert_eq!(odo.last_seq(), None);
+        assert!(odo.between(2, 2).is_none());
+        for f in [4u64, 5] {
+            let c = Arc::new(TrackCloud::new(&sc.clouds[f as usize][0], &cfg).expect("cloud"));
+            let step = odo.update(f, f as f64 / 5.0, c).expect("update");
+            assert_eq!(f == 4, step == Step::Started, "frame {f}: {step:?}");
+        }
+        assert_eq!(odo.last_seq(), Some(5));
+        let est = odo.between(4, 5).expect("one chain");
+        let gt = sc.world_from_sensor[4][0].inverse() * sc.world_from_sensor[5][0];
+        assert!(translation_error(&est, &gt) < 0.1, "{:.3} m", translation_error(&est, &gt));
     }
 
     /// Agent 2 of this drive turns 23° between frames 1 and 2, where the constant-velocity prior
