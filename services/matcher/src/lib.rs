@@ -406,14 +406,27 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 n.expired += 1;
             }
         }
-        // 3. the demand: the agents of pending globals, ego first
+        // 3. the demand: the agents of pending globals whose features will not do, ego first. An
+        // agent whose features are fresh for every pending pair of it is not named, so the encoder
+        // encodes each needed cloud once rather than at every frame until the global runs.
         let mut demand: Vec<u32> = Vec::new();
         for (&(s, t), st) in &pairs {
-            if st.wanted.is_some() {
-                for x in [t, s] {
-                    if !demand.contains(&x) {
-                        demand.push(x);
-                    }
+            if st.wanted.is_none() || ready_frames(a, (s, t), st, &features, &clouds).is_some() {
+                continue;
+            }
+            let stale = |x: u32, used: Option<u64>| !fresh_features(x, used, &features, &clouds);
+            let mut want: Vec<u32> = [(t, st.globaled.map(|k| k.1)), (s, st.globaled.map(|k| k.0))]
+                .into_iter()
+                .filter(|&(x, used)| stale(x, used))
+                .map(|(x, _)| x)
+                .collect();
+            if want.is_empty() {
+                // both fresh yet not ready (too far apart in time): both again
+                want = vec![t, s];
+            }
+            for x in want {
+                if !demand.contains(&x) {
+                    demand.push(x);
                 }
             }
         }
@@ -433,33 +446,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             let mut ready: Vec<(Instant, Pair, Frames)> = Vec::new();
             for (&(s, t), st) in &pairs {
                 let Some(w) = st.wanted else { continue };
-                let (Some((hs, _)), Some((ht, _))) = (
-                    features.get(&s).and_then(|p| p.latest.as_ref()),
-                    features.get(&t).and_then(|p| p.latest.as_ref()),
-                ) else {
-                    continue;
-                };
-                let key = (hs.seq, ht.seq);
-                if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1) {
-                    continue;
-                }
-                // A pair that can be tracked is registered while the clouds of its features' frames
-                // are still held, whatever the frames: the result is verified on those clouds and
-                // carried forward through the newer ones by each agent's odometry, however long the
-                // encoder took (a loaded encoder finishes the two agents' features at different
-                // frames). One known only by its features needs one instant and the global deadline.
-                let held = |id: u32, seq: u64| clouds.get(&id).is_some_and(|p| p.recent.iter().any(|c| c.0.seq == seq));
-                let in_time = if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
-                    (sensor_s(hs) - sensor_s(ht)).abs() <= MAX_ODOMETRY_SKEW_S
-                } else {
-                    let newer = sensor_s(hs).max(sensor_s(ht));
-                    (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 <= a.max_skew_ms
-                        && (a.global_deadline_ms == 0
-                            || now_ns() as f64 * 1e-9 - newer <= a.global_deadline_ms as f64 * 1e-3)
-                };
-                if !in_time {
-                    continue;
-                }
+                let Some(key) = ready_frames(a, (s, t), st, &features, &clouds) else { continue };
                 ready.push((w, (s, t), key));
             }
             ready.sort_by_key(|r| r.0);
@@ -520,6 +507,17 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             };
             n.globals += 1;
             let verify_ms = t0.elapsed().as_secs_f64() * 1e3;
+            tracing::debug!(
+                source = s,
+                target = t,
+                frames = ?(hs.seq, ht.seq),
+                inliers = ransac.inliers,
+                status = o.status.name(),
+                reason = ?o.reason,
+                confidence = o.confidence,
+                evidence = ?o.evidence,
+                "global registration"
+            );
             // a check that did not change a healthy track's frame says nothing new downstream
             if was_tracking && o.status != Status::Registered {
                 tracing::debug!(source = s, target = t, reason = ?o.reason, "global check did not confirm the track");
@@ -572,6 +570,51 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             return Ok(());
         }
     }
+}
+
+/// Whether agent `x`'s features can serve a pending global registration of a pair whose last one
+/// used `x`'s frame `used`: newer than that, and of one of the agent's two newest clouds (so that
+/// the pair's two features are at most about a frame apart, and the estimate is of one instant).
+fn fresh_features(
+    x: u32,
+    used: Option<u64>,
+    features: &BTreeMap<u32, FeaturePorts>,
+    clouds: &BTreeMap<u32, CloudPorts>,
+) -> bool {
+    let Some((h, _)) = features.get(&x).and_then(|p| p.latest.as_ref()) else { return false };
+    used.is_none_or(|u| h.seq > u)
+        && clouds.get(&x).is_some_and(|p| p.recent.iter().rev().take(2).any(|c| c.0.seq == h.seq))
+}
+
+/// The frames a pending global registration of `(s, t)` would run on, when both agents' features
+/// will do. A pair that can be tracked is registered while the clouds of its features' frames are
+/// still held, whatever the frames: the result is verified on those clouds and carried forward
+/// through the newer ones by each agent's odometry, however long the encoder took (a loaded encoder
+/// finishes the two agents' features at different frames). One known only by its features needs
+/// one instant and the global deadline.
+fn ready_frames(
+    a: &Args,
+    (s, t): Pair,
+    st: &PairState,
+    features: &BTreeMap<u32, FeaturePorts>,
+    clouds: &BTreeMap<u32, CloudPorts>,
+) -> Option<Frames> {
+    let latest = |id: u32| features.get(&id).and_then(|p| p.latest.as_ref()).map(|l| l.0);
+    let (hs, ht) = (latest(s)?, latest(t)?);
+    let key = (hs.seq, ht.seq);
+    if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1) {
+        return None;
+    }
+    let held = |id: u32, seq: u64| clouds.get(&id).is_some_and(|p| p.recent.iter().any(|c| c.0.seq == seq));
+    let skew = (sensor_s(&hs) - sensor_s(&ht)).abs();
+    let in_time = if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
+        skew <= MAX_ODOMETRY_SKEW_S
+    } else {
+        let newer = sensor_s(&hs).max(sensor_s(&ht));
+        skew * 1e3 <= a.max_skew_ms
+            && (a.global_deadline_ms == 0 || now_ns() as f64 * 1e-9 - newer <= a.global_deadline_ms as f64 * 1e-3)
+    };
+    in_time.then_some(key)
 }
 
 #[cfg(test)]
