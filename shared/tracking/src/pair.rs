@@ -133,7 +133,9 @@ pub struct PairTracker {
     /// Sensor time of the last global attempt, and consecutive failed attempts.
     last_attempt: Option<f64>,
     failed_attempts: u32,
-    /// Consecutive confident global estimates that contradicted the track.
+    /// Consecutive confident global estimates that contradicted the track. While one stands, the
+    /// track is in doubt: its frames go out as predicted, not tracked, until the next global
+    /// estimate confirms or replaces it.
     disagreements: u32,
 }
 
@@ -166,6 +168,11 @@ impl PairTracker {
     /// Consecutive tracking frames that failed verification.
     pub fn misses(&self) -> u32 {
         self.misses
+    }
+
+    /// Whether a confident global estimate contradicted the track and no later one settled it.
+    pub fn in_doubt(&self) -> bool {
+        self.is_tracking() && self.disagreements > 0
     }
 
     /// Sensor time of the last global attempt and how many failed in a row.
@@ -244,6 +251,12 @@ impl PairTracker {
         let c = model.confidence(&e);
         if c >= model.threshold && distance_m <= self.cfg.max_range_m {
             self.accept(f.t, f.frames, &r.target_from_source);
+            if self.disagreements > 0 {
+                // verified against the clouds, but a confident global estimate says otherwise
+                let mut out = self.abstain(Some(r.target_from_source), Abstain::DisagreesWithTrack, Some(e), c);
+                out.candidate = Some(r.target_from_source);
+                return Ok(out);
+            }
             return Ok(Outcome {
                 status: Status::Tracked,
                 target_from_source: Some(r.target_from_source),
@@ -261,6 +274,7 @@ impl PairTracker {
             self.history.clear();
             self.anchor = None;
             self.last_global = None;
+            self.disagreements = 0;
             out.status = Status::Unknown;
             out.target_from_source = None;
         }
@@ -462,9 +476,16 @@ mod tests {
         let truth = shift * d.sc.gt(1, 1, 0);
         let o = p.global(&f, &ransac(truth, 40), &model).expect("global");
         assert_eq!((o.status, o.reason), (Status::Predicted, Some(Abstain::DisagreesWithTrack)), "{o:?}");
+        // the track in doubt: a frame it verifies goes out as predicted, and a rescue is due
+        assert!(p.in_doubt());
+        assert_eq!(Schedule::default().want(1.0, &p), Some(Want::Rescue));
+        let o = p.track(&d.frame(1), &model).expect("track");
+        assert_eq!((o.status, o.reason), (Status::Predicted, Some(Abstain::DisagreesWithTrack)), "{o:?}");
+        assert!(o.confidence >= model.threshold, "the clouds agree: {o:?}");
         let o = p.global(&f, &ransac(truth, 40), &model).expect("global");
         assert_eq!(o.status, Status::Registered, "a second contradiction replaces the track");
         assert!(right(&o, &truth));
+        assert!(!p.in_doubt());
     }
 
     /// Pairs without a track come first, then failing tracks, then the oldest checks, within the

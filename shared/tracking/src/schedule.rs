@@ -1,6 +1,7 @@
 //! Which pairs get a global registration (two encodings and a cross attention, tens of
 //! milliseconds) at a frame, ordered by value: pairs without a track first, then tracks whose last
-//! frame failed, then tracks whose last global check is oldest. A pair whose attempts keep failing
+//! frame failed or that a global estimate contradicted, then tracks whose last global check is
+//! oldest. A pair whose attempts keep failing
 //! (no overlap, out of range) backs off exponentially, so it cannot starve the others.
 
 use crate::pair::PairTracker;
@@ -9,7 +10,7 @@ use crate::pair::PairTracker;
 pub enum Want {
     /// No track: register from scratch.
     Acquire,
-    /// The track's last frame failed verification.
+    /// The track's last frame failed verification, or a global estimate contradicted it.
     Rescue,
     /// A routine check of a healthy track.
     Recheck,
@@ -36,7 +37,7 @@ impl Schedule {
     /// What a pair wants at sensor time `t`, if anything.
     pub fn want(&self, t: f64, p: &PairTracker) -> Option<Want> {
         if p.is_tracking() {
-            if p.misses() > 0 {
+            if p.misses() > 0 || p.in_doubt() {
                 return Some(Want::Rescue);
             }
             return p.global_age(t).is_none_or(|a| a >= self.recheck_s).then_some(Want::Recheck);
