@@ -290,6 +290,10 @@ pub struct FleetBenchArgs {
     /// Register every pair globally at every frame (the fleet without tracking), for comparison.
     #[arg(long)]
     pub no_tracking: bool,
+    /// Write every fused pose with its ground truth here (CSV: town, frame, pair, distance,
+    /// status, reason, confidence, error).
+    #[arg(long)]
+    pub records: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use fastreg_messages::{PairMsg, Reason, STAGES, Status};
 use fastreg_tracking::replay::{BUCKETS, PAIR_RANGE_M, PairRecord, summarise};
 
@@ -97,6 +97,10 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
         runs.push(TownRun { map, records, direct, out, wall_s });
     }
     print!("{}", table(a, &runs));
+    if let Some(path) = &a.records {
+        std::fs::write(path, records_csv(&runs)).with_context(|| format!("writing {}", path.display()))?;
+        println!("fused poses, one row each: {}", path.display());
+    }
     Ok(())
 }
 
@@ -180,6 +184,25 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
         "  fused poses by status: unknown {}, registered {}, tracked {}, predicted {}\n",
         s.by_status[0], s.by_status[1], s.by_status[2], s.by_status[3]
     );
+    let (before, after) = runs.iter().map(|r| missed(&r.records)).fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1));
+    o += &format!(
+        "  registrable frames not right: {before} before their pair's first right pose, {after} after it (lost, dropped or late)\n"
+    );
+    for r in runs {
+        for x in r.records.iter().filter(|x| x.reported() && !x.right()) {
+            let (te, re) = x.error.unwrap_or((f64::NAN, f64::NAN));
+            o += &format!(
+                "  wrong: town {} frame {} agent {} → {}, {:.1} m apart, {} at confidence {:.3}, {te:.2} m / {re:.2}°\n",
+                r.map,
+                x.frame,
+                x.source,
+                x.target,
+                x.gt_distance_m,
+                x.status.name(),
+                x.confidence
+            );
+        }
+    }
     // latency
     let computed = |p: &PairMsg| p.status != Status::Unknown as u32 || p.reason != Reason::NoTrack as u32;
     let mut stamps: Vec<[u64; STAGES]> =
@@ -200,6 +223,52 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
         o += &r.out.usage.as_ref().map_or(String::new(), fastreg_supervisor::usage::Usage::table);
         if !r.out.restarts.is_empty() {
             o += &format!("restarts: {:?}\n", r.out.restarts);
+        }
+    }
+    o
+}
+
+/// Registrable frames that are not right, split at each pair's first right pose of the run: those
+/// before it wait for the pair's first registration, those after are a track lost, or frames
+/// dropped or published late.
+fn missed(records: &[PairRecord]) -> (usize, usize) {
+    let mut first: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+    for x in records.iter().filter(|x| x.right()) {
+        let f = first.entry((x.source, x.target)).or_insert(x.frame);
+        *f = (*f).min(x.frame);
+    }
+    let mut out = (0, 0);
+    for x in records.iter().filter(|x| x.registrable() && !x.right()) {
+        if first.get(&(x.source, x.target)).is_some_and(|&f| x.frame > f) {
+            out.1 += 1;
+        } else {
+            out.0 += 1;
+        }
+    }
+    out
+}
+
+/// Every fused pose of every town as CSV rows, with ground truth.
+fn records_csv(runs: &[TownRun]) -> String {
+    let mut o =
+        String::from("town,frame,source,target,gt_distance_m,registrable,status,reason,confidence,te_m,re_deg,right\n");
+    for r in runs {
+        for x in &r.records {
+            let (te, re) =
+                x.error.map_or((String::new(), String::new()), |(t, e)| (format!("{t:.4}"), format!("{e:.4}")));
+            o += &format!(
+                "{},{},{},{},{:.2},{},{},{},{:.4},{te},{re},{}\n",
+                r.map,
+                x.frame,
+                x.source,
+                x.target,
+                x.gt_distance_m,
+                x.registrable(),
+                x.status.name(),
+                x.reason.map_or(String::new(), |w| format!("{w:?}")),
+                x.confidence,
+                x.right()
+            );
         }
     }
     o
