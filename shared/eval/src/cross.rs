@@ -16,7 +16,7 @@ use fastreg_registration::metrics::{
 use fastreg_registration::{KdIndex, PointCloud};
 use serde::Serialize;
 
-use crate::{Error, Result};
+use crate::{Error, PairId, Result};
 
 /// One rendering of the scenes per sensor, in the order given.
 #[derive(Debug)]
@@ -89,12 +89,8 @@ impl SensorSets {
 /// One (source sensor, target sensor) registration of one pair.
 #[derive(Clone, Debug, Serialize)]
 pub struct CrossRecord {
-    pub pair: usize,
-    pub file: String,
-    pub frame: usize,
-    pub source: usize,
-    pub target: usize,
-    pub distance_m: f64,
+    #[serde(flatten)]
+    pub id: PairId,
     pub source_sensor: String,
     pub target_sensor: String,
     /// The scene's overlap (semantics §6) in the rendering with the most target points: the same
@@ -111,10 +107,7 @@ pub struct CrossRecord {
 /// Pair `k` under every combination of the sets' sensors: each cloud read and encoded once per
 /// sensor, then the pair half for each (source sensor, target sensor).
 pub fn cross_pair(fr: &FastReg, sets: &SensorSets, readers: &mut [Reader<'_>], k: usize) -> Result<Vec<CrossRecord>> {
-    let Some((fi, p)) = sets.splits[0].pairs.get(k) else {
-        return Err(Error::Invalid(format!("pair {k} of a split of {}", sets.pairs())));
-    };
-    let file = sets.splits[0].files[*fi].file_name().and_then(|f| f.to_str()).unwrap_or("?").to_string();
+    let (id, p) = PairId::of(&sets.splits[0], k)?;
     let mut clouds: Vec<(PointCloud, PointCloud)> = Vec::new();
     let mut encoded: Vec<(EncodedCloud, EncodedCloud)> = Vec::new();
     for r in readers.iter_mut() {
@@ -141,12 +134,7 @@ pub fn cross_pair(fr: &FastReg, sets: &SensorSets, readers: &mut [Reader<'_>], k
             let est = &r.target_from_source;
             let (te, re) = (translation_error(est, &gt), rotation_error_deg(est, &gt));
             out.push(CrossRecord {
-                pair: k,
-                file: file.clone(),
-                frame: p.frame,
-                source: p.source,
-                target: p.target,
-                distance_m: p.distance,
+                id: id.clone(),
                 source_sensor: sets.names[a].clone(),
                 target_sensor: sets.names[b].clone(),
                 overlap: scene,

@@ -81,15 +81,42 @@ impl Serialize for Method {
     }
 }
 
-/// One method's outcome on one pair.
+/// Which pair of a split a record is of: its index, its file, frame and agents, and their distance.
 #[derive(Clone, Debug, Serialize)]
-pub struct Record {
+pub struct PairId {
     pub pair: usize,
     pub file: String,
     pub frame: usize,
     pub source: usize,
     pub target: usize,
     pub distance_m: f64,
+}
+
+impl PairId {
+    /// The CSV columns of [`PairId::csv`].
+    pub const CSV_HEADER: &'static str = "pair,file,frame,source,target,distance_m";
+
+    /// Pair `k` of `split` with its identity, or an error naming it when `k` is out of range.
+    pub fn of(split: &Split, k: usize) -> Result<(Self, &fastreg_datasets::codd::Pair)> {
+        let Some((fi, p)) = split.pairs.get(k) else {
+            return Err(Error::Invalid(format!("pair {k} of a split of {}", split.pairs.len())));
+        };
+        let file = split.files[*fi].file_name().and_then(|f| f.to_str()).unwrap_or("?").to_string();
+        let id = Self { pair: k, file, frame: p.frame, source: p.source, target: p.target, distance_m: p.distance };
+        Ok((id, p))
+    }
+
+    /// The identity as CSV cells, in the order of [`PairId::CSV_HEADER`].
+    pub fn csv(&self) -> String {
+        format!("{},{},{},{},{},{:.3}", self.pair, self.file, self.frame, self.source, self.target, self.distance_m)
+    }
+}
+
+/// One method's outcome on one pair.
+#[derive(Clone, Debug, Serialize)]
+pub struct Record {
+    #[serde(flatten)]
+    pub id: PairId,
     pub overlap: f64,
     pub method: Method,
     pub te_m: f64,
@@ -193,10 +220,7 @@ impl Protocol {
     /// Every method on pair `k` of `split`: one record each, and FastReg's view of the pair.
     pub fn pair(&self, split: &Split, reader: &mut Reader<'_>, k: usize) -> Result<(Vec<Record>, PairView)> {
         let (s, t, gt) = reader.clouds(k)?;
-        let Some((fi, p)) = split.pairs.get(k) else {
-            return Err(Error::Invalid(format!("pair {k} of a split of {}", split.pairs.len())));
-        };
-        let file = split.files[*fi].file_name().and_then(|f| f.to_str()).unwrap_or("?").to_string();
+        let (id, _) = PairId::of(split, k)?;
         let (sx, tx) = (s.xyz(), t.xyz());
         // one target index per pair: the overlap (untimed) and both ICP methods (each charged its build)
         let t0 = Instant::now();
@@ -206,12 +230,7 @@ impl Protocol {
         let rec = |method: Method, est: &Pose, enc: f64, pair: f64, icp_ms: f64| {
             let (te, re) = (translation_error(est, &gt), rotation_error_deg(est, &gt));
             Record {
-                pair: k,
-                file: file.clone(),
-                frame: p.frame,
-                source: p.source,
-                target: p.target,
-                distance_m: p.distance,
+                id: id.clone(),
                 overlap,
                 method,
                 te_m: te,

@@ -56,7 +56,7 @@ fn every_method_scores_every_pair_of_a_simulated_split() {
         let order: Vec<Method> = rs.iter().map(|r| r.method).collect();
         assert_eq!(order.len(), methods.len());
         assert!(methods.iter().all(|m| order.contains(m)), "{order:?}");
-        assert!(rs.iter().all(|r| r.pair == k && r.te_m.is_finite() && r.overlap > 0.0), "{rs:?}");
+        assert!(rs.iter().all(|r| r.id.pair == k && r.te_m.is_finite() && r.overlap > 0.0), "{rs:?}");
         assert_eq!(translation_error(&view.estimate, &view.target_from_source), rs[0].te_m);
         assert_eq!(rs[0].encode_ms, rs[1].encode_ms, "the f16 link reuses the main encodings");
         records.extend(rs);
@@ -101,7 +101,7 @@ fn the_cross_sensor_matrix_registers_every_sensor_combination() {
             assert!(combos.contains(&c), "{combos:?}");
         }
         assert!(
-            rs.iter().all(|r| r.pair == k && (0.0..=1.0).contains(&r.cloud_overlap) && r.te_m.is_finite()),
+            rs.iter().all(|r| r.id.pair == k && (0.0..=1.0).contains(&r.cloud_overlap) && r.te_m.is_finite()),
             "{rs:?}"
         );
         assert!(rs.iter().all(|r| r.overlap == rs[0].overlap), "one scene overlap per pair: {rs:?}");

@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use anyhow::{Context, Result, bail};
 use fastreg_datasets::split::{Reader, Split};
 use fastreg_eval::cross::{Cell, CrossRecord, SensorSets, cross_pair, matrix};
-use fastreg_eval::{Protocol, Record, Summary, Throughput, pipeline, spread, summarise, throughput};
+use fastreg_eval::{PairId, Protocol, Record, Summary, Throughput, pipeline, spread, summarise, throughput};
 use fastreg_registration::Pose;
 use fastreg_registration::metrics::translation_error;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -41,19 +41,13 @@ fn table(rows: &[Summary]) -> String {
 }
 
 fn csv(records: &[Record]) -> String {
-    let mut s = String::from(
-        "pair,file,frame,source,target,distance_m,overlap,method,te_m,re_deg,success,encode_ms,pair_ms,icp_ms,total_ms\n",
-    );
+    let mut s =
+        format!("{},overlap,method,te_m,re_deg,success,encode_ms,pair_ms,icp_ms,total_ms\n", PairId::CSV_HEADER);
     for r in records {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{:.3},{:.4},{},{:.5},{:.5},{},{:.3},{:.3},{:.3},{:.3}",
-            r.pair,
-            r.file,
-            r.frame,
-            r.source,
-            r.target,
-            r.distance_m,
+            "{},{:.4},{},{:.5},{:.5},{},{:.3},{:.3},{:.3},{:.3}",
+            r.id.csv(),
             r.overlap,
             r.method,
             r.te_m,
@@ -235,19 +229,15 @@ fn cross_table(names: &[String], cells: &[Cell]) -> String {
 }
 
 fn cross_csv(records: &[CrossRecord]) -> String {
-    let mut s = String::from(
-        "pair,file,frame,source,target,distance_m,source_sensor,target_sensor,overlap,cloud_overlap,te_m,re_deg,success,inliers\n",
+    let mut s = format!(
+        "{},source_sensor,target_sensor,overlap,cloud_overlap,te_m,re_deg,success,inliers\n",
+        PairId::CSV_HEADER
     );
     for r in records {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{:.3},{},{},{:.4},{:.4},{:.5},{:.5},{},{}",
-            r.pair,
-            r.file,
-            r.frame,
-            r.source,
-            r.target,
-            r.distance_m,
+            "{},{},{},{:.4},{:.4},{:.5},{:.5},{},{}",
+            r.id.csv(),
             r.source_sensor,
             r.target_sensor,
             r.overlap,
