@@ -52,22 +52,13 @@ impl CloudPorts {
         }
     }
 
-    /// Steps the odometry through the held clouds up to the newest. It continues its chain when its
-    /// last frame is still held and not older than `from`; otherwise it starts a new chain at frame
-    /// `from` (a global registration's), or at the newest cloud without one.
+    /// Steps the odometry through the held clouds up to the newest, resuming it as
+    /// [`fastreg_tracking::Odometry::resume`] says (from frame `from`, a global registration's,
+    /// when its chain is idle or older).
     pub(crate) fn catch_up(&mut self, id: u32, cfg: &CloudConfig, from: Option<u64>) {
         self.settle(id, cfg);
-        let Some(newest) = self.recent.last().map(|c| c.0.seq) else { return };
-        let last = self.odometry.last_seq();
-        let start = match last {
-            Some(l) if from.is_none_or(|f| l >= f) && (l >= newest || self.recent.iter().any(|c| c.0.seq == l)) => {
-                l + 1
-            }
-            _ => {
-                self.odometry.reset();
-                from.unwrap_or(newest)
-            }
-        };
+        let held: Vec<u64> = self.recent.iter().map(|c| c.0.seq).collect();
+        let Some(start) = self.odometry.resume(&held, from) else { return };
         for (h, tc) in self.recent.iter().filter(|c| c.0.seq >= start) {
             let t0 = Instant::now();
             match self.odometry.update(h.seq, sensor_s(h), tc.clone()) {

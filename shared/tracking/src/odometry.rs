@@ -175,6 +175,22 @@ impl Odometry {
         self.recent_agreement = None;
     }
 
+    /// Where to resume an odometry that may have been left idle, given the frames of the clouds
+    /// still held (oldest first): the first frame to step through. The chain continues when its last
+    /// frame is still held (or newer than every held one) and not older than `from`; otherwise it
+    /// is reset and starts at frame `from` (a global registration's), or at the newest held frame
+    /// without one. `None` when nothing is held.
+    pub fn resume(&mut self, held: &[u64], from: Option<u64>) -> Option<u64> {
+        let &newest = held.last()?;
+        match self.last_seq() {
+            Some(l) if from.is_none_or(|f| l >= f) && (l >= newest || held.contains(&l)) => Some(l + 1),
+            _ => {
+                self.reset();
+                Some(from.unwrap_or(newest))
+            }
+        }
+    }
+
     /// `sensor(from)_from_sensor(to)`, when both frames are kept and on one chain.
     pub fn between(&self, from: u64, to: u64) -> Option<Pose> {
         let find = |s: u64| self.poses.iter().find(|p| p.0 == s);
@@ -225,9 +241,24 @@ mod tests {
             assert_eq!(f == 4, step == Step::Started, "frame {f}: {step:?}");
         }
         assert_eq!(odo.last_seq(), Some(5));
+        // resuming: the chain continues from a held last frame, and restarts at `from` when that is
+        // newer than its last frame, or at the newest held frame when its last is no longer held
+        assert_eq!(odo.resume(&[3, 4, 5], None), Some(6));
+        assert_eq!(odo.resume(&[3, 4, 5], Some(4)), Some(6));
+        assert!(odo.between(4, 5).is_some(), "continuing keeps the chain");
+        assert_eq!(odo.resume(&[], None), None);
         let est = odo.between(4, 5).expect("one chain");
         let gt = sc.world_from_sensor[4][0].inverse() * sc.world_from_sensor[5][0];
         assert!(translation_error(&est, &gt) < 0.1, "{:.3} m", translation_error(&est, &gt));
+        let mut idle = Odometry::new(OdometryConfig::default());
+        let c = Arc::new(TrackCloud::new(&sc.clouds[0][0], &cfg).expect("cloud"));
+        idle.update(0, 0.0, c).expect("update");
+        assert_eq!(idle.resume(&[3, 4, 5], Some(4)), Some(4), "a newer global's frame restarts the chain");
+        assert_eq!(idle.last_seq(), None);
+        let c = Arc::new(TrackCloud::new(&sc.clouds[0][0], &cfg).expect("cloud"));
+        idle.update(0, 0.0, c).expect("update");
+        assert_eq!(idle.resume(&[3, 4, 5], None), Some(5), "an idle chain restarts at the newest cloud");
+        assert_eq!(idle.last_seq(), None);
     }
 
     /// Agent 2 of this drive turns 23° between frames 1 and 2, where the constant-velocity prior
