@@ -409,9 +409,16 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         // 3. the demand: the agents of pending globals whose features will not do, ego first. An
         // agent whose features are fresh for every pending pair of it is not named, so the encoder
         // encodes each needed cloud once rather than at every frame until the global runs.
+        // the pending globals whose features will do: (asked at, pair, frames), the longest-waiting
+        // first
+        let mut ready: Vec<(Instant, Pair, Frames)> = pairs
+            .iter()
+            .filter_map(|(&k, st)| Some((st.wanted?, k, ready_frames(a, k, st, &features, &clouds)?)))
+            .collect();
+        ready.sort_by_key(|r| r.0);
         let mut demand: Vec<u32> = Vec::new();
         for (&(s, t), st) in &pairs {
-            if st.wanted.is_none() || ready_frames(a, (s, t), st, &features, &clouds).is_some() {
+            if st.wanted.is_none() || ready.iter().any(|r| r.1 == (s, t)) {
                 continue;
             }
             let stale = |x: u32, used: Option<u64>| !fresh_features(x, used, &features, &clouds);
@@ -441,26 +448,17 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             last_demand = (demand, Some(Instant::now()));
         }
         // 4. the next global registration whose features have arrived, the longest-waiting first
-        if in_flight.is_none() {
-            // (asked at, pair, frames)
-            let mut ready: Vec<(Instant, Pair, Frames)> = Vec::new();
-            for (&(s, t), st) in &pairs {
-                let Some(w) = st.wanted else { continue };
-                let Some(key) = ready_frames(a, (s, t), st, &features, &clouds) else { continue };
-                ready.push((w, (s, t), key));
+        if in_flight.is_none()
+            && let Some(&(_, (s, t), key)) = ready.first()
+            && let (Some((hs, es)), Some((ht, et))) = (features[&s].latest.as_ref(), features[&t].latest.as_ref())
+        {
+            let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
+            if let Some(st) = pairs.get_mut(&(s, t)) {
+                st.globaled = Some(key);
+                st.wanted = None;
             }
-            ready.sort_by_key(|r| r.0);
-            if let Some(&(_, (s, t), key)) = ready.first()
-                && let (Some((hs, es)), Some((ht, et))) = (features[&s].latest.as_ref(), features[&t].latest.as_ref())
-            {
-                let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
-                if let Some(st) = pairs.get_mut(&(s, t)) {
-                    st.globaled = Some(key);
-                    st.wanted = None;
-                }
-                jobs.send(job).map_err(|_| anyhow::anyhow!("the global registration thread stopped"))?;
-                in_flight = Some((s, t));
-            }
+            jobs.send(job).map_err(|_| anyhow::anyhow!("the global registration thread stopped"))?;
+            in_flight = Some((s, t));
         }
         // 5. a finished global registration: verify it on the clouds of its frames, then track
         // forward through the newer clouds, so the track is current (and has a velocity) at once
