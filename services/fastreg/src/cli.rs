@@ -290,6 +290,10 @@ pub struct FleetBenchArgs {
     /// Register every pair globally at every frame (the fleet without tracking), for comparison.
     #[arg(long)]
     pub no_tracking: bool,
+    /// An option for the matcher process, as `fastreg matcher` takes it (repeatable), to measure a
+    /// setting against the default: `--matcher-arg=--globals-per-frame=2`.
+    #[arg(long = "matcher-arg", allow_hyphen_values = true)]
+    pub matcher_args: Vec<String>,
     /// Write every fused pose with its ground truth here (CSV: town, frame, pair, distance,
     /// status, reason, confidence, error).
     #[arg(long)]
@@ -328,6 +332,10 @@ pub struct ReplayArgs {
     /// Predict tracks at constant velocity of the pair, without the agents' lidar odometry.
     #[arg(long)]
     pub no_odometry: bool,
+    /// Write every pair frame of the tracking replay here (CSV: town, seed, frame, pair, distance,
+    /// status, reason, kind, confidence, error, cost).
+    #[arg(long)]
+    pub records: Option<PathBuf>,
     /// A confidence model (default: the shipped `models/confidence.json`).
     #[arg(long)]
     pub confidence: Option<PathBuf>,

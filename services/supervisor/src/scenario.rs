@@ -34,6 +34,8 @@ pub struct Scenario {
     pub keypoints: fastreg_network::Centres,
     pub policy: fastreg_messages::Policy,
     pub no_tracking: bool,
+    /// Further options of the matcher process (a setting measured against the default).
+    pub matcher_args: Vec<String>,
     /// The matcher's pair matching (`--matching`).
     pub matching: fastreg_network::pipeline::PairMatching,
     /// Fault injection: kill these processes with SIGKILL, each so many seconds in.
@@ -96,6 +98,7 @@ impl Scenario {
         let mut matcher = s(&["--ego", "0", "--policy", self.policy.name(), "--matching", &matching]);
         let keypoints = self.keypoints.to_string();
         let mut encoder = s(&["--keypoints", &keypoints]);
+        matcher.extend(self.matcher_args.iter().cloned());
         if self.no_tracking {
             matcher.push("--no-tracking".into());
             encoder.extend(s(&["--encode", "all"]));

@@ -142,6 +142,29 @@ impl PairRecord {
     pub fn right(&self) -> bool {
         self.error.is_some_and(|(te, re)| is_success(te, re))
     }
+
+    /// The columns of [`PairRecord::csv`].
+    pub const CSV_HEADER: &'static str =
+        "frame,source,target,gt_distance_m,status,reason,kind,confidence,te_m,re_deg,right,cost_ms";
+
+    /// One CSV row (no newline); an absent reason, kind or error is an empty field.
+    pub fn csv(&self) -> String {
+        let (te, re) =
+            self.error.map_or((String::new(), String::new()), |(t, r)| (format!("{t:.4}"), format!("{r:.4}")));
+        format!(
+            "{},{},{},{:.2},{},{},{},{:.4},{te},{re},{},{:.2}",
+            self.frame,
+            self.source,
+            self.target,
+            self.gt_distance_m,
+            self.status.name(),
+            self.reason.map_or(String::new(), |r| format!("{r:?}")),
+            self.kind.map_or(String::new(), |k| format!("{k:?}")),
+            self.confidence,
+            self.right(),
+            self.cost_ms
+        )
+    }
 }
 
 fn err(est: &Pose, gt: &Pose) -> (f64, f64) {

@@ -49,6 +49,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         keypoints: a.pipeline.keypoints,
         policy: a.policy,
         no_tracking: a.no_tracking,
+        matcher_args: Vec::new(),
         matching: a.pipeline.matching,
         kills,
         soak: false,

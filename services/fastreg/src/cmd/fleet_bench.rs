@@ -33,7 +33,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
     let weights = super::weights_path(a.fleet.pipeline.weights.as_deref())?;
     let cache = a.fleet.cache_dir();
     println!(
-        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}, matching {}",
+        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}, matching {}{}",
         a.fleet.agents,
         a.fleet.rate_hz,
         a.seconds,
@@ -41,7 +41,8 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
         a.policy,
         if a.no_tracking { " without tracking" } else { "" },
         a.fleet.pipeline.keypoints,
-        a.fleet.pipeline.matching
+        a.fleet.pipeline.matching,
+        if a.matcher_args.is_empty() { String::new() } else { format!(", matcher {}", a.matcher_args.join(" ")) }
     );
     println!("{}", super::info::runtime_line());
     let mut runs = Vec::new();
@@ -63,6 +64,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
             keypoints: a.fleet.pipeline.keypoints,
             policy: a.policy,
             no_tracking: a.no_tracking,
+            matcher_args: a.matcher_args.clone(),
             matching: a.fleet.pipeline.matching,
             kills: Vec::new(),
             soak: false,

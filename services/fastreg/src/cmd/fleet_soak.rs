@@ -66,6 +66,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         keypoints: a.fleet.pipeline.keypoints,
         policy: fastreg_messages::Policy::Ego,
         no_tracking: false,
+        matcher_args: Vec::new(),
         matching: a.fleet.pipeline.matching,
         kills,
         soak: true,

@@ -73,10 +73,16 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
     }
     let mut tracked = Vec::new();
     let mut global = Vec::new();
+    let mut csv = a.records.as_ref().map(|_| format!("town,seed,{}\n", replay::PairRecord::CSV_HEADER));
     for sc in scenes(&a.scene) {
         let (m, seed, sc) = sc?;
         cfg.mode = Mode::Track;
         let r = replay::replay(&sc, &fr, &cfg, &model)?;
+        if let Some(csv) = &mut csv {
+            for x in &r {
+                csv.push_str(&format!("{m},{seed},{}\n", x.csv()));
+            }
+        }
         eprintln!("town {m} seed {seed}: {}", summary_table("tracking", &replay::summarise(&r)));
         tracked.extend(r);
         if a.compare_global {
@@ -85,6 +91,10 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
             eprintln!("town {m} seed {seed}: {}", summary_table("global every frame", &replay::summarise(&r)));
             global.extend(r);
         }
+    }
+    if let (Some(path), Some(csv)) = (&a.records, &csv) {
+        std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("pair frames, one row each: {}", path.display());
     }
     let st = replay::summarise(&tracked);
     let sg = a.compare_global.then(|| replay::summarise(&global));
