@@ -22,7 +22,7 @@ pub use cloud::TrackCloud;
 pub use confidence::{ConfidenceModel, Evidence};
 pub use odometry::{Odometry, OdometryConfig};
 pub use pair::{Abstain, Outcome, PairConfig, PairFrame, PairTracker, Status};
-pub use refine::{RefineConfig, Refined, refine};
+pub use refine::{RefineConfig, Refined, SourcePoints, refine};
 pub use schedule::{Schedule, Want};
 
 #[derive(Debug, thiserror::Error)]

@@ -5,8 +5,11 @@
 //! the two agents' own motions (`PairTracker::prediction`):
 //! `target(n)_from_source(n) = Δₜ⁻¹ · target(k)_from_source(k) · Δₛ`, `Δ = sensor(k)_from_sensor(n)`.
 //!
-//! A step that does not verify (the clouds disagree, or ICP moved far from the prior) breaks the
-//! chain: motions are only composed within one chain.
+//! ICP aligns the structure above the ground (the ground's rings move with the sensor). A step may
+//! move its prior only as far as a vehicle's acceleration allows; one that slid further is the prior
+//! itself when the clouds agree with it (dead reckoning through degenerate geometry). A step that
+//! does not verify (the clouds disagree with every candidate) breaks the chain: motions are only
+//! composed within one chain.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -16,7 +19,7 @@ use fastreg_registration::Pose;
 
 use crate::Result;
 use crate::cloud::TrackCloud;
-use crate::refine::{RefineConfig, refine, yaw_search};
+use crate::refine::{RefineConfig, agreement, refine, yaw_search};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct OdometryConfig {
@@ -27,8 +30,13 @@ pub struct OdometryConfig {
     pub acquire: RefineConfig,
     /// A step whose structure agreement is below this breaks the chain.
     pub min_agreement: f64,
-    /// A step that moved a constant-velocity prior further than this breaks the chain (m, degrees).
+    /// How far a step may move its constant-velocity prior: `max_correction_m + max_accel · dt²`
+    /// (m; a vehicle's speed changes by at most `max_accel · dt` in a step of `dt` seconds), and
+    /// `max_correction_deg`. ICP that moves further has slid along a degenerate direction (a
+    /// straight road between walls, a vehicle driving alongside); when the prior itself agrees
+    /// with the clouds, the step is dead-reckoned at the prior.
     pub max_correction_m: f64,
+    pub max_accel: f64,
     pub max_correction_deg: f64,
     /// A step whose agreement falls below this share of the agent's recent agreement (or below
     /// `min_agreement`) searches its yaw: it may have missed a turn. Agreement between consecutive
@@ -47,10 +55,11 @@ pub struct OdometryConfig {
 impl Default for OdometryConfig {
     fn default() -> Self {
         Self {
-            refine: RefineConfig::stages(&[(1.5, 6), (0.6, 6)]),
-            acquire: RefineConfig::stages(&[(5.0, 10), (1.5, 6), (0.6, 6)]),
+            refine: RefineConfig::structure(&[(1.5, 6), (0.6, 6)]),
+            acquire: RefineConfig::structure(&[(5.0, 10), (1.5, 6), (0.6, 6)]),
             min_agreement: 0.42,
-            max_correction_m: 2.0,
+            max_correction_m: 0.25,
+            max_accel: 10.0,
             max_correction_deg: 10.0,
             search_drop: 0.85,
             yaw_search_deg: 36.0,
@@ -77,8 +86,10 @@ pub struct Odometry {
     cfg: OdometryConfig,
     /// The previous frame: (seq, sensor time, cloud).
     last: Option<(u64, f64, Arc<TrackCloud>)>,
-    /// The last step's motion and its duration, for the next prior.
+    /// The last accepted step's motion and its duration, for the next prior, and whether a step
+    /// broke since (then the prior is only a starting point: not a bound, nor a fallback).
     velocity: Option<(Pose, f64)>,
+    velocity_stale: bool,
     /// (seq, chain, `odom_from_sensor`), oldest first.
     poses: VecDeque<(u64, u32, Pose)>,
     chain: u32,
@@ -88,7 +99,15 @@ pub struct Odometry {
 
 impl Odometry {
     pub fn new(cfg: OdometryConfig) -> Self {
-        Self { cfg, last: None, velocity: None, poses: VecDeque::new(), chain: 0, recent_agreement: None }
+        Self {
+            cfg,
+            last: None,
+            velocity: None,
+            velocity_stale: false,
+            poses: VecDeque::new(),
+            chain: 0,
+            recent_agreement: None,
+        }
     }
 
     fn restart(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>) {
@@ -127,10 +146,19 @@ impl Odometry {
             Some(p) => refine(&cloud, &last_cloud, p, &self.cfg.refine)?,
             None => refine(&cloud, &last_cloud, &Pose::identity(), &self.cfg.acquire)?,
         };
-        let slid = |r: &crate::Refined| {
-            prior.is_some() && (r.moved_m > self.cfg.max_correction_m || r.moved_deg > self.cfg.max_correction_deg)
+        let max_m = self.cfg.max_correction_m + self.cfg.max_accel * dt * dt;
+        let bound = prior.filter(|_| !self.velocity_stale);
+        // how much further from the prior in translation a pose is than the bound allows: a
+        // searched yaw may be far from the prior on purpose, and a turn of δ more than the prior
+        // foresaw moves a step of length l sideways by up to l·sin δ
+        let off_m = |pose: &Pose| {
+            bound.map_or(0.0, |p| {
+                let d = p.inverse() * pose;
+                let turn = d.rotation.angle().min(std::f64::consts::FRAC_PI_2);
+                d.translation.vector.norm() - p.translation.vector.norm() * turn.sin()
+            })
         };
-        let mut slid = slid(&r);
+        let mut slid = bound.is_some() && (r.moved_m > max_m || r.moved_deg > self.cfg.max_correction_deg);
         let expected = self.recent_agreement.map_or(self.cfg.min_agreement, |a| a * self.cfg.search_drop);
         let search_below = expected.max(self.cfg.min_agreement);
         if r.agreement < search_below || slid {
@@ -139,23 +167,33 @@ impl Odometry {
             for base in prior.iter().copied().chain([Pose::identity()]) {
                 let init = yaw_search(&cloud, &last_cloud, &base, self.cfg.yaw_search_deg, self.cfg.yaw_step_deg, 1.0);
                 let y = refine(&cloud, &last_cloud, &init, &self.cfg.acquire)?;
-                if slid || y.agreement > r.agreement {
-                    // found by search, far from the prior on purpose
+                // found by search, far from the prior in yaw on purpose, but not in travel
+                if off_m(&y.target_from_source) <= max_m && (slid || y.agreement > r.agreement) {
                     (r, slid) = (y, false);
                 }
-                if r.agreement >= search_below {
+                if !slid && r.agreement >= search_below {
                     break;
                 }
             }
         }
+        if let Some(p) = bound.filter(|_| slid || r.agreement < self.cfg.min_agreement) {
+            // degenerate geometry: ICP slid, or found nothing better; the prior, if the clouds
+            // agree with it, is the step
+            let a = agreement(&cloud, &last_cloud, &p, self.cfg.refine.agree_distance);
+            if a >= self.cfg.min_agreement {
+                (r.target_from_source, r.agreement, slid) = (p, a, false);
+            }
+        }
         if r.agreement < self.cfg.min_agreement || slid {
-            // the chain breaks; the velocity stays the best guess for the next step
+            // the chain breaks; the velocity stays the best guess for the next step's start
+            self.velocity_stale = true;
             self.restart(seq, t, cloud);
             return Ok(Step::Broken { agreement: r.agreement });
         }
         let odom_from_previous = self.poses.back().map_or_else(Pose::identity, |p| p.2);
         self.push(seq, odom_from_previous * r.target_from_source);
         self.velocity = Some((r.target_from_source, dt));
+        self.velocity_stale = false;
         self.recent_agreement = Some(self.recent_agreement.map_or(r.agreement, |a| 0.7 * a + 0.3 * r.agreement));
         self.last = Some((seq, t, cloud));
         Ok(Step::Moved { previous_from_current: r.target_from_source, agreement: r.agreement })
@@ -287,5 +325,42 @@ mod tests {
         let est = odo.between(0, 6).expect("one chain");
         assert!(gt.rotation.angle().to_degrees() > 60.0, "the drive turns");
         assert!(rotation_error_deg(&est, &gt) < 3.0, "{:.2}°", rotation_error_deg(&est, &gt));
+    }
+
+    /// Town 24's first agent, frames 50-61, drives among the fleet's other vehicles. ICP on the
+    /// whole sample, ground and the lidar's rings on it included, comes out about 2 m short of
+    /// the 2 m steps, or breaks, on nearly every step; on the structure above the ground (the
+    /// default) most steps are within 0.2 m. (Alone on the same streets, both follow it: what
+    /// tips the whole sample toward standing still there is not known.)
+    #[test]
+    fn odometry_is_not_held_back_by_the_lidars_ground_rings() {
+        let sc = scene(24, 3, 8, 62, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        let clouds: Vec<Arc<TrackCloud>> =
+            sc.clouds.iter().map(|f| Arc::new(TrackCloud::new(&f[0], &cfg).expect("cloud"))).collect();
+        let run = |odometry: OdometryConfig| {
+            let mut odo = Odometry::new(odometry);
+            let mut errors = Vec::new();
+            for (f, c) in clouds.iter().enumerate().skip(50) {
+                let step = odo.update(f as u64, f as f64 / 5.0, c.clone()).expect("update");
+                if let Step::Moved { previous_from_current: p, .. } = step {
+                    let gt = sc.world_from_sensor[f - 1][0].inverse() * sc.world_from_sensor[f][0];
+                    errors.push(translation_error(&p, &gt));
+                } else if f > 50 {
+                    errors.push(f64::INFINITY);
+                }
+            }
+            errors
+        };
+        let structure = run(OdometryConfig::default());
+        let whole = run(OdometryConfig {
+            refine: RefineConfig::stages(&[(1.5, 6), (0.6, 6)]),
+            acquire: RefineConfig::stages(&[(5.0, 10), (1.5, 6), (0.6, 6)]),
+            ..OdometryConfig::default()
+        });
+        let within = |e: &[f64], m: f64| e.iter().filter(|x| **x < m).count();
+        assert_eq!(structure.len(), 11);
+        assert!(within(&structure, 0.2) >= 7, "structure: {structure:.2?}");
+        assert!(within(&whole, 0.5) <= 4, "whole sample: {whole:.2?}");
     }
 }

@@ -8,10 +8,24 @@ use fastreg_registration::{IcpConfig, IcpMethod, Pose, icp};
 use crate::Result;
 use crate::cloud::TrackCloud;
 
+/// Which of the source cloud's points ICP aligns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SourcePoints {
+    /// The whole sample, ground included: the ground pins height, roll and pitch.
+    Sample,
+    /// The structure above the ground only. Between two scans of one lidar, the rings it draws
+    /// on the ground move with the sensor and agree best with standing still: in town 24, among
+    /// the fleet's vehicles, ICP on the whole sample gave 2 m steps as 0.2-0.6 m on most frames,
+    /// and on the structure within 0.2 m (`odometry_is_not_held_back_by_the_lidars_ground_rings`).
+    Structure,
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct RefineConfig {
     /// Correspondence radii of the stages (m), widest first, and iterations per stage.
     pub stages: Vec<(f64, usize)>,
+    /// The points of the source that are aligned.
+    pub source: SourcePoints,
     /// A structure point agrees when a target point is this close (m).
     pub agree_distance: f32,
     /// Stages wider than `coarse_above_m` align every `coarse_every`-th sample point: they only
@@ -25,11 +39,22 @@ impl RefineConfig {
     pub fn stages(stages: &[(f64, usize)]) -> Self {
         Self { stages: stages.to_vec(), ..Self::default() }
     }
+
+    /// These stages on the source's structure points only ([`SourcePoints::Structure`]).
+    pub fn structure(stages: &[(f64, usize)]) -> Self {
+        Self { source: SourcePoints::Structure, ..Self::stages(stages) }
+    }
 }
 
 impl Default for RefineConfig {
     fn default() -> Self {
-        Self { stages: vec![(3.0, 10), (1.0, 8), (0.5, 8)], agree_distance: 0.4, coarse_every: 3, coarse_above_m: 1.0 }
+        Self {
+            stages: vec![(3.0, 10), (1.0, 8), (0.5, 8)],
+            source: SourcePoints::Sample,
+            agree_distance: 0.4,
+            coarse_every: 3,
+            coarse_above_m: 1.0,
+        }
     }
 }
 
@@ -39,7 +64,7 @@ pub struct Refined {
     pub target_from_source: Pose,
     /// Fraction of the source's structure points with a target point within `agree_distance`.
     pub agreement: f64,
-    /// The last stage's ICP fitness and rmse (m) over the whole sample.
+    /// The last stage's ICP fitness and rmse (m) over the aligned source points.
     pub fitness: f64,
     pub rmse: f64,
     pub iterations: usize,
@@ -52,13 +77,17 @@ pub struct Refined {
 pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &RefineConfig) -> Result<Refined> {
     let mut pose = *init;
     let (mut fitness, mut rmse, mut iterations) = (0.0, 0.0, 0);
+    let all = match cfg.source {
+        SourcePoints::Sample => &source.sample,
+        SourcePoints::Structure => &source.structure,
+    };
     let coarse: Vec<[f32; 3]> = if cfg.stages.iter().any(|s| s.0 > cfg.coarse_above_m) {
-        source.sample.iter().step_by(cfg.coarse_every.max(1)).copied().collect()
+        all.iter().step_by(cfg.coarse_every.max(1)).copied().collect()
     } else {
         Vec::new()
     };
     for &(radius, max_iterations) in &cfg.stages {
-        let points = if radius > cfg.coarse_above_m && coarse.len() >= 3 { &coarse } else { &source.sample };
+        let points = if radius > cfg.coarse_above_m && coarse.len() >= 3 { &coarse } else { all };
         let r = icp(
             points,
             &target.search(radius),
@@ -77,12 +106,7 @@ pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &Refin
         (fitness, rmse) = (r.fitness, r.rmse);
         iterations += r.iterations;
     }
-    let agreement = overlap_ratio_indexed(
-        &source.structure,
-        &target.search(f64::from(cfg.agree_distance)),
-        &pose,
-        cfg.agree_distance,
-    );
+    let agreement = agreement(source, target, &pose, cfg.agree_distance);
     let d = init.inverse() * pose;
     Ok(Refined {
         target_from_source: pose,
@@ -93,6 +117,17 @@ pub fn refine(source: &TrackCloud, target: &TrackCloud, init: &Pose, cfg: &Refin
         moved_m: d.translation.vector.norm(),
         moved_deg: d.rotation.angle().to_degrees(),
     })
+}
+
+/// The fraction of the source's structure points with a target point within `agree_distance` (m)
+/// under `target_from_source`.
+pub fn agreement(source: &TrackCloud, target: &TrackCloud, target_from_source: &Pose, agree_distance: f32) -> f64 {
+    overlap_ratio_indexed(
+        &source.structure,
+        &target.search(f64::from(agree_distance)),
+        target_from_source,
+        agree_distance,
+    )
 }
 
 /// The best of a fan of yaw hypotheses about `init` (`init · Rz(δ)`, δ within ±`max_deg` in
