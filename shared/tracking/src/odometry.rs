@@ -5,7 +5,7 @@
 //! the two agents' own motions (`PairTracker::prediction`):
 //! `target(n)_from_source(n) = Δₜ⁻¹ · target(k)_from_source(k) · Δₛ`, `Δ = sensor(k)_from_sensor(n)`.
 //!
-//! ICP aligns the structure above the ground (the ground's rings move with the sensor). A step may
+//! ICP aligns the structure above the ground ([`crate::SourcePoints::Structure`]). A step may
 //! move its prior only as far as a vehicle's acceleration allows; one that slid further is the prior
 //! itself when the clouds agree with it (dead reckoning through degenerate geometry). A step that
 //! does not verify (the clouds disagree with every candidate) breaks the chain: motions are only
@@ -148,9 +148,9 @@ impl Odometry {
         };
         let max_m = self.cfg.max_correction_m + self.cfg.max_accel * dt * dt;
         let bound = prior.filter(|_| !self.velocity_stale);
-        // how much further from the prior in translation a pose is than the bound allows: a
-        // searched yaw may be far from the prior on purpose, and a turn of δ more than the prior
-        // foresaw moves a step of length l sideways by up to l·sin δ
+        // a pose's travel from the prior, less what a turn explains: a searched yaw may be far
+        // from the prior on purpose, and a turn of δ more than the prior foresaw moves a step of
+        // length l sideways by up to l·sin δ
         let off_m = |pose: &Pose| {
             bound.map_or(0.0, |p| {
                 let d = p.inverse() * pose;

@@ -14,9 +14,9 @@ pub enum SourcePoints {
     /// The whole sample, ground included: the ground pins height, roll and pitch.
     Sample,
     /// The structure above the ground only. Between two scans of one lidar, the rings it draws
-    /// on the ground move with the sensor and agree best with standing still: in town 24, among
-    /// the fleet's vehicles, ICP on the whole sample gave 2 m steps as 0.2-0.6 m on most frames,
-    /// and on the structure within 0.2 m (`odometry_is_not_held_back_by_the_lidars_ground_rings`).
+    /// on the ground move with the sensor. In town 24, among the fleet's vehicles, ICP on the
+    /// whole sample gave 2 m steps as 0.2-0.6 m on most frames, and on the structure within
+    /// 0.2 m (`odometry_is_not_held_back_by_the_lidars_ground_rings`).
     Structure,
 }
 
