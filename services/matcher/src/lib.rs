@@ -20,7 +20,9 @@ use fastreg_messages::{DemandMsg, FEATURE_DIM, Header, MAX_DEMAND, PairMsg, Poli
 use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use fastreg_tracking::cloud::CloudConfig;
-use fastreg_tracking::{ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud};
+use fastreg_tracking::{
+    ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud, confirm_start,
+};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 
@@ -522,6 +524,23 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 continue;
             }
             let registered = o.status == Status::Registered;
+            // a registration tracks forward at once through the newer clouds, predicting from both
+            // agents' odometry from its frames on; a new track's first carried frame confirms it
+            let mut carried = Vec::new();
+            if registered && !untrackable {
+                for (id, seq) in [(s, hs.seq), (t, ht.seq)] {
+                    if let Some(p) = clouds.get_mut(&id) {
+                        p.catch_up(id, &cloud_cfg, Some(seq));
+                    }
+                }
+                if let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) {
+                    carried = carry_forward(st, (s, t), (&hs, &ht), (ps, pt), model, a.max_skew_ms);
+                }
+            }
+            let mut o = o;
+            if registered && !was_tracking && !untrackable {
+                confirm_start(&mut o, carried.first().map(|m| m.status == Status::Tracked as u32));
+            }
             // The global's own frame goes out (late, by its stamps), unless it pairs two instants:
             // that estimate is no pose of one instant (fusion would take it for one), so it only
             // seeds the track. Of the frames it is carried through, only those still within the
@@ -542,17 +561,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 };
                 send_inliers(h, &d.inliers);
             }
-            if !registered || untrackable {
-                continue;
-            }
-            // the new track predicts from both agents' odometry from its frames on
-            for (id, seq) in [(s, hs.seq), (t, ht.seq)] {
-                if let Some(p) = clouds.get_mut(&id) {
-                    p.catch_up(id, &cloud_cfg, Some(seq));
-                }
-            }
-            let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) else { continue };
-            for m in carry_forward(st, (s, t), (&hs, &ht), (ps, pt), model, a.max_skew_ms) {
+            for m in carried {
                 n.tracked += 1;
                 n.caught_up += 1;
                 let age_s = now_ns().saturating_sub(m.stamps_ns[Stage::Sensor as usize]) as f64 * 1e-9;

@@ -120,6 +120,18 @@ pub struct PairFrame<'a> {
     pub motion: Option<(&'a Odometry, &'a Odometry)>,
 }
 
+/// A new track's first estimate, the global registration that started it, stands as registered
+/// only when the track's next frame verifies (`next_verified`; `None`: no next frame yet). When it
+/// does not, the clouds of the next frame do not bear the estimate out, and it goes out as
+/// predicted at low confidence: a confident global estimate of two agents far apart, in a town whose
+/// streets repeat, is such a case.
+pub fn confirm_start(start: &mut Outcome, next_verified: Option<bool>) {
+    if start.status == Status::Registered && next_verified == Some(false) {
+        start.status = Status::Predicted;
+        start.reason = Some(Abstain::LowConfidence);
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct PairTracker {
     cfg: PairConfig,
@@ -444,6 +456,25 @@ mod tests {
         let o = p.track(&f, &model).expect("track");
         assert_eq!(o.status, Status::Unknown, "lost after two misses: {o:?}");
         assert!(!p.is_tracking() && o.target_from_source.is_none());
+    }
+
+    /// A new track's registration stands when its next frame verifies, or before there is one; it
+    /// goes out as predicted when the next frame fails. Other statuses are left as they are.
+    #[test]
+    fn a_new_tracks_registration_stands_only_if_its_next_frame_verifies() {
+        let registered = Outcome { status: Status::Registered, confidence: 0.99, ..Outcome::unknown() };
+        for (next, status) in
+            [(Some(true), Status::Registered), (None, Status::Registered), (Some(false), Status::Predicted)]
+        {
+            let mut o = registered.clone();
+            confirm_start(&mut o, next);
+            assert_eq!(o.status, status, "{next:?}");
+            assert_eq!(o.reason, (status == Status::Predicted).then_some(Abstain::LowConfidence));
+            assert_eq!(o.confidence, 0.99);
+        }
+        let mut unknown = Outcome::unknown();
+        confirm_start(&mut unknown, Some(false));
+        assert_eq!(unknown, Outcome::unknown());
     }
 
     /// A confident global that contradicts a confident track is held back once; a second replaces

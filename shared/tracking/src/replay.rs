@@ -182,7 +182,9 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
         .as_ref()
         .filter(|_| cfg.mode == Mode::Track)
         .map(|o| (0..agents).map(|_| Odometry::new(o.clone())).collect());
-    let mut out = Vec::new();
+    let mut out: Vec<PairRecord> = Vec::new();
+    // per pair: a new track's registration (its record and outcome) that its next frame confirms
+    let mut unconfirmed: BTreeMap<(usize, usize), (usize, crate::Outcome)> = BTreeMap::new();
     for (f, clouds) in scene.clouds.iter().enumerate() {
         let t = f as f64 / scene.rate_hz;
         let tc: Vec<std::sync::Arc<TrackCloud>> =
@@ -214,6 +216,7 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
                 motion: odometry.as_ref().map(|o| (&o[s], &o[g])),
             };
             let global = picked.iter().any(|(k, _)| *k == (s, g));
+            let was_tracking = p.is_tracking();
             let mut kind = None;
             let o = if global {
                 for a in [s, g] {
@@ -239,6 +242,14 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
                 crate::Outcome::unknown()
             };
             let cost_ms = t0.elapsed().as_secs_f64() * 1e3 + charged;
+            if let Some((i, mut start)) = unconfirmed.remove(&(s, g)) {
+                crate::confirm_start(&mut start, Some(matches!(o.status, Status::Tracked | Status::Registered)));
+                (out[i].status, out[i].reason) = (start.status, start.reason);
+            }
+            if cfg.mode == Mode::Track && kind == Some(Kind::Global) && o.status == Status::Registered && !was_tracking
+            {
+                unconfirmed.insert((s, g), (out.len(), o.clone()));
+            }
             out.push(PairRecord {
                 frame: f,
                 source: s,
