@@ -120,10 +120,11 @@ fn pair_frames_only_gives_the_same_pairs() {
     assert!(b.clouds[1].iter().all(Vec::is_empty) && !a.clouds[1][0].is_empty());
 }
 
-/// Turn smoothing changes headings only: the same positions and traffic, and no vehicle turns more
-/// than 20° between frames (without it, headings snap at road-graph nodes).
+/// Turn smoothing drives vehicles through junctions: no vehicle turns more than 20° between frames
+/// nor jumps sideways (without it, headings snap at road-graph nodes and positions jump with the
+/// lane's offset), and straight driving at constant speed is left as it is.
 #[test]
-fn turn_smoothing_bounds_the_yaw_rate_and_keeps_the_trajectories() {
+fn turn_smoothing_bounds_the_yaw_rate_and_the_acceleration() {
     let town = Town::generate(TownStyle::Suburb, 11, 160.0);
     let base = SnippetConfig {
         frames: 60,
@@ -145,11 +146,41 @@ fn turn_smoothing_bounds_the_yaw_rate_and_keeps_the_trajectories() {
         }
         worst
     };
-    // vehicle boxes: ground position x, y (the lidar's own position moves a little with the
-    // heading, through the pitch and roll of the ground under the vehicle)
-    for (a, b) in snap.vehicle_bbox.iter().flatten().zip(smooth.vehicle_bbox.iter().flatten()) {
-        assert!((a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4, "positions unchanged");
+    // vehicle boxes' ground positions (x, y): the second difference between frames is the
+    // acceleration times dt² (1 m at 5 Hz is 25 m/s²); within τ of the snippet's ends the window
+    // is narrower, so the bound is checked between them
+    let xy = |s: &fastreg_datasets::codd::Snippet, f: usize, v: usize| {
+        let b = s.vehicle_bbox[f][v];
+        [f64::from(b[0]), f64::from(b[1])]
+    };
+    let second = |s: &fastreg_datasets::codd::Snippet, f: usize, v: usize| {
+        let (a, b, c) = (xy(s, f - 1, v), xy(s, f, v), xy(s, f + 1, v));
+        (a[0] - 2.0 * b[0] + c[0]).hypot(a[1] - 2.0 * b[1] + c[1])
+    };
+    let frames = snap.vehicle_bbox.len();
+    let vehicles = snap.vehicle_bbox[0].len();
+    let worst = |s: &fastreg_datasets::codd::Snippet| {
+        (5..frames - 5)
+            .flat_map(|f| (0..vehicles).map(move |v| (f, v)))
+            .map(|(f, v)| second(s, f, v))
+            .fold(0.0, f64::max)
+    };
+    let (js, jm) = (worst(&snap), worst(&smooth));
+    assert!(js > 3.0, "the test needs a jump at a node: worst snapped second difference {js:.2} m");
+    assert!(jm < 1.0, "smoothed: worst second difference {jm:.2} m (snapped: {js:.2} m)");
+    // where the snapped drive is straight at constant speed over the whole window, it is unchanged
+    // (the smoothed drive starts τ = 5 frames later: its frame f is the snapped frame f + 5)
+    let mut straight = 0;
+    for v in 0..vehicles {
+        for f in 5..frames - 5 {
+            if (f - 4..=f + 4).all(|g| second(&snap, g, v) < 1e-4) {
+                let (a, b) = (xy(&snap, f, v), xy(&smooth, f - 5, v));
+                assert!((a[0] - b[0]).hypot(a[1] - b[1]) < 1e-3, "vehicle {v} frame {f}: {a:?} → {b:?}");
+                straight += 1;
+            }
+        }
     }
+    assert!(straight > 50, "the test needs straight driving: {straight} frames");
     let (ws, wm) = (step(&snap), step(&smooth));
     assert!(ws > 45.0, "the test needs a junction turn: worst snap {ws}°");
     assert!(wm < 20.0, "smoothed: worst {wm}° per frame (snapped: {ws}°)");

@@ -15,8 +15,8 @@ pub enum SourcePoints {
     Sample,
     /// The structure above the ground only. Between two scans of one lidar, the rings it draws
     /// on the ground move with the sensor. In town 24, among the fleet's vehicles, ICP on the
-    /// whole sample gave 2 m steps as 0.2-0.6 m on most frames, and on the structure within
-    /// 0.2 m (`odometry_is_not_held_back_by_the_lidars_ground_rings`).
+    /// whole sample came out 0.3-2.3 m off 2 m steps, and on the structure within 0.2 m on most
+    /// (`odometry_is_not_held_back_by_the_lidars_ground_rings`).
     Structure,
 }
 
@@ -133,8 +133,7 @@ pub fn agreement(source: &TrackCloud, target: &TrackCloud, target_from_source: &
 /// The best of a fan of yaw hypotheses about `init` (`init · Rz(δ)`, δ within ±`max_deg` in
 /// `step_deg` steps): the one under which most of the source's structure lands within `gamma` of the
 /// target. A prior whose yaw is off by more than ICP's basin (a vehicle entering a turn between two
-/// frames) is put back within it for [`refine`]. Every third structure point is scored: the fan only
-/// has to rank hypotheses.
+/// frames) is put back within it for [`refine`].
 pub fn yaw_search(
     source: &TrackCloud,
     target: &TrackCloud,
@@ -143,13 +142,47 @@ pub fn yaw_search(
     step_deg: f64,
     gamma: f32,
 ) -> Pose {
+    let z = nalgebra::Vector3::z_axis();
+    best_of_fan(source, target, init, max_deg, step_deg, gamma, |v| {
+        Pose::from_parts(
+            nalgebra::Translation3::identity(),
+            nalgebra::UnitQuaternion::from_axis_angle(&z, v.to_radians()),
+        )
+    })
+}
+
+/// The best of a fan of travel hypotheses about `init` along the source sensor's forward axis
+/// (`init · Tx(d)`, d within ±`max_m` in `step_m` steps), scored as [`yaw_search`]. A step with no
+/// velocity to start from (a chain's first, or after a break) may have travelled several metres,
+/// beyond ICP's basin from standing still: a vehicle at 22 m/s covers 4.4 m between frames at 5 Hz.
+pub fn travel_search(
+    source: &TrackCloud,
+    target: &TrackCloud,
+    init: &Pose,
+    max_m: f64,
+    step_m: f64,
+    gamma: f32,
+) -> Pose {
+    best_of_fan(source, target, init, max_m, step_m, gamma, |v| nalgebra::Translation3::new(v, 0.0, 0.0).into())
+}
+
+/// `init · delta(v)` for `v = k · step` within ±`max`, the one with the most structure agreement
+/// (ties to the smallest |k|). Every third structure point is scored: the fan only has to rank.
+fn best_of_fan(
+    source: &TrackCloud,
+    target: &TrackCloud,
+    init: &Pose,
+    max: f64,
+    step: f64,
+    gamma: f32,
+    delta: impl Fn(f64) -> Pose,
+) -> Pose {
     let index = &target.search(f64::from(gamma));
     let probe: Vec<[f32; 3]> = source.structure.iter().step_by(3).copied().collect();
-    let steps = (max_deg / step_deg.max(1e-3)).round() as i32;
+    let steps = (max / step.max(1e-3)).round() as i32;
     (-steps..=steps)
         .map(|k| {
-            let yaw = (f64::from(k) * step_deg).to_radians();
-            let p = init * nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), yaw);
+            let p = init * delta(f64::from(k) * step);
             (overlap_ratio_indexed(&probe, index, &p, gamma), -k.abs(), p)
         })
         .max_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
@@ -192,5 +225,29 @@ mod tests {
             nalgebra::Isometry3::new(nalgebra::Vector3::new(6.0, 4.0, 0.0), nalgebra::Vector3::new(0.0, 0.0, 0.7)) * gt;
         let w = refine(&s, &t, &wrong, &RefineConfig::default()).expect("refine");
         assert!(w.agreement < 0.5 * r.agreement, "{} vs {}", w.agreement, r.agreement);
+    }
+
+    /// An agent at 22 m/s moves 4.3 m between two frames: from standing still, ICP does not reach
+    /// the step; the travel fan along the sensor's axis puts it within a fan step (0.5 m) of it.
+    #[test]
+    fn the_travel_search_finds_a_highway_step() {
+        let sc = scene(19, 1, 8, 17, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        let (s, t) = (
+            TrackCloud::new(&sc.clouds[16][0], &cfg).expect("s"),
+            TrackCloud::new(&sc.clouds[15][0], &cfg).expect("t"),
+        );
+        let gt = sc.world_from_sensor[15][0].inverse() * sc.world_from_sensor[16][0];
+        assert!(gt.translation.vector.norm() > 4.0, "{gt:?}");
+        let off = |p: &Pose| (gt.inverse() * p).translation.vector.norm();
+        let found = travel_search(&s, &t, &Pose::identity(), 8.0, 0.5, 1.0);
+        assert!(off(&found) < 0.5, "travel search {:.2} m off", off(&found));
+        let still = refine(&s, &t, &Pose::identity(), &RefineConfig::structure(&[(5.0, 10), (1.5, 6), (0.6, 6)]));
+        let still = still.expect("refine");
+        assert!(
+            off(&still.target_from_source) > 1.0,
+            "from standing still: {:.2} m off",
+            off(&still.target_from_source)
+        );
     }
 }

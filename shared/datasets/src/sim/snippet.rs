@@ -35,9 +35,12 @@ pub struct SnippetConfig {
     /// then hold empty clouds (poses and boxes are still recorded).
     pub scan_frames: Option<Vec<usize>>,
     /// Vehicles follow the road graph's polylines and would snap their heading at every node (70-90°
-    /// within one frame at a junction). `Some(τ)` turns them smoothly instead: each vehicle's
-    /// heading is averaged over ±τ seconds of its trajectory (positions and traffic are unchanged).
-    /// `None` (the data sets, as generated so far) keeps the snap.
+    /// within one frame at a junction), and their position with it: the lane's offset from the
+    /// centre line turns with the road, so a vehicle jumps 3-11 m sideways between two frames at a
+    /// turn or a U-turn (an acceleration of 2.5 g and more at 5 Hz). `Some(τ)` drives them through
+    /// smoothly instead: each vehicle's heading and position are averaged over ±τ seconds of its
+    /// trajectory (the drive is simulated τ longer at both ends), which leaves straight driving at
+    /// constant speed as it is. `None` (the data sets, as generated so far) keeps the snap.
     pub turn_smoothing_s: Option<f64>,
 }
 
@@ -59,8 +62,8 @@ impl Default for SnippetConfig {
 }
 
 /// Each vehicle's heading averaged over ±`w` frames of its trajectory (unwrapped, so a turn through
-/// ±180° averages correctly).
-fn smooth_headings(traj: &mut [Vec<(f64, f64, f64)>], w: usize) {
+/// ±180° averages correctly), and its position over ±min(`w`, frames to either end).
+fn smooth_turns(traj: &mut [Vec<(f64, f64, f64)>], w: usize) {
     let (n, m) = (traj.len(), traj.first().map_or(0, Vec::len));
     if w == 0 || n < 2 {
         return;
@@ -73,9 +76,16 @@ fn smooth_headings(traj: &mut [Vec<(f64, f64, f64)>], w: usize) {
             let d = (raw - prev + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
             y.push(prev + d);
         }
+        // positions over a symmetric window: exact for motion at constant velocity
+        let xy: Vec<(f64, f64)> = (0..n).map(|f| (traj[f][i].0, traj[f][i].1)).collect();
         for f in 0..n {
             let (a, b) = (f.saturating_sub(w), (f + w).min(n - 1));
             traj[f][i].2 = y[a..=b].iter().sum::<f64>() / (b - a + 1) as f64;
+            let h = w.min(f).min(n - 1 - f);
+            let k = (2 * h + 1) as f64;
+            let window = &xy[f - h..=f + h];
+            traj[f][i].0 = window.iter().map(|p| p.0).sum::<f64>() / k;
+            traj[f][i].1 = window.iter().map(|p| p.1).sum::<f64>() / k;
         }
     }
 }
@@ -239,9 +249,12 @@ impl<T: Borrow<Town>> Drive<T> {
             })
             .collect();
         let dt = 1.0 / cfg.fps;
-        let mut vtraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
-        let mut ptraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames);
-        for _ in 0..cfg.frames {
+        // smoothing averages ±w frames: the drive runs w frames longer at each end, so that every
+        // kept frame has its whole window
+        let w = cfg.turn_smoothing_s.map_or(0, |tau| (tau * cfg.fps).round() as usize);
+        let mut vtraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames + 2 * w);
+        let mut ptraj: Vec<Vec<(f64, f64, f64)>> = Vec::with_capacity(cfg.frames + 2 * w);
+        for _ in 0..cfg.frames + 2 * w {
             let vplace: Vec<(f64, f64, f64)> = vehicles.iter().map(|a| g.place(a)).collect();
             ptraj.push(peds.iter().map(|a| g.place(a)).collect());
             // Move: keep a gap to the vehicle ahead on the same lane, else drive at the desired speed.
@@ -272,8 +285,12 @@ impl<T: Borrow<Town>> Drive<T> {
                 g.advance(a, d, &mut r);
             }
         }
-        if let Some(tau) = cfg.turn_smoothing_s {
-            smooth_headings(&mut vtraj, (tau * cfg.fps).round() as usize);
+        if w > 0 {
+            smooth_turns(&mut vtraj, w);
+            for t in [&mut vtraj, &mut ptraj] {
+                t.drain(..w);
+                t.truncate(cfg.frames);
+            }
         }
         let bvh = Bvh::new(&town.mesh);
         Self { town: owner, bvh, cfg: cfg.clone(), vehicles, peds, vtraj, ptraj }
