@@ -58,6 +58,10 @@ pub struct PairConfig {
     /// A global estimate within this of the track confirms it (m, degrees).
     pub agree_m: f64,
     pub agree_deg: f64,
+    /// When an odometry prediction fails to verify, the constant-velocity prediction is refined
+    /// as well if it lies farther than this from it (m, degrees).
+    pub fallback_apart_m: f64,
+    pub fallback_apart_deg: f64,
     /// Consecutive failed tracking frames before the track is dropped.
     pub lost_after: u32,
     /// Two estimates further apart than this (s) give no velocity: the track holds still.
@@ -73,6 +77,8 @@ impl Default for PairConfig {
             max_range_m: 50.0,
             agree_m: 1.0,
             agree_deg: 5.0,
+            fallback_apart_m: 0.5,
+            fallback_apart_deg: 2.0,
             lost_after: 2,
             max_velocity_gap_s: 1.0,
         }
@@ -149,6 +155,8 @@ pub struct PairTracker {
     /// track is in doubt: its frames go out as predicted, not tracked, until the next global
     /// estimate confirms or replaces it.
     disagreements: u32,
+    /// Whether a tracked frame has verified since the global registration that started the track.
+    confirmed: bool,
 }
 
 impl PairTracker {
@@ -162,6 +170,7 @@ impl PairTracker {
             last_attempt: None,
             failed_attempts: 0,
             disagreements: 0,
+            confirmed: false,
         }
     }
 
@@ -231,6 +240,7 @@ impl PairTracker {
     fn start(&mut self, t: f64, frames: (u64, u64), pose: &Pose) {
         self.history.clear();
         self.accept(t, frames, pose);
+        self.confirmed = false;
         self.last_global = Some(t);
     }
 
@@ -257,12 +267,30 @@ impl PairTracker {
             return Ok(Outcome::unknown());
         };
         let cfg = if odometry { &self.cfg.refine_odometry } else { &self.cfg.refine };
-        let r = refine(f.source, f.target, &prediction, cfg)?;
-        let e = Evidence::of(Kind::Tracked, 0, &r);
+        let (mut prediction, mut r) = (prediction, refine(f.source, f.target, &prediction, cfg)?);
+        let mut e = Evidence::of(Kind::Tracked, 0, &r);
+        let mut c = model.confidence(&e);
+        if odometry
+            && c < model.threshold
+            && let Some(cv) = self.predict(f.t)
+        {
+            // an odometry step may have slid: the pair's own constant velocity, where it differs
+            let d = prediction.inverse() * cv;
+            if d.translation.vector.norm() > self.cfg.fallback_apart_m
+                || d.rotation.angle().to_degrees() > self.cfg.fallback_apart_deg
+            {
+                let r2 = refine(f.source, f.target, &cv, &self.cfg.refine)?;
+                let e2 = Evidence::of(Kind::Tracked, 0, &r2);
+                let c2 = model.confidence(&e2);
+                if c2 > c {
+                    (prediction, r, e, c) = (cv, r2, e2, c2);
+                }
+            }
+        }
         let distance_m = e.distance_m;
-        let c = model.confidence(&e);
         if c >= model.threshold && distance_m <= self.cfg.max_range_m {
             self.accept(f.t, f.frames, &r.target_from_source);
+            self.confirmed = true;
             if self.disagreements > 0 {
                 // verified against the clouds, but a confident global estimate says otherwise
                 let mut out = self.abstain(Some(r.target_from_source), Abstain::DisagreesWithTrack, Some(e), c);
@@ -282,7 +310,9 @@ impl PairTracker {
         let reason = if distance_m > self.cfg.max_range_m { Abstain::OutOfRange } else { Abstain::LowConfidence };
         let mut out = self.abstain(Some(prediction), reason, Some(e), c);
         out.candidate = Some(r.target_from_source);
-        if self.misses >= self.cfg.lost_after {
+        // a track whose first frame fails was never borne out by the clouds (`confirm_start`): it
+        // is dropped at once
+        if self.misses >= self.cfg.lost_after || !self.confirmed {
             self.history.clear();
             self.anchor = None;
             self.last_global = None;
@@ -456,6 +486,49 @@ mod tests {
         let o = p.track(&f, &model).expect("track");
         assert_eq!(o.status, Status::Unknown, "lost after two misses: {o:?}");
         assert!(!p.is_tracking() && o.target_from_source.is_none());
+        // a new track whose first frame fails is dropped at once
+        p.global(&d.frame(1), &ransac(d.sc.gt(1, 1, 0), 40), &model).expect("global");
+        assert!(p.is_tracking());
+        let o = p.track(&f, &model).expect("track");
+        assert_eq!(o.status, Status::Unknown, "an unconfirmed start: {o:?}");
+        assert!(!p.is_tracking());
+    }
+
+    /// An odometry step that took a turn the source agent did not make (its cloud of frame 2 fed to
+    /// the odometry rotated by 15°) predicts the pair metres off; the pair's own constant velocity,
+    /// refined as well, verifies the frame, and without that fallback the frame is lost.
+    #[test]
+    fn a_track_falls_back_to_its_constant_velocity_when_the_odometry_misleads_it() {
+        let d = drive();
+        let model = crate::confidence::shipped();
+        let cfg = CloudConfig::default();
+        let turned = {
+            let mut pts = d.sc.clouds[2][1].clone();
+            let (s, c) = 15f32.to_radians().sin_cos();
+            for q in &mut pts.points {
+                (q.x, q.y) = (c * q.x - s * q.y, s * q.x + c * q.y);
+            }
+            Arc::new(TrackCloud::new(&pts, &cfg).expect("cloud"))
+        };
+        let mut misled = Odometry::new(OdometryConfig::default());
+        for f in 0..3 {
+            let c = if f == 2 { turned.clone() } else { d.clouds[f][1].clone() };
+            misled.update(f as u64, f as f64 / 5.0, c).expect("odometry");
+        }
+        let step = misled.between(1, 2).expect("the misleading step is chained");
+        assert!(step.rotation.angle().to_degrees() > 10.0, "the odometry took the turn: {step:?}");
+        let without =
+            PairConfig { fallback_apart_m: f64::INFINITY, fallback_apart_deg: 360.0, ..PairConfig::default() };
+        for (cfg, tracked) in [(PairConfig::default(), true), (without, false)] {
+            let mut p = PairTracker::new(cfg.clone());
+            p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
+            assert_eq!(p.track(&d.frame(1), &model).expect("track").status, Status::Tracked);
+            let mut f = d.frame(2);
+            f.motion = Some((&misled, &d.odometry[0]));
+            let o = p.track(&f, &model).expect("track");
+            assert_eq!(o.status == Status::Tracked, tracked, "fallback {}: {o:?}", cfg.fallback_apart_deg);
+            assert_eq!(right(&o, &d.sc.gt(2, 1, 0)), tracked, "{o:?}");
+        }
     }
 
     /// A new track's registration stands when its next frame verifies, or before there is one; it
@@ -529,10 +602,11 @@ mod tests {
         let fresh = PairTracker::new(PairConfig::default());
         let mut healthy = PairTracker::new(PairConfig::default());
         healthy.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
+        assert_eq!(healthy.track(&d.frame(1), &model).expect("track").status, Status::Tracked);
         let mut failing = healthy.clone();
         let elsewhere = scene(19, 3, 1, 1, 5.0, 0.3).expect("scene");
         let other = TrackCloud::new(&elsewhere.clouds[0][0], &CloudConfig::default()).expect("cloud");
-        let mut f = d.frame(1);
+        let mut f = d.frame(2);
         f.target = &other;
         failing.track(&f, &model).expect("track");
         assert_eq!(failing.misses(), 1);
