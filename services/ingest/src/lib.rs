@@ -212,9 +212,17 @@ fn sim_config(a: &Args, need: usize) -> SnippetConfig {
     }
 }
 
-/// The cache key of a simulated drive: everything its sweeps depend on.
-pub fn sim_cache_key(map: u32, cfg: &SnippetConfig) -> String {
-    format!("town{map}-seed{}-vehicles{}-frames{}-fps{}", cfg.seed, cfg.vehicles.unwrap_or(0), cfg.frames, cfg.fps)
+/// The cache key of a simulated drive: everything its sweeps depend on, the planned traffic
+/// included (its digest), so that sweeps cast for a drive planned otherwise are never read.
+pub fn sim_cache_key<T: std::borrow::Borrow<Town>>(map: u32, cfg: &SnippetConfig, drive: &Drive<T>) -> String {
+    format!(
+        "town{map}-seed{}-vehicles{}-frames{}-fps{}-drive{:016x}",
+        cfg.seed,
+        cfg.vehicles.unwrap_or(0),
+        cfg.frames,
+        cfg.fps,
+        drive.digest()
+    )
 }
 
 /// Casts (or reads from the cache) vehicle `v`'s sweep of frame `f`, caching what it cast.
@@ -243,7 +251,7 @@ pub fn precast(a: &Args, root: &std::path::Path) -> Result<std::path::PathBuf> {
     let cfg = sim_config(a, need);
     let town = Town::generate(map_style(a.map), u64::from(a.map), TOWN_HALF);
     let drive = Drive::plan(&town, &cfg);
-    let cache = SweepCache::new(root, &sim_cache_key(a.map, &cfg));
+    let cache = SweepCache::new(root, &sim_cache_key(a.map, &cfg, &drive));
     let jobs: Vec<(usize, usize)> = (a.first_frame..a.first_frame + a.frames)
         .flat_map(|f| a.agents.iter().map(move |&v| (f, v as usize)))
         .collect();
@@ -273,8 +281,8 @@ fn open_source(a: &Args, plan: Option<&Arc<Plan>>) -> Result<Opened> {
     if a.source == "sim" {
         let cfg = sim_config(a, need);
         let town = Town::generate(map_style(a.map), u64::from(a.map), TOWN_HALF);
-        let cache = a.cache.as_deref().map(|root| SweepCache::new(root, &sim_cache_key(a.map, &cfg)));
         let drive = Box::new(Drive::plan(town, &cfg));
+        let cache = a.cache.as_deref().map(|root| SweepCache::new(root, &sim_cache_key(a.map, &cfg, &drive)));
         return Ok(Opened::Sim { drive, vehicles, first: a.first_frame, cache });
     }
     if let Some(rest) = a.source.strip_prefix("kitti:") {

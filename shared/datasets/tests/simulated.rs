@@ -185,3 +185,17 @@ fn turn_smoothing_bounds_the_yaw_rate_and_the_acceleration() {
     assert!(ws > 45.0, "the test needs a junction turn: worst snap {ws}°");
     assert!(wm < 20.0, "smoothed: worst {wm}° per frame (snapped: {ws}°)");
 }
+
+/// A drive's digest names its traffic: the same plan gives the same digest, and a drive planned
+/// otherwise (turning smoothly, or from another seed) another one, so that a sweep cache keyed by it
+/// never serves sweeps cast for a different drive.
+#[test]
+fn a_drives_digest_names_its_traffic() {
+    use fastreg_datasets::sim::snippet::Drive;
+    let town = Town::generate(TownStyle::Suburb, 11, 160.0);
+    let base = SnippetConfig { frames: 20, vehicles: Some(4), pedestrians: Some(1), seed: 5, ..Default::default() };
+    let digest = |cfg: &SnippetConfig| Drive::plan(&town, cfg).digest();
+    assert_eq!(digest(&base), digest(&base));
+    assert_ne!(digest(&base), digest(&SnippetConfig { turn_smoothing_s: Some(1.0), ..base.clone() }));
+    assert_ne!(digest(&base), digest(&SnippetConfig { seed: 6, ..base.clone() }));
+}

@@ -296,6 +296,21 @@ impl<T: Borrow<Town>> Drive<T> {
         Self { town: owner, bvh, cfg: cfg.clone(), vehicles, peds, vtraj, ptraj }
     }
 
+    /// A digest of every vehicle's and pedestrian's trajectory (FNV-1a over the coordinates' bits):
+    /// two drives with the same digest move alike, so a cache of cast sweeps can tell a drive
+    /// planned by another version of the traffic from its own.
+    pub fn digest(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for p in self.vtraj.iter().chain(&self.ptraj).flatten() {
+            for v in [p.0, p.1, p.2] {
+                for b in v.to_bits().to_le_bytes() {
+                    h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+                }
+            }
+        }
+        h
+    }
+
     pub fn frames(&self) -> usize {
         self.vtraj.len()
     }
