@@ -263,11 +263,11 @@ impl PairTracker {
 
     /// A frame with a track: refine from the prediction and verify.
     pub fn track(&mut self, f: &PairFrame, model: &ConfidenceModel) -> Result<Outcome> {
-        let Some((prediction, odometry)) = self.prediction(f) else {
+        let Some((mut prediction, odometry)) = self.prediction(f) else {
             return Ok(Outcome::unknown());
         };
         let cfg = if odometry { &self.cfg.refine_odometry } else { &self.cfg.refine };
-        let (mut prediction, mut r) = (prediction, refine(f.source, f.target, &prediction, cfg)?);
+        let mut r = refine(f.source, f.target, &prediction, cfg)?;
         let mut e = Evidence::of(Kind::Tracked, 0, &r);
         let mut c = model.confidence(&e);
         if odometry
