@@ -186,11 +186,13 @@ impl Odometry {
         // at the prior (a prior that missed the start of a turn): sliding along a degenerate
         // direction keeps the agreement level
         let beyond = r.moved_m > max_m || r.moved_deg > self.cfg.max_correction_deg;
+        // the clouds' agreement at the prior, computed once when needed
+        let mut at_prior: Option<f64> = None;
+        let mut prior_agreement = |p: &Pose| {
+            *at_prior.get_or_insert_with(|| agreement(&cloud, &last_cloud, p, self.cfg.refine.agree_distance))
+        };
         let mut slid = match bound {
-            Some(p) if beyond => {
-                let at_prior = agreement(&cloud, &last_cloud, &p, self.cfg.refine.agree_distance);
-                r.agreement < at_prior + self.cfg.slide_margin
-            }
+            Some(p) if beyond => r.agreement < prior_agreement(&p) + self.cfg.slide_margin,
             _ => false,
         };
         let expected = self.recent_agreement.map_or(self.cfg.min_agreement, |a| a * self.cfg.search_drop);
@@ -213,7 +215,7 @@ impl Odometry {
         if let Some(p) = bound.filter(|_| slid || r.agreement < self.cfg.min_agreement) {
             // degenerate geometry: ICP slid, or found nothing better; the prior, if the clouds
             // agree with it, is the step
-            let a = agreement(&cloud, &last_cloud, &p, self.cfg.refine.agree_distance);
+            let a = prior_agreement(&p);
             if a >= self.cfg.min_agreement {
                 (r.target_from_source, r.agreement, slid) = (p, a, false);
             }
