@@ -399,4 +399,50 @@ mod tests {
         assert!(within(&structure, 0.2) >= 7, "structure: {structure:.2?}");
         assert!(within(&whole, 0.2) <= 4, "whole sample: {whole:.2?}");
     }
+
+    /// Probe for `docs/RESULTS.md` ("Vehicles through junctions, and odometry at highway speed"):
+    /// per test and validation town (8 agents, 100 frames, seed 1), the agent frames whose
+    /// position's second difference exceeds 1 m (25 m/s² at 5 Hz); and in town 19, agents 0-3 over
+    /// 60 frames, the odometry steps within 0.3 m and 1° of the truth, off by more, and broken,
+    /// with the travel fan (the default) and without it (`max_speed` 0).
+    #[test]
+    #[ignore = "probe: cargo test -p fastreg-tracking odometry::tests::probe -- --ignored --nocapture"]
+    fn probe_the_drives_and_the_highway_steps() {
+        for town in 17..=24 {
+            let sc = scene(town, 1, 8, 100, 5.0, 0.3).expect("scene");
+            let p = |f: usize, a: usize| sc.world_from_sensor[f][a].translation.vector;
+            let jumps = (0..8)
+                .flat_map(|a| (1..99).map(move |f| (f, a)))
+                .filter(|&(f, a)| (p(f + 1, a) - 2.0 * p(f, a) + p(f - 1, a)).norm() > 1.0)
+                .count();
+            println!("town {town}: {jumps} of 784 agent frames with a second difference over 1 m");
+        }
+        let sc = scene(19, 1, 8, 60, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        for (name, odometry) in [
+            ("travel fan", OdometryConfig::default()),
+            ("from standing still", OdometryConfig { max_speed: 0.0, ..OdometryConfig::default() }),
+        ] {
+            for a in 0..4 {
+                let mut odo = Odometry::new(odometry.clone());
+                let (mut right, mut off, mut broken) = (0, 0, 0);
+                for f in 0..60 {
+                    let c = Arc::new(TrackCloud::new(&sc.clouds[f][a], &cfg).expect("cloud"));
+                    match odo.update(f as u64, f as f64 / 5.0, c).expect("update") {
+                        Step::Moved { previous_from_current: p, .. } => {
+                            let gt = sc.world_from_sensor[f - 1][a].inverse() * sc.world_from_sensor[f][a];
+                            if translation_error(&p, &gt) < 0.3 && rotation_error_deg(&p, &gt) < 1.0 {
+                                right += 1;
+                            } else {
+                                off += 1;
+                            }
+                        }
+                        Step::Broken { .. } => broken += 1,
+                        Step::Started => {}
+                    }
+                }
+                println!("town 19 agent {a}, {name}: {right} steps right, {off} off, {broken} broken");
+            }
+        }
+    }
 }
