@@ -133,6 +133,22 @@ pub struct PairRecord {
 }
 
 impl PairRecord {
+    /// A pair frame with no estimate and no compute: an agent's cloud was not usable.
+    fn unknown(frame: usize, (source, target): (usize, usize), gt: &Pose) -> Self {
+        Self {
+            frame,
+            source,
+            target,
+            gt_distance_m: gt.translation.vector.norm(),
+            status: Status::Unknown,
+            confidence: 0.0,
+            reason: None,
+            kind: None,
+            error: None,
+            cost_ms: 0.0,
+        }
+    }
+
     pub fn registrable(&self) -> bool {
         self.gt_distance_m <= PAIR_RANGE_M
     }
@@ -187,14 +203,17 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
     let mut unconfirmed: BTreeMap<(usize, usize), (usize, crate::Outcome)> = BTreeMap::new();
     for (f, clouds) in scene.clouds.iter().enumerate() {
         let t = f as f64 / scene.rate_hz;
-        let tc: Vec<std::sync::Arc<TrackCloud>> =
-            clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud).map(std::sync::Arc::new)).collect::<Result<_>>()?;
+        // a cloud that tracking cannot use (no structure above the ground) leaves its agent out of
+        // this frame, as the matcher skips it
+        let tc: Vec<Option<std::sync::Arc<TrackCloud>>> =
+            clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud).ok().map(std::sync::Arc::new)).collect();
         // each agent's odometry step, charged to the first pair of the frame that uses it
         let mut odometry_ms: Vec<f64> = vec![0.0; agents];
         if let Some(odo) = odometry.as_mut() {
             for (a, o) in odo.iter_mut().enumerate() {
+                let Some(c) = &tc[a] else { continue };
                 let t0 = Instant::now();
-                o.update(f as u64, t, tc[a].clone())?;
+                o.update(f as u64, t, c.clone())?;
                 odometry_ms[a] = t0.elapsed().as_secs_f64() * 1e3;
             }
         }
@@ -206,13 +225,17 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
         for &(s, g) in &pairs {
             let gt = scene.gt(f, s, g);
             let p = trackers.get_mut(&(s, g)).ok_or_else(|| Error::Invalid("pair without a tracker".into()))?;
+            let (Some(source), Some(target)) = (&tc[s], &tc[g]) else {
+                out.push(PairRecord::unknown(f, (s, g), &gt));
+                continue;
+            };
             let t0 = Instant::now();
             let charged: f64 = [s, g].iter().map(|&a| std::mem::take(&mut odometry_ms[a])).sum();
             let pf = PairFrame {
                 t,
                 frames: (f as u64, f as u64),
-                source: &tc[s],
-                target: &tc[g],
+                source,
+                target,
                 motion: odometry.as_ref().map(|o| (&o[s], &o[g])),
             };
             let global = picked.iter().any(|(k, _)| *k == (s, g));
@@ -282,19 +305,19 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
     let mut rng = fastreg_registration::rng::SplitMix::new(0x00ca_11b7);
     let null = ConfidenceModel::accept_all();
     for (f, clouds) in scene.clouds.iter().enumerate().step_by(every.max(1)) {
-        let tc: Vec<TrackCloud> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud)).collect::<Result<_>>()?;
-        let enc: Vec<EncodedCloud> = clouds
-            .iter()
-            .map(|c| fr.encode(c).map_err(|x| Error::Invalid(format!("encode: {x}"))))
-            .collect::<Result<_>>()?;
+        // an agent whose cloud tracking or the encoder cannot use gives no samples at this frame
+        let tc: Vec<Option<TrackCloud>> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud).ok()).collect();
+        let enc: Vec<Option<EncodedCloud>> =
+            clouds.iter().zip(&tc).map(|(c, t)| t.as_ref().and_then(|_| fr.encode(c).ok())).collect();
         for &(s, g) in &pairs {
             let gt = scene.gt(f, s, g);
             if gt.translation.vector.norm() > 2.0 * PAIR_RANGE_M {
                 continue;
             }
-            let r = fr.register_encoded(&enc[s], &enc[g]).map_err(|x| Error::Invalid(format!("register: {x}")))?;
+            let (Some(ts), Some(tg), Some(es), Some(eg)) = (&tc[s], &tc[g], &enc[s], &enc[g]) else { continue };
+            let r = fr.register_encoded(es, eg).map_err(|x| Error::Invalid(format!("register: {x}")))?;
             let mut p = PairTracker::new(cfg.pair.clone());
-            let pf = PairFrame { t: 0.0, frames: (0, 0), source: &tc[s], target: &tc[g], motion: None };
+            let pf = PairFrame { t: 0.0, frames: (0, 0), source: ts, target: tg, motion: None };
             let o = p.global(&pf, &r.ransac, &null)?;
             if let (Some(e), Some(c)) = (o.evidence, o.candidate) {
                 let (te, re) = err(&c, &gt);
@@ -307,7 +330,7 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
                 let dt = nalgebra::Vector3::new(u(), u(), 0.2 * u()) * level;
                 let dr = nalgebra::Vector3::new(0.05 * u(), 0.05 * u(), u()) * (level * 2.0).to_radians();
                 let prior = nalgebra::Isometry3::new(dt, dr) * gt;
-                let rf = refine(&tc[s], &tc[g], &prior, refine_cfg)?;
+                let rf = refine(ts, tg, &prior, refine_cfg)?;
                 let e = Evidence::of(Kind::Tracked, 0, &rf);
                 let (te, re) = err(&rf.target_from_source, &gt);
                 out.push((e, is_success(te, re)));
