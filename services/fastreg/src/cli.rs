@@ -332,6 +332,10 @@ pub struct ReplayArgs {
     /// Predict tracks at constant velocity of the pair, without the agents' lidar odometry.
     #[arg(long)]
     pub no_odometry: bool,
+    /// A pair whose acquisitions failed waits out its whole backoff, even with the global slot
+    /// idle (as the matcher's `--no-idle-retries`).
+    #[arg(long)]
+    pub no_idle_retries: bool,
     /// Write every pair frame of the tracking replay here (CSV: town, seed, frame, pair, distance,
     /// status, reason, kind, confidence, error, cost).
     #[arg(long)]

@@ -80,6 +80,10 @@ pub struct Args {
     /// A healthy track is checked by a global registration after this long (s).
     #[arg(long, default_value_t = 5.0)]
     pub recheck_s: f64,
+    /// A pair whose acquisitions failed waits out its whole backoff, even with the global slot
+    /// idle (by default it takes a slot that no other pair wants).
+    #[arg(long)]
+    pub no_idle_retries: bool,
     /// Register every pair globally at every frame (no tracking): the fleet before tracking.
     #[arg(long)]
     pub no_tracking: bool,
@@ -165,7 +169,12 @@ pub fn run(a: &Args) -> Result<()> {
 /// worker, estimates out.
 fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model: &ConfidenceModel) -> Result<()> {
     let mut in_flight: Option<(u32, u32)> = None;
-    let schedule = Schedule { globals_per_frame: a.globals_per_frame, recheck_s: a.recheck_s, ..Default::default() };
+    let schedule = Schedule {
+        globals_per_frame: a.globals_per_frame,
+        recheck_s: a.recheck_s,
+        idle_retries: !a.no_idle_retries,
+        ..Default::default()
+    };
     let cloud_cfg = CloudConfig::default();
     let config = ipc::config().or_config()?;
     let node = ipc::node("matcher", &config)?;

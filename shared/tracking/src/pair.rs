@@ -593,12 +593,13 @@ mod tests {
     }
 
     /// Pairs without a track come first, then failing tracks, then the oldest checks, within the
-    /// budget; failed acquisitions back off exponentially.
+    /// budget; failed acquisitions back off exponentially, and while they wait take only a slot that
+    /// no other pair wants.
     #[test]
     fn the_schedule_orders_by_value_and_backs_off() {
         let d = drive();
         let model = crate::confidence::shipped();
-        let s = Schedule { globals_per_frame: 3, recheck_s: 0.3, ..Default::default() };
+        let s = Schedule { globals_per_frame: 3, recheck_s: 0.3, idle_retries: false, ..Default::default() };
         let fresh = PairTracker::new(PairConfig::default());
         let mut healthy = PairTracker::new(PairConfig::default());
         healthy.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
@@ -626,5 +627,18 @@ mod tests {
         p.global(&f, &ransac(d.sc.gt(1, 1, 0), 2), &model).expect("global");
         assert_eq!(s.want(0.5, &p), None);
         assert_eq!(s.want(0.6, &p), Some(Want::Acquire));
+        // by default a pair in its backoff takes only a slot that no other pair wants
+        let idle = Schedule { idle_retries: true, ..s.clone() };
+        assert_eq!(idle.want(0.5, &p), Some(Want::Retry));
+        let with = [("backed off", &p), ("fresh", &fresh), ("healthy", &healthy)];
+        assert_eq!(
+            idle.pick(0.5, with.iter().map(|(k, p)| (*k, *p))),
+            vec![("fresh", Want::Acquire), ("healthy", Want::Recheck), ("backed off", Want::Retry)]
+        );
+        let two = Schedule { globals_per_frame: 2, ..idle };
+        assert_eq!(
+            two.pick(0.5, with.iter().map(|(k, p)| (*k, *p))),
+            vec![("fresh", Want::Acquire), ("healthy", Want::Recheck)]
+        );
     }
 }

@@ -2,7 +2,9 @@
 //! milliseconds) at a frame, ordered by value: pairs without a track first, then tracks whose last
 //! frame failed or that a global estimate contradicted, then tracks whose last global check is
 //! oldest. A pair whose attempts keep failing
-//! (no overlap, out of range) backs off exponentially, so it cannot starve the others.
+//! (no overlap, out of range) backs off exponentially, so it cannot starve the others; while it
+//! waits it still takes a slot that no other pair wants, the longest-waiting first, so that a pair
+//! coming into range is not left waiting out its backoff with the budget idle.
 
 use crate::pair::PairTracker;
 
@@ -14,6 +16,8 @@ pub enum Want {
     Rescue,
     /// A routine check of a healthy track.
     Recheck,
+    /// No track, and the pair's backoff still runs: only a slot no other pair wants.
+    Retry,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -25,11 +29,13 @@ pub struct Schedule {
     /// A failed acquisition is retried after `retry_s · 2^(failures − 1)`, at most `retry_max_s`.
     pub retry_s: f64,
     pub retry_max_s: f64,
+    /// Whether a pair in its backoff takes a slot that no other pair wants ([`Want::Retry`]).
+    pub idle_retries: bool,
 }
 
 impl Default for Schedule {
     fn default() -> Self {
-        Self { globals_per_frame: 1, recheck_s: 5.0, retry_s: 0.2, retry_max_s: 3.2 }
+        Self { globals_per_frame: 1, recheck_s: 5.0, retry_s: 0.2, retry_max_s: 3.2, idle_retries: true }
     }
 }
 
@@ -45,7 +51,11 @@ impl Schedule {
         let (last, failures) = p.attempts();
         let wait =
             if failures == 0 { 0.0 } else { (self.retry_s * 2f64.powi(failures as i32 - 1)).min(self.retry_max_s) };
-        last.is_none_or(|l| t - l >= wait - 1e-6).then_some(Want::Acquire)
+        if last.is_none_or(|l| t - l >= wait - 1e-6) {
+            Some(Want::Acquire)
+        } else {
+            self.idle_retries.then_some(Want::Retry)
+        }
     }
 
     /// The pairs to register globally at `t`, most valuable first, within the budget.
@@ -56,7 +66,7 @@ impl Schedule {
                 let w = self.want(t, p)?;
                 // within a class, the longest-waiting first
                 let since = match w {
-                    Want::Acquire => p.attempts().0.map_or(f64::INFINITY, |l| t - l),
+                    Want::Acquire | Want::Retry => p.attempts().0.map_or(f64::INFINITY, |l| t - l),
                     _ => p.global_age(t).unwrap_or(f64::INFINITY),
                 };
                 Some((w, since, k))

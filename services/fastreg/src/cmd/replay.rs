@@ -71,6 +71,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
     if a.no_odometry {
         cfg.odometry = None;
     }
+    cfg.schedule.idle_retries = !a.no_idle_retries;
     let mut tracked = Vec::new();
     let mut global = Vec::new();
     let mut csv = a.records.as_ref().map(|_| format!("town,seed,{}\n", replay::PairRecord::CSV_HEADER));
