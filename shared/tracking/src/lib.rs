@@ -21,7 +21,7 @@ pub mod schedule;
 pub use cloud::TrackCloud;
 pub use confidence::{ConfidenceModel, Evidence};
 pub use odometry::{Odometry, OdometryConfig};
-pub use pair::{Abstain, Outcome, PairConfig, PairFrame, PairTracker, Status, confirm_start};
+pub use pair::{Abstain, Outcome, PairConfig, PairFrame, PairTracker, Predicted, Status, confirm_start};
 pub use refine::{RefineConfig, Refined, SourcePoints, refine};
 pub use schedule::{Schedule, Want};
 

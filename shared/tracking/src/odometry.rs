@@ -11,7 +11,11 @@
 //! (dead reckoning through degenerate geometry). A step without a current velocity starts from the
 //! best travel along the sensor's forward axis (at highway speed a step is 4-5 m, beyond ICP's
 //! basin from standing still). A step that does not verify (the clouds disagree with every
-//! candidate) breaks the chain: motions are only composed within one chain.
+//! candidate) breaks the chain: motions are only composed within one chain. Its best candidate,
+//! if the clouds agree with it at all (`bridge_agreement`), stays as a bridge: a pair's track may
+//! still start its prediction from motions composed across bridges ([`Odometry::bridged`]), and
+//! verify it against the pair's own clouds, where a broken chain would leave it nothing but its
+//! own constant velocity.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -32,6 +36,8 @@ pub struct OdometryConfig {
     pub acquire: RefineConfig,
     /// A step whose structure agreement is below this breaks the chain.
     pub min_agreement: f64,
+    /// A broken step whose best candidate agrees at least this well bridges the two chains.
+    pub bridge_agreement: f64,
     /// How far a step may move its constant-velocity prior: `max_correction_m + max_accel · dt²`
     /// (m; a vehicle's speed changes by at most `max_accel · dt` in a step of `dt` seconds), and
     /// `max_correction_deg`. ICP that moves further has slid along a degenerate direction (a
@@ -66,6 +72,7 @@ impl Default for OdometryConfig {
             refine: RefineConfig::structure(&[(1.5, 6), (0.6, 6)]),
             acquire: RefineConfig::structure(&[(5.0, 10), (1.5, 6), (0.6, 6)]),
             min_agreement: 0.42,
+            bridge_agreement: 0.34,
             max_correction_m: 0.25,
             max_accel: 10.0,
             max_correction_deg: 10.0,
@@ -92,6 +99,17 @@ pub enum Step {
     Broken { agreement: f64 },
 }
 
+/// One kept frame: its chain's `odom_from_sensor`, and the same across bridges.
+#[derive(Clone, Copy, Debug)]
+struct Kept {
+    seq: u64,
+    chain: u32,
+    odom_from_sensor: Pose,
+    span: u32,
+    bridges: u32,
+    span_from_sensor: Pose,
+}
+
 #[derive(Debug)]
 pub struct Odometry {
     cfg: OdometryConfig,
@@ -101,9 +119,12 @@ pub struct Odometry {
     /// broke since (then the prior is only a starting point: not a bound, nor a fallback).
     velocity: Option<(Pose, f64)>,
     velocity_stale: bool,
-    /// (seq, chain, `odom_from_sensor`), oldest first.
-    poses: VecDeque<(u64, u32, Pose)>,
+    /// The kept frames, oldest first.
+    poses: VecDeque<Kept>,
     chain: u32,
+    /// Chains joined by bridges share a span; the bridges crossed so far.
+    span: u32,
+    bridges: u32,
     /// Moving average of the accepted steps' agreement.
     recent_agreement: Option<f64>,
 }
@@ -117,18 +138,33 @@ impl Odometry {
             velocity_stale: false,
             poses: VecDeque::new(),
             chain: 0,
+            span: 0,
+            bridges: 0,
             recent_agreement: None,
         }
     }
 
-    fn restart(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>) {
+    /// A new chain at frame `seq`; `bridge`: the broken step's `previous_from_current`, which
+    /// keeps the span.
+    fn restart(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>, bridge: Option<Pose>) {
         self.chain += 1;
-        self.push(seq, Pose::identity());
+        let span_from_sensor = match (bridge, self.poses.back()) {
+            (Some(b), Some(k)) => {
+                self.bridges += 1;
+                k.span_from_sensor * b
+            }
+            _ => {
+                self.span += 1;
+                Pose::identity()
+            }
+        };
+        self.push(seq, Pose::identity(), span_from_sensor);
         self.last = Some((seq, t, cloud));
     }
 
-    fn push(&mut self, seq: u64, pose: Pose) {
-        self.poses.push_back((seq, self.chain, pose));
+    fn push(&mut self, seq: u64, odom_from_sensor: Pose, span_from_sensor: Pose) {
+        let (chain, span, bridges) = (self.chain, self.span, self.bridges);
+        self.poses.push_back(Kept { seq, chain, odom_from_sensor, span, bridges, span_from_sensor });
         while self.poses.len() > self.cfg.keep {
             self.poses.pop_front();
         }
@@ -137,14 +173,14 @@ impl Odometry {
     /// Adds the agent's cloud of frame `seq` taken at sensor time `t` (s).
     pub fn update(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>) -> Result<Step> {
         let Some((last_seq, last_t, last_cloud)) = self.last.clone() else {
-            self.restart(seq, t, cloud);
+            self.restart(seq, t, cloud, None);
             return Ok(Step::Started);
         };
         if seq <= last_seq {
             // a restarted source or a reordered frame: nothing to chain onto
             self.poses.clear();
             self.velocity = None;
-            self.restart(seq, t, cloud);
+            self.restart(seq, t, cloud, None);
             return Ok(Step::Started);
         }
         let dt = t - last_t;
@@ -223,11 +259,16 @@ impl Odometry {
         if r.agreement < self.cfg.min_agreement || slid {
             // the chain breaks; the velocity stays the best guess for the next step's start
             self.velocity_stale = true;
-            self.restart(seq, t, cloud);
+            // a step that slid along a degenerate direction is no bridge
+            let bridge = (!slid && r.agreement >= self.cfg.bridge_agreement).then_some(r.target_from_source);
+            self.restart(seq, t, cloud, bridge);
             return Ok(Step::Broken { agreement: r.agreement });
         }
-        let odom_from_previous = self.poses.back().map_or_else(Pose::identity, |p| p.2);
-        self.push(seq, odom_from_previous * r.target_from_source);
+        let (odom_from_previous, span_from_previous) = self
+            .poses
+            .back()
+            .map_or((Pose::identity(), Pose::identity()), |k| (k.odom_from_sensor, k.span_from_sensor));
+        self.push(seq, odom_from_previous * r.target_from_source, span_from_previous * r.target_from_source);
         self.velocity = Some((r.target_from_source, dt));
         self.velocity_stale = false;
         self.recent_agreement = Some(self.recent_agreement.map_or(r.agreement, |a| 0.7 * a + 0.3 * r.agreement));
@@ -265,11 +306,22 @@ impl Odometry {
         }
     }
 
+    fn kept(&self, seq: u64) -> Option<&Kept> {
+        self.poses.iter().find(|k| k.seq == seq)
+    }
+
     /// `sensor(from)_from_sensor(to)`, when both frames are kept and on one chain.
     pub fn between(&self, from: u64, to: u64) -> Option<Pose> {
-        let find = |s: u64| self.poses.iter().find(|p| p.0 == s);
-        let (a, b) = (find(from)?, find(to)?);
-        (a.1 == b.1).then(|| a.2.inverse() * b.2)
+        let (a, b) = (self.kept(from)?, self.kept(to)?);
+        (a.chain == b.chain).then(|| a.odom_from_sensor.inverse() * b.odom_from_sensor)
+    }
+
+    /// `sensor(from)_from_sensor(to)` composed across the bridges of broken steps, and how many
+    /// it crossed (0: one chain, as [`Odometry::between`]), when both frames are kept and no
+    /// unbridged break lies between them.
+    pub fn bridged(&self, from: u64, to: u64) -> Option<(Pose, u32)> {
+        let (a, b) = (self.kept(from)?, self.kept(to)?);
+        (a.span == b.span).then(|| (a.span_from_sensor.inverse() * b.span_from_sensor, b.bridges.abs_diff(a.bridges)))
     }
 }
 
@@ -279,6 +331,37 @@ mod tests {
     use crate::cloud::CloudConfig;
     use crate::replay::scene;
     use fastreg_registration::metrics::{rotation_error_deg, translation_error};
+
+    /// Steps that break the chain but agree with the clouds somewhat bridge it: their motion is
+    /// composed across the break for a pair's prediction, never within [`Odometry::between`]; a
+    /// reordered frame is an unbridged break.
+    #[test]
+    fn broken_steps_bridge_the_chains() {
+        let sc = scene(17, 1, 1, 4, 5.0, 0.3).expect("scene");
+        let cfg = CloudConfig::default();
+        // every step breaks (no agreement reaches 0.99), and any that agrees at 0.3 bridges
+        let mut odo =
+            Odometry::new(OdometryConfig { min_agreement: 0.99, bridge_agreement: 0.3, ..Default::default() });
+        let mut strict =
+            Odometry::new(OdometryConfig { min_agreement: 0.99, bridge_agreement: 1.0, ..Default::default() });
+        for f in 0..4 {
+            let c = Arc::new(TrackCloud::new(&sc.clouds[f][0], &cfg).expect("cloud"));
+            let step = odo.update(f as u64, f as f64 / 5.0, c.clone()).expect("update");
+            assert!(f == 0 || matches!(step, Step::Broken { .. }), "frame {f}: {step:?}");
+            strict.update(f as u64, f as f64 / 5.0, c).expect("update");
+        }
+        assert!(odo.between(0, 3).is_none(), "no chain spans a broken step");
+        let (est, bridges) = odo.bridged(0, 3).expect("bridged");
+        assert_eq!(bridges, 3);
+        let gt = sc.world_from_sensor[0][0].inverse() * sc.world_from_sensor[3][0];
+        let (te, re) = (translation_error(&est, &gt), rotation_error_deg(&est, &gt));
+        assert!(te < 0.3 && re < 1.0, "bridged 0 → 3: TE {te:.3} m, RE {re:.3}°");
+        assert_eq!(odo.bridged(2, 2).map(|b| b.1), Some(0));
+        assert!(strict.bridged(0, 3).is_none(), "a step that agrees too little is no bridge");
+        let c = Arc::new(TrackCloud::new(&sc.clouds[1][0], &cfg).expect("cloud"));
+        assert_eq!(odo.update(1, 0.2, c).expect("update"), Step::Started);
+        assert!(odo.bridged(0, 1).is_none(), "a reordered frame is not bridged");
+    }
 
     /// A simulated drive: the chained motion between frames matches the true motion, a reordered
     /// frame starts a new chain, and frames on different chains are not composed.

@@ -85,6 +85,17 @@ impl Default for PairConfig {
     }
 }
 
+/// Where a track's prediction came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Predicted {
+    /// The agents' odometry on one chain each since the last verified frame: off by its drift only.
+    Odometry,
+    /// The agents' odometry across a broken step's best candidate: possibly off by more.
+    Bridged,
+    /// The pair's own constant velocity.
+    ConstantVelocity,
+}
+
 /// One frame's result for a pair.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Outcome {
@@ -213,16 +224,18 @@ impl PairTracker {
         Some(p2 * exp(&(xi * (t - t2))))
     }
 
-    /// The prediction at a frame, and whether it came from odometry: composed from the agents'
-    /// odometry since the last verified frame when both hold it, else at constant velocity.
-    pub fn prediction(&self, f: &PairFrame) -> Option<(Pose, bool)> {
+    /// The prediction at a frame, and where it came from: composed from the agents' odometry
+    /// since the last verified frame when both hold it on one chain each, else across the bridges
+    /// of broken steps, else at constant velocity.
+    pub fn prediction(&self, f: &PairFrame) -> Option<(Pose, Predicted)> {
         let &(_, last) = self.history.last()?;
         if let (Some((os, ot)), Some((ks, kt))) = (f.motion, self.anchor)
-            && let (Some(ds), Some(dt)) = (os.between(ks, f.frames.0), ot.between(kt, f.frames.1))
+            && let (Some((ds, bs)), Some((dt, bt))) = (os.bridged(ks, f.frames.0), ot.bridged(kt, f.frames.1))
         {
-            return Some((dt.inverse() * last * ds, true));
+            let from = if bs + bt == 0 { Predicted::Odometry } else { Predicted::Bridged };
+            return Some((dt.inverse() * last * ds, from));
         }
-        self.predict(f.t).map(|p| (p, false))
+        self.predict(f.t).map(|p| (p, Predicted::ConstantVelocity))
     }
 
     fn accept(&mut self, t: f64, frames: (u64, u64), pose: &Pose) {
@@ -263,14 +276,14 @@ impl PairTracker {
 
     /// A frame with a track: refine from the prediction and verify.
     pub fn track(&mut self, f: &PairFrame, model: &ConfidenceModel) -> Result<Outcome> {
-        let Some((mut prediction, odometry)) = self.prediction(f) else {
+        let Some((mut prediction, from)) = self.prediction(f) else {
             return Ok(Outcome::unknown());
         };
-        let cfg = if odometry { &self.cfg.refine_odometry } else { &self.cfg.refine };
+        let cfg = if from == Predicted::Odometry { &self.cfg.refine_odometry } else { &self.cfg.refine };
         let mut r = refine(f.source, f.target, &prediction, cfg)?;
         let mut e = Evidence::of(Kind::Tracked, 0, &r);
         let mut c = model.confidence(&e);
-        if odometry
+        if from != Predicted::ConstantVelocity
             && c < model.threshold
             && let Some(cv) = self.predict(f.t)
         {
@@ -640,5 +653,50 @@ mod tests {
             two.pick(0.5, with.iter().map(|(k, p)| (*k, *p))),
             vec![("fresh", Want::Acquire), ("healthy", Want::Recheck)]
         );
+    }
+
+    /// Town 23 at its first frames: the ego's odometry breaks at its first step (its scans agree
+    /// on 0.41 of their structure, below the chain's 0.42), while agent 1 drives away from it at
+    /// 4 m a frame. The track predicts across the broken step's bridge and holds; without bridges
+    /// it has only its own constant velocity (one estimate: standing still) and is lost.
+    #[test]
+    fn a_track_predicts_across_a_broken_odometry_step() {
+        let sc = scene(23, 3, 2, 2, 5.0, 0.3).expect("scene");
+        let model = crate::confidence::shipped();
+        let cfg = CloudConfig::default();
+        let clouds: Vec<[Arc<TrackCloud>; 2]> = sc
+            .clouds
+            .iter()
+            .map(|frame| [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud"))))
+            .collect();
+        let track = |bridge_agreement: f64| {
+            let mut odometry = [0, 1].map(|_| Odometry::new(OdometryConfig { bridge_agreement, ..Default::default() }));
+            let mut steps = Vec::new();
+            for (f, c) in clouds.iter().enumerate() {
+                for a in 0..2 {
+                    steps.push(odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry"));
+                }
+            }
+            let frame = |f: usize| PairFrame {
+                t: f as f64 / 5.0,
+                frames: (f as u64, f as u64),
+                source: &clouds[f][1],
+                target: &clouds[f][0],
+                motion: Some((&odometry[1], &odometry[0])),
+            };
+            let mut p = PairTracker::new(PairConfig::default());
+            let o = p.global(&frame(0), &ransac(sc.gt(0, 1, 0), 40), &model).expect("global");
+            assert_eq!(o.status, Status::Registered);
+            let from = p.prediction(&frame(1)).expect("a prediction").1;
+            (steps, from, p.track(&frame(1), &model).expect("track"))
+        };
+        let (steps, from, o) = track(OdometryConfig::default().bridge_agreement);
+        assert!(matches!(steps[2], crate::odometry::Step::Broken { .. }), "the ego's step: {:?}", steps[2]);
+        assert_eq!(from, Predicted::Bridged);
+        assert_eq!(o.status, Status::Tracked, "{o:?}");
+        assert!(right(&o, &sc.gt(1, 1, 0)), "{o:?}");
+        let (_, from, o) = track(1.0);
+        assert_eq!(from, Predicted::ConstantVelocity);
+        assert_ne!(o.status, Status::Tracked, "{o:?}");
     }
 }
