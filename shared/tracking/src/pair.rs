@@ -24,7 +24,8 @@ pub enum Abstain {
     TooFewInliers,
     /// The verified confidence is below the threshold.
     LowConfidence,
-    /// A confident global estimate that contradicts a confident track.
+    /// A confident global estimate that contradicts a confident track, or a tracked frame whose
+    /// odometry and constant-velocity predictions verify at different poses.
     DisagreesWithTrack,
     /// The estimate puts the agents beyond the pair range.
     OutOfRange,
@@ -66,6 +67,11 @@ pub struct PairConfig {
     pub lost_after: u32,
     /// Two estimates further apart than this (s) give no velocity: the track holds still.
     pub max_velocity_gap_s: f64,
+    /// When the refinements from the odometry and the constant-velocity predictions both verify
+    /// but end further apart than this (m, degrees), the clouds do not constrain the pose (a
+    /// straight road along which an odometry step slid): the frame is not published as tracked.
+    pub ambiguous_apart_m: f64,
+    pub ambiguous_apart_deg: f64,
 }
 
 impl Default for PairConfig {
@@ -81,6 +87,8 @@ impl Default for PairConfig {
             fallback_apart_deg: 2.0,
             lost_after: 2,
             max_velocity_gap_s: 1.0,
+            ambiguous_apart_m: 1.0,
+            ambiguous_apart_deg: 5.0,
         }
     }
 }
@@ -283,8 +291,8 @@ impl PairTracker {
         let mut r = refine(f.source, f.target, &prediction, cfg)?;
         let mut e = Evidence::of(Kind::Tracked, 0, &r);
         let mut c = model.confidence(&e);
+        let mut ok = true;
         if from != Predicted::ConstantVelocity
-            && c < model.threshold
             && let Some(cv) = self.predict(f.t)
         {
             // an odometry step may have slid: the pair's own constant velocity, where it differs
@@ -295,13 +303,18 @@ impl PairTracker {
                 let r2 = refine(f.source, f.target, &cv, &self.cfg.refine)?;
                 let e2 = Evidence::of(Kind::Tracked, 0, &r2);
                 let c2 = model.confidence(&e2);
-                if c2 > c {
+                let apart = r.target_from_source.inverse() * r2.target_from_source;
+                if c >= model.threshold && c2 >= model.threshold {
+                    // both verify: one pose, or the clouds leave a direction free
+                    ok = apart.translation.vector.norm() <= self.cfg.ambiguous_apart_m
+                        && apart.rotation.angle().to_degrees() <= self.cfg.ambiguous_apart_deg;
+                } else if c2 > c {
                     (prediction, r, e, c) = (cv, r2, e2, c2);
                 }
             }
         }
         let distance_m = e.distance_m;
-        if c >= model.threshold && distance_m <= self.cfg.max_range_m {
+        if c >= model.threshold && ok && distance_m <= self.cfg.max_range_m {
             self.accept(f.t, f.frames, &r.target_from_source);
             self.confirmed = true;
             if self.disagreements > 0 {
@@ -320,7 +333,13 @@ impl PairTracker {
             });
         }
         self.misses += 1;
-        let reason = if distance_m > self.cfg.max_range_m { Abstain::OutOfRange } else { Abstain::LowConfidence };
+        let reason = if distance_m > self.cfg.max_range_m {
+            Abstain::OutOfRange
+        } else if c >= model.threshold && !ok {
+            Abstain::DisagreesWithTrack
+        } else {
+            Abstain::LowConfidence
+        };
         let mut out = self.abstain(Some(prediction), reason, Some(e), c);
         out.candidate = Some(r.target_from_source);
         // a track whose first frame fails was never borne out by the clouds (`confirm_start`): it
@@ -698,5 +717,52 @@ mod tests {
         let (_, from, o) = track(1.0);
         assert_eq!(from, Predicted::ConstantVelocity);
         assert_ne!(o.status, Status::Tracked, "{o:?}");
+    }
+
+    /// Town 23, agent 1 driving away from the ego at 4.7 m a frame along a straight road: at frame
+    /// 5 the ego's odometry step slides (1 m for 2.4 m), and the pair's clouds, 38 m apart, do not
+    /// constrain the road's direction; the refined estimate, 2-3 m short, verifies. The refinement
+    /// from the pair's constant velocity verifies too, elsewhere: the frame is not published as
+    /// tracked.
+    #[test]
+    fn a_frame_whose_two_predictions_verify_apart_is_not_published() {
+        // eight vehicles: the drive of the fleet bench (the simulation depends on the count)
+        let sc = scene(23, 3, 8, 6, 5.0, 0.3).expect("scene");
+        let model = crate::confidence::shipped();
+        let cfg = CloudConfig::default();
+        let clouds: Vec<[Arc<TrackCloud>; 2]> = sc
+            .clouds
+            .iter()
+            .map(|frame| [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud"))))
+            .collect();
+        let mut odometry = [0, 1].map(|_| Odometry::new(OdometryConfig::default()));
+        for (f, c) in clouds.iter().enumerate() {
+            for a in 0..2 {
+                odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry");
+            }
+        }
+        let frame = |f: usize| PairFrame {
+            t: f as f64 / 5.0,
+            frames: (f as u64, f as u64),
+            source: &clouds[f][1],
+            target: &clouds[f][0],
+            motion: Some((&odometry[1], &odometry[0])),
+        };
+        let run = |pc: PairConfig| {
+            let mut p = PairTracker::new(pc);
+            p.global(&frame(0), &ransac(sc.gt(0, 1, 0), 40), &model).expect("global");
+            (1..6).map(|f| p.track(&frame(f), &model).expect("track")).collect::<Vec<_>>()
+        };
+        let reported_wrong = |o: &Outcome, f: usize| o.status == Status::Tracked && !right(o, &sc.gt(f, 1, 0));
+        let ungated = run(PairConfig { ambiguous_apart_m: f64::INFINITY, ..PairConfig::default() });
+        assert!(
+            (1..6).any(|f| reported_wrong(&ungated[f - 1], f)),
+            "without the check a wrong estimate is tracked: {ungated:?}"
+        );
+        let gated = run(PairConfig::default());
+        for f in 1..6 {
+            assert!(!reported_wrong(&gated[f - 1], f), "frame {f}: {:?}", gated[f - 1]);
+        }
+        assert!(gated.iter().take(3).all(|o| o.status == Status::Tracked), "the early frames hold: {gated:?}");
     }
 }
