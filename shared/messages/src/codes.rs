@@ -101,7 +101,8 @@ pub enum Reason {
     TooFewInliers = 1,
     /// Verified confidence below the threshold.
     LowConfidence = 2,
-    /// A confident global estimate that contradicts a confident track.
+    /// A confident global estimate that contradicts a confident track, or a tracked frame whose
+    /// odometry and constant-velocity predictions verify at different poses.
     DisagreesWithTrack = 3,
     /// The estimate puts the agents beyond the pair range.
     OutOfRange = 4,
