@@ -451,21 +451,26 @@ mod tests {
     }
 
     fn drive() -> Drive {
-        let sc = scene(17, 1, 2, 3, 5.0, 0.3).expect("scene");
-        let cfg = CloudConfig::default();
-        let mut odometry = [Odometry::new(OdometryConfig::default()), Odometry::new(OdometryConfig::default())];
-        let mut clouds = Vec::new();
-        for (f, frame) in sc.clouds.iter().enumerate() {
-            let c = [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud")));
-            for a in 0..2 {
-                odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry");
-            }
-            clouds.push(c);
-        }
-        Drive { sc, clouds, odometry }
+        Drive::new(scene(17, 1, 2, 3, 5.0, 0.3).expect("scene"), OdometryConfig::default()).0
     }
 
     impl Drive {
+        /// Agents 0 and 1 of `sc` with their odometry, and its steps (`[frame][agent]`, flattened).
+        fn new(sc: Scene, odo: OdometryConfig) -> (Drive, Vec<crate::odometry::Step>) {
+            let cfg = CloudConfig::default();
+            let mut odometry = [0, 1].map(|_| Odometry::new(odo.clone()));
+            let mut clouds = Vec::new();
+            let mut steps = Vec::new();
+            for (f, frame) in sc.clouds.iter().enumerate() {
+                let c = [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud")));
+                for a in 0..2 {
+                    steps.push(odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry"));
+                }
+                clouds.push(c);
+            }
+            (Drive { sc, clouds, odometry }, steps)
+        }
+
         fn frame(&self, f: usize) -> PairFrame<'_> {
             PairFrame {
                 t: f as f64 / 5.0,
@@ -680,41 +685,24 @@ mod tests {
     /// it has only its own constant velocity (one estimate: standing still) and is lost.
     #[test]
     fn a_track_predicts_across_a_broken_odometry_step() {
-        let sc = scene(23, 3, 2, 2, 5.0, 0.3).expect("scene");
         let model = crate::confidence::shipped();
-        let cfg = CloudConfig::default();
-        let clouds: Vec<[Arc<TrackCloud>; 2]> = sc
-            .clouds
-            .iter()
-            .map(|frame| [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud"))))
-            .collect();
         let track = |bridge_agreement: f64| {
-            let mut odometry = [0, 1].map(|_| Odometry::new(OdometryConfig { bridge_agreement, ..Default::default() }));
-            let mut steps = Vec::new();
-            for (f, c) in clouds.iter().enumerate() {
-                for a in 0..2 {
-                    steps.push(odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry"));
-                }
-            }
-            let frame = |f: usize| PairFrame {
-                t: f as f64 / 5.0,
-                frames: (f as u64, f as u64),
-                source: &clouds[f][1],
-                target: &clouds[f][0],
-                motion: Some((&odometry[1], &odometry[0])),
-            };
+            let sc = scene(23, 3, 2, 2, 5.0, 0.3).expect("scene");
+            let (d, steps) = Drive::new(sc, OdometryConfig { bridge_agreement, ..Default::default() });
             let mut p = PairTracker::new(PairConfig::default());
-            let o = p.global(&frame(0), &ransac(sc.gt(0, 1, 0), 40), &model).expect("global");
+            let o = p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
             assert_eq!(o.status, Status::Registered);
-            let from = p.prediction(&frame(1)).expect("a prediction").1;
-            (steps, from, p.track(&frame(1), &model).expect("track"))
+            let from = p.prediction(&d.frame(1)).expect("a prediction").1;
+            let o = p.track(&d.frame(1), &model).expect("track");
+            let is_right = right(&o, &d.sc.gt(1, 1, 0));
+            (steps, from, o, is_right)
         };
-        let (steps, from, o) = track(OdometryConfig::default().bridge_agreement);
+        let (steps, from, o, is_right) = track(OdometryConfig::default().bridge_agreement);
         assert!(matches!(steps[2], crate::odometry::Step::Broken { .. }), "the ego's step: {:?}", steps[2]);
         assert_eq!(from, Predicted::Bridged);
         assert_eq!(o.status, Status::Tracked, "{o:?}");
-        assert!(right(&o, &sc.gt(1, 1, 0)), "{o:?}");
-        let (_, from, o) = track(1.0);
+        assert!(is_right, "{o:?}");
+        let (_, from, o, _) = track(1.0);
         assert_eq!(from, Predicted::ConstantVelocity);
         assert_ne!(o.status, Status::Tracked, "{o:?}");
     }
@@ -727,33 +715,14 @@ mod tests {
     #[test]
     fn a_frame_whose_two_predictions_verify_apart_is_not_published() {
         // eight vehicles: the drive of the fleet bench (the simulation depends on the count)
-        let sc = scene(23, 3, 8, 6, 5.0, 0.3).expect("scene");
+        let (d, _) = Drive::new(scene(23, 3, 8, 6, 5.0, 0.3).expect("scene"), OdometryConfig::default());
         let model = crate::confidence::shipped();
-        let cfg = CloudConfig::default();
-        let clouds: Vec<[Arc<TrackCloud>; 2]> = sc
-            .clouds
-            .iter()
-            .map(|frame| [0, 1].map(|a| Arc::new(TrackCloud::new(&frame[a], &cfg).expect("cloud"))))
-            .collect();
-        let mut odometry = [0, 1].map(|_| Odometry::new(OdometryConfig::default()));
-        for (f, c) in clouds.iter().enumerate() {
-            for a in 0..2 {
-                odometry[a].update(f as u64, f as f64 / 5.0, c[a].clone()).expect("odometry");
-            }
-        }
-        let frame = |f: usize| PairFrame {
-            t: f as f64 / 5.0,
-            frames: (f as u64, f as u64),
-            source: &clouds[f][1],
-            target: &clouds[f][0],
-            motion: Some((&odometry[1], &odometry[0])),
-        };
         let run = |pc: PairConfig| {
             let mut p = PairTracker::new(pc);
-            p.global(&frame(0), &ransac(sc.gt(0, 1, 0), 40), &model).expect("global");
-            (1..6).map(|f| p.track(&frame(f), &model).expect("track")).collect::<Vec<_>>()
+            p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
+            (1..6).map(|f| p.track(&d.frame(f), &model).expect("track")).collect::<Vec<_>>()
         };
-        let reported_wrong = |o: &Outcome, f: usize| o.status == Status::Tracked && !right(o, &sc.gt(f, 1, 0));
+        let reported_wrong = |o: &Outcome, f: usize| o.status == Status::Tracked && !right(o, &d.sc.gt(f, 1, 0));
         let ungated = run(PairConfig { ambiguous_apart_m: f64::INFINITY, ..PairConfig::default() });
         assert!(
             (1..6).any(|f| reported_wrong(&ungated[f - 1], f)),
