@@ -294,8 +294,8 @@ pub struct FleetBenchArgs {
     /// setting against the default: `--matcher-arg=--globals-per-frame=2`.
     #[arg(long = "matcher-arg", allow_hyphen_values = true)]
     pub matcher_args: Vec<String>,
-    /// Write every fused pose with its ground truth here (CSV: town, frame, pair, distance,
-    /// status, reason, confidence, error).
+    /// Write every fused pose with its ground truth here (CSV: town, then the replay's columns:
+    /// frame, pair, distance, registrable, status, reason, kind, confidence, error, cost).
     #[arg(long)]
     pub records: Option<std::path::PathBuf>,
 }
@@ -337,7 +337,7 @@ pub struct ReplayArgs {
     #[arg(long)]
     pub no_idle_retries: bool,
     /// Write every pair frame of the tracking replay here (CSV: town, seed, frame, pair, distance,
-    /// status, reason, kind, confidence, error, cost).
+    /// registrable, status, reason, kind, confidence, error, cost).
     #[arg(long)]
     pub records: Option<PathBuf>,
     /// A confidence model (default: the shipped `models/confidence.json`).

@@ -161,18 +161,19 @@ impl PairRecord {
 
     /// The columns of [`PairRecord::csv`].
     pub const CSV_HEADER: &'static str =
-        "frame,source,target,gt_distance_m,status,reason,kind,confidence,te_m,re_deg,right,cost_ms";
+        "frame,source,target,gt_distance_m,registrable,status,reason,kind,confidence,te_m,re_deg,right,cost_ms";
 
     /// One CSV row (no newline); an absent reason, kind or error is an empty field.
     pub fn csv(&self) -> String {
         let (te, re) =
             self.error.map_or((String::new(), String::new()), |(t, r)| (format!("{t:.4}"), format!("{r:.4}")));
         format!(
-            "{},{},{},{:.2},{},{},{},{:.4},{te},{re},{},{:.2}",
+            "{},{},{},{:.2},{},{},{},{},{:.4},{te},{re},{},{:.2}",
             self.frame,
             self.source,
             self.target,
             self.gt_distance_m,
+            self.registrable(),
             self.status.name(),
             self.reason.map_or(String::new(), |r| format!("{r:?}")),
             self.kind.map_or(String::new(), |k| format!("{k:?}")),
@@ -383,6 +384,26 @@ pub fn status_index(s: Status) -> usize {
     }
 }
 
+/// The registrable frames of one drive that are not right, split at each pair's first right pose:
+/// `(before, after)`. Those before it wait for the pair's first registration; those after are a
+/// track lost, or frames dropped or published late.
+pub fn missed(records: &[PairRecord]) -> (usize, usize) {
+    let mut first: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+    for x in records.iter().filter(|x| x.right()) {
+        let f = first.entry((x.source, x.target)).or_insert(x.frame);
+        *f = (*f).min(x.frame);
+    }
+    let mut out = (0, 0);
+    for x in records.iter().filter(|x| x.registrable() && !x.right()) {
+        if first.get(&(x.source, x.target)).is_some_and(|&f| x.frame > f) {
+            out.1 += 1;
+        } else {
+            out.0 += 1;
+        }
+    }
+    out
+}
+
 pub fn summarise(records: &[PairRecord]) -> Summary {
     let mut s = Summary { pair_frames: records.len(), ..Default::default() };
     let (mut tracked, mut global) = ((0.0, 0usize), (0.0, 0usize));
@@ -423,4 +444,47 @@ pub fn summarise(records: &[PairRecord]) -> Summary {
     s.globals = global.1;
     s.ms_per_frame = total / frames.len().max(1) as f64;
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(frame: usize, source: usize, gt_distance_m: f64, error: Option<(f64, f64)>) -> PairRecord {
+        PairRecord {
+            frame,
+            source,
+            target: 0,
+            gt_distance_m,
+            status: if error.is_some() { Status::Tracked } else { Status::Unknown },
+            confidence: 0.0,
+            reason: None,
+            kind: None,
+            error,
+            cost_ms: 0.0,
+        }
+    }
+
+    /// Frames not right count before or after their own pair's first right pose; frames out of
+    /// range do not count.
+    #[test]
+    fn missed_frames_split_at_each_pairs_first_right_pose() {
+        let right = Some((0.1, 0.5));
+        let wrong = Some((2.0, 0.5));
+        let rs = [
+            record(0, 1, 12.0, None),
+            record(1, 1, 12.0, right),
+            record(2, 1, 12.0, wrong),
+            record(3, 1, 45.0, None),
+            record(0, 2, 20.0, None),
+            record(1, 2, 20.0, None),
+            record(2, 2, 20.0, right),
+            record(3, 2, 20.0, None),
+            record(0, 3, 25.0, wrong),
+        ];
+        assert_eq!(missed(&rs), (4, 2));
+        let row = rs[2].csv();
+        assert_eq!(row.split(',').count(), PairRecord::CSV_HEADER.split(',').count(), "{row}");
+        assert!(row.starts_with("2,1,0,12.00,true,tracked,"), "{row}");
+    }
 }

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use fastreg_messages::{PairMsg, Reason, STAGES, Status};
-use fastreg_tracking::replay::{BUCKETS, PAIR_RANGE_M, PairRecord, summarise};
+use fastreg_tracking::replay::{BUCKETS, PAIR_RANGE_M, PairRecord, missed, summarise};
 
 use crate::cli::FleetBenchArgs;
 use fastreg_supervisor::score::{
@@ -230,47 +230,12 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
     o
 }
 
-/// Registrable frames that are not right, split at each pair's first right pose of the run: those
-/// before it wait for the pair's first registration, those after are a track lost, or frames
-/// dropped or published late.
-fn missed(records: &[PairRecord]) -> (usize, usize) {
-    let mut first: BTreeMap<(usize, usize), usize> = BTreeMap::new();
-    for x in records.iter().filter(|x| x.right()) {
-        let f = first.entry((x.source, x.target)).or_insert(x.frame);
-        *f = (*f).min(x.frame);
-    }
-    let mut out = (0, 0);
-    for x in records.iter().filter(|x| x.registrable() && !x.right()) {
-        if first.get(&(x.source, x.target)).is_some_and(|&f| x.frame > f) {
-            out.1 += 1;
-        } else {
-            out.0 += 1;
-        }
-    }
-    out
-}
-
 /// Every fused pose of every town as CSV rows, with ground truth.
 fn records_csv(runs: &[TownRun]) -> String {
-    let mut o =
-        String::from("town,frame,source,target,gt_distance_m,registrable,status,reason,confidence,te_m,re_deg,right\n");
+    let mut o = format!("town,{}\n", PairRecord::CSV_HEADER);
     for r in runs {
         for x in &r.records {
-            let (te, re) =
-                x.error.map_or((String::new(), String::new()), |(t, e)| (format!("{t:.4}"), format!("{e:.4}")));
-            o += &format!(
-                "{},{},{},{},{:.2},{},{},{},{:.4},{te},{re},{}\n",
-                r.map,
-                x.frame,
-                x.source,
-                x.target,
-                x.gt_distance_m,
-                x.registrable(),
-                x.status.name(),
-                x.reason.map_or(String::new(), |w| format!("{w:?}")),
-                x.confidence,
-                x.right()
-            );
+            o += &format!("{},{}\n", r.map, x.csv());
         }
     }
     o
