@@ -99,12 +99,11 @@ pub enum Step {
     Broken { agreement: f64 },
 }
 
-/// One kept frame: its chain's `odom_from_sensor`, and the same across bridges.
+/// One kept frame: its pose in the frame of its span (chains joined by bridges), the span, and the
+/// bridges crossed before it. Two frames are on one chain when both numbers agree.
 #[derive(Clone, Copy, Debug)]
 struct Kept {
     seq: u64,
-    chain: u32,
-    odom_from_sensor: Pose,
     span: u32,
     bridges: u32,
     span_from_sensor: Pose,
@@ -121,7 +120,6 @@ pub struct Odometry {
     velocity_stale: bool,
     /// The kept frames, oldest first.
     poses: VecDeque<Kept>,
-    chain: u32,
     /// Chains joined by bridges share a span; the bridges crossed so far.
     span: u32,
     bridges: u32,
@@ -137,7 +135,6 @@ impl Odometry {
             velocity: None,
             velocity_stale: false,
             poses: VecDeque::new(),
-            chain: 0,
             span: 0,
             bridges: 0,
             recent_agreement: None,
@@ -147,7 +144,6 @@ impl Odometry {
     /// A new chain at frame `seq`; `bridge`: the broken step's `previous_from_current`, which
     /// keeps the span.
     fn restart(&mut self, seq: u64, t: f64, cloud: Arc<TrackCloud>, bridge: Option<Pose>) {
-        self.chain += 1;
         let span_from_sensor = match (bridge, self.poses.back()) {
             (Some(b), Some(k)) => {
                 self.bridges += 1;
@@ -158,13 +154,13 @@ impl Odometry {
                 Pose::identity()
             }
         };
-        self.push(seq, Pose::identity(), span_from_sensor);
+        self.push(seq, span_from_sensor);
         self.last = Some((seq, t, cloud));
     }
 
-    fn push(&mut self, seq: u64, odom_from_sensor: Pose, span_from_sensor: Pose) {
-        let (chain, span, bridges) = (self.chain, self.span, self.bridges);
-        self.poses.push_back(Kept { seq, chain, odom_from_sensor, span, bridges, span_from_sensor });
+    fn push(&mut self, seq: u64, span_from_sensor: Pose) {
+        let (span, bridges) = (self.span, self.bridges);
+        self.poses.push_back(Kept { seq, span, bridges, span_from_sensor });
         while self.poses.len() > self.cfg.keep {
             self.poses.pop_front();
         }
@@ -264,11 +260,8 @@ impl Odometry {
             self.restart(seq, t, cloud, bridge);
             return Ok(Step::Broken { agreement: r.agreement });
         }
-        let (odom_from_previous, span_from_previous) = self
-            .poses
-            .back()
-            .map_or((Pose::identity(), Pose::identity()), |k| (k.odom_from_sensor, k.span_from_sensor));
-        self.push(seq, odom_from_previous * r.target_from_source, span_from_previous * r.target_from_source);
+        let span_from_previous = self.poses.back().map_or_else(Pose::identity, |k| k.span_from_sensor);
+        self.push(seq, span_from_previous * r.target_from_source);
         self.velocity = Some((r.target_from_source, dt));
         self.velocity_stale = false;
         self.recent_agreement = Some(self.recent_agreement.map_or(r.agreement, |a| 0.7 * a + 0.3 * r.agreement));
@@ -312,8 +305,7 @@ impl Odometry {
 
     /// `sensor(from)_from_sensor(to)`, when both frames are kept and on one chain.
     pub fn between(&self, from: u64, to: u64) -> Option<Pose> {
-        let (a, b) = (self.kept(from)?, self.kept(to)?);
-        (a.chain == b.chain).then(|| a.odom_from_sensor.inverse() * b.odom_from_sensor)
+        self.bridged(from, to).filter(|&(_, bridges)| bridges == 0).map(|(pose, _)| pose)
     }
 
     /// `sensor(from)_from_sensor(to)` composed across the bridges of broken steps, and how many
