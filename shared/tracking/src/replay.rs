@@ -306,10 +306,18 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
     let mut rng = fastreg_registration::rng::SplitMix::new(0x00ca_11b7);
     let null = ConfidenceModel::accept_all();
     for (f, clouds) in scene.clouds.iter().enumerate().step_by(every.max(1)) {
-        // an agent whose cloud tracking or the encoder cannot use gives no samples at this frame
+        // an agent whose cloud tracking or the encoder cannot use (as the fleet's encoder drops
+        // it) gives no samples at this frame; any other failure of the encoder is an error
         let tc: Vec<Option<TrackCloud>> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud).ok()).collect();
-        let enc: Vec<Option<EncodedCloud>> =
-            clouds.iter().zip(&tc).map(|(c, t)| t.as_ref().and_then(|_| fr.encode(c).ok())).collect();
+        let mut enc: Vec<Option<EncodedCloud>> = Vec::with_capacity(clouds.len());
+        for (a, (c, t)) in clouds.iter().zip(&tc).enumerate() {
+            let usable = t.is_some() && c.check_registrable(fastreg_network::pipeline::MIN_VOXELS).is_ok();
+            enc.push(if usable {
+                Some(fr.encode(c).map_err(|x| Error::Invalid(format!("frame {f}, agent {a}: encode: {x}")))?)
+            } else {
+                None
+            });
+        }
         for &(s, g) in &pairs {
             let gt = scene.gt(f, s, g);
             if gt.translation.vector.norm() > 2.0 * PAIR_RANGE_M {
@@ -463,6 +471,32 @@ mod tests {
             error,
             cost_ms: 0.0,
         }
+    }
+
+    /// A cloud that tracking cannot use (one point: no structure, nothing to encode) leaves its
+    /// agent out of that frame: the replay and the calibration samples go on, the pair's frame is
+    /// unknown, and the frames around it are registered as usual.
+    #[test]
+    fn an_unusable_cloud_leaves_its_agent_out_of_that_frame() {
+        let mut sc = scene(21, 3, 2, 3, 5.0, 0.3).expect("scene");
+        sc.clouds[1][1] = PointCloud::new(vec![Point::new(1.0, 2.0, 0.5, 0.0)]);
+        let net = fastreg_network::Network::load(fastreg_testkit::shipped_weights()).expect("shipped weights");
+        let fr = FastReg::new(net, fastreg_network::pipeline::FastRegConfig::default());
+        let cfg = ReplayConfig::default();
+        let model = crate::confidence::shipped();
+        let records = replay(&sc, &fr, &cfg, &model).expect("the replay goes on");
+        assert_eq!(records.len(), 3, "{records:?}");
+        let frame1 = &records[1];
+        assert_eq!((frame1.frame, frame1.status, frame1.error), (1, Status::Unknown, None), "{frame1:?}");
+        assert!(records[0].right(), "frame 0 registers: {:?}", records[0]);
+        let every = calibration_samples(&sc, &fr, &cfg, 1).expect("the samples go on");
+        let one = calibration_samples(&sc, &fr, &cfg, 2).expect("frames 0 and 2");
+        assert!(
+            !one.is_empty() && every.len() == one.len(),
+            "frame 1 gives none: {} against {}",
+            every.len(),
+            one.len()
+        );
     }
 
     /// Frames not right count before or after their own pair's first right pose; frames out of
