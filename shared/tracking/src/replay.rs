@@ -239,7 +239,10 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
                 target,
                 motion: odometry.as_ref().map(|o| (&o[s], &o[g])),
             };
-            let global = picked.iter().any(|(k, _)| *k == (s, g));
+            // a cloud the encoder cannot use gives no features (the fleet's encoder drops it): the
+            // pair's global registration waits for a later frame
+            let encodable = |a: usize| clouds[a].check_registrable(fastreg_network::pipeline::MIN_VOXELS).is_ok();
+            let global = picked.iter().any(|(k, _)| *k == (s, g)) && encodable(s) && encodable(g);
             let was_tracking = p.is_tracking();
             let mut kind = None;
             let o = if global {
@@ -475,7 +478,8 @@ mod tests {
 
     /// A cloud that tracking cannot use (one point: no structure, nothing to encode) leaves its
     /// agent out of that frame: the replay and the calibration samples go on, the pair's frame is
-    /// unknown, and the frames around it are registered as usual.
+    /// unknown, and the frame before it is registered as usual. A cloud that tracking can use but
+    /// the encoder cannot (fewer voxels than it needs) gets no global registration.
     #[test]
     fn an_unusable_cloud_leaves_its_agent_out_of_that_frame() {
         let mut sc = scene(21, 3, 2, 3, 5.0, 0.3).expect("scene");
@@ -489,6 +493,14 @@ mod tests {
         let frame1 = &records[1];
         assert_eq!((frame1.frame, frame1.status, frame1.error), (1, Status::Unknown, None), "{frame1:?}");
         assert!(records[0].right(), "frame 0 registers: {:?}", records[0]);
+        // 60 points 0.5 m apart on a wall: structure for tracking, too few voxels to encode
+        let mut sparse = scene(21, 3, 2, 1, 5.0, 0.3).expect("scene");
+        sparse.clouds[0][1] = PointCloud::new(
+            (0..60).map(|i| Point::new(5.0, (i % 10) as f32 * 0.5, 0.5 + (i / 10) as f32 * 0.5, 0.0)).collect(),
+        );
+        assert!(sparse.clouds[0][1].check_registrable(fastreg_network::pipeline::MIN_VOXELS).is_err());
+        let r = replay(&sparse, &fr, &cfg, &model).expect("no global, no error");
+        assert_eq!((r.len(), r[0].kind, r[0].status), (1, None, Status::Unknown), "{r:?}");
         let every = calibration_samples(&sc, &fr, &cfg, 1).expect("the samples go on");
         let one = calibration_samples(&sc, &fr, &cfg, 2).expect("frames 0 and 2");
         assert!(
