@@ -209,7 +209,7 @@ pub fn run(a: &Args) -> Result<()> {
                 PointCloud::new(sample.payload().iter().map(|w| Point::new(w.x, w.y, w.z, w.intensity)).collect());
             drop(sample);
             // too few voxels, a line, or coordinates beyond the search's range: not registrable
-            if let Err(why) = cloud.check_registrable(fastreg_network::pipeline::MIN_VOXELS) {
+            if let Err(why) = fastreg_network::pipeline::check_encodable(&cloud) {
                 dropped += 1;
                 tracing::warn!(agent = id, seq = h.seq, dropped, "dropped a cloud: {why}");
                 continue;

@@ -180,6 +180,13 @@ struct Fine {
 /// The fewest distinct voxels a cloud may have for registration (a lidar sweep has thousands).
 pub const MIN_VOXELS: usize = 100;
 
+/// Whether the encoder can use a voxelised cloud: at least [`MIN_VOXELS`] voxels, not a line or a
+/// point, within the search's range. A handful of voxels would be sampled over and over into
+/// "keypoints" that match themselves; the fleet's encoder drops such a cloud.
+pub fn check_encodable(voxelised: &PointCloud) -> fastreg_registration::Result<()> {
+    voxelised.check_registrable(MIN_VOXELS)
+}
+
 impl FastReg {
     pub fn new(net: Network, cfg: FastRegConfig) -> Self {
         Self { net, cfg }
@@ -197,8 +204,7 @@ impl FastReg {
             c.retain_finite();
             voxel_downsample(&c, self.cfg.voxel)?
         };
-        // a handful of voxels would be sampled over and over into "keypoints" that match themselves
-        v.check_registrable(MIN_VOXELS)?;
+        check_encodable(&v)?;
         Ok(v)
     }
 

@@ -10,6 +10,7 @@ use fastreg_datasets::codd::get_transform;
 use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style};
+use fastreg_network::pipeline::check_encodable;
 use fastreg_network::{EncodedCloud, FastReg};
 use fastreg_registration::metrics::{is_success, rotation_error_deg, translation_error};
 use fastreg_registration::{Point, PointCloud, Pose};
@@ -241,7 +242,7 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
             };
             // a cloud the encoder cannot use gives no features (the fleet's encoder drops it): the
             // pair's global registration waits for a later frame
-            let encodable = |a: usize| clouds[a].check_registrable(fastreg_network::pipeline::MIN_VOXELS).is_ok();
+            let encodable = |a: usize| check_encodable(&clouds[a]).is_ok();
             let global = picked.iter().any(|(k, _)| *k == (s, g)) && encodable(s) && encodable(g);
             let was_tracking = p.is_tracking();
             let mut kind = None;
@@ -314,7 +315,7 @@ pub fn calibration_samples(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, ever
         let tc: Vec<Option<TrackCloud>> = clouds.iter().map(|c| TrackCloud::new(c, &cfg.cloud).ok()).collect();
         let mut enc: Vec<Option<EncodedCloud>> = Vec::with_capacity(clouds.len());
         for (a, (c, t)) in clouds.iter().zip(&tc).enumerate() {
-            let usable = t.is_some() && c.check_registrable(fastreg_network::pipeline::MIN_VOXELS).is_ok();
+            let usable = t.is_some() && check_encodable(c).is_ok();
             enc.push(if usable {
                 Some(fr.encode(c).map_err(|x| Error::Invalid(format!("frame {f}, agent {a}: encode: {x}")))?)
             } else {
@@ -498,7 +499,7 @@ mod tests {
         sparse.clouds[0][1] = PointCloud::new(
             (0..60).map(|i| Point::new(5.0, (i % 10) as f32 * 0.5, 0.5 + (i / 10) as f32 * 0.5, 0.0)).collect(),
         );
-        assert!(sparse.clouds[0][1].check_registrable(fastreg_network::pipeline::MIN_VOXELS).is_err());
+        assert!(check_encodable(&sparse.clouds[0][1]).is_err());
         let r = replay(&sparse, &fr, &cfg, &model).expect("no global, no error");
         assert_eq!((r.len(), r[0].kind, r[0].status), (1, None, Status::Unknown), "{r:?}");
         let every = calibration_samples(&sc, &fr, &cfg, 1).expect("the samples go on");
