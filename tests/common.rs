@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
+use std::sync::{PoisonError, RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 /// A binary of the workspace, next to this test executable's folder (`target/<profile>/`).
 pub fn bin(name: &str) -> PathBuf {
@@ -11,6 +12,23 @@ pub fn bin(name: &str) -> PathBuf {
     let p = dir.join(name);
     assert!(p.is_file(), "{} is not built: run `cargo test --workspace` (or `cargo build -p {name}`)", p.display());
     p
+}
+
+/// Fleet tests of one binary run on threads side by side, and a fleet needs the machine's cores to
+/// keep its deadlines. A test whose assertions depend on real time (frames paired in time, recovery
+/// within seconds) holds [`alone`]; any other test that starts fleet processes holds [`beside`], so
+/// that it runs beside the others but never beside a timed one.
+static FLEET: RwLock<()> = RwLock::new(());
+
+/// Runs this test with no other fleet test of the binary beside it.
+pub fn alone() -> RwLockWriteGuard<'static, ()> {
+    // a failed test poisons the lock; the next one still runs
+    FLEET.write().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// Runs this test beside other untimed fleet tests, never beside a timed one.
+pub fn beside() -> RwLockReadGuard<'static, ()> {
+    FLEET.read().unwrap_or_else(PoisonError::into_inner)
 }
 
 pub fn run(name: &str, args: &[&str]) -> Output {

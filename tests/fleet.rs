@@ -66,6 +66,7 @@ fn pairs(text: &str) -> Vec<Row> {
 /// every stage's latency is reported.
 #[test]
 fn demo_registers_pairs_and_a_late_agent_joins() {
+    let _fleet = common::alone();
     let rec = common::temp_dir("demo-record").join("demo.mcap");
     let text = demo(&["--record", rec.to_str().expect("utf8")]);
     let p = pairs(&text);
@@ -130,6 +131,7 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
 /// table has every section, with figures that add up.
 #[test]
 fn fleet_bench_prints_one_table_from_cast_sweeps() {
+    let _fleet = common::alone();
     let cache = common::temp_dir("bench-sweeps");
     let cache_s = cache.display().to_string();
     let args = ["fleet", "bench", "--agents", "3", "--seconds", "4", "--towns", "21", "--cache", &cache_s];
@@ -174,6 +176,7 @@ fn fleet_bench_prints_one_table_from_cast_sweeps() {
 /// `kill -9` of the encoder: the supervisor restarts it and pairs keep coming; nothing else restarts.
 #[test]
 fn killed_encoder_is_restarted_and_the_fleet_recovers() {
+    let _fleet = common::alone();
     let text = demo(&["--kill", "encoder:3"]);
     assert!(text.contains("killed encoder"), "{text}");
     let restarted: Vec<&str> = text.lines().filter(|l| l.starts_with("restarted:")).collect();
@@ -187,6 +190,7 @@ fn killed_encoder_is_restarted_and_the_fleet_recovers() {
 /// stays up and encodes the next valid cloud.
 #[test]
 fn encoder_drops_malformed_and_oversized_clouds() {
+    let _fleet = common::beside();
     use fastreg_messages::ipc;
     use fastreg_messages::{Header, WirePoint};
     use iceoryx2::prelude::*;
@@ -263,6 +267,7 @@ fn encoder_drops_malformed_and_oversized_clouds() {
 /// `fastreg stats` with no fleet to watch says so and fails, instead of printing a table of nothing.
 #[test]
 fn stats_says_when_no_fleet_runs() {
+    let _fleet = common::beside();
     let prefix = format!("nofleet{}_", std::process::id());
     let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let out = run("fastreg", &["stats", "--prefix", &prefix, "--duration-s", "1.5", "--interval-s", "0.5"]);
@@ -275,6 +280,7 @@ fn stats_says_when_no_fleet_runs() {
 /// `fastreg stats` watching a running demo reports every stage's latency and writes a valid trace.
 #[test]
 fn stats_watches_a_running_fleet_and_writes_a_trace() {
+    let _fleet = common::beside();
     let prefix = format!("stats{}_", std::process::id());
     let _leftovers = common::Leftovers(vec![prefix.clone()]);
     let trace = common::temp_dir("fleet-stats").join("trace.json");
@@ -303,6 +309,7 @@ fn stats_watches_a_running_fleet_and_writes_a_trace() {
 /// is within the recall thresholds of the KITTI ground truth, and Ctrl-C stops the fleet cleanly.
 #[test]
 fn fleet_up_registers_a_real_kitti_pair_from_a_folder_source() {
+    let _fleet = common::beside();
     use fastreg_messages::ipc;
     use std::time::{Duration, Instant};
 
@@ -378,6 +385,7 @@ unsafe extern "C" {
 /// the process and the file.
 #[test]
 fn fleet_up_stops_on_weights_that_fail_to_load() {
+    let _fleet = common::beside();
     use std::time::{Duration, Instant};
 
     let d = common::temp_dir("fleet-badweights");
@@ -425,6 +433,7 @@ binary = "fastreg-matcher"
 /// says so, instead of waiting for its timeout.
 #[test]
 fn demo_fails_when_ingest_is_killed() {
+    let _fleet = common::beside();
     let out = run("fastreg", &["demo", "--frames", "40", "--kill", "ingest:4", "--timeout-s", "60"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
@@ -435,6 +444,7 @@ fn demo_fails_when_ingest_is_killed() {
 /// flow again within seconds, no agent is lost, and the deployment leaves nothing behind.
 #[test]
 fn soak_survives_a_kill_every_15_s() {
+    let _fleet = common::alone();
     let cache = common::temp_dir("soak-sweeps");
     let cache_s = cache.display().to_string();
     let args = ["fleet", "soak", "--agents", "4", "--seconds", "60", "--kill-every-s", "15", "--cache", &cache_s];
@@ -461,6 +471,7 @@ fn soak_survives_a_kill_every_15_s() {
 /// no file of the deployment remains.
 #[test]
 fn kill_9_of_a_process_and_of_the_supervisor_leaves_no_files() {
+    let _fleet = common::beside();
     use std::time::{Duration, Instant};
     let d = common::temp_dir("kill9");
     let prefix = format!("knine{}_", std::process::id());
@@ -513,6 +524,7 @@ fn kill_9_of_a_process_and_of_the_supervisor_leaves_no_files() {
 /// fleet's matcher the restarted one opens its ports and pairs flow again.
 #[test]
 fn a_stray_process_with_the_prefix_cannot_take_the_fleets_slots() {
+    let _fleet = common::beside();
     use fastreg_messages::ipc;
     use std::time::{Duration, Instant};
     let d = common::temp_dir("stray");
