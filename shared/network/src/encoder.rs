@@ -250,7 +250,7 @@ fastreg_simd::dispatch! {
     /// One chunk of an SA layer's centres (with their ball-query rows): gather the distinct group rows through
     /// the first layer, run the remaining layers as GEMMs, max-pool into `o`. Compiled for the widest
     /// vector unit (the gather, bias/ReLU and max loops are elementwise).
-    fn sa_chunk / sa_chunk_at <S>(_s, ctx: &SaCtx, centres: &[[f32; 3]], groups: &[u32], o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) -> usize {
+    fn sa_chunk / sa_chunk_at <S>(s, ctx: &SaCtx, centres: &[[f32; 3]], groups: &[u32], o: &mut [f32], a: &mut [f32], b: &mut [f32], seg: &mut Vec<usize>) -> usize {
         let (ns, c1, cout) = (ctx.ns, ctx.c1, ctx.cout);
         let l0 = &ctx.layer.mlp[0];
         let count = o.len() / cout;
@@ -293,13 +293,29 @@ fastreg_simd::dispatch! {
             let orow = &mut o[k * cout..(k + 1) * cout];
             orow.copy_from_slice(&src[seg[k] * cout..(seg[k] + 1) * cout]);
             for r in seg[k] + 1..seg[k + 1] {
-                for (m, v) in orow.iter_mut().zip(&src[r * cout..(r + 1) * cout]) {
-                    // inputs are finite, so a compare-and-select max (one instruction) suffices
-                    *m = if *v > *m { *v } else { *m };
-                }
+                max_into(s, orow, &src[r * cout..(r + 1) * cout]);
             }
         }
         rows
+    }
+}
+
+/// `m = max(v, m)` lane by lane (`v` where `v > m`): the max pool's step. Written with the vector
+/// operations because the plain loop compiles to masked stores, which are slow on AMD cores.
+#[inline(always)]
+fn max_into<S: fastreg_simd::Simd>(s: S, m: &mut [f32], v: &[f32]) {
+    let n = m.len().min(v.len());
+    let mut i = 0;
+    while i + S::LANES <= n {
+        // SAFETY: i + LANES ≤ n, and both slices hold at least n values.
+        unsafe {
+            let r = s.max(s.load(v.as_ptr().add(i)), s.load(m.as_ptr().add(i)));
+            s.store(m.as_mut_ptr().add(i), r);
+        }
+        i += S::LANES;
+    }
+    for (m, v) in m[i..n].iter_mut().zip(&v[i..n]) {
+        *m = if *v > *m { *v } else { *m };
     }
 }
 
