@@ -98,6 +98,19 @@ impl BallGrid {
         });
     }
 
+    /// [`NearestSearch::nearest_within`] with the cell scan at the given SIMD level.
+    fn nearest_with(&self, q: [f32; 3], max_d2: f32, level: fastreg_simd::Level) -> Option<(usize, f32)> {
+        // no ball (also NaN)
+        if max_d2.is_nan() || max_d2 <= 0.0 {
+            return None;
+        }
+        let mut best: Option<(usize, f32)> = None;
+        self.runs(q, max_d2.sqrt(), |s, e| {
+            nearest_scan_at(level, q, max_d2, &self.xs, &self.ys, &self.zs, &self.order, s..e, &mut best);
+        });
+        best
+    }
+
     /// The first `out.len()` indices in array order with `d² < r²`, padded with the first hit.
     pub(super) fn query(&self, c: [f32; 3], r: f32, out: &mut [u32], hits: &mut Vec<u32>) {
         self.query_with(c, r, out, hits, fastreg_simd::active())
@@ -129,21 +142,7 @@ impl NearestSearch for BallGrid {
         &self.pts
     }
     fn nearest_within(&self, q: [f32; 3], max_d2: f32) -> Option<(usize, f32)> {
-        // no ball (also NaN)
-        if max_d2.is_nan() || max_d2 <= 0.0 {
-            return None;
-        }
-        let mut best: Option<(usize, f32)> = None;
-        self.runs(q, max_d2.sqrt(), |s, e| {
-            for k in s..e {
-                let d = dist2(q, [self.xs[k], self.ys[k], self.zs[k]]);
-                let i = self.order[k] as usize;
-                if d < max_d2 && best.is_none_or(|(bi, bd)| d < bd || (d == bd && i < bi)) {
-                    best = Some((i, d));
-                }
-            }
-        });
-        best
+        self.nearest_with(q, max_d2, fastreg_simd::active())
     }
     fn knn(&self, q: [f32; 3], k: usize) -> Vec<(usize, f32)> {
         let k = k.min(self.pts.len());
@@ -221,6 +220,55 @@ fastreg_simd::dispatch! {
     }
 }
 
+fastreg_simd::dispatch! {
+    /// The nearest point of the run `span` of cell-ordered points within `d² < max_d2`, folded into
+    /// `best` (ties to the lower index): `dist2`'s d² a vector at a time, and the exact rule lane by
+    /// lane for the lanes at or below the bound so far (rare once a near point is found). A run's
+    /// last vector reads on into the next cells' points, whose lanes are masked off, so short runs
+    /// are scanned as vectors too.
+    fn nearest_scan / nearest_scan_at <S>(s, c: [f32; 3], max_d2: f32, xs: &[f32], ys: &[f32], zs: &[f32], order: &[u32], span: std::ops::Range<usize>, best: &mut Option<(usize, f32)>) {
+        let len = xs.len().min(ys.len()).min(zs.len()).min(order.len());
+        let end = span.end.min(len);
+        let take = |best: &mut Option<(usize, f32)>, d: f32, i: usize| {
+            if d < max_d2 && best.is_none_or(|(bi, bd)| d < bd || (d == bd && i < bi)) {
+                *best = Some((i, d));
+            }
+        };
+        // lanes with d² below this may win: under max_d2, or at most the best d² (its tie included;
+        // d² ≥ 0, so the next float above it bounds it)
+        let bound = |b: &Option<(usize, f32)>| b.map_or(max_d2, |(_, bd)| f32::from_bits(bd.to_bits() + 1).min(max_d2));
+        let (cx, cy, cz) = (s.splat(c[0]), s.splat(c[1]), s.splat(c[2]));
+        let mut lim = s.splat(bound(best));
+        let mut lanes = [0f32; 16];
+        let mut k = span.start;
+        while k < end && k + S::LANES <= len {
+            // SAFETY: k + LANES ≤ len, the length of every slice.
+            let d2 = unsafe {
+                let dx = s.sub(cx, s.load(xs.as_ptr().add(k)));
+                let dy = s.sub(cy, s.load(ys.as_ptr().add(k)));
+                let dz = s.sub(cz, s.load(zs.as_ptr().add(k)));
+                s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz))
+            };
+            let inside = (end - k).min(S::LANES);
+            let mut m = s.lt(d2, lim) & (u64::MAX >> (64 - inside));
+            if m != 0 {
+                // SAFETY: LANES ≤ 16.
+                unsafe { s.store(lanes.as_mut_ptr(), d2) };
+                while m != 0 {
+                    let l = m.trailing_zeros() as usize;
+                    m &= m - 1;
+                    take(best, lanes[l], order[k + l] as usize);
+                }
+                lim = s.splat(bound(best));
+            }
+            k += S::LANES;
+        }
+        for k in k..end {
+            take(best, dist2(c, [xs[k], ys[k], zs[k]]), order[k] as usize);
+        }
+    }
+}
+
 /// [`ball_query`] over the points themselves, on a grid when the cloud allows one (same result).
 pub fn ball_query_points(points: &[[f32; 3]], centres: &[[f32; 3]], r: f32, nsample: usize) -> Vec<u32> {
     use rayon::prelude::*;
@@ -269,6 +317,35 @@ mod tests {
                     grid.query_with(*ctr, rad, row, &mut hits, level);
                 }
                 assert_eq!(c, b, "r = {rad}, {level} scan");
+            }
+        }
+    }
+
+    /// The nearest search at every SIMD level this CPU runs: brute force's answer, ties to the lower
+    /// index included (points on a 0.5 m lattice, duplicates among them, and queries at the centres
+    /// of its cubes, each with up to eight equally near points).
+    #[test]
+    fn grid_nearest_equals_brute_force_at_every_level() {
+        let mut r = SplitMix::new(11);
+        let on_lattice = |v: f64| ((v as f32) * 2.0).floor() / 2.0;
+        let pts: Vec<[f32; 3]> =
+            (0..4000).map(|_| [r.unit() * 20.0, r.unit() * 20.0, r.unit() * 2.0].map(on_lattice)).collect();
+        let bf = crate::search::BruteForce::new(&pts);
+        let grid = BallGrid::new(&pts, 1.5).expect("a dense grid for this cloud");
+        let mut queries: Vec<[f32; 3]> = (0..300)
+            .map(|_| [r.unit() * 20.0, r.unit() * 20.0, r.unit() * 2.0].map(|v| on_lattice(v) + 0.25))
+            .collect();
+        queries.extend((0..100).map(|_| [r.unit() * 20.0, r.unit() * 20.0, r.unit() * 2.0].map(|v| v as f32)));
+        queries.extend([[100.0, 0.0, 0.0], [10.0, 10.0, 1.0]]);
+        for level in fastreg_simd::available() {
+            for q in &queries {
+                for r2 in [0.01, 0.3, 2.25, 9.0, 1e9, 0.0, f32::NAN] {
+                    assert_eq!(
+                        grid.nearest_with(*q, r2, level),
+                        bf.nearest_within(*q, r2),
+                        "{level}: {q:?} within {r2}"
+                    );
+                }
             }
         }
     }
