@@ -21,7 +21,7 @@ use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use fastreg_tracking::cloud::CloudConfig;
 use fastreg_tracking::{
-    ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud, confirm_start,
+    ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud, Want, confirm_start,
 };
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -119,8 +119,8 @@ pub(crate) struct PairState {
     /// (source seq, target seq) of the last tracked or announced frame, and of the last global.
     pub(crate) tracked: Option<(u64, u64)>,
     pub(crate) globaled: Option<(u64, u64)>,
-    /// A global registration asked for at this instant.
-    pub(crate) wanted: Option<Instant>,
+    /// A global registration asked for at this instant, and what for (the queue's value order).
+    pub(crate) wanted: Option<(Want, Instant)>,
 }
 
 /// Counters the matcher logs.
@@ -396,22 +396,27 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             // on clouds: its pairs are registered globally at every frame
             let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
             let untrackable = |&(s, t): &(u32, u32)| a.no_tracking || !has_cloud(s) || !has_cloud(t);
-            let mut picked: Vec<(u32, u32)> = pairs.keys().copied().filter(untrackable).collect();
+            // (registered at every frame, they rank as the schedule would rank them)
+            let mut picked: Vec<((u32, u32), Want)> = pairs
+                .iter()
+                .filter(|(k, _)| untrackable(k))
+                .map(|(k, st)| (*k, schedule.want(t_now, &st.tracker).unwrap_or(Want::Recheck)))
+                .collect();
             let ready = pairs
                 .iter()
                 .filter(|(k, st)| st.wanted.is_none() && in_flight != Some(**k) && !untrackable(k))
                 .map(|(k, st)| (*k, &st.tracker));
-            picked.extend(schedule.pick(t_now, ready).into_iter().map(|(k, _)| k));
-            for k in picked {
+            picked.extend(schedule.pick(t_now, ready));
+            for (k, want) in picked {
                 if let Some(st) = pairs.get_mut(&k) {
-                    st.wanted = Some(Instant::now());
+                    st.wanted = Some((want, Instant::now()));
                 }
             }
         }
         // expire requests that found no features in time
         for st in pairs.values_mut() {
             if a.global_deadline_ms > 0
-                && st.wanted.is_some_and(|w| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
+                && st.wanted.is_some_and(|(_, w)| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
             {
                 st.wanted = None;
                 n.expired += 1;
@@ -420,13 +425,12 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         // 3. the demand: the agents of pending globals whose features will not do, ego first. An
         // agent whose features are fresh for every pending pair of it is not named, so the encoder
         // encodes each needed cloud once rather than at every frame until the global runs.
-        // the pending globals whose features will do: (asked at, pair, frames), the longest-waiting
-        // first
-        let mut ready: Vec<(Instant, Pair, Frames)> = pairs
+        // the pending globals whose features will do, most valuable first
+        let mut ready: Vec<Ready> = pairs
             .iter()
             .filter_map(|(&k, st)| Some((st.wanted?, k, ready_frames(a, k, st, &features, &clouds)?)))
             .collect();
-        ready.sort_by_key(|r| r.0);
+        by_value(&mut ready);
         let mut demand: Vec<u32> = Vec::new();
         for (&(s, t), st) in &pairs {
             if st.wanted.is_none() || ready.iter().any(|r| r.1 == (s, t)) {
@@ -458,7 +462,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             }
             last_demand = (demand, Some(Instant::now()));
         }
-        // 4. the next global registration whose features have arrived, the longest-waiting first
+        // 4. the next global registration whose features have arrived, the most valuable first
         if in_flight.is_none()
             && let Some(&(_, (s, t), key)) = ready.first()
             && let (Some((hs, es)), Some((ht, et))) = (features[&s].latest.as_ref(), features[&t].latest.as_ref())
@@ -588,6 +592,16 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     }
 }
 
+/// A pending global registration whose features will do: (what for, asked at), the pair, its frames.
+type Ready = ((Want, Instant), Pair, Frames);
+
+/// The order pending global registrations run in: the schedule's value order (no track, then a
+/// failing track, then routine checks, then retries in backoff), the longest-waiting first within a
+/// class.
+fn by_value(ready: &mut [Ready]) {
+    ready.sort_by_key(|r| r.0);
+}
+
 /// Whether agent `x`'s features can serve a pending global registration of a pair whose last one
 /// used `x`'s frame `used`: newer than that, and of one of the agent's two newest clouds (so that
 /// the pair's two features are at most about a frame apart, and the estimate is of one instant).
@@ -635,6 +649,26 @@ fn ready_frames(
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    /// A retry in backoff asked for first waits behind a pair without a track and a failing track
+    /// asked for later; within a class, the longest-waiting goes first.
+    #[test]
+    fn pending_globals_run_by_value_then_age() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut ready: Vec<Ready> = vec![
+            ((Want::Retry, at(0)), (1, 0), (1, 1)),
+            ((Want::Recheck, at(10)), (2, 0), (1, 1)),
+            ((Want::Rescue, at(30)), (3, 0), (1, 1)),
+            ((Want::Acquire, at(40)), (4, 0), (1, 1)),
+            ((Want::Acquire, at(20)), (5, 0), (1, 1)),
+        ];
+        by_value(&mut ready);
+        let order: Vec<u32> = ready.iter().map(|r| r.1.0).collect();
+        assert_eq!(order, vec![5, 4, 3, 2, 1]);
+    }
+
     #[test]
     fn the_built_in_confidence_model_loads() {
         let m = super::shipped_confidence();
