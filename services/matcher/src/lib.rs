@@ -291,7 +291,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 encoder_times: Default::default(),
             };
             debug_assert_eq!(enc.features.len(), rows.len() * FEATURE_DIM);
-            p.latest = Some((h, Arc::new(enc)));
+            p.push((h, Arc::new(enc)));
         }
         let mut present: Vec<u32> = clouds
             .iter()
@@ -396,26 +396,33 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             // on clouds: its pairs are registered globally at every frame
             let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
             let untrackable = |&(s, t): &(u32, u32)| a.no_tracking || !has_cloud(s) || !has_cloud(t);
-            // (registered at every frame, they rank as the schedule would rank them)
-            let mut picked: Vec<((u32, u32), Want)> = pairs
+            // (asked for at every frame, they rank as the schedule would rank them; a pending one
+            // keeps the instant it was first asked for, so that it ages like any other request)
+            let mut picked: Vec<((u32, u32), Want, Instant)> = pairs
                 .iter()
                 .filter(|(k, _)| untrackable(k))
-                .map(|(k, st)| (*k, schedule.want(t_now, &st.tracker).unwrap_or(Want::Recheck)))
+                .map(|(k, st)| {
+                    let want = schedule.want(t_now, &st.tracker).unwrap_or(Want::Recheck);
+                    (*k, want, st.wanted.map_or_else(Instant::now, |w| w.1))
+                })
                 .collect();
             let ready = pairs
                 .iter()
                 .filter(|(k, st)| st.wanted.is_none() && in_flight != Some(**k) && !untrackable(k))
                 .map(|(k, st)| (*k, &st.tracker));
-            picked.extend(schedule.pick(t_now, ready));
-            for (k, want) in picked {
+            picked.extend(schedule.pick(t_now, ready).into_iter().map(|(k, w)| (k, w, Instant::now())));
+            for (k, want, at) in picked {
                 if let Some(st) = pairs.get_mut(&k) {
-                    st.wanted = Some((want, Instant::now()));
+                    st.wanted = Some((want, at));
                 }
             }
         }
-        // expire requests that found no features in time
-        for st in pairs.values_mut() {
+        // expire requests that found no features in time (not those of pairs known only by their
+        // features, which are asked for at every frame)
+        let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
+        for (&(s, t), st) in pairs.iter_mut() {
             if a.global_deadline_ms > 0
+                && !(a.no_tracking || !has_cloud(s) || !has_cloud(t))
                 && st.wanted.is_some_and(|(_, w)| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
             {
                 st.wanted = None;
@@ -465,7 +472,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         // 4. the next global registration whose features have arrived, the most valuable first
         if in_flight.is_none()
             && let Some(&(_, (s, t), key)) = ready.first()
-            && let (Some((hs, es)), Some((ht, et))) = (features[&s].latest.as_ref(), features[&t].latest.as_ref())
+            && let (Some((hs, es)), Some((ht, et))) = (features[&s].at(key.0), features[&t].at(key.1))
         {
             let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
             if let Some(st) = pairs.get_mut(&(s, t)) {
@@ -621,7 +628,7 @@ fn fresh_features(
 /// still held, whatever the frames: the result is verified on those clouds and carried forward
 /// through the newer ones by each agent's odometry, however long the encoder took (a loaded encoder
 /// finishes the two agents' features at different frames). One known only by its features needs
-/// one instant and the global deadline.
+/// one instant and the global deadline: the newest such pair among the features held of each agent.
 fn ready_frames(
     a: &Args,
     (s, t): Pair,
@@ -629,22 +636,32 @@ fn ready_frames(
     features: &BTreeMap<u32, FeaturePorts>,
     clouds: &BTreeMap<u32, CloudPorts>,
 ) -> Option<Frames> {
-    let latest = |id: u32| features.get(&id).and_then(|p| p.latest.as_ref()).map(|l| l.0);
-    let (hs, ht) = (latest(s)?, latest(t)?);
-    let key = (hs.seq, ht.seq);
-    if st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1) {
-        return None;
-    }
+    let (fs, ft) = (features.get(&s)?, features.get(&t)?);
+    let (hs, ht) = (fs.latest.as_ref()?.0, ft.latest.as_ref()?.0);
+    let done = |key: Frames| st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1);
     let held = |id: u32, seq: u64| clouds.get(&id).is_some_and(|p| p.recent.iter().any(|c| c.0.seq == seq));
-    let skew = (sensor_s(&hs) - sensor_s(&ht)).abs();
-    let in_time = if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
-        skew <= MAX_ODOMETRY_SKEW_S
-    } else {
-        let newer = sensor_s(&hs).max(sensor_s(&ht));
-        skew * 1e3 <= a.max_skew_ms
-            && (a.global_deadline_ms == 0 || now_ns() as f64 * 1e-9 - newer <= a.global_deadline_ms as f64 * 1e-3)
-    };
-    in_time.then_some(key)
+    if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
+        let key = (hs.seq, ht.seq);
+        return (!done(key) && (sensor_s(&hs) - sensor_s(&ht)).abs() <= MAX_ODOMETRY_SKEW_S).then_some(key);
+    }
+    // one instant: the newest pair of held features at most `max_skew_ms` apart (one agent's
+    // features may run a frame or more behind the other's), within the global deadline
+    let now = now_ns() as f64 * 1e-9;
+    let mut best: Option<(f64, Frames)> = None;
+    for (hs, _) in fs.all() {
+        for (ht, _) in ft.all() {
+            let key = (hs.seq, ht.seq);
+            let newer = sensor_s(hs).max(sensor_s(ht));
+            if (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 <= a.max_skew_ms
+                && (a.global_deadline_ms == 0 || now - newer <= a.global_deadline_ms as f64 * 1e-3)
+                && !done(key)
+                && best.is_none_or(|b| newer > b.0)
+            {
+                best = Some((newer, key));
+            }
+        }
+    }
+    best.map(|b| b.1)
 }
 
 #[cfg(test)]

@@ -78,6 +78,33 @@ pub(crate) struct FeaturePorts {
     pub(crate) listener: Listener<Svc>,
     pub(crate) last_seen: Instant,
     pub(crate) latest: Option<(Header, Arc<EncodedCloud>)>,
+    /// The features received before `latest`, newest first (at most [`FEATURE_HISTORY`]), so that a
+    /// pair known only by its features can be registered at an instant both agents were encoded at
+    /// when one agent's encoder runs a frame or more behind the other's.
+    pub(crate) earlier: std::collections::VecDeque<(Header, Arc<EncodedCloud>)>,
+}
+
+/// Features kept per agent besides the latest.
+pub(crate) const FEATURE_HISTORY: usize = 4;
+
+impl FeaturePorts {
+    /// Makes `f` the latest features, keeping the previous latest among the earlier ones.
+    pub(crate) fn push(&mut self, f: (Header, Arc<EncodedCloud>)) {
+        if let Some(prev) = self.latest.replace(f) {
+            self.earlier.push_front(prev);
+            self.earlier.truncate(FEATURE_HISTORY);
+        }
+    }
+
+    /// Every held features, newest first.
+    pub(crate) fn all(&self) -> impl Iterator<Item = &(Header, Arc<EncodedCloud>)> {
+        self.latest.iter().chain(self.earlier.iter())
+    }
+
+    /// The held features of frame `seq`.
+    pub(crate) fn at(&self, seq: u64) -> Option<&(Header, Arc<EncodedCloud>)> {
+        self.all().find(|f| f.0.seq == seq)
+    }
 }
 
 pub(crate) fn open_clouds(node: &Node<Svc>, agent: u32) -> Result<CloudPorts> {
@@ -103,7 +130,15 @@ pub(crate) fn open_features(node: &Node<Svc>, agent: u32) -> Result<FeaturePorts
         svc.subscriber_builder().history_request(1).create().or_ipc(format!("agent {agent}: features subscriber"))?;
     let events = ipc::event_service(node, &fastreg_messages::features_service(agent))?;
     let listener = events.listener_builder().create().or_ipc(format!("agent {agent}: listener"))?;
-    Ok(FeaturePorts { _svc: svc, subscriber, _events: events, listener, last_seen: Instant::now(), latest: None })
+    Ok(FeaturePorts {
+        _svc: svc,
+        subscriber,
+        _events: events,
+        listener,
+        last_seen: Instant::now(),
+        latest: None,
+        earlier: Default::default(),
+    })
 }
 
 impl ipc::Member for CloudPorts {
