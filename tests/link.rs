@@ -395,11 +395,14 @@ const SIGKILL: i32 = 9;
 const SIGSTOP: i32 = 19;
 
 /// A vehicle's fleet for the chaos run: every process restarts (ingest on the shared sensor clock
-/// resumes at the current frame).
+/// resumes at the current frame). Both vehicles' fleets share this host's cores, where each vehicle
+/// has its own computer, so the remote features and the ego's arrive later than on a vehicle: the
+/// matcher's global deadline is 1.5 s instead of 0.6 s (on a 2-core host the remote pairs otherwise
+/// find no shared instant in time for tens of seconds after a kill).
 fn chaos_fleet(prefix: &str, ego: Option<u32>, agents: &str, link: &Path, weights: &Path) -> common::FleetToml {
     let mut f = common::FleetToml::new(prefix, weights);
     if let Some(e) = ego {
-        f = f.process("matcher", "fastreg-matcher", &["--ego", &e.to_string()]);
+        f = f.process("matcher", "fastreg-matcher", &["--ego", &e.to_string(), "--global-deadline-ms", "1500"]);
     }
     let link = link.display().to_string();
     f.process("encoder", "fastreg-encoder", &[])

@@ -475,6 +475,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             && let (Some((hs, es)), Some((ht, et))) = (features[&s].at(key.0), features[&t].at(key.1))
         {
             let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
+            tracing::debug!(source = s, target = t, frames = ?key, waiting = ready.len(), "global registration starts");
             if let Some(st) = pairs.get_mut(&(s, t)) {
                 st.globaled = Some(key);
                 st.wanted = None;
