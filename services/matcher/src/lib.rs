@@ -645,16 +645,29 @@ fn ready_frames(
         let key = (hs.seq, ht.seq);
         return (!done(key) && (sensor_s(&hs) - sensor_s(&ht)).abs() <= MAX_ODOMETRY_SKEW_S).then_some(key);
     }
-    // one instant: the newest pair of held features at most `max_skew_ms` apart (one agent's
-    // features may run a frame or more behind the other's), within the global deadline
-    let now = now_ns() as f64 * 1e-9;
+    let deadline_s = (a.global_deadline_ms > 0).then_some(a.global_deadline_ms as f64 * 1e-3);
+    let (hs, ht): (Vec<Header>, Vec<Header>) = (fs.all().map(|f| f.0).collect(), ft.all().map(|f| f.0).collect());
+    shared_instant(&hs, &ht, a.max_skew_ms, deadline_s, now_ns() as f64 * 1e-9, done)
+}
+
+/// The newest pair of frames, one from each agent's held features (`hs`, `ht`), at most
+/// `max_skew_ms` apart, whose newer frame is at most `deadline_s` old at `now` (s), and not `done`:
+/// one agent's features may run a frame or more behind the other's.
+fn shared_instant(
+    hs: &[Header],
+    ht: &[Header],
+    max_skew_ms: f64,
+    deadline_s: Option<f64>,
+    now: f64,
+    done: impl Fn(Frames) -> bool,
+) -> Option<Frames> {
     let mut best: Option<(f64, Frames)> = None;
-    for (hs, _) in fs.all() {
-        for (ht, _) in ft.all() {
-            let key = (hs.seq, ht.seq);
-            let newer = sensor_s(hs).max(sensor_s(ht));
-            if (sensor_s(hs) - sensor_s(ht)).abs() * 1e3 <= a.max_skew_ms
-                && (a.global_deadline_ms == 0 || now - newer <= a.global_deadline_ms as f64 * 1e-3)
+    for s in hs {
+        for t in ht {
+            let key = (s.seq, t.seq);
+            let newer = sensor_s(s).max(sensor_s(t));
+            if (sensor_s(s) - sensor_s(t)).abs() * 1e3 <= max_skew_ms
+                && deadline_s.is_none_or(|d| now - newer <= d)
                 && !done(key)
                 && best.is_none_or(|b| newer > b.0)
             {
@@ -685,6 +698,30 @@ mod tests {
         by_value(&mut ready);
         let order: Vec<u32> = ready.iter().map(|r| r.1.0).collect();
         assert_eq!(order, vec![5, 4, 3, 2, 1]);
+    }
+
+    /// A remote agent's features run two frames behind the ego's: the pair is registered at the
+    /// newest frame both hold, not at the latest of each (200 ms apart), and never at a frame past
+    /// the deadline or at one already registered.
+    #[test]
+    fn a_pair_known_by_its_features_meets_at_the_newest_shared_instant() {
+        let at = |seq: u64| {
+            let mut h = Header { seq, ..Default::default() };
+            h.stamps_ns[Stage::Sensor as usize] = seq * 100_000_000;
+            h
+        };
+        // newest first, as the ports hold them: the ego at frames 12..8, the remote at 10..6 (0.1 s apart)
+        let ego: Vec<Header> = (8..=12).rev().map(at).collect();
+        let remote: Vec<Header> = (6..=10).rev().map(at).collect();
+        let none = |_: Frames| false;
+        assert_eq!(shared_instant(&remote, &ego, 50.0, None, 1.3, none), Some((10, 10)));
+        assert_eq!(shared_instant(&remote, &ego, 50.0, Some(0.6), 1.3, none), Some((10, 10)));
+        assert_eq!(shared_instant(&remote, &ego, 50.0, Some(0.25), 1.3, none), None, "frame 10 is 0.3 s old");
+        // registered up to (globaled): frames at or before it in both are done
+        let done_to = |g: Frames| move |k: Frames| g.0 >= k.0 && g.1 >= k.1;
+        assert_eq!(shared_instant(&remote, &ego, 50.0, None, 1.3, done_to((9, 9))), Some((10, 10)));
+        assert_eq!(shared_instant(&remote, &ego, 50.0, None, 1.3, done_to((10, 10))), None);
+        assert_eq!(shared_instant(&remote[..1], &ego[..1], 50.0, None, 1.3, none), None, "latest only: 0.2 s apart");
     }
 
     #[test]
