@@ -382,6 +382,10 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             p.settle(id, &cloud_cfg);
         }
         let newest_cloud = |id: u32| clouds.get(&id).and_then(|p| p.recent.last().cloned());
+        // an agent known only by its features (a remote vehicle over the link) cannot be tracked on
+        // clouds: its pairs are registered globally at every frame
+        let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
+        let untrackable = |&(s, t): &(u32, u32)| a.no_tracking || !has_cloud(s) || !has_cloud(t);
         // 2. the schedule: at each new ego frame, and when a pair appears, which pairs get a global
         // registration
         let ego_now = newest_cloud(ego)
@@ -392,10 +396,6 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         {
             ego_seq = Some(h.seq);
             let t_now = sensor_s(&h);
-            // an agent known only by its features (a remote vehicle over the link) cannot be tracked
-            // on clouds: its pairs are registered globally at every frame
-            let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
-            let untrackable = |&(s, t): &(u32, u32)| a.no_tracking || !has_cloud(s) || !has_cloud(t);
             // (asked for at every frame, they rank as the schedule would rank them; a pending one
             // keeps the instant it was first asked for, so that it ages like any other request)
             let mut picked: Vec<((u32, u32), Want, Instant)> = pairs
@@ -419,10 +419,9 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         }
         // expire requests that found no features in time (not those of pairs known only by their
         // features, which are asked for at every frame)
-        let has_cloud = |id: u32| clouds.get(&id).is_some_and(|p| !p.recent.is_empty());
-        for (&(s, t), st) in pairs.iter_mut() {
+        for (k, st) in pairs.iter_mut() {
             if a.global_deadline_ms > 0
-                && !(a.no_tracking || !has_cloud(s) || !has_cloud(t))
+                && !untrackable(k)
                 && st.wanted.is_some_and(|(_, w)| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
             {
                 st.wanted = None;
