@@ -16,13 +16,8 @@ use fastreg_link::zenoh::Wait;
 use fastreg_messages::wire::{self, Body, Envelope, Features, Frame, Precision};
 use fastreg_messages::{PairMsg, ipc};
 
-/// The tests of this file run one at a time: each runs two fleets (two encoders and a matcher on
-/// two cores), and two of them side by side starve each other.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
-}
+// The tests of this file run one at a time (`common::alone`): each runs two fleets (two encoders
+// and a matcher on two cores), and two of them side by side starve each other.
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
@@ -167,7 +162,7 @@ fn frame(vehicle: &str, boot: u64, seq: u64, agent: u32, frame_no: u64) -> Frame
 
 #[test]
 fn two_vehicles_register_across_the_link_and_survive_a_cut_and_bad_peers() {
-    let _serial = serial();
+    let _fleet = common::alone();
     let root = common::temp_dir("link");
     let certs = root.join("certs");
     let rogue = root.join("rogue");
@@ -450,7 +445,7 @@ fn rss_kb(pid: i32) -> Option<u64> {
 /// it prints (`-- --nocapture`) is the one in `docs/RESULTS.md`.
 #[test]
 fn two_vehicles_recover_from_kills_of_any_process_including_the_links() {
-    let _serial = serial();
+    let _fleet = common::alone();
     let secs: f64 = std::env::var("FASTREG_CHAOS_S").ok().and_then(|s| s.parse().ok()).unwrap_or(60.0);
     let every: f64 = std::env::var("FASTREG_CHAOS_KILL_S").ok().and_then(|s| s.parse().ok()).unwrap_or(15.0);
     let root = common::temp_dir("chaos");

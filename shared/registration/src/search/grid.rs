@@ -186,6 +186,30 @@ impl BallGrid {
     }
 }
 
+/// `dist2(c, p)` of the `LANES` points from `k` on (its operation order, no FMA), `c` splatted.
+///
+/// # Safety
+/// `k + LANES` ≤ the length of `xs`, `ys` and `zs`.
+#[inline(always)]
+unsafe fn d2_at<S: fastreg_simd::Simd>(
+    s: S,
+    c: (S::F, S::F, S::F),
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    k: usize,
+) -> S::F {
+    // SAFETY: the caller's promise.
+    let (dx, dy, dz) = unsafe {
+        (
+            s.sub(c.0, s.load(xs.as_ptr().add(k))),
+            s.sub(c.1, s.load(ys.as_ptr().add(k))),
+            s.sub(c.2, s.load(zs.as_ptr().add(k))),
+        )
+    };
+    s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz))
+}
+
 fastreg_simd::dispatch! {
     /// The scan of one run of cell-ordered points, a vector at a time: the same d² as `dist2` (its
     /// operation order, no FMA) and strict `< r²`, the hits' indices appended by a compress-store; the
@@ -202,10 +226,7 @@ fastreg_simd::dispatch! {
         // (kept lanes by the compress, tail hits by the store that precedes the count) before set_len.
         unsafe {
             while k + S::LANES <= len {
-                let dx = s.sub(cx, s.load(xs.as_ptr().add(k)));
-                let dy = s.sub(cy, s.load(ys.as_ptr().add(k)));
-                let dz = s.sub(cz, s.load(zs.as_ptr().add(k)));
-                let d2 = s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz));
+                let d2 = d2_at(s, (cx, cy, cz), xs, ys, zs, k);
                 let m = s.lt(d2, rr);
                 n += s.compress_store(m, s.load_u(order.as_ptr().add(k)), out.add(n));
                 k += S::LANES;
@@ -243,12 +264,7 @@ fastreg_simd::dispatch! {
         let mut k = span.start;
         while k < end && k + S::LANES <= len {
             // SAFETY: k + LANES ≤ len, the length of every slice.
-            let d2 = unsafe {
-                let dx = s.sub(cx, s.load(xs.as_ptr().add(k)));
-                let dy = s.sub(cy, s.load(ys.as_ptr().add(k)));
-                let dz = s.sub(cz, s.load(zs.as_ptr().add(k)));
-                s.add(s.add(s.mul(dx, dx), s.mul(dy, dy)), s.mul(dz, dz))
-            };
+            let d2 = unsafe { d2_at(s, (cx, cy, cz), xs, ys, zs, k) };
             let inside = (end - k).min(S::LANES);
             let mut m = s.lt(d2, lim) & (u64::MAX >> (64 - inside));
             if m != 0 {
