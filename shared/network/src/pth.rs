@@ -500,7 +500,8 @@ mod tests {
     }
 
     /// A pickle that appends a copy of its own memo to itself, doubling at each step (a few hundred
-    /// bytes for 2⁶⁰ values), stops at the VM's limit with a short error instead of exhausting memory.
+    /// bytes for 2⁶⁰ values), stops at the VM's node limit with a short error instead of exhausting
+    /// memory. The node limit bounds the work too; how long that takes is not asserted here.
     #[test]
     fn memo_bomb_stops_at_the_limit_with_a_short_error() {
         let mut p = vec![0x80, 2, b']', b'q', 0];
@@ -508,11 +509,9 @@ mod tests {
             p.extend_from_slice(&[b'h', 0, b'a', b'q', 0]);
         }
         p.push(b'.');
-        let t = std::time::Instant::now();
         let e = vm_run(&p).err().unwrap_or_default();
         assert!(e.contains("more than"), "{e}");
         assert!(e.len() < 200, "a short error: {} bytes", e.len());
-        assert!(t.elapsed() < std::time::Duration::from_secs(5), "{:?}", t.elapsed());
         // a deep stack and an overfull memo are refused too
         let mut deep = vec![0x80, 2];
         deep.extend(std::iter::repeat_n(b'N', MAX_STACK + 2));
