@@ -72,7 +72,7 @@ fastreg_simd::dispatch! {
 fastreg_simd::dispatch! {
     /// `aggr = max(aggr, max_{j ∈ edges} σ(a_i + b_j)·softplus(s_i + t_j))` from the target node's
     /// pre-activations (`ai`, `si`) and the sources' factors (`src`, [`ROW`] per node): per edge and
-    /// vector, `y = e^{−|s|}` as the smaller of the two factored `e^{±s}`, `softplus(s) = max(s, 0) +
+    /// vector, `y = e^{−|s|}` as the factored `e^{±s}` chosen by the sign of s, `softplus(s) = max(s, 0) +
     /// ln(1 + y)`, `e^{−a}` factored (its exponent capped at 126 so `1 + e^{−a}` stays finite; the
     /// quotient then flushes to 0 as the exact one underflows), and the quotient by a refined
     /// reciprocal and one residual step. Every edge must index a row of `src`.
@@ -92,11 +92,13 @@ fastreg_simd::dispatch! {
                     let l = |k: usize| s.load(r.add(k * D));
                     let sum = s.add(s_i, l(0));
                     let n = s.add(n_i, l(3));
-                    let yp = s.scale_pow2(s.mul(mp_i, l(1)), n);
-                    let yn = s.scale_pow2(s.mul(mn_i, l(2)), s.sub(zero, n));
-                    let sp = s.add(s.max(sum, zero), ln1p(s, &t, s.min(yp, yn)));
+                    // y = e^{−|s|}: the factored e^{s} where s < 0, e^{−s} where s ≥ 0; its exponent
+                    // is at most 1, and one below −126 leaves y below f32's normals (flushed)
+                    let (mi, e) = (s.select_neg(sum, mp_i, mn_i), s.select_neg(sum, n, s.sub(zero, n)));
+                    let y = s.scale_pow2_normal(s.mul(mi, s.select_neg(sum, l(1), l(2))), e);
+                    let sp = s.add(s.max(sum, zero), ln1p(s, &t, y));
                     let ns = s.min(s.add(ns_i, l(5)), cap);
-                    let den = s.add(one, s.scale_pow2(s.mul(ms_i, l(4)), ns));
+                    let den = s.add(one, s.scale_pow2_normal(s.mul(ms_i, l(4)), ns));
                     let rc = s.recip(den);
                     let q = s.mul(sp, rc);
                     m = s.max(m, s.mul_add(s.neg_mul_add(den, q, sp), rc, q));

@@ -72,6 +72,12 @@ pub trait Simd: Copy + Send + Sync + std::fmt::Debug + 'static {
     /// `x · 2ⁿ` for integral `n` of any size (saturating to 0 or ∞ as the exact value does; the
     /// exponent is clamped to ±252, beyond which every `x` in [2⁻¹²⁵, 2¹²⁵] is already 0 or ∞).
     fn scale_pow2(self, x: Self::F, n: Self::F) -> Self::F;
+    /// `x · 2ⁿ` for integral `n`, clamped to [−127, 127], by one power-of-two product: exact where
+    /// the result is normal; `n = −127` gives 0 (cheaper than [`scale_pow2`](Self::scale_pow2) where
+    /// the exponent stays small).
+    fn scale_pow2_normal(self, x: Self::F, n: Self::F) -> Self::F;
+    /// Per lane, `neg` where `a`'s sign bit is set (−0 and negative NaNs included), else `pos`.
+    fn select_neg(self, a: Self::F, neg: Self::F, pos: Self::F) -> Self::F;
     /// `1/d` to within 2 ulp (a hardware estimate refined by Newton steps; exact on [`Scalar`]).
     fn recip(self, d: Self::F) -> Self::F;
     fn lut_new(self, table: &[f32; 32]) -> Self::Lut;

@@ -94,6 +94,17 @@ impl Simd for Neon {
         }
     }
     #[inline(always)]
+    fn scale_pow2_normal(self, x: float32x4_t, n: float32x4_t) -> float32x4_t {
+        unsafe {
+            let n = vcvtnq_s32_f32(vminq_f32(vmaxq_f32(n, vdupq_n_f32(-127.0)), vdupq_n_f32(127.0)));
+            vmulq_f32(x, vreinterpretq_f32_s32(vshlq_n_s32::<23>(vaddq_s32(n, vdupq_n_s32(127)))))
+        }
+    }
+    #[inline(always)]
+    fn select_neg(self, a: float32x4_t, neg: float32x4_t, pos: float32x4_t) -> float32x4_t {
+        unsafe { vbslq_f32(vcltq_s32(vreinterpretq_s32_f32(a), vdupq_n_s32(0)), neg, pos) }
+    }
+    #[inline(always)]
     fn recip(self, d: float32x4_t) -> float32x4_t {
         // 8-bit estimate, three Newton steps (vrecps gives 2 − d·r)
         unsafe {

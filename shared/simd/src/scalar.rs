@@ -84,6 +84,15 @@ impl Simd for Scalar {
         scale_pow2(x, n)
     }
     #[inline(always)]
+    fn scale_pow2_normal(self, x: f32, n: f32) -> f32 {
+        // 2⁻¹²⁷ has the bits of 0
+        x * f32::from_bits(((n.clamp(-127.0, 127.0) as i32 + 127) as u32) << 23)
+    }
+    #[inline(always)]
+    fn select_neg(self, a: f32, neg: f32, pos: f32) -> f32 {
+        if a.is_sign_negative() { neg } else { pos }
+    }
+    #[inline(always)]
     fn recip(self, d: f32) -> f32 {
         1.0 / d
     }

@@ -7,7 +7,7 @@ crate::dispatch! {
     /// results in order, with the level's lane count.
     fn ops / ops_at <S>(s, a: &[f32], b: &[f32], idx: &[u32]) -> (usize, Vec<Vec<f32>>, Vec<Vec<u32>>) {
         let n = a.len();
-        let (mut f, mut u) = (vec![vec![0f32; n]; 14], vec![vec![0u32; n]; 8]);
+        let (mut f, mut u) = (vec![vec![0f32; n]; 16], vec![vec![0u32; n]; 8]);
         let mut t = [0f32; 32];
         for (k, v) in t.iter_mut().enumerate() {
             *v = k as f32 * 0.5 - 3.0;
@@ -35,6 +35,8 @@ crate::dispatch! {
                     s.recip(y),
                     s.lut(&lut, i),
                     s.splat(7.5),
+                    s.scale_pow2_normal(y, s.round(s.mul(x, s.splat(12.0)))),
+                    s.select_neg(x, x, y),
                 ];
                 for (o, v) in f.iter_mut().zip(outs) {
                     s.store(o.as_mut_ptr().add(k), v);
@@ -117,6 +119,8 @@ fn every_operation_matches_its_definition_at_every_level() {
                 1.0 / y,
                 (idx[i] as f32) * 0.5 - 3.0,
                 7.5,
+                exact(f64::from(y) * 2f64.powi((x * 12.0).round_ties_even() as i32)),
+                if x.is_sign_negative() { x } else { y },
             ];
             for (o, w) in want.iter().enumerate() {
                 let g = f[o][i];
@@ -159,6 +163,37 @@ fn scale_pow2_saturates_like_the_exact_value() {
                 got[i] == want || (want != 0.0 && want.is_finite() && want.abs() < f32::MIN_POSITIVE && got[i] == 0.0);
             assert!(ok, "{level}: {} · 2^{} = {} vs {want}", x[i], n[i], got[i]);
         }
+    }
+}
+
+/// The one-product scale: exact wherever the result is normal, 0 at 2⁻¹²⁷ and below, the exponent
+/// capped at 127.
+#[test]
+fn scale_pow2_normal_is_exact_where_the_result_is_normal() {
+    for level in available() {
+        let x: Vec<f32> = (0..64).map(|i| 0.75 + i as f32 / 128.0).collect();
+        let n: Vec<f32> = (0..64).map(|i| [-5000.0, -127.0, -126.0, -125.0, -1.0, 0.0, 126.0, 300.0][i % 8]).collect();
+        let got = scale_normal_at(level, &x, &n);
+        for i in 0..64 {
+            let e = n[i].clamp(-127.0, 127.0);
+            let want = if e <= -127.0 { 0.0 } else { (f64::from(x[i]) * 2f64.powf(f64::from(e))) as f32 };
+            let ok = got[i] == want || (want.abs() < f32::MIN_POSITIVE && got[i].abs() < f32::MIN_POSITIVE);
+            assert!(ok, "{level}: {} · 2^{} = {} vs {want}", x[i], n[i], got[i]);
+        }
+    }
+}
+
+crate::dispatch! {
+    fn scale_normal / scale_normal_at <S>(s, x: &[f32], n: &[f32]) -> Vec<f32> {
+        let mut out = vec![0f32; x.len()];
+        for k in (0..x.len()).step_by(S::LANES) {
+            // SAFETY: the lengths are multiples of 16.
+            unsafe {
+                let v = s.scale_pow2_normal(s.load(x.as_ptr().add(k)), s.load(n.as_ptr().add(k)));
+                s.store(out.as_mut_ptr().add(k), v);
+            }
+        }
+        out
     }
 }
 

@@ -109,6 +109,19 @@ impl Simd for Avx2 {
         }
     }
     #[inline(always)]
+    fn scale_pow2_normal(self, x: __m256, n: __m256) -> __m256 {
+        unsafe {
+            let n = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(n, _mm256_set1_ps(-127.0)), _mm256_set1_ps(127.0)));
+            let p = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))));
+            _mm256_mul_ps(x, p)
+        }
+    }
+    #[inline(always)]
+    fn select_neg(self, a: __m256, neg: __m256, pos: __m256) -> __m256 {
+        // blendv reads each lane's sign bit
+        unsafe { _mm256_blendv_ps(pos, neg, a) }
+    }
+    #[inline(always)]
     fn recip(self, d: __m256) -> __m256 {
         // 12-bit estimate, two Newton steps
         unsafe {
@@ -253,6 +266,22 @@ impl Simd for Avx512 {
     #[inline(always)]
     fn scale_pow2(self, x: __m512, n: __m512) -> __m512 {
         unsafe { _mm512_scalef_ps(x, n) }
+    }
+    #[inline(always)]
+    fn scale_pow2_normal(self, x: __m512, n: __m512) -> __m512 {
+        // the native scale is exact everywhere; the clamp keeps the definition's 2⁻¹²⁷ = 0
+        unsafe {
+            let n = _mm512_min_ps(n, _mm512_set1_ps(127.0));
+            let zero = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(n, _mm512_set1_ps(-127.0));
+            _mm512_maskz_scalef_ps(!zero, x, n)
+        }
+    }
+    #[inline(always)]
+    fn select_neg(self, a: __m512, neg: __m512, pos: __m512) -> __m512 {
+        unsafe {
+            let m = _mm512_cmplt_epi32_mask(_mm512_castps_si512(a), _mm512_setzero_si512());
+            _mm512_mask_blend_ps(m, pos, neg)
+        }
     }
     #[inline(always)]
     fn recip(self, d: __m512) -> __m512 {
