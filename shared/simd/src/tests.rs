@@ -156,7 +156,7 @@ fn scale_pow2_saturates_like_the_exact_value() {
         let x: Vec<f32> = (0..64).map(|i| 0.75 + i as f32 / 128.0).collect();
         let n: Vec<f32> =
             (0..64).map(|i| [-5000.0, -300.0, -150.0, -126.0, 0.0, 127.0, 129.0, 6000.0][i % 8]).collect();
-        let got = scale_at(level, &x, &n);
+        let got = scale_at(level, &x, &n, false);
         for i in 0..64 {
             let want = (f64::from(x[i]) * 2f64.powf(f64::from(n[i]))) as f32;
             let ok =
@@ -173,7 +173,7 @@ fn scale_pow2_normal_is_exact_where_the_result_is_normal() {
     for level in available() {
         let x: Vec<f32> = (0..64).map(|i| 0.75 + i as f32 / 128.0).collect();
         let n: Vec<f32> = (0..64).map(|i| [-5000.0, -127.0, -126.0, -125.0, -1.0, 0.0, 126.0, 300.0][i % 8]).collect();
-        let got = scale_normal_at(level, &x, &n);
+        let got = scale_at(level, &x, &n, true);
         for i in 0..64 {
             let e = n[i].clamp(-127.0, 127.0);
             let want = if e <= -127.0 { 0.0 } else { (f64::from(x[i]) * 2f64.powf(f64::from(e))) as f32 };
@@ -184,26 +184,14 @@ fn scale_pow2_normal_is_exact_where_the_result_is_normal() {
 }
 
 crate::dispatch! {
-    fn scale_normal / scale_normal_at <S>(s, x: &[f32], n: &[f32]) -> Vec<f32> {
+    /// `x · 2ⁿ` lane-wise by `scale_pow2`, or by `scale_pow2_normal` when `normal`.
+    fn scale / scale_at <S>(s, x: &[f32], n: &[f32], normal: bool) -> Vec<f32> {
         let mut out = vec![0f32; x.len()];
         for k in (0..x.len()).step_by(S::LANES) {
             // SAFETY: the lengths are multiples of 16.
             unsafe {
-                let v = s.scale_pow2_normal(s.load(x.as_ptr().add(k)), s.load(n.as_ptr().add(k)));
-                s.store(out.as_mut_ptr().add(k), v);
-            }
-        }
-        out
-    }
-}
-
-crate::dispatch! {
-    fn scale / scale_at <S>(s, x: &[f32], n: &[f32]) -> Vec<f32> {
-        let mut out = vec![0f32; x.len()];
-        for k in (0..x.len()).step_by(S::LANES) {
-            // SAFETY: the lengths are multiples of 16.
-            unsafe {
-                let v = s.scale_pow2(s.load(x.as_ptr().add(k)), s.load(n.as_ptr().add(k)));
+                let (x, n) = (s.load(x.as_ptr().add(k)), s.load(n.as_ptr().add(k)));
+                let v = if normal { s.scale_pow2_normal(x, n) } else { s.scale_pow2(x, n) };
                 s.store(out.as_mut_ptr().add(k), v);
             }
         }
