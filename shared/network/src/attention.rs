@@ -3,9 +3,10 @@
 //!
 //! `[x_i ‖ x_j] W = x_i W_top + x_j W_bot`, so each linear map is two per-node products (512 × 128 ×
 //! 128) instead of one per edge (16 384 × 256 × 128); the per-edge work is the gate
-//! `σ(a_i + b_j) · softplus(c_i + d_j)` and the max. With AVX-512 the gate's exponentials are
-//! factored per node (`e^{x_i + x_j} = 2^{n_i + n_j}·m_i m_j`, see `gate_factors`), so an edge costs
-//! products and `vscalefps` instead of exponentials; elsewhere the portable `gate_max` runs.
+//! `σ(a_i + b_j) · softplus(c_i + d_j)` and the max. The gate's exponentials are factored per node
+//! (`e^{x_i + x_j} = 2^{n_i + n_j}·m_i m_j`, see `gate_factors`), so an edge costs products and
+//! power-of-two scales (`vscalefps` on AVX-512, one exponent product elsewhere) instead of
+//! exponentials, at every level.
 
 use fastreg_registration::search::dist2;
 use rayon::prelude::*;
