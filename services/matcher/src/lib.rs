@@ -417,12 +417,14 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 }
             }
         }
-        // expire requests that found no features in time (not those of pairs known only by their
-        // features, which are asked for at every frame)
+        // expire requests that found no features in time (not one whose features are here and that
+        // waits its turn, nor those of pairs known only by their features, which are asked for at
+        // every frame)
         for (k, st) in pairs.iter_mut() {
             if a.global_deadline_ms > 0
                 && !untrackable(k)
                 && st.wanted.is_some_and(|(_, w)| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
+                && ready_frames(a, *k, st, &features, &clouds).is_none()
             {
                 st.wanted = None;
                 n.expired += 1;
