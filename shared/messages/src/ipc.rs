@@ -382,8 +382,11 @@ pub fn remove_dead_nodes(config: &Config) -> usize {
 /// Brings a process's per-agent ports in line with a discovery scan: opens every newly listed agent
 /// (runtime join) and drops an agent that has been `silent` (stopped or died; it joins again when it
 /// publishes and is listed).
-/// Logs joins and departures with the member count.
+/// Logs joins and departures with the port's `kind` and the member count (a process with ports of
+/// several kinds per agent, such as the matcher's clouds and on-demand features, closes each on its
+/// own silence).
 pub fn sync_members<T, E: std::fmt::Display>(
+    kind: &str,
     members: &mut std::collections::BTreeMap<u32, T>,
     listed: &[u32],
     mut open: impl FnMut(u32) -> std::result::Result<T, E>,
@@ -394,16 +397,16 @@ pub fn sync_members<T, E: std::fmt::Display>(
             match open(id) {
                 Ok(p) => {
                     v.insert(p);
-                    tracing::info!(agent = id, agents = members.len(), "agent joined");
+                    tracing::info!(agent = id, kind, agents = members.len(), "agent joined");
                 }
-                Err(e) => tracing::warn!(agent = id, "cannot open agent: {e:#}"),
+                Err(e) => tracing::warn!(agent = id, kind, "cannot open agent: {e:#}"),
             }
         }
     }
     let gone: Vec<u32> = members.iter().filter(|(_, p)| silent(p)).map(|(id, _)| *id).collect();
     for id in gone {
         members.remove(&id);
-        tracing::info!(agent = id, agents = members.len(), "agent left");
+        tracing::info!(agent = id, kind, agents = members.len(), "agent left (its port was silent)");
     }
 }
 
@@ -459,6 +462,6 @@ pub fn rediscover<T, E: std::fmt::Display>(
     silent: impl Fn(&T) -> bool,
 ) -> Result<()> {
     let listed = list_agents(config, kind)?;
-    sync_members(members, &listed, open, silent);
+    sync_members(kind, members, &listed, open, silent);
     Ok(())
 }
