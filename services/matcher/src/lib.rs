@@ -417,6 +417,12 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 }
             }
         }
+        // the pending globals whose features will do, most valuable first
+        let mut ready: Vec<Ready> = pairs
+            .iter()
+            .filter_map(|(&k, st)| Some((st.wanted?, k, ready_frames(a, k, st, &features, &clouds)?)))
+            .collect();
+        by_value(&mut ready);
         // expire requests that found no features in time (not one whose features are here and that
         // waits its turn, nor those of pairs known only by their features, which are asked for at
         // every frame)
@@ -424,7 +430,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             if a.global_deadline_ms > 0
                 && !untrackable(k)
                 && st.wanted.is_some_and(|(_, w)| w.elapsed() > Duration::from_millis(a.global_deadline_ms * 2))
-                && ready_frames(a, *k, st, &features, &clouds).is_none()
+                && !ready.iter().any(|r| r.1 == *k)
             {
                 st.wanted = None;
                 n.expired += 1;
@@ -433,12 +439,6 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         // 3. the demand: the agents of pending globals whose features will not do, ego first. An
         // agent whose features are fresh for every pending pair of it is not named, so the encoder
         // encodes each needed cloud once rather than at every frame until the global runs.
-        // the pending globals whose features will do, most valuable first
-        let mut ready: Vec<Ready> = pairs
-            .iter()
-            .filter_map(|(&k, st)| Some((st.wanted?, k, ready_frames(a, k, st, &features, &clouds)?)))
-            .collect();
-        by_value(&mut ready);
         let mut demand: Vec<u32> = Vec::new();
         for (&(s, t), st) in &pairs {
             if st.wanted.is_none() || ready.iter().any(|r| r.1 == (s, t)) {
