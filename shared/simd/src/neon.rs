@@ -22,6 +22,13 @@ impl Neon {
 
 const BIT: [u32; 4] = [1, 2, 4, 8];
 
+/// `2^e` per lane for integral `e` in [−127, 127], from its exponent bits (`e = −127` has the bits
+/// of 0).
+#[inline(always)]
+fn pow2i(e: int32x4_t) -> float32x4_t {
+    unsafe { vreinterpretq_f32_s32(vshlq_n_s32::<23>(vaddq_s32(e, vdupq_n_s32(127)))) }
+}
+
 impl Simd for Neon {
     const LEVEL: Level = Level::Neon;
     const LANES: usize = 4;
@@ -88,16 +95,14 @@ impl Simd for Neon {
         unsafe {
             let n = vcvtnq_s32_f32(vminq_f32(vmaxq_f32(n, vdupq_n_f32(-252.0)), vdupq_n_f32(252.0)));
             let h = vshrq_n_s32::<1>(n);
-            let bias = vdupq_n_s32(127);
-            let p = |e: int32x4_t| vreinterpretq_f32_s32(vshlq_n_s32::<23>(vaddq_s32(e, bias)));
-            vmulq_f32(vmulq_f32(x, p(h)), p(vsubq_s32(n, h)))
+            vmulq_f32(vmulq_f32(x, pow2i(h)), pow2i(vsubq_s32(n, h)))
         }
     }
     #[inline(always)]
     fn scale_pow2_normal(self, x: float32x4_t, n: float32x4_t) -> float32x4_t {
         unsafe {
             let n = vcvtnq_s32_f32(vminq_f32(vmaxq_f32(n, vdupq_n_f32(-127.0)), vdupq_n_f32(127.0)));
-            vmulq_f32(x, vreinterpretq_f32_s32(vshlq_n_s32::<23>(vaddq_s32(n, vdupq_n_s32(127)))))
+            vmulq_f32(x, pow2i(n))
         }
     }
     #[inline(always)]

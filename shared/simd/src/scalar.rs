@@ -12,8 +12,13 @@ pub struct Scalar;
 pub(crate) fn scale_pow2(x: f32, n: f32) -> f32 {
     let n = n.clamp(-252.0, 252.0) as i32;
     let h = n >> 1;
-    let pow = |e: i32| f32::from_bits(((e + 127) as u32) << 23);
-    x * pow(h) * pow(n - h)
+    x * pow2i(h) * pow2i(n - h)
+}
+
+/// `2^e` for integral `e` in [−127, 127], from its exponent bits (`e = −127` has the bits of 0).
+#[inline(always)]
+fn pow2i(e: i32) -> f32 {
+    f32::from_bits(((e + 127) as u32) << 23)
 }
 
 impl Simd for Scalar {
@@ -85,8 +90,7 @@ impl Simd for Scalar {
     }
     #[inline(always)]
     fn scale_pow2_normal(self, x: f32, n: f32) -> f32 {
-        // 2⁻¹²⁷ has the bits of 0
-        x * f32::from_bits(((n.clamp(-127.0, 127.0) as i32 + 127) as u32) << 23)
+        x * pow2i(n.clamp(-127.0, 127.0) as i32)
     }
     #[inline(always)]
     fn select_neg(self, a: f32, neg: f32, pos: f32) -> f32 {

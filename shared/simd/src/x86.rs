@@ -38,6 +38,13 @@ static COMPRESS: [[u32; 8]; 256] = crate::compress_table();
 
 const NEAREST: i32 = _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC;
 
+/// `2^e` per lane for integral `e` in [−127, 127], from its exponent bits (`e = −127` has the bits
+/// of 0).
+#[inline(always)]
+fn pow2i_256(e: __m256i) -> __m256 {
+    unsafe { _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(e, _mm256_set1_epi32(127)))) }
+}
+
 impl Simd for Avx2 {
     const LEVEL: Level = Level::Avx2;
     const LANES: usize = 8;
@@ -103,17 +110,14 @@ impl Simd for Avx2 {
         unsafe {
             let n = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(n, _mm256_set1_ps(-252.0)), _mm256_set1_ps(252.0)));
             let h = _mm256_srai_epi32::<1>(n);
-            let bias = _mm256_set1_epi32(127);
-            let p = |e: __m256i| _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(e, bias)));
-            _mm256_mul_ps(_mm256_mul_ps(x, p(h)), p(_mm256_sub_epi32(n, h)))
+            _mm256_mul_ps(_mm256_mul_ps(x, pow2i_256(h)), pow2i_256(_mm256_sub_epi32(n, h)))
         }
     }
     #[inline(always)]
     fn scale_pow2_normal(self, x: __m256, n: __m256) -> __m256 {
         unsafe {
             let n = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(n, _mm256_set1_ps(-127.0)), _mm256_set1_ps(127.0)));
-            let p = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))));
-            _mm256_mul_ps(x, p)
+            _mm256_mul_ps(x, pow2i_256(n))
         }
     }
     #[inline(always)]
