@@ -118,3 +118,52 @@ fn hdf5_reproducers_are_refused_without_allocating_their_declared_size() {
         assert!(b.saturating_sub(a) < 512 << 10, "peak RSS grew from {a} to {b} kB");
     }
 }
+
+/// The link's seeds are frames the current encoder writes (a wire version bump rewrites them:
+/// `FASTREG_WRITE_SEEDS=1 cargo test -p fastreg-tests --test fuzz_corpora link_seeds`).
+#[test]
+fn link_seeds_are_frames_of_the_current_wire_version() {
+    use fastreg_messages::wire::{self, Body, Echo, Envelope, Features, Frame, Precision};
+    let envelope = Envelope { boot: 7, seq: 3, sent_ns: 1_700_000_000_000_000_000, vehicle: "veh-a".into() };
+    let n = fastreg_messages::MIN_KEYPOINTS.max(64);
+    let features = |gt: bool| Features {
+        agent: 1,
+        frame: 12,
+        stamps_ns: [1, 2, 3, 4],
+        gt_world_from_sensor: gt.then_some([1.0, 0.0, 0.0, 5.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 1.0, 0.5]),
+        gnss: gt.then_some(([6.1, -2.7, 0.4], 2.0)),
+        xyz: (0..n * 3).map(|i| (i as f32 * 0.37).sin() * 30.0).collect(),
+        features: (0..n * wire::DIM).map(|i| (i as f32 * 0.013).cos()).collect(),
+    };
+    let seeds = [
+        (
+            "link_frame/features64.bin",
+            Frame { envelope: envelope.clone(), body: Body::Features(features(false)) },
+            Precision::F16,
+        ),
+        (
+            "link_frame/features64_f32_gt.bin",
+            Frame { envelope: envelope.clone(), body: Body::Features(features(true)) },
+            Precision::F32,
+        ),
+        (
+            "link_frame/hello.bin",
+            Frame {
+                envelope,
+                body: Body::Hello(vec![Echo { vehicle: "veh-b".into(), peer_sent_ns: 10, received_ns: 12 }]),
+            },
+            Precision::F16,
+        ),
+    ];
+    let dir = fuzz_dir().join("seeds");
+    for (p, frame, precision) in seeds {
+        let bytes = wire::encode(&frame, precision);
+        let decoded = wire::decode(&bytes).unwrap_or_else(|e| panic!("{p}: {e}"));
+        assert!(wire::encode(&decoded, precision) == bytes, "{p} re-encodes to itself");
+        if std::env::var_os("FASTREG_WRITE_SEEDS").is_some() {
+            std::fs::write(dir.join(p), &bytes).unwrap_or_else(|e| panic!("{p}: {e}"));
+        }
+        let committed = std::fs::read(dir.join(p)).unwrap_or_else(|e| panic!("{p}: {e}"));
+        assert!(committed == bytes, "{p} is not the current encoder's frame (rewrite the seeds)");
+    }
+}

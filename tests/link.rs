@@ -154,6 +154,7 @@ fn frame(vehicle: &str, boot: u64, seq: u64, agent: u32, frame_no: u64) -> Frame
             frame: frame_no,
             stamps_ns: [now, now, now, now],
             gt_world_from_sensor: None,
+            gnss: None,
             xyz: vec![1.0; 512 * 3],
             features: vec![0.1; 512 * wire::DIM],
         }),

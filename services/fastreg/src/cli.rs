@@ -265,6 +265,11 @@ pub struct SimFleetArgs {
     /// Folder of cast sweeps, reused between runs (default: `fastreg-sweeps` in the temp folder).
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// Each agent's GNSS error (1σ per horizontal axis, m): ingest gives every cloud a coarse
+    /// position made from the simulator's ground truth, as V2X messages carry one, and the matcher
+    /// leaves out pairs it puts clearly beyond range; 0: no GNSS (registration from lidar alone).
+    #[arg(long, default_value_t = 2.0)]
+    pub gnss_sigma_m: f64,
 }
 
 impl SimFleetArgs {
@@ -336,6 +341,10 @@ pub struct ReplayArgs {
     /// idle (as the matcher's `--no-idle-retries`).
     #[arg(long)]
     pub no_idle_retries: bool,
+    /// Give each agent a GNSS receiver with this 1σ per horizontal axis (m) for the schedule, as
+    /// `fleet bench --gnss-sigma-m` gives the fleet; 0: none (the replay's default: lidar alone).
+    #[arg(long, default_value_t = 0.0)]
+    pub gnss_sigma_m: f64,
     /// Write every pair frame of the tracking replay here (CSV: town, seed, frame, pair, distance,
     /// registrable, status, reason, kind, confidence, error, cost).
     #[arg(long)]
@@ -452,6 +461,11 @@ pub struct DemoArgs {
     /// and the ground truth) that Foxglove and rerun open; a Foxglove layout goes beside it.
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Each agent's GNSS error (1σ per horizontal axis, m): ingest gives every cloud a coarse
+    /// position made from the simulator's ground truth, as V2X messages carry one, and the matcher
+    /// leaves out pairs it puts clearly beyond range; 0: no GNSS (registration from lidar alone).
+    #[arg(long, default_value_t = 2.0)]
+    pub gnss_sigma_m: f64,
 }
 
 #[derive(Debug, clap::Args)]

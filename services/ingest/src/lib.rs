@@ -24,6 +24,7 @@ use std::sync::mpsc::{Receiver, sync_channel};
 
 use fastreg_bag::plan::{FrameReader, Plan, PoseTopic, Selection};
 use fastreg_datasets::sim::cache::SweepCache;
+use fastreg_datasets::sim::gnss::Gnss;
 use fastreg_datasets::sim::snippet::{Drive, SnippetConfig};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style};
@@ -104,6 +105,11 @@ pub struct Args {
     /// written when cast, so that a long drive is cast once.
     #[arg(long)]
     pub cache: Option<std::path::PathBuf>,
+    /// Give each cloud a coarse GNSS position made from the source's ground truth, with this 1σ
+    /// per horizontal axis (m; a slowly wandering error and white noise, as a V2X message carries
+    /// a vehicle's position); 0 sends none. Clouds without ground truth carry none.
+    #[arg(long, default_value_t = 0.0)]
+    pub gnss_sigma_m: f64,
 }
 
 /// One source frame of every published agent: raw clouds (sensor frame) and ground-truth poses,
@@ -486,6 +492,11 @@ type Ports = (
 
 pub fn run(a: &Args) -> Result<()> {
     let t0 = Instant::now();
+    if !(a.gnss_sigma_m.is_finite() && a.gnss_sigma_m >= 0.0) {
+        return Err(
+            ConfigError(format!("--gnss-sigma-m {}: expected 0 or a positive error (m)", a.gnss_sigma_m)).into()
+        );
+    }
     let (narrowed, plan) = if a.source.starts_with("mcap:") {
         let (n, p) = plan_bag(a)?;
         (n, Some(p))
@@ -575,6 +586,12 @@ pub fn run(a: &Args) -> Result<()> {
     let first_tick = tick_at(0.0);
     let (mut skipped, mut unreadable, mut published) = (0u64, 0u64, 0u64);
     let mut next = move || ahead.pop_front().or_else(|| rx.recv().ok());
+    let gnss_model = fastreg_datasets::sim::gnss::GnssModel::with_sigma(a.gnss_sigma_m);
+    let mut gnss: Vec<Option<Gnss>> = a
+        .agents
+        .iter()
+        .map(|&agent| (a.gnss_sigma_m > 0.0).then(|| Gnss::new(gnss_model, a.seed, agent as u64)))
+        .collect();
     for step in 0..steps {
         let tick = first_tick + step;
         let k = if epoch_ns.is_some() { tick % n_frames } else { step % n_frames };
@@ -641,6 +658,7 @@ pub fn run(a: &Args) -> Result<()> {
                 tracing::info!(agent, frame = k, "agent leaves");
             }
         }
+        let sensor_s = sensor_ns as f64 * 1e-9;
         for (i, (port, (cloud, pose))) in ports.iter().zip(frame.clouds.iter().zip(&frame.poses)).enumerate() {
             let Some((agent, _, publisher, _, notifier)) = port else { continue };
             let Some(cloud) = cloud else { continue };
@@ -664,6 +682,12 @@ pub fn run(a: &Args) -> Result<()> {
             if let Some(p) = pose {
                 h.gt_world_from_sensor = fastreg_messages::rows_of(p);
                 h.has_gt = 1;
+                if let Some(g) = gnss.get_mut(i).and_then(Option::as_mut) {
+                    let t = p.translation.vector;
+                    h.gnss_world_xyz_m = g.fix(sensor_s, [t.x, t.y, t.z]);
+                    h.gnss_sigma_m = g.model().total_sigma_m() as f32;
+                    h.has_gnss = 1;
+                }
             }
             *sample.user_header_mut() = h;
             let pts = &v.points;

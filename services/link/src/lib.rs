@@ -178,6 +178,7 @@ impl Link {
                 frame: h.seq,
                 stamps_ns: [st(Stage::Sensor), st(Stage::Ingest), st(Stage::EncoderIn), st(Stage::EncoderOut)],
                 gt_world_from_sensor: (h.has_gt == 1).then_some(h.gt_world_from_sensor),
+                gnss: h.gnss().map(|(p, s)| (p, s as f32)),
                 xyz: rows.iter().flat_map(|r| r.xyz).collect(),
                 features: rows.iter().flat_map(|r| r.f).collect(),
             }),
@@ -307,6 +308,9 @@ impl Link {
                 if let Some(g) = f.gt_world_from_sensor {
                     h.gt_world_from_sensor = g;
                     h.has_gt = 1;
+                }
+                if let Some((p, s)) = f.gnss {
+                    (h.gnss_world_xyz_m, h.gnss_sigma_m, h.has_gnss) = (p, s, 1);
                 }
                 Some(Delivery { peer: name.to_string(), local_agent: local, header: h, features: f })
             }

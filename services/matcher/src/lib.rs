@@ -21,7 +21,7 @@ use fastreg_network::{EncodedCloud, FastReg, Network, pipeline::FastRegConfig};
 use fastreg_registration::{Point, PointCloud};
 use fastreg_tracking::cloud::CloudConfig;
 use fastreg_tracking::{
-    ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud, Want, confirm_start,
+    Apart, ConfidenceModel, Outcome, PairConfig, PairFrame, PairTracker, Schedule, TrackCloud, Want, confirm_start,
 };
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -84,6 +84,11 @@ pub struct Args {
     /// idle (by default it takes a slot that no other pair wants).
     #[arg(long)]
     pub no_idle_retries: bool,
+    /// A pair without a track is not registered while the agents' GNSS positions put it more than
+    /// this many σ of their distance error beyond the 30 m pair range (clouds without GNSS are
+    /// scheduled from lidar alone; a negative value ignores GNSS).
+    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true)]
+    pub gnss_sigmas: f64,
     /// Register every pair globally at every frame (no tracking): the fleet before tracking.
     #[arg(long)]
     pub no_tracking: bool,
@@ -173,6 +178,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         globals_per_frame: a.globals_per_frame,
         recheck_s: a.recheck_s,
         idle_retries: !a.no_idle_retries,
+        gnss_sigmas: a.gnss_sigmas,
         ..Default::default()
     };
     let cloud_cfg = CloudConfig::default();
@@ -360,7 +366,8 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 // announce the frame: no track, a global registration is pending or scheduled
                 let o = Outcome::unknown();
                 let mut m = pair_msg(s, t, &hs, &ht, &o, 0, 0.0);
-                m.reason = Reason::NoTrack as u32;
+                let gnss = hs.gnss().zip(ht.gnss()).map(|(a, b)| Apart::between(a, b));
+                m.reason = if schedule.beyond_range(gnss) { Reason::GnssOutOfRange } else { Reason::NoTrack } as u32;
                 send(m, &mut n);
                 continue;
             }
@@ -398,18 +405,19 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             let t_now = sensor_s(&h);
             // (asked for at every frame, they rank as the schedule would rank them; a pending one
             // keeps the instant it was first asked for, so that it ages like any other request)
+            // (a pair that GNSS puts clearly beyond range is not asked for)
             let mut picked: Vec<((u32, u32), Want, Instant)> = pairs
                 .iter()
-                .filter(|(k, _)| untrackable(k))
+                .filter(|(k, _)| untrackable(k) && !schedule.beyond_range(apart(**k, &clouds, &features)))
                 .map(|(k, st)| {
-                    let want = schedule.want(t_now, &st.tracker).unwrap_or(Want::Recheck);
+                    let want = schedule.want(t_now, &st.tracker, None).unwrap_or(Want::Recheck);
                     (*k, want, st.wanted.map_or_else(Instant::now, |w| w.1))
                 })
                 .collect();
             let ready = pairs
                 .iter()
                 .filter(|(k, st)| st.wanted.is_none() && in_flight != Some(**k) && !untrackable(k))
-                .map(|(k, st)| (*k, &st.tracker));
+                .map(|(k, st)| (*k, &st.tracker, apart(*k, &clouds, &features)));
             picked.extend(schedule.pick(t_now, ready).into_iter().map(|(k, w)| (k, w, Instant::now())));
             for (k, want, at) in picked {
                 if let Some(st) = pairs.get_mut(&k) {
@@ -603,6 +611,19 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
 
 /// A pending global registration whose features will do: (what for, asked at), the pair, its frames.
 type Ready = ((Want, Instant), Pair, Frames);
+
+/// Where the agents' newest GNSS positions (of their newest cloud, else their newest features) put
+/// a pair, when both have one.
+fn apart((s, t): Pair, clouds: &BTreeMap<u32, CloudPorts>, features: &BTreeMap<u32, FeaturePorts>) -> Option<Apart> {
+    let fix = |id: u32| {
+        clouds
+            .get(&id)
+            .and_then(|p| p.recent.last().map(|r| r.0))
+            .or_else(|| features.get(&id).and_then(|p| p.latest.as_ref().map(|l| l.0)))
+            .and_then(|h| h.gnss())
+    };
+    Some(Apart::between(fix(s)?, fix(t)?))
+}
 
 /// The order pending global registrations run in: the schedule's value order (no track, then a
 /// failing track, then routine checks, then retries in backoff), the longest-waiting first within a

@@ -57,6 +57,8 @@ pub struct Scenario {
     pub warm_up_s: f64,
     /// Record the run (`fastreg-recorder`) into this MCAP.
     pub record: Option<PathBuf>,
+    /// Each agent's GNSS error, 1σ per horizontal axis (m; ingest's `--gnss-sigma-m`, 0: no GNSS).
+    pub gnss_sigma_m: f64,
 }
 
 /// What the run published, and what it cost.
@@ -128,6 +130,8 @@ impl Scenario {
             "1.5",
             "--buffer",
             &self.buffer.to_string(),
+            "--gnss-sigma-m",
+            &self.gnss_sigma_m.to_string(),
         ]);
         if let Some(c) = &self.cache {
             ingest.extend(["--cache".to_string(), c.display().to_string()]);

@@ -18,6 +18,10 @@ pub enum Malformed {
     Rows(usize),
     #[error("{what} {index} is not finite")]
     NotFinite { what: &'static str, index: usize },
+    #[error(
+        "GNSS position {xyz:?} ± {sigma_m} m (has_gnss {flag}): expected a flag of 0 or 1, and with 1 a finite position and a positive, finite error"
+    )]
+    Gnss { flag: u32, xyz: [f64; 3], sigma_m: f32 },
 }
 
 fn check_header(h: &Header, agent: u32) -> Result<(), Malformed> {
@@ -26,6 +30,14 @@ fn check_header(h: &Header, agent: u32) -> Result<(), Malformed> {
     }
     if h.agent != agent {
         return Err(Malformed::Agent { named: h.agent, service: agent });
+    }
+    let gnss_ok = match h.has_gnss {
+        0 => true,
+        1 => h.gnss_world_xyz_m.iter().all(|v| v.is_finite()) && h.gnss_sigma_m.is_finite() && h.gnss_sigma_m > 0.0,
+        _ => false,
+    };
+    if !gnss_ok {
+        return Err(Malformed::Gnss { flag: h.has_gnss, xyz: h.gnss_world_xyz_m, sigma_m: h.gnss_sigma_m });
     }
     Ok(())
 }

@@ -108,16 +108,20 @@ pub enum Reason {
     OutOfRange = 4,
     /// No track yet, and no global registration has been made for this frame.
     NoTrack = 5,
+    /// No track, and the agents' GNSS positions put the pair clearly beyond range: no registration
+    /// is tried.
+    GnssOutOfRange = 6,
 }
 
 impl Reason {
-    pub const ALL: [Self; 6] = [
+    pub const ALL: [Self; 7] = [
         Self::None,
         Self::TooFewInliers,
         Self::LowConfidence,
         Self::DisagreesWithTrack,
         Self::OutOfRange,
         Self::NoTrack,
+        Self::GnssOutOfRange,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -127,7 +131,14 @@ impl Reason {
             Self::DisagreesWithTrack => "disagrees with the track",
             Self::OutOfRange => "outside range",
             Self::NoTrack => "no track yet",
+            Self::GnssOutOfRange => "outside range by GNSS",
         }
+    }
+
+    /// Whether a frame without a pose and with this reason only announces the frame: nothing was
+    /// computed for it (no track yet, or no registration tried).
+    pub fn announces(self) -> bool {
+        matches!(self, Self::NoTrack | Self::GnssOutOfRange)
     }
 }
 

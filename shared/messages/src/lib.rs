@@ -25,7 +25,7 @@ pub use codes::{Policy, Reason, Status};
 pub use config::{ConfigError, EXIT_CONFIG, OrConfig, exit_status};
 
 /// Bumped whenever a wire type changes; receivers drop messages of another layout.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 /// Feature width (semantics §1) and the keypoints per feature message, the network's own bounds:
 /// publishers pre-size for the most, receivers accept any count in range (the encoder's
 /// `--keypoints`).
@@ -102,6 +102,13 @@ pub struct Header {
     pub gt_world_from_sensor: Rows,
     pub has_gt: u32,
     pub _reserved: u32,
+    /// The sensor's coarse world position from the vehicle's GNSS, as a V2X message carries it
+    /// (metres of error, no orientation); `has_gnss` says so. The matcher's schedule uses it to
+    /// leave out pairs clearly beyond range; no pose is taken from it.
+    pub gnss_world_xyz_m: [f64; 3],
+    /// The 1σ error of `gnss_world_xyz_m` along each horizontal axis (m, > 0).
+    pub gnss_sigma_m: f32,
+    pub has_gnss: u32,
 }
 
 impl Default for Header {
@@ -114,7 +121,17 @@ impl Default for Header {
             gt_world_from_sensor: IDENTITY,
             has_gt: 0,
             _reserved: 0,
+            gnss_world_xyz_m: [0.0; 3],
+            gnss_sigma_m: 0.0,
+            has_gnss: 0,
         }
+    }
+}
+
+impl Header {
+    /// The GNSS position and its 1σ, when the header carries one.
+    pub fn gnss(&self) -> Option<([f64; 3], f64)> {
+        (self.has_gnss == 1).then_some((self.gnss_world_xyz_m, self.gnss_sigma_m as f64))
     }
 }
 
@@ -500,6 +517,21 @@ mod tests {
         assert_eq!(check_cloud(&h, &[], 3), Err(Malformed::Points(0)));
         assert_eq!(check_cloud(&h, &pts, 3), Err(Malformed::NotFinite { what: "point", index: 1 }));
         assert!(Malformed::Rows(1).to_string().contains("1 rows"));
+        let located = Header { gnss_world_xyz_m: [10.0, -4.0, 1.8], gnss_sigma_m: 2.0, has_gnss: 1, ..h };
+        assert_eq!(check_cloud(&located, &pts[..1], 3), Ok(()));
+        assert_eq!(located.gnss(), Some(([10.0, -4.0, 1.8], 2.0)));
+        assert_eq!(h.gnss(), None);
+        for bad in [
+            Header { has_gnss: 2, ..located },
+            Header { gnss_world_xyz_m: [f64::NAN, 0.0, 0.0], ..located },
+            Header { gnss_sigma_m: 0.0, ..located },
+            Header { gnss_sigma_m: f32::INFINITY, ..located },
+        ] {
+            let e = check_features(&bad, &rows, 3).expect_err("a malformed GNSS position is refused");
+            assert!(matches!(e, Malformed::Gnss { .. }) && e.to_string().contains("GNSS"), "{e}");
+        }
+        // an absent position is not looked at
+        assert_eq!(check_cloud(&Header { gnss_sigma_m: f32::NAN, ..h }, &pts[..1], 3), Ok(()));
     }
 
     #[test]

@@ -10,7 +10,8 @@
 //!           vehicle (sender's name), and the body's header:
 //!           Features { agent, frame (the sensor's frame number), keypoints, dim, precision,
 //!                      stamps_ns [4] (sensor, ingest, encoder in, encoder out; sender realtime,
-//!                      0 = absent), gt_world_from_sensor (12 × f64, optional) }
+//!                      0 = absent), gt_world_from_sensor (12 × f64, optional),
+//!                      gnss (world xyz 3 × f64 and its 1σ f32, optional) }
 //!         | Hello { echoes: (vehicle, peer_sent_ns, received_ns) × at most MAX_ECHOES }
 //! payload = features only: xyz [keypoints × 3] | features [keypoints × dim], raw f16 (default) or f32
 //! ```
@@ -21,8 +22,8 @@ use half::f16;
 use serde::{Deserialize, Serialize};
 
 pub const MAGIC: &[u8; 4] = b"FRLK";
-/// Version 2: a bincode header and a raw payload.
-pub const VERSION: u16 = 2;
+/// Version 3: a bincode header (with the sender's GNSS position) and a raw payload.
+pub const VERSION: u16 = 3;
 /// The keypoint counts a frame may carry and the width it must (the local bus's bounds, semantics §1).
 pub const MIN_KEYPOINTS: usize = crate::MIN_KEYPOINTS;
 pub const MAX_KEYPOINTS: usize = crate::MAX_KEYPOINTS;
@@ -72,6 +73,8 @@ pub struct Features {
     /// Sender realtime (ns) of sensor, ingest, encoder in, encoder out; 0 where unknown.
     pub stamps_ns: [i64; 4],
     pub gt_world_from_sensor: Option<[f64; 12]>,
+    /// The sensor's GNSS world position and its 1σ (m), as `Header::gnss` has it.
+    pub gnss: Option<([f64; 3], f32)>,
     /// `n × 3` and `n × DIM` for n keypoints, row-major.
     pub xyz: Vec<f32>,
     pub features: Vec<f32>,
@@ -84,6 +87,9 @@ pub struct Echo {
     pub received_ns: i64,
 }
 
+// One frame is decoded per message received and its payload is on the heap: a boxed variant would
+// save 200-odd bytes of stack for an allocation per frame.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Body {
     Features(Features),
@@ -116,6 +122,7 @@ enum BodyHeader {
         precision: Precision,
         stamps_ns: [i64; 4],
         gt_world_from_sensor: Option<[f64; 12]>,
+        gnss: Option<([f64; 3], f32)>,
     },
     Hello {
         echoes: Vec<Echo>,
@@ -194,6 +201,7 @@ pub fn encode(frame: &Frame, precision: Precision) -> Vec<u8> {
             precision,
             stamps_ns: f.stamps_ns,
             gt_world_from_sensor: f.gt_world_from_sensor,
+            gnss: f.gnss,
         },
         Body::Hello(echoes) => BodyHeader::Hello {
             echoes: echoes.iter().take(MAX_ECHOES).map(|x| Echo { vehicle: cut(&x.vehicle), ..x.clone() }).collect(),
@@ -276,7 +284,7 @@ pub fn decode(b: &[u8]) -> Result<Frame, WireError> {
     let payload = &content[PREFIX + header_len..];
     let envelope = Envelope { boot: h.boot, seq: h.seq, sent_ns: h.sent_ns, vehicle: h.vehicle };
     let body = match h.body {
-        BodyHeader::Features { agent, frame, keypoints, dim, precision, stamps_ns, gt_world_from_sensor } => {
+        BodyHeader::Features { agent, frame, keypoints, dim, precision, stamps_ns, gt_world_from_sensor, gnss } => {
             let (n, dim) = (keypoints as usize, dim as usize);
             if !crate::keypoints_in_range(n) {
                 return Err(WireError::Keypoints(n));
@@ -286,6 +294,9 @@ pub fn decode(b: &[u8]) -> Result<Frame, WireError> {
             }
             if gt_world_from_sensor.is_some_and(|g| !g.iter().all(|v| v.is_finite())) {
                 return Err(WireError::NotFinite("ground truth"));
+            }
+            if gnss.is_some_and(|(p, s)| !(p.iter().all(|v| v.is_finite()) && s.is_finite() && s > 0.0)) {
+                return Err(WireError::NotFinite("GNSS position or its error"));
             }
             let split = n * 3 * precision.bytes();
             let want = split + n * dim * precision.bytes();
@@ -297,7 +308,7 @@ pub fn decode(b: &[u8]) -> Result<Frame, WireError> {
             }
             let xyz = get_reals(&payload[..split], precision, "keypoints")?;
             let features = get_reals(&payload[split..], precision, "features")?;
-            Body::Features(Features { agent, frame, stamps_ns, gt_world_from_sensor, xyz, features })
+            Body::Features(Features { agent, frame, stamps_ns, gt_world_from_sensor, gnss, xyz, features })
         }
         BodyHeader::Hello { echoes } => {
             if echoes.len() > MAX_ECHOES {
@@ -325,6 +336,7 @@ pub fn through_wire(xyz: &[f32], features: &[f32], precision: Precision) -> Resu
             frame: 0,
             stamps_ns: [0; 4],
             gt_world_from_sensor: None,
+            gnss: None,
             xyz: xyz.to_vec(),
             features: features.to_vec(),
         }),
@@ -349,6 +361,7 @@ mod tests {
                 frame: 9,
                 stamps_ns: [1, 2, 3, 4],
                 gt_world_from_sensor: gt.then_some([1.0, 0.0, 0.0, 5.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 1.0, 0.5]),
+                gnss: gt.then_some(([5.8, -3.1, 0.4], 2.0)),
                 xyz,
                 features,
             }),
@@ -367,6 +380,15 @@ mod tests {
             assert!((x - y).abs() <= x.abs() * 4.9e-4 + 1e-7, "{x} vs {y}");
         }
         assert_eq!(g.gt_world_from_sensor, a.gt_world_from_sensor);
+        assert_eq!(g.gnss, a.gnss);
+        // a GNSS position that is not finite, or an error that is not positive, is refused
+        for bad in [([f64::NAN, 0.0, 0.0], 2.0), ([0.0; 3], 0.0), ([0.0; 3], f32::INFINITY)] {
+            let mut c = f.clone();
+            if let Body::Features(x) = &mut c.body {
+                x.gnss = Some(bad);
+            }
+            assert_eq!(decode(&encode(&c, Precision::F16)), Err(WireError::NotFinite("GNSS position or its error")));
+        }
         let hello = Frame {
             envelope: Envelope { boot: 1, seq: 2, sent_ns: 3, vehicle: "a".into() },
             body: Body::Hello(vec![Echo { vehicle: "b".into(), peer_sent_ns: 10, received_ns: 12 }]),

@@ -23,7 +23,7 @@ pub use confidence::{ConfidenceModel, Evidence};
 pub use odometry::{Odometry, OdometryConfig};
 pub use pair::{Abstain, Outcome, PairConfig, PairFrame, PairTracker, Predicted, Status, confirm_start};
 pub use refine::{RefineConfig, Refined, SourcePoints, refine};
-pub use schedule::{Schedule, Want};
+pub use schedule::{Apart, Schedule, Want};
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

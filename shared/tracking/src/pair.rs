@@ -429,7 +429,7 @@ mod tests {
     use crate::cloud::CloudConfig;
     use crate::odometry::OdometryConfig;
     use crate::replay::{Scene, scene};
-    use crate::schedule::{Schedule, Want};
+    use crate::schedule::{Apart, Schedule, Want};
     use fastreg_registration::metrics::is_success;
 
     fn ransac(pose: Pose, inliers: usize) -> RegistrationResult {
@@ -619,7 +619,7 @@ mod tests {
         assert_eq!((o.status, o.reason), (Status::Predicted, Some(Abstain::DisagreesWithTrack)), "{o:?}");
         // the track in doubt: a frame it verifies goes out as predicted, and a rescue is due
         assert!(p.in_doubt());
-        assert_eq!(Schedule::default().want(1.0, &p), Some(Want::Rescue));
+        assert_eq!(Schedule::default().want(1.0, &p, None), Some(Want::Rescue));
         let o = p.track(&d.frame(1), &model).expect("track");
         assert_eq!((o.status, o.reason), (Status::Predicted, Some(Abstain::DisagreesWithTrack)), "{o:?}");
         assert!(o.confidence >= model.threshold, "the clouds agree: {o:?}");
@@ -649,34 +649,66 @@ mod tests {
         failing.track(&f, &model).expect("track");
         assert_eq!(failing.misses(), 1);
         let all = [("healthy", &healthy), ("failing", &failing), ("fresh", &fresh)];
-        assert_eq!(s.want(0.2, &healthy), None, "checked 0.2 s ago");
-        let picked = s.pick(0.4, all.iter().map(|(k, p)| (*k, *p)));
+        assert_eq!(s.want(0.2, &healthy, None), None, "checked 0.2 s ago");
+        let picked = s.pick(0.4, all.iter().map(|(k, p)| (*k, *p, None)));
         assert_eq!(picked, vec![("fresh", Want::Acquire), ("failing", Want::Rescue), ("healthy", Want::Recheck)]);
         let one = Schedule { globals_per_frame: 1, ..s.clone() };
-        assert_eq!(one.pick(0.4, all.iter().map(|(k, p)| (*k, *p))), vec![("fresh", Want::Acquire)]);
+        assert_eq!(one.pick(0.4, all.iter().map(|(k, p)| (*k, *p, None))), vec![("fresh", Want::Acquire)]);
         // failed acquisitions at t = 0 and 0.2: the next is due 0.4 s after the last
         let mut p = PairTracker::new(PairConfig::default());
         p.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 2), &model).expect("global");
-        assert_eq!(s.want(0.1, &p), None);
-        assert_eq!(s.want(0.2, &p), Some(Want::Acquire));
+        assert_eq!(s.want(0.1, &p, None), None);
+        assert_eq!(s.want(0.2, &p, None), Some(Want::Acquire));
         let mut f = d.frame(1);
         f.t = 0.2;
         p.global(&f, &ransac(d.sc.gt(1, 1, 0), 2), &model).expect("global");
-        assert_eq!(s.want(0.5, &p), None);
-        assert_eq!(s.want(0.6, &p), Some(Want::Acquire));
+        assert_eq!(s.want(0.5, &p, None), None);
+        assert_eq!(s.want(0.6, &p, None), Some(Want::Acquire));
         // by default a pair in its backoff takes only a slot that no other pair wants
         let idle = Schedule { idle_retries: true, ..s.clone() };
-        assert_eq!(idle.want(0.5, &p), Some(Want::Retry));
+        assert_eq!(idle.want(0.5, &p, None), Some(Want::Retry));
         let with = [("backed off", &p), ("fresh", &fresh), ("healthy", &healthy)];
         assert_eq!(
-            idle.pick(0.5, with.iter().map(|(k, p)| (*k, *p))),
+            idle.pick(0.5, with.iter().map(|(k, p)| (*k, *p, None))),
             vec![("fresh", Want::Acquire), ("healthy", Want::Recheck), ("backed off", Want::Retry)]
         );
         let two = Schedule { globals_per_frame: 2, ..idle };
         assert_eq!(
-            two.pick(0.5, with.iter().map(|(k, p)| (*k, *p))),
+            two.pick(0.5, with.iter().map(|(k, p)| (*k, *p, None))),
             vec![("fresh", Want::Acquire), ("healthy", Want::Recheck)]
         );
+    }
+
+    /// A pair without a track that GNSS puts clearly beyond range is not registered, one within
+    /// the margin is, and among pairs of one class the nearest go first; a track is kept whatever
+    /// GNSS says.
+    #[test]
+    fn gnss_leaves_out_pairs_clearly_beyond_range_and_orders_the_rest() {
+        let d = drive();
+        let model = crate::confidence::shipped();
+        let s = Schedule { globals_per_frame: 3, ..Default::default() };
+        let fresh = PairTracker::new(PairConfig::default());
+        // both receivers at 2 m: the distance's σ is 2√2 ≈ 2.83 m, so the gate is at 38.5 m
+        let at = |x: f64| Some(Apart::between(([0.0, 0.0, 1.8], 2.0), ([x, 0.0, 1.8], 2.0)));
+        assert!((at(0.0).map_or(0.0, |a| a.sigma_m) - 8f64.sqrt()).abs() < 1e-12);
+        assert_eq!(s.want(0.0, &fresh, at(38.0)), Some(Want::Acquire));
+        assert_eq!(s.want(0.0, &fresh, at(39.0)), None);
+        assert_eq!(s.want(0.0, &fresh, None), Some(Want::Acquire), "no position: registered as before");
+        let mut healthy = PairTracker::new(PairConfig::default());
+        healthy.global(&d.frame(0), &ransac(d.sc.gt(0, 1, 0), 40), &model).expect("global");
+        assert_eq!(s.want(6.0, &healthy, at(80.0)), Some(Want::Recheck), "a track is kept");
+        let picked = s.pick(
+            0.0,
+            [
+                ("far", &fresh, at(60.0)),
+                ("unknown", &fresh, None),
+                ("mid", &fresh, at(25.0)),
+                ("near", &fresh, at(8.0)),
+            ],
+        );
+        assert_eq!(picked, vec![("near", Want::Acquire), ("mid", Want::Acquire), ("unknown", Want::Acquire)]);
+        let ignoring = Schedule { gnss_sigmas: -1.0, ..s };
+        assert_eq!(ignoring.want(0.0, &fresh, at(60.0)), Some(Want::Acquire), "GNSS ignored");
     }
 
     /// Town 23 at its first frames: the ego's odometry breaks at its first step (its scans agree

@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use fastreg_datasets::codd::get_transform;
+use fastreg_datasets::sim::gnss::{Gnss, GnssModel};
 use fastreg_datasets::sim::snippet::{SnippetConfig, simulate};
 use fastreg_datasets::sim::town::Town;
 use fastreg_datasets::sim::{TOWN_HALF, map_style};
@@ -20,7 +21,7 @@ use crate::confidence::{ConfidenceModel, Evidence, Kind};
 use crate::odometry::{Odometry, OdometryConfig};
 use crate::pair::{Abstain, PairConfig, PairFrame, PairTracker, Status};
 use crate::refine::refine;
-use crate::schedule::{Schedule, Want};
+use crate::schedule::{Apart, Schedule, Want};
 use crate::{Error, Result};
 
 /// The paper's pair range: agents within it are registrable (m).
@@ -100,6 +101,10 @@ pub struct ReplayConfig {
     pub cloud: CloudConfig,
     /// Per-agent lidar odometry for the tracks' predictions (`None`: constant velocity).
     pub odometry: Option<OdometryConfig>,
+    /// Each agent's GNSS receiver for the schedule (as ingest's `--gnss-sigma-m` gives the fleet;
+    /// `None`: no GNSS), seeded by `gnss_seed` and the agent.
+    pub gnss: Option<GnssModel>,
+    pub gnss_seed: u64,
 }
 
 impl Default for ReplayConfig {
@@ -111,6 +116,8 @@ impl Default for ReplayConfig {
             schedule: Schedule::default(),
             cloud: CloudConfig::default(),
             odometry: Some(OdometryConfig::default()),
+            gnss: None,
+            gnss_seed: 0,
         }
     }
 }
@@ -200,6 +207,8 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
         .as_ref()
         .filter(|_| cfg.mode == Mode::Track)
         .map(|o| (0..agents).map(|_| Odometry::new(o.clone())).collect());
+    let mut gnss: Vec<Gnss> =
+        cfg.gnss.map_or_else(Vec::new, |m| (0..agents).map(|a| Gnss::new(m, cfg.gnss_seed, a as u64)).collect());
     let mut out: Vec<PairRecord> = Vec::new();
     // per pair: a new track's registration (its record and outcome) that its next frame confirms
     let mut unconfirmed: BTreeMap<(usize, usize), (usize, crate::Outcome)> = BTreeMap::new();
@@ -219,9 +228,18 @@ pub fn replay(scene: &Scene, fr: &FastReg, cfg: &ReplayConfig, model: &Confidenc
                 odometry_ms[a] = t0.elapsed().as_secs_f64() * 1e3;
             }
         }
+        let fixes: Vec<([f64; 3], f64)> = gnss
+            .iter_mut()
+            .zip(&scene.world_from_sensor[f])
+            .map(|(g, w)| {
+                let p = w.translation.vector;
+                (g.fix(t, [p.x, p.y, p.z]), g.model().total_sigma_m())
+            })
+            .collect();
+        let apart = |(s, g): (usize, usize)| Some(Apart::between(*fixes.get(s)?, *fixes.get(g)?));
         let mut encoded: BTreeMap<usize, EncodedCloud> = BTreeMap::new();
         let picked: Vec<((usize, usize), Want)> = match cfg.mode {
-            Mode::Track => cfg.schedule.pick(t, trackers.iter().map(|(k, p)| (*k, p))),
+            Mode::Track => cfg.schedule.pick(t, trackers.iter().map(|(k, p)| (*k, p, apart(*k)))),
             Mode::GlobalEveryFrame => pairs.iter().map(|&p| (p, Want::Acquire)).collect(),
         };
         for &(s, g) in &pairs {

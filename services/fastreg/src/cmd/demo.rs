@@ -62,6 +62,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         log_dir: log_dir.clone(),
         warm_up_s: 5.0,
         record: a.record.as_deref().map(std::path::absolute).transpose()?,
+        gnss_sigma_m: a.gnss_sigma_m,
     };
     println!(
         "fastreg demo: {} agents on simulated town {} (agent {last_agent} joins at frame {}{}), {} frames at {} Hz, weights {}",
@@ -157,9 +158,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         println!("trace written to {}", path.display());
     }
     let reported = |s: u32| Status::try_from(s).is_ok_and(Status::is_reported);
-    // every estimate that was computed (not the "no track yet" announcements): the global
-    // registrations that abstained passed the encoder too
-    let computed = |status: u32, reason: u32| reported(status) || reason != Reason::NoTrack as u32;
+    // every estimate that was computed (not the "no track yet" or "outside range by GNSS"
+    // announcements): the global registrations that abstained passed the encoder too
+    let computed =
+        |status: u32, reason: u32| reported(status) || !Reason::try_from(reason).is_ok_and(Reason::announces);
     let mut stamps: Vec<[u64; STAGES]> =
         got_poses.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns).collect();
     stamps.extend(got_pairs.iter().filter(|p| computed(p.status, p.reason)).map(|p| p.stamps_ns));

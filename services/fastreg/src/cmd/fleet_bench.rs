@@ -33,7 +33,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
     let weights = super::weights_path(a.fleet.pipeline.weights.as_deref())?;
     let cache = a.fleet.cache_dir();
     println!(
-        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}, matching {}{}",
+        "fastreg fleet bench: {} agents at {} Hz, {} s ({frames} frames) per town, towns {:?}, policy {}{}, keypoints {}, matching {}, {}{}",
         a.fleet.agents,
         a.fleet.rate_hz,
         a.seconds,
@@ -42,6 +42,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
         if a.no_tracking { " without tracking" } else { "" },
         a.fleet.pipeline.keypoints,
         a.fleet.pipeline.matching,
+        if a.fleet.gnss_sigma_m > 0.0 { format!("GNSS σ {} m", a.fleet.gnss_sigma_m) } else { "no GNSS".into() },
         if a.matcher_args.is_empty() { String::new() } else { format!(", matcher {}", a.matcher_args.join(" ")) }
     );
     println!("{}", super::info::runtime_line());
@@ -76,6 +77,7 @@ pub fn run(a: &FleetBenchArgs) -> Result<()> {
             log_dir: log_dir.clone(),
             warm_up_s: (a.seconds / 4.0).min(30.0),
             record: None,
+            gnss_sigma_m: a.fleet.gnss_sigma_m,
         };
         let t = Instant::now();
         let out = scenario.run(&mut |_, _| {})?;
@@ -139,17 +141,21 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
     );
     // pair estimates
     let mut by_status: BTreeMap<&str, usize> = BTreeMap::new();
-    let mut waiting = 0;
+    let (mut waiting, mut far) = (0, 0);
     for p in runs.iter().flat_map(|r| &r.out.pairs) {
-        if p.reason == Reason::NoTrack as u32 && p.status == Status::Unknown as u32 {
+        if p.status == Status::Unknown as u32 && p.reason == Reason::NoTrack as u32 {
             waiting += 1;
+            continue;
+        }
+        if p.status == Status::Unknown as u32 && p.reason == Reason::GnssOutOfRange as u32 {
+            far += 1;
             continue;
         }
         *by_status.entry(Status::try_from(p.status).map_or("?", Status::name)).or_default() += 1;
     }
     o += "pair estimates by status (every pair the matcher published)\n";
     o += &format!(
-        "  {}, and {waiting} \"no track yet\" announcements\n",
+        "  {}, and {waiting} \"no track yet\" and {far} \"outside range by GNSS\" announcements\n",
         by_status.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
     );
     // accuracy
@@ -206,15 +212,14 @@ fn table(a: &FleetBenchArgs, runs: &[TownRun]) -> String {
         }
     }
     // latency
-    let computed = |p: &PairMsg| p.status != Status::Unknown as u32 || p.reason != Reason::NoTrack as u32;
+    let announces = |status: u32, reason: u32| {
+        status == Status::Unknown as u32 && Reason::try_from(reason).is_ok_and(Reason::announces)
+    };
+    let computed = |p: &PairMsg| !announces(p.status, p.reason);
     let mut stamps: Vec<[u64; STAGES]> =
         runs.iter().flat_map(|r| &r.out.pairs).filter(|p| computed(p)).map(|p| p.stamps_ns).collect();
-    stamps.extend(
-        runs.iter()
-            .flat_map(|r| &r.out.poses)
-            .filter(|p| p.status != Status::Unknown as u32 || p.reason != Reason::NoTrack as u32)
-            .map(|p| p.stamps_ns),
-    );
+    stamps
+        .extend(runs.iter().flat_map(|r| &r.out.poses).filter(|p| !announces(p.status, p.reason)).map(|p| p.stamps_ns));
     o += "latency per stage (every computed estimate and pose)\n";
     o += &latency_table(&stamps);
     o += &latency_by_status(runs.iter().flat_map(|r| &r.out.poses));

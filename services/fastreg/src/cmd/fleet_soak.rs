@@ -78,6 +78,7 @@ pub fn run(a: &FleetSoakArgs) -> Result<()> {
         log_dir: log_dir.clone(),
         warm_up_s: a.kill_every_s.min(30.0),
         record: None,
+        gnss_sigma_m: a.fleet.gnss_sigma_m,
     };
     println!(
         "fastreg fleet soak: {} agents at {} Hz for {} s on town {}, a SIGKILL every {} s",

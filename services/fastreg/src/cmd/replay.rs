@@ -72,12 +72,19 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
         cfg.odometry = None;
     }
     cfg.schedule.idle_retries = !a.no_idle_retries;
+    anyhow::ensure!(
+        a.gnss_sigma_m.is_finite() && a.gnss_sigma_m >= 0.0,
+        "--gnss-sigma-m {}: expected 0 or a positive error (m)",
+        a.gnss_sigma_m
+    );
+    cfg.gnss = (a.gnss_sigma_m > 0.0).then(|| fastreg_datasets::sim::gnss::GnssModel::with_sigma(a.gnss_sigma_m));
     let mut tracked = Vec::new();
     let mut global = Vec::new();
     let mut csv = a.records.as_ref().map(|_| format!("town,seed,{}\n", replay::PairRecord::CSV_HEADER));
     for sc in scenes(&a.scene) {
         let (m, seed, sc) = sc?;
         cfg.mode = Mode::Track;
+        cfg.gnss_seed = seed;
         let r = replay::replay(&sc, &fr, &cfg, &model)?;
         if let Some(csv) = &mut csv {
             for x in &r {

@@ -2,6 +2,7 @@
 
 pub mod bvh;
 pub mod cache;
+pub mod gnss;
 pub mod lidar;
 pub mod mesh;
 pub mod snippet;
