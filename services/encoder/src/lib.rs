@@ -127,8 +127,10 @@ pub fn run(a: &Args) -> Result<()> {
     let node = ipc::node("encoder", &config)?;
     let demand_svc = ipc::demand_service(&node)?;
     let demand_sub = demand_svc.subscriber_builder().create().or_ipc("demand subscriber")?;
-    // the newest demand: agents, most valuable first, and when it arrived
-    let mut demand: Option<(Vec<u32>, Instant)> = None;
+    // the newest demand: agents, most valuable first, when it arrived, and when the matcher issued
+    // it; and when each agent's newest features went out (the same monotonic clock)
+    let mut demand: Option<(Vec<u32>, Instant, u64)> = None;
+    let mut published_ns: BTreeMap<u32, u64> = BTreeMap::new();
     let (mut skipped, mut encoded_total) = (0u64, 0u64);
     let waitset = WaitSetBuilder::new().create::<Svc>().or_ipc("waitset")?;
     let mut agents: BTreeMap<u32, AgentPorts> = BTreeMap::new();
@@ -151,23 +153,20 @@ pub fn run(a: &Args) -> Result<()> {
         }
         while let Ok(Some(d)) = demand_sub.receive() {
             match d.agents() {
-                Ok(ag) => demand = Some((ag.to_vec(), Instant::now())),
+                Ok(ag) => demand = Some((ag.to_vec(), Instant::now(), d.issued_ns)),
                 Err(why) => {
                     dropped += 1;
                     tracing::warn!(dropped, "dropped a malformed demand: {why}");
                 }
             }
         }
-        let wanted: Option<&[u32]> = match (&demand, a.encode) {
-            (Some((ag, at)), Encode::Demand) if at.elapsed() < Duration::from_millis(a.demand_fresh_ms) => Some(ag),
+        let wanted: Option<(&[u32], u64)> = match (&demand, a.encode) {
+            (Some((ag, at, issued)), Encode::Demand) if at.elapsed() < Duration::from_millis(a.demand_fresh_ms) => {
+                Some((ag, *issued))
+            }
             _ => None,
         };
-        // demanded agents in the demand's order, then (without a demand) everyone
-        let mut order: Vec<u32> = match wanted {
-            Some(w) => w.iter().copied().filter(|id| agents.contains_key(id)).collect(),
-            None => agents.keys().copied().collect(),
-        };
-        order.dedup();
+        let order = encode_order(wanted, &agents.keys().copied().collect::<Vec<_>>(), &published_ns);
         for (&id, p) in agents.iter_mut() {
             // not needed now: the newest clouds stay queued (safe overflow keeps the newest) for
             // when a demand names the agent; the agent is still alive
@@ -248,6 +247,7 @@ pub fn run(a: &Args) -> Result<()> {
                 continue;
             }
             let _ = p.notifier.notify_with_custom_event_id(EventId::new(EV_DATA));
+            published_ns.insert(id, now_ns());
             p.encoded += 1;
             encoded_total += 1;
             tracing::debug!(agent = id, seq = h.seq, ms = enc.encode_ms + enc.self_attention_ms, "encoded");
@@ -256,5 +256,39 @@ pub fn run(a: &Args) -> Result<()> {
             tracing::info!(agents = agents.len(), dropped, skipped, encoded = encoded_total, "idle; exiting");
             return Ok(());
         }
+    }
+}
+
+/// The agents to encode this round: the demanded ones in the demand's order (a demand is the
+/// agents and when it was issued), or without a fresh demand every agent present. An agent whose
+/// features went out after the demand was issued is not encoded again for it: the matcher had not
+/// seen them yet, and issues a new demand when they come.
+fn encode_order(wanted: Option<(&[u32], u64)>, present: &[u32], published_ns: &BTreeMap<u32, u64>) -> Vec<u32> {
+    let mut order: Vec<u32> = match wanted {
+        Some((w, issued)) => w
+            .iter()
+            .copied()
+            .filter(|id| present.contains(id) && published_ns.get(id).is_none_or(|&p| p < issued))
+            .collect(),
+        None => present.to_vec(),
+    };
+    order.dedup();
+    order
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A demand names agents in its order; one whose features went out after the demand was issued
+    /// waits for the next demand; without a demand every agent present is encoded.
+    #[test]
+    fn a_demand_issued_before_an_agents_features_does_not_encode_it_again() {
+        let published = BTreeMap::from([(4, 1_000), (7, 3_000)]);
+        let present = [0, 1, 4, 7];
+        assert_eq!(encode_order(Some((&[7, 4, 9, 0], 2_000)), &present, &published), vec![4, 0]);
+        assert_eq!(encode_order(Some((&[7, 4, 0], 3_500)), &present, &published), vec![7, 4, 0]);
+        assert_eq!(encode_order(None, &present, &published), vec![0, 1, 4, 7]);
+        assert_eq!(encode_order(Some((&[], 9_000)), &present, &published), Vec::<u32>::new());
     }
 }

@@ -219,6 +219,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         Duration::try_from_secs_f64(a.stale_s.max(0.0)).unwrap_or(Duration::MAX),
     );
     let mut last_input = Instant::now();
+    let mut unseen_features = false;
     let mut last_demand: (Vec<u32>, Option<Instant>) = (Vec::new(), None);
     let mut ego_seq: Option<u64> = None;
     let mut n = Counts::default();
@@ -270,34 +271,9 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 }
             }
         }
-        for (&id, p) in features.iter_mut() {
-            let mut newest = None;
-            while let Ok(Some(s)) = p.subscriber.receive() {
-                newest = Some(s);
-            }
-            let Some(s) = newest else { continue };
-            p.last_seen = Instant::now();
+        if receive_features(&mut features, &mut n) {
             last_input = Instant::now();
-            let mut h = *s.user_header();
-            let rows = s.payload();
-            if let Err(why) = fastreg_messages::check_features(&h, rows, id) {
-                n.malformed += 1;
-                tracing::warn!(agent = id, malformed = n.malformed, "dropped malformed features: {why}");
-                continue;
-            }
-            if h.stamps_ns[Stage::MatcherIn as usize] == 0 {
-                h.stamps_ns[Stage::MatcherIn as usize] = now_ns();
-            }
-            let enc = EncodedCloud {
-                keypoints: rows.iter().map(|r| r.xyz).collect(),
-                features: rows.iter().flat_map(|r| r.f.iter().copied()).collect(),
-                encode_ms: 0.0,
-                self_attention_ms: 0.0,
-                encoder_macs: 0,
-                encoder_times: Default::default(),
-            };
-            debug_assert_eq!(enc.features.len(), rows.len() * FEATURE_DIM);
-            p.push((h, Arc::new(enc)));
+            unseen_features = true;
         }
         let mut present: Vec<u32> = clouds
             .iter()
@@ -426,11 +402,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             }
         }
         // the pending globals whose features will do, most valuable first
-        let mut ready: Vec<Ready> = pairs
-            .iter()
-            .filter_map(|(&k, st)| Some((st.wanted?, k, ready_frames(a, k, st, &features, &clouds)?)))
-            .collect();
-        by_value(&mut ready);
+        let ready = ready_globals(a, &pairs, &features, &clouds);
         // expire requests that found no features in time (not one whose features are here and that
         // waits its turn, nor those of pairs known only by their features, which are asked for at
         // every frame)
@@ -470,7 +442,13 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         }
         demand.sort_by_key(|&x| (x != ego, x));
         demand.truncate(MAX_DEMAND);
-        if demand != last_demand.0 || last_demand.1.is_none_or(|t| t.elapsed() > Duration::from_millis(500)) {
+        // (also whenever features came since the last one: the encoder does not encode an agent
+        // again for a demand issued before its newest features went out)
+        if demand != last_demand.0
+            || unseen_features
+            || last_demand.1.is_none_or(|t| t.elapsed() > Duration::from_millis(500))
+        {
+            unseen_features = false;
             let mut d = DemandMsg { agents_len: demand.len() as u32, issued_ns: now_ns(), ..Default::default() };
             d.agents[..demand.len()].copy_from_slice(&demand);
             if let Err(e) = demand_pub.send_copy(d) {
@@ -479,23 +457,17 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             last_demand = (demand, Some(Instant::now()));
         }
         // 4. the next global registration whose features have arrived, the most valuable first
-        if in_flight.is_none()
-            && let Some(&(_, (s, t), key)) = ready.first()
-            && let (Some((hs, es)), Some((ht, et))) = (features[&s].at(key.0), features[&t].at(key.1))
-        {
-            let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
-            tracing::debug!(source = s, target = t, frames = ?key, waiting = ready.len(), "global registration starts");
-            if let Some(st) = pairs.get_mut(&(s, t)) {
-                st.globaled = Some(key);
-                st.wanted = None;
-            }
-            jobs.send(job).map_err(|_| anyhow::anyhow!("the global registration thread stopped"))?;
-            in_flight = Some((s, t));
+        if in_flight.is_none() {
+            in_flight = start_next(&ready, &mut pairs, &features, jobs)?;
         }
         // 5. a finished global registration: verify it on the clouds of its frames, then track
-        // forward through the newer clouds, so the track is current (and has a velocity) at once
+        // forward through the newer clouds, so the track is current (and has a velocity) at once.
+        // The next one starts first, so that its cross attention runs while this one is verified
+        // and carried forward.
         while let Ok(d) = done.try_recv() {
-            in_flight = None;
+            // (with the features that came while this round tracked)
+            unseen_features |= receive_features(&mut features, &mut n);
+            in_flight = start_next(&ready_globals(a, &pairs, &features, &clouds), &mut pairs, &features, jobs)?;
             let Job { pair: (s, t), hs, ht, es, et } = d.job;
             let Some(st) = pairs.get_mut(&(s, t)) else { continue };
             let ransac = match d.ransac {
@@ -609,8 +581,79 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
     }
 }
 
+/// Takes every features message queued, oldest first (a pair may need an older frame's features,
+/// one instant both agents were encoded at, than the newest); whether any came.
+fn receive_features(features: &mut BTreeMap<u32, FeaturePorts>, n: &mut Counts) -> bool {
+    let mut any = false;
+    for (&id, p) in features.iter_mut() {
+        while let Ok(Some(s)) = p.subscriber.receive() {
+            p.last_seen = Instant::now();
+            any = true;
+            let mut h = *s.user_header();
+            let rows = s.payload();
+            if let Err(why) = fastreg_messages::check_features(&h, rows, id) {
+                n.malformed += 1;
+                tracing::warn!(agent = id, malformed = n.malformed, "dropped malformed features: {why}");
+                continue;
+            }
+            if h.stamps_ns[Stage::MatcherIn as usize] == 0 {
+                h.stamps_ns[Stage::MatcherIn as usize] = now_ns();
+            }
+            let enc = EncodedCloud {
+                keypoints: rows.iter().map(|r| r.xyz).collect(),
+                features: rows.iter().flat_map(|r| r.f.iter().copied()).collect(),
+                encode_ms: 0.0,
+                self_attention_ms: 0.0,
+                encoder_macs: 0,
+                encoder_times: Default::default(),
+            };
+            debug_assert_eq!(enc.features.len(), rows.len() * FEATURE_DIM);
+            p.push((h, Arc::new(enc)));
+        }
+    }
+    any
+}
+
+/// The pending global registrations whose features will do, most valuable first.
+fn ready_globals(
+    a: &Args,
+    pairs: &BTreeMap<Pair, PairState>,
+    features: &BTreeMap<u32, FeaturePorts>,
+    clouds: &BTreeMap<u32, CloudPorts>,
+) -> Vec<Ready> {
+    let mut ready: Vec<Ready> =
+        pairs.iter().filter_map(|(&k, st)| Some((st.wanted?, k, ready_frames(a, k, st, features, clouds)?))).collect();
+    by_value(&mut ready);
+    ready
+}
+
 /// A pending global registration whose features will do: (what for, asked at), the pair, its frames.
 type Ready = ((Want, Instant), Pair, Frames);
+
+/// Starts the most valuable ready global registration still pending (one started earlier in the
+/// same round is no longer pending), and returns its pair.
+fn start_next(
+    ready: &[Ready],
+    pairs: &mut BTreeMap<Pair, PairState>,
+    features: &BTreeMap<u32, FeaturePorts>,
+    jobs: &mpsc::Sender<Job>,
+) -> Result<Option<Pair>> {
+    for &(_, (s, t), key) in ready {
+        let Some(st) = pairs.get_mut(&(s, t)) else { continue };
+        let (Some(fs), Some(ft)) = (features.get(&s), features.get(&t)) else { continue };
+        if st.wanted.is_none() {
+            continue;
+        }
+        let (Some((hs, es)), Some((ht, et))) = (fs.at(key.0), ft.at(key.1)) else { continue };
+        let job = Job { pair: (s, t), hs: *hs, ht: *ht, es: es.clone(), et: et.clone() };
+        tracing::debug!(source = s, target = t, frames = ?key, waiting = ready.len(), "global registration starts");
+        st.globaled = Some(key);
+        st.wanted = None;
+        jobs.send(job).map_err(|_| anyhow::anyhow!("the global registration thread stopped"))?;
+        return Ok(Some((s, t)));
+    }
+    Ok(None)
+}
 
 /// Where the agents' newest GNSS positions (of their newest cloud, else their newest features) put
 /// a pair, when both have one.
@@ -664,12 +707,28 @@ fn ready_frames(
     let done = |key: Frames| st.globaled.is_some_and(|k| k.0 >= key.0 && k.1 >= key.1);
     let held = |id: u32, seq: u64| clouds.get(&id).is_some_and(|p| p.recent.iter().any(|c| c.0.seq == seq));
     if held(s, hs.seq) && held(t, ht.seq) && !a.no_tracking {
-        let key = (hs.seq, ht.seq);
-        return (!done(key) && (sensor_s(&hs) - sensor_s(&ht)).abs() <= MAX_ODOMETRY_SKEW_S).then_some(key);
+        let of =
+            |f: &FeaturePorts, id: u32| -> Vec<Header> { f.all().map(|x| x.0).filter(|h| held(id, h.seq)).collect() };
+        return trackable_frames(&of(fs, s), &of(ft, t), a.max_skew_ms, done);
     }
     let deadline_s = (a.global_deadline_ms > 0).then_some(a.global_deadline_ms as f64 * 1e-3);
     let (hs, ht): (Vec<Header>, Vec<Header>) = (fs.all().map(|f| f.0).collect(), ft.all().map(|f| f.0).collect());
     shared_instant(&hs, &ht, a.max_skew_ms, deadline_s, now_ns() as f64 * 1e-9, done)
+}
+
+/// The frames a trackable pair is registered on, from each agent's held features (newest first):
+/// one instant both share, if one is no older than the older of the two newest (its estimate is a
+/// pose of one instant, and goes out); else the two newest, when at most [`MAX_ODOMETRY_SKEW_S`]
+/// apart (their estimate only seeds the track, which odometry carries across the gap).
+fn trackable_frames(hs: &[Header], ht: &[Header], max_skew_ms: f64, done: impl Fn(Frames) -> bool) -> Option<Frames> {
+    let (s, t) = (hs.first()?, ht.first()?);
+    let older = sensor_s(s).min(sensor_s(t));
+    let recent = |v: &[Header]| v.iter().copied().filter(|h| sensor_s(h) >= older - 1e-6).collect::<Vec<_>>();
+    if let Some(key) = shared_instant(&recent(hs), &recent(ht), max_skew_ms, None, 0.0, &done) {
+        return Some(key);
+    }
+    let key = (s.seq, t.seq);
+    (!done(key) && (sensor_s(s) - sensor_s(t)).abs() <= MAX_ODOMETRY_SKEW_S).then_some(key)
 }
 
 /// The newest pair of frames, one from each agent's held features (`hs`, `ht`), at most
@@ -703,6 +762,28 @@ fn shared_instant(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A trackable pair runs on one instant both agents' features share when one is as new as the
+    /// older of the two newest; otherwise on the two newest, bridged by odometry.
+    #[test]
+    fn a_trackable_pair_prefers_one_instant_both_agents_were_encoded_at() {
+        let h = |seq: u64| {
+            let mut h = Header { seq, ..Default::default() };
+            h.stamps_ns[Stage::Sensor as usize] = 1_000_000_000 + seq * 200_000_000;
+            h
+        };
+        let none = |_: Frames| false;
+        // agent 7's frames 1 and 0 against the ego's frame 0: frame 0 of both
+        assert_eq!(trackable_frames(&[h(1), h(0)], &[h(0)], 60.0, none), Some((0, 0)));
+        // only frame 1 held: the two newest, a frame apart
+        assert_eq!(trackable_frames(&[h(1)], &[h(0)], 60.0, none), Some((1, 0)));
+        // a shared instant older than the older newest one is not taken
+        assert_eq!(trackable_frames(&[h(5), h(2)], &[h(3), h(2)], 60.0, none), Some((5, 3)));
+        // a shared instant already registered: the newest two
+        assert_eq!(trackable_frames(&[h(1), h(0)], &[h(0)], 60.0, |k| k == (0, 0)), Some((1, 0)));
+        // more than a second apart: none
+        assert_eq!(trackable_frames(&[h(9)], &[h(0)], 60.0, none), None);
+    }
 
     /// A retry in backoff asked for first waits behind a pair without a track and a failing track
     /// asked for later; within a class, the longest-waiting goes first.
