@@ -466,7 +466,10 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         // and carried forward.
         while let Ok(d) = done.try_recv() {
             // (with the features that came while this round tracked)
-            unseen_features |= receive_features(&mut features, &mut n);
+            if receive_features(&mut features, &mut n) {
+                last_input = Instant::now();
+                unseen_features = true;
+            }
             in_flight = start_next(&ready_globals(a, &pairs, &features, &clouds), &mut pairs, &features, jobs)?;
             let Job { pair: (s, t), hs, ht, es, et } = d.job;
             let Some(st) = pairs.get_mut(&(s, t)) else { continue };
