@@ -178,7 +178,7 @@ impl Link {
                 frame: h.seq,
                 stamps_ns: [st(Stage::Sensor), st(Stage::Ingest), st(Stage::EncoderIn), st(Stage::EncoderOut)],
                 gt_world_from_sensor: (h.has_gt == 1).then_some(h.gt_world_from_sensor),
-                gnss: h.gnss().map(|(p, s)| (p, s as f32)),
+                gnss: (h.has_gnss == 1).then_some((h.gnss_world_xyz_m, h.gnss_sigma_m)),
                 xyz: rows.iter().flat_map(|r| r.xyz).collect(),
                 features: rows.iter().flat_map(|r| r.f).collect(),
             }),

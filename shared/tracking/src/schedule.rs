@@ -77,9 +77,12 @@ impl Apart {
 impl Schedule {
     /// Whether GNSS puts a pair clearly beyond the pair range.
     pub fn beyond_range(&self, apart: Option<Apart>) -> bool {
-        self.gnss_sigmas >= 0.0
-            && self.gnss_sigmas.is_finite()
-            && apart.is_some_and(|a| a.distance_m - self.gnss_sigmas * a.sigma_m > self.range_m)
+        self.uses_gnss() && apart.is_some_and(|a| a.distance_m - self.gnss_sigmas * a.sigma_m > self.range_m)
+    }
+
+    /// Whether GNSS positions count at all (`gnss_sigmas` non-negative and finite).
+    fn uses_gnss(&self) -> bool {
+        self.gnss_sigmas >= 0.0 && self.gnss_sigmas.is_finite()
     }
 
     /// What a pair wants at sensor time `t`, if anything; `apart` is where GNSS puts it, when both
@@ -120,7 +123,7 @@ impl Schedule {
                     _ => p.global_age(t).unwrap_or(f64::INFINITY),
                 };
                 // then the nearest by GNSS (pairs without a position last)
-                let near = apart.filter(|_| self.gnss_sigmas >= 0.0).map_or(f64::INFINITY, |a| a.distance_m);
+                let near = apart.filter(|_| self.uses_gnss()).map_or(f64::INFINITY, |a| a.distance_m);
                 Some((w, since, near, k))
             })
             .collect();
