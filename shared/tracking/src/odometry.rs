@@ -64,6 +64,11 @@ pub struct OdometryConfig {
     pub keep: usize,
     /// A gap longer than this (s) gives no velocity: the prior is the identity.
     pub max_gap_s: f64,
+    /// A chain whose last frame is at most this many frames before a global registration's frame
+    /// continues up to it; a restarted chain starts at most `restart_before` frames before it
+    /// ([`Odometry::resume`]).
+    pub resume_behind: u64,
+    pub restart_before: u64,
 }
 
 impl Default for OdometryConfig {
@@ -84,6 +89,8 @@ impl Default for OdometryConfig {
             travel_step_m: 0.5,
             keep: 32,
             max_gap_s: 1.0,
+            resume_behind: 3,
+            restart_before: 2,
         }
     }
 }
@@ -284,17 +291,35 @@ impl Odometry {
     }
 
     /// Where to resume an odometry that may have been left idle, given the frames of the clouds
-    /// still held (oldest first): the first frame to step through. The chain continues when its last
-    /// frame is still held (or newer than every held one) and not older than `from`; otherwise it
-    /// is reset and starts at frame `from` (a global registration's), or at the newest held frame
-    /// without one. `None` when nothing is held.
+    /// still held (oldest first): the first frame to step through.
+    ///
+    /// - The chain continues when its last frame is still held (or newer than every held one) and
+    ///   at most `resume_behind` frames before `from` (a global registration's frame): stepping
+    ///   up to `from` with the chain's velocity costs about what one step without a velocity does,
+    ///   and keeps that velocity for the steps after `from`.
+    /// - Otherwise it is reset and restarts at the held frame before `from` (or before the newest
+    ///   held frame without one) when that is at most `restart_before` frames earlier, so that the
+    ///   step into that frame finds the velocity and the next one has it as its prior: a chain's
+    ///   first step, without a velocity, is the one most likely to break.
+    ///
+    /// `None` when nothing is held.
     pub fn resume(&mut self, held: &[u64], from: Option<u64>) -> Option<u64> {
         let &newest = held.last()?;
         match self.last_seq() {
-            Some(l) if from.is_none_or(|f| l >= f) && (l >= newest || held.contains(&l)) => Some(l + 1),
+            Some(l) if from.is_none_or(|f| l + self.cfg.resume_behind >= f) && (l >= newest || held.contains(&l)) => {
+                Some(l + 1)
+            }
             _ => {
                 self.reset();
-                Some(from.unwrap_or(newest))
+                let at = from.unwrap_or(newest);
+                Some(
+                    held.iter()
+                        .rev()
+                        .find(|&&s| s < at)
+                        .copied()
+                        .filter(|&s| s + self.cfg.restart_before >= at)
+                        .unwrap_or(at),
+                )
             }
         }
     }
@@ -402,11 +427,26 @@ mod tests {
         let mut idle = Odometry::new(OdometryConfig::default());
         let c = Arc::new(TrackCloud::new(&sc.clouds[0][0], &cfg).expect("cloud"));
         idle.update(0, 0.0, c).expect("update");
-        assert_eq!(idle.resume(&[3, 4, 5], Some(4)), Some(4), "a newer global's frame restarts the chain");
+        assert_eq!(
+            idle.resume(&[3, 4, 5], Some(4)),
+            Some(3),
+            "a newer global's frame restarts the chain a frame before it"
+        );
         assert_eq!(idle.last_seq(), None);
         let c = Arc::new(TrackCloud::new(&sc.clouds[0][0], &cfg).expect("cloud"));
         idle.update(0, 0.0, c).expect("update");
-        assert_eq!(idle.resume(&[3, 4, 5], None), Some(5), "an idle chain restarts at the newest cloud");
+        assert_eq!(idle.resume(&[3, 4, 5], None), Some(4), "an idle chain restarts a frame before the newest cloud");
+        assert_eq!(idle.last_seq(), None);
+        let c = Arc::new(TrackCloud::new(&sc.clouds[0][0], &cfg).expect("cloud"));
+        idle.update(0, 0.0, c).expect("update");
+        assert_eq!(idle.resume(&[1, 4], Some(4)), Some(4), "no frame close enough before it: the chain starts at it");
+        assert_eq!(idle.resume(&[3], None), Some(3));
+        // a chain a few frames behind a global's frame steps up to it: its velocity carries over
+        let c = Arc::new(TrackCloud::new(&sc.clouds[0][0], &cfg).expect("cloud"));
+        idle.update(5, 1.0, c).expect("update");
+        assert_eq!(idle.resume(&[4, 5, 6, 7, 8], Some(8)), Some(6));
+        assert_eq!(idle.last_seq(), Some(5), "continuing keeps the chain");
+        assert_eq!(idle.resume(&[5, 6, 7, 8, 9], Some(9)), Some(8), "too far behind: it restarts");
         assert_eq!(idle.last_seq(), None);
     }
 
