@@ -539,7 +539,11 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                     }
                 }
                 if let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) {
-                    carried = carry_forward(st, (s, t), (&hs, &ht), (ps, pt), model, a.max_skew_ms);
+                    // frames past the tracking deadline could not go out (all are carried with
+                    // `--global-deadline-ms 0`, for sources replayed faster than real time)
+                    let deadline_ns = (a.global_deadline_ms > 0).then(|| a.deadline_ms * 1_000_000);
+                    let held = ((&ps.recent[..], &ps.odometry), (&pt.recent[..], &pt.odometry));
+                    carried = carry_forward(st, (s, t), (&hs, &ht), held, model, a.max_skew_ms, deadline_ns);
                 }
             }
             let mut o = o;
