@@ -128,13 +128,29 @@ fn demo_registers_pairs_and_a_late_agent_joins() {
 }
 
 /// `fleet bench`, shortened: the sweeps are cast into the cache, the run streams them, and the
-/// table has every section, with figures that add up.
+/// table has every section, with figures that add up; a pair that GNSS puts beyond range is
+/// announced as such and never registered.
 #[test]
 fn fleet_bench_prints_one_table_from_cast_sweeps() {
     let _fleet = common::alone();
     let cache = common::temp_dir("bench-sweeps");
     let cache_s = cache.display().to_string();
-    let args = ["fleet", "bench", "--agents", "3", "--seconds", "4", "--towns", "21", "--cache", &cache_s];
+    let records = common::temp_dir("bench-records").join("records.csv");
+    let records_s = records.display().to_string();
+    let args = [
+        "fleet",
+        "bench",
+        "--agents",
+        "3",
+        "--seconds",
+        "4",
+        "--towns",
+        "21",
+        "--cache",
+        &cache_s,
+        "--records",
+        &records_s,
+    ];
     let out = run("fastreg", &args);
     let (text, err) = (String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{text}\n{err}");
@@ -152,6 +168,34 @@ fn fleet_bench_prints_one_table_from_cast_sweeps() {
     for b in ["0-10 m", "10-20 m", "20-30 m", "> 30 m"] {
         assert!(text.lines().any(|l| l.trim_start().starts_with(b)), "bucket {b}\n{text}");
     }
+    // GNSS at the bench's 2 m: agent 2, 50-57 m from the ego, is announced as outside range and
+    // never registered, so no pose beyond 30 m is reported
+    let est = text
+        .lines()
+        .find(|l| l.contains("\"outside range by GNSS\" announcements"))
+        .unwrap_or_else(|| panic!("{text}"));
+    let far: Option<f64> =
+        est.split("\"no track yet\" and ").nth(1).and_then(|r| r.split_whitespace().next()?.parse().ok());
+    assert!(far.is_some_and(|n| n >= 10.0), "{est}");
+    // and in the records, a pair never within 40 m of the ego is never given a pose
+    let csv = std::fs::read_to_string(&records).expect("records");
+    let mut nearest: std::collections::BTreeMap<String, f64> = Default::default();
+    let mut far_frames = 0;
+    for row in csv.lines().skip(1) {
+        let c: Vec<&str> = row.split(',').collect();
+        let (Some(pair), Some(d), Some(status)) =
+            (c.get(2).zip(c.get(3)), c.get(4).and_then(|v| v.parse::<f64>().ok()), c.get(6))
+        else {
+            panic!("a records row: {row}");
+        };
+        let n = nearest.entry(format!("{}→{}", pair.0, pair.1)).or_insert(f64::INFINITY);
+        *n = n.min(d);
+        if *n > 40.0 {
+            far_frames += 1;
+            assert_eq!(*status, "unknown", "a pair never within 40 m: {row}");
+        }
+    }
+    assert!(far_frames >= 10, "{far_frames} frames of pairs never within 40 m\n{csv}");
     for stage in ["encode + self attention", "sensor → fused pose, tracked"] {
         assert!(text.lines().any(|l| l.starts_with(stage)), "{stage}\n{text}");
     }
@@ -171,6 +215,9 @@ fn fleet_bench_prints_one_table_from_cast_sweeps() {
     };
     assert_eq!(files(&cache), 60, "a sweep per agent and frame");
     let _ = std::fs::remove_dir_all(&cache);
+    if let Some(d) = records.parent() {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }
 
 /// `kill -9` of the encoder: the supervisor restarts it and pairs keep coming; nothing else restarts.
@@ -589,4 +636,16 @@ fn a_stray_process_with_the_prefix_cannot_take_the_fleets_slots() {
         libc_kill(up.id() as i32, 2);
     }
     let _ = up.wait();
+}
+
+/// A GNSS error that is negative or not a number is a configuration error naming the flag: ingest
+/// stops at once with the configuration exit status, before it simulates or opens anything.
+#[test]
+fn ingest_refuses_a_gnss_error_that_is_not_a_distance() {
+    for v in ["-1", "NaN", "inf"] {
+        let out = run("fastreg", &["ingest", "--source", "sim", "--frames", "1", &format!("--gnss-sigma-m={v}")]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(i32::from(fastreg_messages::EXIT_CONFIG)), "{v}: {err}");
+        assert!(err.contains("--gnss-sigma-m"), "{v}: {err}");
+    }
 }
