@@ -312,10 +312,15 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                 }
                 settled_all = true;
             }
+            // a pair being acquired (its global registration asked for or running) has its agents'
+            // odometry stepped while it waits, so that the registration's next frames are carried
+            // at once, with a velocity, instead of stepping from its frame when it returns
+            let acquiring = !a.no_tracking
+                && (in_flight == Some((s, t)) || pairs.get(&(s, t)).is_some_and(|st| st.wanted.is_some()));
             for id in [s, t] {
                 if let Some(p) = clouds.get_mut(&id) {
                     // an agent of a tracked pair has its odometry stepped to its newest cloud
-                    if untracked {
+                    if untracked && !acquiring {
                         p.settle(id, &cloud_cfg);
                     } else {
                         p.catch_up(id, &cloud_cfg, None);
