@@ -218,6 +218,9 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
         Duration::from_millis(a.discovery_ms),
         Duration::try_from_secs_f64(a.stale_s.max(0.0)).unwrap_or(Duration::MAX),
     );
+    // A carried frame past the tracking deadline is neither refined nor sent (with
+    // `--global-deadline-ms 0`, for sources replayed faster than real time, every one goes out).
+    let carry_deadline_ns = (a.global_deadline_ms > 0).then(|| a.deadline_ms * 1_000_000);
     let mut last_input = Instant::now();
     let mut unseen_features = false;
     let mut last_demand: (Vec<u32>, Option<Instant>) = (Vec::new(), None);
@@ -544,11 +547,8 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
                     }
                 }
                 if let (Some(ps), Some(pt)) = (clouds.get(&s), clouds.get(&t)) {
-                    // frames past the tracking deadline could not go out (all are carried with
-                    // `--global-deadline-ms 0`, for sources replayed faster than real time)
-                    let deadline_ns = (a.global_deadline_ms > 0).then(|| a.deadline_ms * 1_000_000);
                     let held = ((&ps.recent[..], &ps.odometry), (&pt.recent[..], &pt.odometry));
-                    carried = carry_forward(st, (s, t), (&hs, &ht), held, model, a.max_skew_ms, deadline_ns);
+                    carried = carry_forward(st, (s, t), (&hs, &ht), held, model, a.max_skew_ms, carry_deadline_ns);
                 }
             }
             let mut o = o;
@@ -578,8 +578,7 @@ fn serve(a: &Args, jobs: &mpsc::Sender<Job>, done: &mpsc::Receiver<Done>, model:
             for m in carried {
                 n.tracked += 1;
                 n.caught_up += 1;
-                let age_s = now_ns().saturating_sub(m.stamps_ns[Stage::Sensor as usize]) as f64 * 1e-9;
-                if a.global_deadline_ms > 0 && age_s > a.deadline_ms as f64 * 1e-3 {
+                if carry_deadline_ns.is_some_and(|d| now_ns().saturating_sub(m.stamps_ns[Stage::Sensor as usize]) > d) {
                     n.late += 1;
                 } else {
                     send(m, &mut n);
